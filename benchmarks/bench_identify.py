@@ -1,0 +1,133 @@
+"""Batch identification throughput: contactjax vs scipy.optimize.least_squares, same run.
+
+Problem: n = 3 spherical tips, m = 10 samples, rolling with twist, given init (true u + 0.1 rad),
+a fixed 10 Levenberg-Marquardt iterations.  For each batch size, dtype and residual method:
+compile time (first call) and warm throughput (best of a few calls).  The baseline is a
+straightforward NumPy residual (eq. 7 with an explicit stacked J~ and lstsq per sample) solved
+per grasp by scipy.optimize.least_squares, timed on a few grasps in the same run.
+
+    python benchmarks/bench_identify.py [--max-batch 65536] [--json out.json] [--no-pin]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+
+import numpy as np
+
+
+def scipy_baseline(g, tips_r, k_grasps):
+    from scipy.optimize import least_squares
+
+    def hat(x):
+        return np.array([[0, -x[2], x[1]], [x[2], 0, -x[0]], [-x[1], x[0], 0]])
+
+    def resid(uflat, poses, twists, ell):
+        m, n = twists.shape[:2]
+        u = uflat.reshape(n, 2)
+        out = []
+        for k in range(m):
+            c = poses[k, :, :3, 3].mean(0)
+            cols = []
+            for i in range(n):
+                lon, lat = u[i]
+                s = tips_r[i] * np.array([np.cos(lat) * np.cos(lon), np.cos(lat) * np.sin(lon), np.sin(lat)])
+                p = poses[k, i, :3, :3] @ s + poses[k, i, :3, 3] - c
+                J = np.vstack([hat(p) / ell, np.eye(3)])  # free w: [p x w / ell; w]
+                cols.append(J)
+            Jt = np.zeros((6 * (n - 1), 3 * n))
+            dv = np.zeros(6 * (n - 1))
+            V = twists[k].copy()
+            V[:, :3] += np.cross(V[:, 3:], c)
+            for i in range(1, n):
+                Jt[6 * (i - 1) : 6 * i, :3] = cols[0]
+                Jt[6 * (i - 1) : 6 * i, 3 * i : 3 * i + 3] = -cols[i]
+                d = V[i] - V[0]
+                dv[6 * (i - 1) : 6 * i] = np.concatenate([d[:3] / ell, d[3:]])
+            x, *_ = np.linalg.lstsq(Jt, dv, rcond=None)
+            out.append(dv - Jt @ x)
+        return np.concatenate(out)
+
+    P, V, U = (np.asarray(x, np.float64) for x in (g.poses, g.twists, g.true_u))
+    t0 = time.perf_counter()
+    for b in range(k_grasps):
+        d = P[b, :, :, :3, 3]
+        ell = np.sqrt(np.mean(np.sum((d - d.mean(1, keepdims=True)) ** 2, -1)))
+        least_squares(resid, (U[b] + 0.1).ravel(), args=(P[b], V[b], ell), method="lm", max_nfev=200)
+    return k_grasps / (time.perf_counter() - t0)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--max-batch", type=int, default=65536)
+    ap.add_argument("--min-batch", type=int, default=1)
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--no-pin", action="store_true", help="do not pin to one core (GPU runs, or to compare)")
+    ap.add_argument("--scipy-grasps", type=int, default=20)
+    ap.add_argument("--methods", default="closed,generic")
+    ap.add_argument("--dtypes", default="float32,float64")
+    a = ap.parse_args(argv)
+    if not a.no_pin:
+        from contactjax.runtime import pin_to_one_core
+
+        pin_to_one_core(0)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    import contactjax as cj
+
+    dev = jax.devices()[0]
+    print(f"# contactjax bench_identify  jax {jax.__version__}  device {dev.platform}:{dev.device_kind}  "
+          f"python {platform.python_version()}  {time.strftime('%Y-%m-%d %H:%M')}")
+    n, m = 3, 10
+    Bmax = a.max_batch
+    tips64 = [cj.Sphere.create(0.012) for _ in range(n)]
+    keys = jax.random.split(jax.random.PRNGKey(0), min(Bmax, 4096))
+    gen = jax.jit(jax.vmap(lambda k: cj.synth.random_grasp(k, tips64, m)))
+    g = gen(keys)
+    reps = -(-Bmax // g.poses.shape[0])
+
+    def tile(x, B):
+        return jnp.concatenate([x] * reps, 0)[:B] if B > x.shape[0] else x[:B]
+
+    rate_scipy = scipy_baseline(g, [0.012] * n, a.scipy_grasps)
+    print(f"scipy.optimize.least_squares (NumPy residual, per grasp): {rate_scipy:.1f} identifications/s")
+    rows = []
+    batches = [b for b in (1, 16, 256, 1024, 4096, 16384, 65536) if a.min_batch <= b <= Bmax]
+    print(f"{'method':<8}{'dtype':<9}{'batch':>7}{'compile s':>11}{'ident/s':>13}{'x scipy':>10}{'max err m':>11}")
+    for method in a.methods.split(","):
+        for dtype in a.dtypes.split(","):
+            dt = jnp.dtype(dtype)
+            tips = [cj.Sphere(jnp.asarray(0.012, dt), jnp.zeros(3, dt)) for _ in range(n)]
+            f = jax.jit(jax.vmap(lambda p, v, i: cj.identify(tips, p, v, init=i, method=method, max_iter=10)))
+            for B in batches:
+                P, V, U = (tile(x, B).astype(dt) for x in (g.poses, g.twists, g.true_u))
+                U = U + 0.1
+                t0 = time.perf_counter()
+                sol = f(P, V, U)
+                jax.block_until_ready(sol)
+                tc = time.perf_counter() - t0
+                best = np.inf
+                nrep = 3 if B >= 4096 else 5
+                for _ in range(nrep):
+                    t0 = time.perf_counter()
+                    jax.block_until_ready(f(P, V, U))
+                    best = min(best, time.perf_counter() - t0)
+                rate = B / best
+                err = float(jnp.max(jnp.abs(sol.point_local - tile(g.true_point_local, B).astype(dt))))
+                rows.append(dict(method=method, dtype=dtype, batch=B, compile_s=tc, rate=rate, vs_scipy=rate / rate_scipy, max_err=err))
+                print(f"{method:<8}{dtype:<9}{B:>7}{tc:>11.2f}{rate:>13.0f}{rate / rate_scipy:>10.0f}{err:>11.1e}")
+                sys.stdout.flush()
+    if a.json:
+        with open(a.json, "w") as fh:
+            json.dump(dict(device=str(dev), jax=jax.__version__, scipy_rate=rate_scipy, rows=rows), fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()

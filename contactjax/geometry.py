@@ -1,0 +1,387 @@
+"""Fingertip surfaces (eq. 1-2): orthogonally parameterized maps f(u): R^2 -> R^3 in the
+fingertip frame S_f, their contact frames by autodiff, inverse maps, and pole-free charts.
+
+Two parameterizations per surface, with distinct jobs:
+
+* the **global parameter** ``u`` (shape (2,)) -- the paper's f(u), documented per class, used to
+  report results, for error landscapes (fig. 7) and for eq. 1 frames (:meth:`frame`).  Like any
+  global chart of a closed surface it has singular points (the poles of a latitude/longitude
+  sphere), where ``u`` is still a valid coordinate but its partial derivatives vanish.
+* a **local chart** ``chart(anchor, delta)`` around the current estimate, used by the solver.
+  For the built-in convex shapes the anchor is a surface point p0 (3,), and the chart maps the
+  tangent-plane coordinates delta (2,) to ``project(p0 + delta_1 t1 + delta_2 t2)`` with (t1, t2)
+  an orthonormal tangent basis at p0.  The chart is regular at delta = 0 for *every* point of the
+  surface, so identification works for a contact anywhere on the tip, including the poles of u
+  and the seam of a capsule.  After each solver step the chart is re-centred (``recenter``).
+
+All surfaces are pytrees: shape numbers are traced leaves (differentiable, vmappable), the class
+and user functions are static.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .spatial import cross, matvec, safe_norm, safe_normalize, tangent_basis
+
+__all__ = [
+    "Sphere",
+    "Ellipsoid",
+    "Capsule",
+    "FunctionSurface",
+    "frame_from_partials",
+    "check_surface",
+]
+
+
+def _pytree(cls, meta=()):
+    cls = dataclasses.dataclass(frozen=True)(cls)
+    fields = [f.name for f in dataclasses.fields(cls)]
+    return jax.tree_util.register_dataclass(
+        cls, data_fields=[f for f in fields if f not in meta], meta_fields=list(meta)
+    )
+
+
+def frame_from_partials(fu1, fu2):
+    """Contact frame columns [x y z] (3, 3) from the partials of f (eq. 1).
+
+    x = f_u1/|f_u1|, z = (f_u1 x f_u2)/|.| (outward), y = z x x.  For an orthogonal
+    parameterization this is exactly eq. 1; otherwise it is its Gram-Schmidt completion (same
+    tangent plane and normal, which is all the standard contact models depend on).
+    """
+    x = safe_normalize(fu1)
+    z = safe_normalize(cross(fu1, fu2))
+    y = cross(z, x)
+    return jnp.stack([x, y, z], -1)
+
+
+def _lonlat_dir(u):
+    """Unit direction of longitude u[0], latitude u[1] (pole = +z)."""
+    lon, lat = u[0], u[1]
+    cl = jnp.cos(lat)
+    return jnp.stack([cl * jnp.cos(lon), cl * jnp.sin(lon), jnp.sin(lat)])
+
+
+def _dir_lonlat(d):
+    """Inverse of :func:`_lonlat_dir` for any nonzero d (3,); finite at the poles."""
+    rho = safe_norm(d[:2])
+    lon = jnp.arctan2(d[1], jnp.where(rho > 0, d[0], 1.0))
+    lat = jnp.arctan2(d[2], rho)
+    return jnp.stack([lon, lat])
+
+
+def _fibonacci_dirs(k):
+    """k nearly uniform unit directions (numpy, static)."""
+    i = np.arange(k) + 0.5
+    z = 1.0 - 2.0 * i / k
+    r = np.sqrt(np.maximum(0.0, 1.0 - z * z))
+    phi = i * math.pi * (3.0 - math.sqrt(5.0))
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], -1)
+
+
+class _Surface:
+    """Shared machinery.  Subclasses define ``point(u)``, ``to_u(p)`` and the chart."""
+
+    # --- eq. 1-2 ------------------------------------------------------------------------
+    def partials(self, u):
+        """(f_u1, f_u2), each (3,), by forward-mode autodiff of ``point``."""
+        J = jax.jacfwd(self.point)(u)
+        return J[:, 0], J[:, 1]
+
+    def frame(self, u):
+        """Rotation part [x y z] (3, 3) of T_f^fc(u), eq. 1, by autodiff."""
+        return frame_from_partials(*self.partials(u))
+
+    def transform(self, u):
+        """T_f^fc(u) (4, 4) of eq. 2: contact frame at f(u) in fingertip coordinates."""
+        T = jnp.eye(4, dtype=jnp.result_type(u))
+        return T.at[:3, :3].set(self.frame(u)).at[:3, 3].set(self.point(u))
+
+    # --- local charts (solver) --------------------------------------------------------------
+    def chart_frame(self, anchor, delta):
+        """(point (3,), frame (3, 3)) of the local chart at delta; frame by autodiff (eq. 1)."""
+        J = jax.jacfwd(lambda d: self.chart(anchor, d))(delta)
+        return self.chart(anchor, delta), frame_from_partials(J[:, 0], J[:, 1])
+
+
+class _ConvexSurface(_Surface):
+    """Built-in convex shape: anchor = a surface point (3,), chart by projection."""
+
+    def anchor_from_u(self, u):
+        return self.point(u)
+
+    def anchor_from_point(self, p):
+        return self.project(p)
+
+    def anchor_point(self, anchor):
+        return anchor
+
+    def chart(self, anchor, delta):
+        """Surface point of tangent-plane coordinates delta (2,) about anchor p0 (3,).
+
+        The tangent plane of a convex body lies outside it, so the projection is always well
+        defined; at delta = 0 the chart's partials are an orthonormal tangent pair (eq. 1 holds).
+        """
+        t1, t2 = tangent_basis(self.normal_at(anchor))
+        return self.project(anchor + delta[0] * t1 + delta[1] * t2)
+
+    def recenter(self, anchor, delta):
+        return self.chart(anchor, delta)
+
+    def antipode(self, p):
+        """The surface point whose outward normal is opposite to that at p.  All built-in
+        shapes are centrally symmetric, so this is the reflection through the centre."""
+        return 2.0 * self.center - p
+
+
+@_pytree
+class Sphere(_ConvexSurface):
+    """Sphere of ``radius`` about ``center`` (3,) in the fingertip frame.
+
+    Global parameter u = (longitude, latitude) in radians about the fingertip z-axis:
+    f(u) = c + r (cos u2 cos u1, cos u2 sin u1, sin u2).  Orthogonal; singular at u2 = +-pi/2
+    (the points c +- r z, where u1 is arbitrary and reported as atan2 of the residual x, y).
+    """
+
+    radius: Any
+    center: Any
+
+    @staticmethod
+    def create(radius, center=(0.0, 0.0, 0.0)):
+        return Sphere(jnp.asarray(radius, float), jnp.asarray(center, float))
+
+    def point(self, u):
+        return self.center + self.radius * _lonlat_dir(u)
+
+    def to_u(self, p):
+        return _dir_lonlat(p - self.center)
+
+    def project(self, x):
+        return self.center + self.radius * safe_normalize(x - self.center)
+
+    def normal_at(self, p):
+        return safe_normalize(p - self.center)
+
+    def size(self):
+        return self.radius
+
+    def seeds(self, k):
+        d = jnp.asarray(_fibonacci_dirs(k), self.radius.dtype)
+        return self.center + self.radius * d
+
+
+@_pytree
+class Ellipsoid(_ConvexSurface):
+    """Ellipsoid with semi-axes ``radii`` (3,) along the columns of ``rotation`` (3, 3), centred
+    at ``center`` (3,).
+
+    Global parameter u = (longitude, latitude) of the affinely mapped unit sphere:
+    f(u) = c + R diag(radii) (cos u2 cos u1, cos u2 sin u1, sin u2).  This map is *not*
+    orthogonal unless two radii are equal (f_u1 . f_u2 ~ (a^2 - b^2)), so its frame is the
+    Gram-Schmidt completion of eq. 1 (:func:`frame_from_partials`).  Poles at +-R e_z.
+    """
+
+    radii: Any
+    center: Any
+    rotation: Any
+
+    @staticmethod
+    def create(radii, center=(0.0, 0.0, 0.0), rotation=None):
+        R = jnp.eye(3) if rotation is None else jnp.asarray(rotation, float)
+        return Ellipsoid(jnp.asarray(radii, float), jnp.asarray(center, float), R)
+
+    def _local(self, x):
+        return matvec(self.rotation.T, x - self.center)
+
+    def point(self, u):
+        return self.center + matvec(self.rotation, self.radii * _lonlat_dir(u))
+
+    def to_u(self, p):
+        return _dir_lonlat(self._local(p) / self.radii)
+
+    def project(self, x):
+        y = safe_normalize(self._local(x) / self.radii)
+        return self.center + matvec(self.rotation, self.radii * y)
+
+    def normal_at(self, p):
+        return matvec(self.rotation, safe_normalize(self._local(p) / self.radii**2))
+
+    def size(self):
+        return jnp.max(self.radii)
+
+    def seeds(self, k):
+        d = jnp.asarray(_fibonacci_dirs(k), self.radii.dtype)
+        return self.center + (self.radii * d) @ self.rotation.T
+
+
+@_pytree
+class Capsule(_ConvexSurface):
+    """Capsule: cylinder of ``radius`` and half-length ``half_length`` along the local z-axis
+    (column 3 of ``rotation``) with hemispherical caps, centred at ``center``.
+
+    Global parameter u = (phi, s): phi the angle about the axis, s the arc length along a
+    meridian measured from the equator, s in [-(h + pi r/2), h + pi r/2].  For |s| <= h the point
+    is on the cylinder, (r cos phi, r sin phi, s); beyond, on a cap at polar angle
+    alpha = (|s| - h)/r.  Orthogonal and C^1 across the seams |s| = h; singular only at the two
+    cap tips (the poles).
+    """
+
+    radius: Any
+    half_length: Any
+    center: Any
+    rotation: Any
+
+    @staticmethod
+    def create(radius, half_length, center=(0.0, 0.0, 0.0), rotation=None):
+        R = jnp.eye(3) if rotation is None else jnp.asarray(rotation, float)
+        return Capsule(
+            jnp.asarray(radius, float), jnp.asarray(half_length, float), jnp.asarray(center, float), R
+        )
+
+    def _local(self, x):
+        return matvec(self.rotation.T, x - self.center)
+
+    def _world(self, y):
+        return self.center + matvec(self.rotation, y)
+
+    def point(self, u):
+        phi, s = u[0], u[1]
+        r, h = self.radius, self.half_length
+        alpha = jnp.maximum(jnp.abs(s) - h, 0.0) / r
+        z = jnp.clip(s, -h, h) + jnp.sign(s) * r * jnp.sin(alpha)
+        rho = r * jnp.cos(alpha)
+        return self._world(jnp.stack([rho * jnp.cos(phi), rho * jnp.sin(phi), z]))
+
+    def to_u(self, p):
+        y = self._local(p)
+        r, h = self.radius, self.half_length
+        rho = safe_norm(y[:2])
+        phi = jnp.arctan2(y[1], jnp.where(rho > 0, y[0], 1.0))
+        az = jnp.abs(y[2])
+        e = jnp.maximum(az - h, 0.0)
+        s = jnp.sign(y[2]) * (jnp.minimum(az, h) + r * jnp.arctan2(e, rho))
+        return jnp.stack([phi, s])
+
+    def _axis_point(self, y):
+        return jnp.stack([jnp.zeros_like(y[0]), jnp.zeros_like(y[0]), jnp.clip(y[2], -self.half_length, self.half_length)])
+
+    def project(self, x):
+        y = self._local(x)
+        a = self._axis_point(y)
+        return self._world(a + self.radius * safe_normalize(y - a))
+
+    def normal_at(self, p):
+        y = self._local(p)
+        return matvec(self.rotation, safe_normalize(y - self._axis_point(y)))
+
+    def size(self):
+        return self.radius + self.half_length
+
+    def seeds(self, k):
+        # spread by area: arc length s uniform over the meridian, phi on a golden-angle spiral
+        i = np.arange(k) + 0.5
+        t = jnp.asarray(2.0 * i / k - 1.0, self.radius.dtype)
+        phi = jnp.asarray(i * math.pi * (3.0 - math.sqrt(5.0)), self.radius.dtype)
+        s = t * (self.half_length + 0.5 * math.pi * self.radius)
+        return jax.vmap(lambda a, b: self.point(jnp.stack([a, b])))(phi, s)
+
+
+class FunctionSurface(_Surface):
+    """A user surface: ``fn(params, u) -> (3,)``, any jittable function of u (2,) and a
+    pytree of parameters, on the box ``u_lo <= u <= u_hi``.
+
+    The user's u is both the global parameter and the solver's chart (anchor = u, chart =
+    fn(params, u0 + delta)), so the parameterization should be regular (f_u1 x f_u2 != 0)
+    wherever contacts can occur, and oriented so that f_u1 x f_u2 points out of the finger.
+    :func:`check_surface` tests orthogonality, regularity and convexity on samples.
+    """
+
+    fn: Callable
+    params: Any
+    u_lo: tuple
+    u_hi: tuple
+
+    def point(self, u):
+        return self.fn(self.params, u)
+
+    def anchor_from_u(self, u):
+        return u
+
+    def anchor_from_point(self, p):
+        return self.to_u(p)
+
+    def anchor_point(self, anchor):
+        return self.point(anchor)
+
+    def chart(self, anchor, delta):
+        return self.point(anchor + delta)
+
+    def recenter(self, anchor, delta):
+        return anchor + delta
+
+    def size(self):
+        c = self.seeds(16)
+        P = jax.vmap(self.point)(c)
+        return jnp.sqrt(jnp.max(jnp.sum((P - P.mean(0)) ** 2, -1)))
+
+    def seeds(self, k):
+        g = max(2, int(math.ceil(math.sqrt(k))))
+        lo, hi = np.asarray(self.u_lo, float), np.asarray(self.u_hi, float)
+        a = lo[0] + (hi[0] - lo[0]) * (np.arange(g) + 0.5) / g
+        b = lo[1] + (hi[1] - lo[1]) * (np.arange(g) + 0.5) / g
+        U = np.stack(np.meshgrid(a, b, indexing="ij"), -1).reshape(-1, 2)[:k]
+        return jnp.asarray(U, jnp.result_type(float))
+
+    def project(self, x):
+        return self.point(self.to_u(x))
+
+    def to_u(self, p, iterations=20):
+        """Inverse map by a grid seed and fixed-count damped Gauss-Newton on |f(u) - p|^2."""
+        U = self.seeds(64).astype(p.dtype)
+        P = jax.vmap(self.point)(U)
+        u = U[jnp.argmin(jnp.sum((P - p) ** 2, -1))]
+
+        def step(u, _):
+            r = self.point(u) - p
+            J = jax.jacfwd(self.point)(u)
+            A = J.T @ J + 1e-12 * jnp.eye(2, dtype=p.dtype) * (jnp.trace(J.T @ J) + 1e-30)
+            return u - jnp.linalg.solve(A, J.T @ r), None
+
+        u, _ = jax.lax.scan(step, u, None, length=iterations)
+        return jnp.clip(u, jnp.asarray(self.u_lo, p.dtype), jnp.asarray(self.u_hi, p.dtype))
+
+
+FunctionSurface = _pytree(FunctionSurface, meta=("fn", "u_lo", "u_hi"))
+
+
+def check_surface(surface, us):
+    """Checks a parameterization on samples ``us`` (k, 2).
+
+    Returns a dict of (k,) arrays: ``orthogonality`` = |x . y| of the normalized partials (0 for
+    an orthogonal map, as eq. 1 assumes), ``regularity`` = |f_u1 x f_u2| (0 at singular points),
+    and ``convexity`` = the largest eigenvalue of the second fundamental form
+    II_ij = f_{u_i u_j} . z, which is <= 0 everywhere on a convex surface with outward z.
+    """
+
+    def one(u):
+        fu1, fu2 = surface.partials(u)
+        x, y = safe_normalize(fu1), safe_normalize(fu2)
+        z = safe_normalize(cross(fu1, fu2))
+        H = jax.jacfwd(jax.jacfwd(surface.point))(u)  # (3, 2, 2)
+        II = jnp.einsum("kij,k->ij", H, z)
+        tr, det = II[0, 0] + II[1, 1], II[0, 0] * II[1, 1] - II[0, 1] * II[1, 0]
+        lam_max = 0.5 * tr + jnp.sqrt(jnp.maximum(0.25 * tr * tr - det, 0.0))
+        return {
+            "orthogonality": jnp.abs(jnp.sum(x * y)),
+            "regularity": safe_norm(cross(fu1, fu2)),
+            "convexity": lam_max,
+        }
+
+    return jax.vmap(one)(jnp.asarray(us))

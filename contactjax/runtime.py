@@ -1,0 +1,59 @@
+"""Process-level remedies for XLA's CPU runtime on small machines (see DEVELOPMENT.md).
+
+On our 2-core CPUs (jax 0.10.2) large vmapped computations have been seen to stall forever at
+0 % CPU inside XLA's CPU runtime; pinning the process to one core avoided every stall seen, and
+``--xla_cpu_multi_thread_eigen=false`` alone did not.  contactjax therefore (1) keeps LAPACK
+calls out of its vmapped hot paths (unrolled small linear algebra), (2) processes large batches
+in chunks (:func:`chunked_vmap`), and (3) lets front ends pin themselves to one core
+(:func:`pin_to_one_core`); to use both cores, shard across processes, one core each.
+"""
+
+from __future__ import annotations
+
+import os
+
+import jax
+import jax.numpy as jnp
+
+__all__ = ["pin_to_one_core", "chunked_vmap"]
+
+
+def pin_to_one_core(index: int = 0) -> int | None:
+    """Restrict this process to one CPU core (``index`` modulo the cores it may use).
+
+    Call before the first JAX computation (XLA sizes its thread pools at start).  Set
+    ``CONTACTJAX_NO_PIN=1`` to skip.  Returns the core used, or None where unsupported.
+    """
+    if os.environ.get("CONTACTJAX_NO_PIN") or not hasattr(os, "sched_setaffinity"):
+        return None
+    cores = sorted(os.sched_getaffinity(0))
+    core = cores[index % len(cores)]
+    os.sched_setaffinity(0, {core})
+    return core
+
+
+def chunked_vmap(fn, chunk: int = 1024):
+    """``vmap(fn)`` over the leading axis of every argument, evaluated ``chunk`` grasps at a
+    time (a jitted vmap per chunk, results concatenated), so that memory and XLA's working set
+    stay bounded for any batch size.  The last chunk is padded by repeating its final element
+    (and trimmed), so one compiled program serves every chunk."""
+    vf = jax.jit(jax.vmap(fn))
+
+    def run(*args):
+        B = jax.tree_util.tree_leaves(args)[0].shape[0]
+        outs = []
+        for start in range(0, B, chunk):
+            stop = min(start + chunk, B)
+            pad = chunk - (stop - start) if B > chunk else 0
+
+            def take(x, start=start, stop=stop, pad=pad):
+                x = x[start:stop]
+                if pad:
+                    x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)], 0)
+                return x
+
+            out = vf(*jax.tree_util.tree_map(take, args))
+            outs.append(jax.tree_util.tree_map(lambda y, n=stop - start: y[:n], out))
+        return jax.tree_util.tree_map(lambda *ys: jnp.concatenate(ys, 0), *outs)
+
+    return run

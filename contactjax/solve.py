@@ -1,0 +1,455 @@
+"""Contact point identification (section 3.2, eq. 9-10): ``identify`` and its ``Solution``.
+
+Gauss-Newton with Levenberg-Marquardt damping on the residual of :mod:`contactjax.residual`,
+in the pole-free local charts of :mod:`contactjax.geometry` (re-centred after every accepted
+step).  Residual Jacobians by forward-mode autodiff (2n unknowns).  A fixed number of iterations
+with a convergence mask, so that a vmapped batch costs the same for every member (a vmapped
+while_loop would run as long as its slowest member).  With ``init=None`` a multi-start stage
+finds the global minimum over the whole surfaces (L has local minima, fig. 7).
+
+Derivatives of the Solution with respect to poses, twists and surface parameters come from the
+implicit function theorem at the solution (:func:`_ift_delta`), not from the iterations.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .contact import MODELS, get_model, solvability
+from .linalg import cho_solve, cholesky, spd_solve
+from .residual import contact_geometry, object_twist, prepare, residual, residual_dim
+from .spatial import matvec
+
+__all__ = ["Status", "Solution", "identify", "min_samples"]
+
+
+class Status(enum.IntEnum):
+    """Per-grasp outcome codes (``Solution.status``)."""
+
+    CONVERGED = 0  #: step or cost tolerance reached
+    MAX_ITERATIONS = 1  #: iteration budget used up before the tolerances were met
+    DEGENERATE = 2  #: J~_c,h rank deficient (e.g. collinear contacts) or too few independent motions
+    UNDERDETERMINED = 3  #: Table 1 case 3 for this n and contact model: u cannot be identified
+    NONFINITE_INPUT = 4  #: NaN/inf in poses or twists; outputs are NaN
+
+
+class Solution(NamedTuple):
+    """Result of :func:`identify` for one grasp (leading batch axes under vmap).
+
+    u: (n, 2) global surface parameters (see each surface class).
+    point_local: (n, 3) contact points in each fingertip frame S_f.
+    normal_local: (n, 3) outward fingertip normals at the contact, in S_f.
+    point: (n, 3) contact points r_c in world coordinates at sample 0 (eq. 10).
+    normal: (n, 3) fingertip normals n_c in world coordinates at sample 0 (eq. 10); the object's
+      surface normal is -normal.
+    frame: (n, 3, 3) contact frames [x y z] in world coordinates at sample 0.
+    object_twist: (m, 6) object twist v_o per sample (eq. 10), world convention.
+    contact_velocity: (m, n, 6) twist of the object relative to each fingertip, V_o - V_f,i, in
+      world coordinates (the contact velocity v_c,i of eq. 3 mapped by J_c,i).
+    cost: () L of eq. 9 at the solution (weighted units, rad^2/s^2).
+    iterations: () Levenberg-Marquardt iterations used (of the final refinement).
+    status: () int32 :class:`Status` code.
+    rcond: () reciprocal condition estimate of the Gauss-Newton information J^T J.
+    cov: (2n, 2n) Gauss-Newton covariance of the chart coordinates, sigma^2 (J^T J)^{-1},
+      sigma^2 = cost / degrees of freedom.
+    point_cov: (n, 3, 3) covariance of each contact point, world coordinates at sample 0 (m^2).
+    u_cov: (n, 2, 2) covariance of u; +inf where the global parameterization is singular.
+    """
+
+    u: jax.Array
+    point_local: jax.Array
+    normal_local: jax.Array
+    point: jax.Array
+    normal: jax.Array
+    frame: jax.Array
+    object_twist: jax.Array
+    contact_velocity: jax.Array
+    cost: jax.Array
+    iterations: jax.Array
+    status: jax.Array
+    rcond: jax.Array
+    cov: jax.Array
+    point_cov: jax.Array
+    u_cov: jax.Array
+
+
+def min_samples(n: int, model, method: str = "generic") -> int:
+    """Smallest m for which m samples give at least 2n residual components (eq. 9)."""
+    _, rank = residual_dim(get_model(model), n, method)
+    if rank <= 0:
+        return 1
+    return max(1, math.ceil(2 * n / rank))
+
+
+def _resolve_method(model, method):
+    if method == "auto":
+        return "closed" if model.free == (3, 4, 5) else "generic"
+    if method == "closed" and model.free != (3, 4, 5):
+        raise ValueError(f"method: the closed form exists for rolling-twist only, not {model.name!r}")
+    if method not in ("closed", "generic"):
+        raise ValueError(f"method: expected 'auto', 'closed' or 'generic', got {method!r}")
+    return method
+
+
+def _flat_residual(model, method, tips, anchors, meas):
+    def f(dflat):
+        e, deficient = residual(model, method, tips, anchors, dflat.reshape(-1, 2), meas)
+        return e.reshape(-1), deficient
+
+    return f
+
+
+def _gn_system(model, method, tips, anchors, meas, n, dtype):
+    """r (M,), J (M, 2n), deficient (m,) at delta = 0 via forward-mode linearization."""
+    f = _flat_residual(model, method, tips, anchors, meas)
+    z = jnp.zeros((2 * n,), dtype)
+    (r, deficient), lin = jax.linearize(f, z)
+    J = jax.vmap(lambda t: lin(t)[0], out_axes=1)(jnp.eye(2 * n, dtype=dtype))
+    return r, J, deficient
+
+
+def _select(c, a, b):
+    return jax.tree_util.tree_map(lambda x, y: jnp.where(c, x, y), a, b)
+
+
+class _LMState(NamedTuple):
+    anchors: tuple
+    cost: jax.Array  # ()
+    lam: jax.Array  # () damping
+    done: jax.Array  # () bool
+    iters: jax.Array  # () int
+
+
+def _lm(model, method, tips, meas, anchors, iters, xtol, ftol):
+    """Fixed-count Levenberg-Marquardt with a convergence mask. Returns the final state."""
+    n = len(tips)
+    dtype = meas.d.dtype
+    size = jnp.stack([t.size() for t in tips]).astype(dtype)[:, None] * jnp.ones((1, 2), dtype)
+    size = size.reshape(-1)
+
+    def cost_at(anc, delta):
+        e, _ = residual(model, method, tips, anc, delta.reshape(-1, 2), meas)
+        c = jnp.sum(e * e)
+        return jnp.where(jnp.isfinite(c), c, jnp.inf)
+
+    c0 = cost_at(anchors, jnp.zeros((2 * n,), dtype))
+
+    def step(s: _LMState, _):
+        r, J, _ = _gn_system(model, method, tips, s.anchors, meas, n, dtype)
+        g = J.T @ r
+        A = J.T @ J
+        D = jnp.diagonal(A)
+        Dm = jnp.maximum(D, jnp.max(D) * 1e-9 + jnp.finfo(dtype).tiny)
+        delta, _ = spd_solve(A + s.lam * jnp.diag(Dm), -g, jnp.finfo(dtype).eps)
+        # keep each step within a fraction of the tip size (charts are local)
+        smax = jnp.max(jnp.abs(delta) / (0.5 * size))
+        delta = delta / jnp.maximum(1.0, smax)
+        c_new = cost_at(s.anchors, delta)
+        accept = (c_new < s.cost) & ~s.done
+        new_anchors = tuple(
+            tip.recenter(a, d) for tip, a, d in zip(tips, s.anchors, delta.reshape(-1, 2))
+        )
+        anchors = _select(accept, new_anchors, s.anchors)
+        small_step = jnp.max(jnp.abs(delta) / size) <= xtol
+        stalled = (s.cost - c_new) <= ftol * s.cost
+        done = s.done | (accept & (small_step | stalled)) | (s.cost <= 0)
+        lam = jnp.where(accept, jnp.maximum(s.lam / 3.0, 1e-12), jnp.minimum(s.lam * 4.0, 1e12))
+        cost = jnp.where(accept, c_new, s.cost)
+        it = s.iters + jnp.where(s.done, 0, 1)
+        return _LMState(anchors, cost, lam, done, it), None
+
+    s0 = _LMState(anchors, c0, jnp.asarray(1e-3, dtype), jnp.asarray(False), jnp.asarray(0, jnp.int32))
+    s, _ = jax.lax.scan(step, s0, None, length=iters)
+    return s
+
+
+@partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _ift_delta(model, method, tips, meas, anchors):
+    """Chart coordinates of the solution about its own anchors: zero by construction.
+
+    Its JVP is the implicit function theorem on grad_delta L(delta; tips, meas) = 0:
+    d delta = -H^{-1} (d grad_delta L / d(tips, meas)) [d tips, d meas], H the exact Hessian.
+    """
+    return 0.0 * meas.d[0, :, :2]  # (n, 2) zeros, batched like the data under vmap
+
+
+@_ift_delta.defjvp
+def _ift_delta_jvp(model, method, primals, tangents):
+    tips, meas, anchors = primals
+    dtips, dmeas, _ = tangents
+    n = len(tips)
+    dtype = meas.d.dtype
+    z = jnp.zeros((2 * n,), dtype)
+
+    def grad_L(dflat, tips_, meas_):
+        def L(df):
+            e, _ = residual(model, method, tips_, anchors, df.reshape(-1, 2), meas_)
+            return jnp.sum(e * e)
+
+        return jax.grad(L)(dflat)
+
+    H = jax.jacfwd(grad_L)(z, tips, meas)
+    H = 0.5 * (H + H.T)
+    _, dg = jax.jvp(lambda t, m_: grad_L(z, t, m_), (tips, meas), (dtips, dmeas))
+    # H is positive definite at a strict minimum; the unrolled Cholesky (pivot floor for
+    # degenerate grasps) keeps LAPACK out of vmapped gradients and is linear in dg (transposable)
+    ddelta, _ = spd_solve(H, -dg, jnp.finfo(dtype).eps)
+    return 0.0 * meas.d[0, :, :2], ddelta.reshape(n, 2)
+
+
+def _facing(tips, anchors, poses0):
+    """Resolve the exact ambiguity of models without free rotations (sliding): their residual
+    depends on the tangent planes only, which are the same at p and at its antipode (the point
+    with the opposite normal).  Keep, per finger, the point whose normal faces the centroid of
+    the contacts -- the side of the tip that touches the object."""
+    s = jnp.stack([t.anchor_point(a) for t, a in zip(tips, anchors)])
+    R, d = poses0[:, :3, :3], poses0[:, :3, 3]
+    c = jnp.mean(matvec(R, s) + d, 0)
+    out = []
+    for i, (t, a) in enumerate(zip(tips, anchors)):
+        if not hasattr(t, "antipode"):
+            out.append(a)
+            continue
+        q = t.antipode(s[i])
+        inward = matvec(R[i].T, c - d[i])  # the centroid in tip coordinates
+
+        def facing(x, t=t, inward=inward):
+            return jnp.sum(t.normal_at(x) * (inward - x))
+
+        out.append(jnp.where(facing(q) > facing(s[i]), t.anchor_from_point(q), a))
+    return tuple(out)
+
+
+def _start_anchors(tips, n_starts):
+    """(n_starts) joint starts: per finger a spread of seeds over the whole surface, combined
+    across fingers by fixed pseudo-random permutations (a Latin-hypercube-like design)."""
+    rng = np.random.default_rng(12345)
+    out = []
+    for i, tip in enumerate(tips):
+        seeds = tip.seeds(n_starts)
+        perm = np.arange(n_starts) if i == 0 else rng.permutation(n_starts)
+        out.append(seeds[perm])
+    return tuple(out)
+
+
+def _validate(tips, poses, twists, model, init):
+    tips = tuple(tips)
+    if len(tips) < 2:
+        raise ValueError(f"tips: need at least 2 fingertip surfaces, got {len(tips)}")
+    if poses.ndim != 4 or poses.shape[-2:] != (4, 4):
+        raise ValueError(f"poses: expected shape (m, n, 4, 4), got {poses.shape}")
+    if twists.ndim != 3 or twists.shape[-1] != 6:
+        raise ValueError(f"twists: expected shape (m, n, 6), got {twists.shape}")
+    m, n = poses.shape[:2]
+    if poses.shape[:2] != twists.shape[:2]:
+        raise ValueError(f"twists: leading shape {twists.shape[:2]} does not match poses {poses.shape[:2]}")
+    if n != len(tips):
+        raise ValueError(f"tips: {len(tips)} surfaces but poses/twists have n = {n} fingers")
+    if init is not None and jnp.shape(init) != (n, 2):
+        raise ValueError(f"init: expected shape ({n}, 2), got {jnp.shape(init)}")
+    if not model.tangent_symmetric:
+        raise ValueError(
+            f"contact: free set {model.name!r} is not symmetric about the contact normal; its "
+            "meaning would depend on an arbitrary in-plane axis (free vx and vy together, wx and wy together)"
+        )
+    return tips, m, n
+
+
+def identify(
+    tips,
+    poses,
+    twists,
+    contact="rolling-twist",
+    init=None,
+    *,
+    method: str = "auto",
+    length_scale=None,
+    max_iter: int = 20,
+    n_starts: int = 32,
+    start_iter: int = 12,
+    xtol: float | None = None,
+    ftol: float | None = None,
+) -> Solution:
+    """Identify the contact point on every fingertip of one grasp (eq. 9-10).
+
+    Args:
+      tips: sequence of n fingertip surfaces (:mod:`contactjax.geometry`), static structure.
+      poses: (m, n, 4, 4) world pose T_w^f of each fingertip frame at each sample.
+      twists: (m, n, 6) spatial twist [v; w] of each fingertip frame (world convention:
+        v is the velocity of the point at the world origin), e.g. J_f(theta) theta_dot.
+      contact: ``"rolling-twist"`` (default), ``"rolling"``, ``"sliding"``, or a tuple of free
+        contact-velocity components (see :func:`contactjax.contact.get_model`).  Static.
+      init: optional (n, 2) initial global surface parameters u.  ``None``: multi-start global
+        search over the whole surfaces (``n_starts`` starts, ``start_iter`` iterations each).
+      method: ``"auto"`` (closed form for rolling-twist, generic projection otherwise),
+        ``"closed"`` or ``"generic"``.  Static.
+      length_scale: metres; weighting of linear against angular velocity (see
+        :mod:`contactjax.residual`).  ``None``: RMS spread of the fingertip origins.
+      max_iter: iterations of the final Levenberg-Marquardt refinement (fixed count, masked).
+      xtol: step tolerance relative to each tip's size.  ftol: relative cost-decrease
+        tolerance.  Defaults depend on the dtype.
+    Returns:
+      :class:`Solution`.  jit- and vmap-able (vmap over leading batch axes of poses/twists/init).
+    """
+    model = get_model(contact)
+    method = _resolve_method(model, method)
+    poses = jnp.asarray(poses)
+    twists = jnp.asarray(twists)
+    dtype = jnp.result_type(poses.dtype, twists.dtype, float)
+    poses, twists = poses.astype(dtype), twists.astype(dtype)
+    tips, m, n = _validate(tips, poses, twists, model, init)
+    if m < min_samples(n, model, method):
+        raise ValueError(
+            f"poses: {m} samples are too few for n = {n} fingers with {model.name!r}; need m >= {min_samples(n, model, method)}"
+        )
+    eps = float(jnp.finfo(dtype).eps)
+    xtol = (1e-10 if dtype == jnp.float64 else 3e-6) if xtol is None else float(xtol)
+    ftol = (1e-14 if dtype == jnp.float64 else 1e-7) if ftol is None else float(ftol)
+    cfg = _Config(model, method, int(max_iter), int(n_starts), int(start_iter), xtol, ftol, max(1e-10, 100.0 * eps))
+    init = None if init is None else jnp.asarray(init, dtype)
+    tips = tuple(jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x, t) for t in tips)
+    ls = None if length_scale is None else jnp.asarray(length_scale, dtype)
+    return _identify_jit(cfg, tips, poses, twists, init, ls)
+
+
+class _Config(NamedTuple):
+    """Static solver configuration (hashable: a jit cache key)."""
+
+    model: object
+    method: str
+    max_iter: int
+    n_starts: int
+    start_iter: int
+    xtol: float
+    ftol: float
+    rcond_tol: float
+
+
+@partial(jax.jit, static_argnums=0)
+def _identify_jit(cfg: _Config, tips, poses, twists, init, length_scale) -> Solution:
+    model, method = cfg.model, cfg.method
+    max_iter, n_starts, start_iter, xtol, ftol, rcond_tol = cfg.max_iter, cfg.n_starts, cfg.start_iter, cfg.xtol, cfg.ftol, cfg.rcond_tol
+    m, n = poses.shape[:2]
+    dtype = poses.dtype
+    eps = float(jnp.finfo(dtype).eps)
+
+    # non-finite input: compute on harmless stand-ins (no NaN can reach any arithmetic), flag.
+    finite = jnp.all(jnp.isfinite(poses)) & jnp.all(jnp.isfinite(twists))
+    eye = jnp.broadcast_to(jnp.eye(4, dtype=dtype), poses.shape)
+    stand_in = eye.at[..., :3, 3].set(jnp.eye(n, 3, dtype=dtype)[None] * 0.05)
+    poses_c = jnp.where(finite, poses, stand_in)
+    twists_c = jnp.where(finite, twists, 0.0)
+    meas = prepare(poses_c, twists_c, length_scale)
+    nd_tips = jax.lax.stop_gradient(tips)
+    nd_meas = jax.lax.stop_gradient(meas)
+    if init is None:
+        # Global search.  A model whose free set lies inside rolling-twist's (rolling) is a
+        # restriction of it: its data satisfy the rolling-twist constraints too, whose minimum is
+        # unique for n >= 3, so the closed-form rolling-twist search is the better start.
+        relax = MODELS["rolling-twist"]
+        use_relax = set(model.free) < set(relax.free) and solvability(n, relax, refined=True) != 3
+        smodel, smethod = (relax, "closed") if use_relax else (model, method)
+        starts = _start_anchors(nd_tips, n_starts)
+        runs = jax.vmap(lambda anc: _lm(smodel, smethod, nd_tips, nd_meas, anc, start_iter, xtol, ftol))(starts)
+        best = jnp.argmin(jnp.where(jnp.isfinite(runs.cost), runs.cost, jnp.inf))
+        anchors = jax.tree_util.tree_map(lambda a: a[best], runs.anchors)
+        if use_relax:
+            anchors = _lm(relax, "closed", nd_tips, nd_meas, anchors, max_iter, xtol, ftol).anchors
+    else:
+        u0 = init
+        anchors = tuple(t.anchor_from_u(u0[i]) for i, t in enumerate(nd_tips))
+    state = _lm(model, method, nd_tips, nd_meas, anchors, max_iter, xtol, ftol)
+    anchors = jax.lax.stop_gradient(state.anchors)
+    if not any(j >= 3 for j in model.free):
+        anchors = _facing(nd_tips, anchors, poses_c[0])
+
+    # --- the solution as a differentiable function of (tips, meas) ------------------------
+    delta = _ift_delta(model, method, tips, meas, anchors)
+    s, F = contact_geometry(tips, anchors, delta, True)  # (n, 3), (n, 3, 3)
+    _, J, deficient = _gn_system(model, method, nd_tips, anchors, nd_meas, n, dtype)
+    e, _ = residual(model, method, tips, anchors, delta, meas)
+    cost = jnp.sum(e * e)
+    A = J.T @ J
+    # information scale of this grasp: data energy over the squared tip sizes, so that an
+    # information matrix that vanishes (no motion carries information about u) reads as singular
+    wdv = jnp.concatenate([nd_meas.V[:, 1:, :3] - nd_meas.V[:, :1, :3]], -1) / nd_meas.ell
+    energy = jnp.sum(wdv**2) + jnp.sum((nd_meas.V[:, 1:, 3:] - nd_meas.V[:, :1, 3:]) ** 2)
+    tip_size = jnp.min(jnp.stack([t.size() for t in nd_tips]))
+    Ainv_cols, rcond = _spd_inverse(A, energy / tip_size**2)
+    _, rank = residual_dim(model, n, method)
+    dof = max(m * rank - 2 * n, 1)
+    sigma2 = jax.lax.stop_gradient(cost) / dof
+    cov = sigma2 * Ainv_cols
+
+    R0, d0 = poses_c[0, :, :3, :3], poses_c[0, :, :3, 3]
+    point = matvec(R0, s) + d0
+    frame = jnp.einsum("nij,njk->nik", R0, F)
+    normal_local = F[:, :, 2]
+    u = jnp.stack([t.to_u(s[i]) for i, t in enumerate(tips)])
+
+    # covariances of points and u from the chart Jacobians ds/d delta (3, 2) per finger
+    Ts = [jax.jacfwd(lambda d, t=t, a=a: t.chart(a, d))(jnp.zeros((2,), dtype)) for t, a in zip(nd_tips, anchors)]
+    point_cov, u_cov = [], []
+    for i, (t, Ti) in enumerate(zip(nd_tips, Ts)):
+        C = cov[2 * i : 2 * i + 2, 2 * i : 2 * i + 2]
+        Pl = Ti @ C @ Ti.T
+        point_cov.append(R0[i] @ Pl @ R0[i].T)
+        Fu = jax.jacfwd(t.point)(jax.lax.stop_gradient(u[i]))  # (3, 2)
+        G = Fu.T @ Fu
+        det = G[0, 0] * G[1, 1] - G[0, 1] * G[1, 0]
+        regular = det > (1e3 * eps) * (jnp.trace(G) ** 2 + jnp.finfo(dtype).tiny)
+        Ginv = jnp.array([[G[1, 1], -G[0, 1]], [-G[1, 0], G[0, 0]]]) / jnp.where(regular, det, 1.0)
+        Du = Ginv @ Fu.T @ Ti
+        u_cov.append(jnp.where(regular, Du @ C @ Du.T, jnp.inf))
+    point_cov, u_cov = jnp.stack(point_cov), jnp.stack(u_cov)
+
+    Vo = object_twist(model, tips, anchors, delta, meas)
+    contact_velocity = Vo[:, None, :] - twists_c
+
+    degenerate = jnp.any(deficient) | (rcond < rcond_tol)
+    status = jnp.where(state.done, Status.CONVERGED, Status.MAX_ITERATIONS)
+    status = jnp.where(degenerate, Status.DEGENERATE, status)
+    if solvability(n, model, refined=True) == 3:
+        status = jnp.full_like(status, Status.UNDERDETERMINED)
+    status = jnp.where(finite, status, Status.NONFINITE_INPUT).astype(jnp.int32)
+
+    def nanify(x):
+        return jnp.where(finite, x, jnp.nan)
+
+    sol = Solution(
+        u=u,
+        point_local=s,
+        normal_local=normal_local,
+        point=point,
+        normal=frame[:, :, 2],
+        frame=frame,
+        object_twist=Vo,
+        contact_velocity=contact_velocity,
+        cost=cost,
+        iterations=state.iters,
+        status=status,
+        rcond=rcond,
+        cov=cov,
+        point_cov=point_cov,
+        u_cov=u_cov,
+    )
+    floats = {k: nanify(v) for k, v in sol._asdict().items() if k not in ("iterations", "status")}
+    return sol._replace(**floats)
+
+
+def _spd_inverse(A, ref):
+    """(A^{-1}, rcond) for a small symmetric positive semidefinite A: one unrolled Cholesky
+    factorization, k solves.  rcond = min pivot / max(max diagonal, ref)."""
+    k = A.shape[0]
+    scale = jnp.maximum(jnp.max(jnp.diagonal(A)), ref)
+    scale = jnp.where(scale > 0, scale, 1.0)
+    L, min_piv = cholesky(A, float(jnp.finfo(A.dtype).eps) * scale)
+    eye = jnp.eye(k, dtype=A.dtype)
+    return jnp.stack([cho_solve(L, eye[:, j]) for j in range(k)], -1), min_piv / scale

@@ -1,0 +1,108 @@
+"""Rigid-body algebra and the one twist convention used everywhere in contactjax.
+
+Twist convention (the paper's gamma_2^{-1}, eq. 4): a twist is a spatial velocity in world
+coordinates ``V = [v; w]`` (shape (6,)), where ``w`` is the angular velocity and ``v`` is the
+velocity of the (possibly imaginary) body point that currently sits at the world origin.  A body
+point at world position ``x`` therefore moves with ``v + w x x`` (:func:`point_velocity`).
+
+Poses are homogeneous transforms ``T = [[R, d], [0, 1]]`` (4, 4) mapping frame coordinates to
+world coordinates.  Small vectors are handled component-wise (no tiny matmuls): XLA fuses the
+resulting elementwise code across a vmapped batch.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+__all__ = [
+    "hat",
+    "cross",
+    "matvec",
+    "adjoint",
+    "point_velocity",
+    "shift_twist",
+    "safe_norm",
+    "safe_normalize",
+    "tangent_basis",
+]
+
+
+def hat(x):
+    """Hodge operator ``*`` of eq. 4: (3,) -> (3, 3) with ``hat(d) @ x == cross(d, x)``."""
+    z = jnp.zeros_like(x[..., 0])
+    return jnp.stack(
+        [
+            jnp.stack([z, -x[..., 2], x[..., 1]], -1),
+            jnp.stack([x[..., 2], z, -x[..., 0]], -1),
+            jnp.stack([-x[..., 1], x[..., 0], z], -1),
+        ],
+        -2,
+    )
+
+
+def cross(a, b):
+    """Cross product of (..., 3) arrays, written out so it fuses under vmap."""
+    return jnp.stack(
+        [
+            a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+            a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+            a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0],
+        ],
+        -1,
+    )
+
+
+def matvec(R, x):
+    """``R @ x`` for (..., 3, 3) and (..., 3) as an elementwise product and a reduction."""
+    return jnp.sum(R * x[..., None, :], axis=-1)
+
+
+def adjoint(T):
+    """gamma_2^{-1} of eq. 4: the (6, 6) map of body twists of frame T to world twists.
+
+    ``[[R, hat(d) R], [0, R]]`` with ``T = [[R, d], [0, 1]]``.  A twist ``[v_b; w_b]`` given in
+    the frame's own coordinates (about its origin) becomes the world twist
+    ``[R v_b + d x (R w_b); R w_b]``.
+    """
+    R = T[..., :3, :3]
+    d = T[..., :3, 3]
+    top = jnp.concatenate([R, hat(d) @ R], -1)
+    bot = jnp.concatenate([jnp.zeros_like(R), R], -1)
+    return jnp.concatenate([top, bot], -2)
+
+
+def point_velocity(V, x):
+    """Velocity of the body point at world position x (3,) under world twist V (6,)."""
+    return V[..., :3] + cross(V[..., 3:], x)
+
+
+def shift_twist(V, c):
+    """Re-express twist V about the point c: ``[v + w x c; w]`` (v becomes the velocity at c)."""
+    return jnp.concatenate([point_velocity(V, c), V[..., 3:]], -1)
+
+
+def safe_norm(x, axis=-1, keepdims=False):
+    """Euclidean norm whose gradient is finite (zero) at x = 0 (double-where)."""
+    sq = jnp.sum(x * x, axis=axis, keepdims=keepdims)
+    pos = sq > 0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+
+
+def safe_normalize(x, axis=-1):
+    """x / |x|, returning 0 (with finite gradients) where x = 0."""
+    n = safe_norm(x, axis=axis, keepdims=True)
+    return x / jnp.where(n > 0, n, 1.0)
+
+
+def tangent_basis(n):
+    """Right-handed orthonormal (t1, t2) with t1 x t2 = n for a unit vector n (3,).
+
+    Branch-free construction of Duff et al. (2017, "Building an orthonormal basis, revisited"):
+    defined for every n, including the poles, with no division by a small number.
+    """
+    sign = jnp.where(n[2] >= 0, 1.0, -1.0).astype(n.dtype)
+    a = -1.0 / (sign + n[2])
+    b = n[0] * n[1] * a
+    t1 = jnp.stack([1.0 + sign * n[0] * n[0] * a, sign * b, -sign * n[0]])
+    t2 = jnp.stack([b, sign + n[1] * n[1] * a, -n[1]])
+    return t1, t2

@@ -1,0 +1,207 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import batch
+
+import contactjax as cj
+from contactjax.synth import random_grasp
+
+S = cj.Status
+
+
+def tips_for(n, kind="sphere"):
+    if kind == "sphere":
+        return [cj.Sphere.create(0.010 + 0.001 * (i % 3)) for i in range(n)]
+    if kind == "ellipsoid":
+        return [cj.Ellipsoid.create((0.009, 0.012, 0.015)) for _ in range(n)]
+    return [cj.Capsule.create(0.009, 0.012) for _ in range(n)]
+
+
+def grasps(tips, B, model, seed, m=10, **kw):
+    keys = jax.random.split(jax.random.PRNGKey(seed), B)
+    return jax.vmap(lambda k: random_grasp(k, tips, m, model, **kw))(keys)
+
+
+def point_error(sol, g):
+    return np.abs(np.asarray(sol.point_local - g.true_point_local)).max((-1, -2))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("model,n", [(m, n) for m in ["rolling-twist", "rolling", "sliding"] for n in (3, 4, 5)])
+def test_global_recovery_on_random_grasps(model, n):
+    """init=None recovers contacts to 1e-6 m on >= 99 % of random well-conditioned grasps,
+    or reports the configuration underdetermined where (refined) Table 1 says so."""
+    tips = tips_for(n)
+    B = batch(100)
+    g = grasps(tips, B, model, seed=100 + n)
+    sol = jax.jit(jax.vmap(lambda p, v: cj.identify(tips, p, v, model)))(g.poses, g.twists)
+    status = np.asarray(sol.status)
+    if cj.solvability(n, model, refined=True) == 3:
+        assert (status == S.UNDERDETERMINED).all()
+        return
+    ok = point_error(sol, g) < 1e-6
+    assert ok.mean() >= 0.99, (ok.mean(), np.bincount(status))
+    assert np.isin(status, [S.CONVERGED, S.MAX_ITERATIONS]).all()
+    # normals: the fingertip normal at the contact is the true one
+    nerr = np.abs(np.asarray(sol.normal) - np.asarray(g.true_normal[:, 0])).max((-1, -2))
+    assert (nerr[ok] < 1e-5).all()
+
+
+@pytest.mark.parametrize("kind", ["ellipsoid", "capsule"])
+def test_recovery_on_non_spherical_tips(kind):
+    tips = tips_for(3, kind)
+    g = grasps(tips, batch(16), "rolling-twist", seed=3)
+    sol = jax.jit(jax.vmap(lambda p, v: cj.identify(tips, p, v)))(g.poses, g.twists)
+    assert (point_error(sol, g) < 1e-6).mean() >= 15 / 16
+
+
+def test_contacts_at_poles_and_seams():
+    """The paper's latitude/longitude chart is singular at its poles; ours is not."""
+    sph = cj.Sphere.create(0.012)
+    cap = cj.Capsule.create(0.009, 0.012)
+    tips = [sph, cap, sph]
+    h, r = 0.012, 0.009
+    true_u = jnp.asarray([[0.0, np.pi / 2], [0.7, h], [1.0, -np.pi / 2]])  # pole, seam, pole
+    g = random_grasp(jax.random.PRNGKey(0), tips, 10, true_u=true_u)
+    sol = jax.jit(lambda p, v: cj.identify(tips, p, v))(g.poses, g.twists)
+    assert int(sol.status) == S.CONVERGED
+    np.testing.assert_allclose(sol.point_local, g.true_point_local, atol=1e-9)
+    # started next to the pole, too
+    sol = cj.identify(tips, g.poses, g.twists, init=true_u + 0.2)
+    np.testing.assert_allclose(sol.point_local, g.true_point_local, atol=1e-9)
+    del r
+
+
+def test_underdetermined_and_degenerate_and_nonfinite():
+    tips2 = tips_for(2)
+    g = random_grasp(jax.random.PRNGKey(1), tips2, 10)
+    assert int(cj.identify(tips2, g.poses, g.twists).status) == S.UNDERDETERMINED
+    tips = tips_for(3)
+    g = random_grasp(jax.random.PRNGKey(2), tips, 10, collinear=True, pose_jitter=(0.0, 0.0))
+    assert int(cj.identify(tips, g.poses, g.twists).status) == S.DEGENERATE
+    # too few independent motions: the same sample repeated
+    g = random_grasp(jax.random.PRNGKey(3), tips, 10)
+    rep = lambda x: jnp.broadcast_to(x[:1], x.shape)  # noqa: E731
+    sol = cj.identify(tips, rep(g.poses), rep(g.twists), init=g.true_u + 0.05)
+    assert int(sol.status) == S.DEGENERATE
+    assert np.all(np.isfinite(np.asarray(sol.point)))
+    # NaN in one grasp of a batch: that grasp is flagged and NaN, the others are untouched
+    G = grasps(tips, 4, "rolling-twist", seed=4)
+    poses = G.poses.at[2, 3, 1, 0, 0].set(jnp.nan)
+    f = jax.jit(jax.vmap(lambda p, v: cj.identify(tips, p, v)))
+    sol = f(poses, G.twists)
+    st = np.asarray(sol.status)
+    assert st[2] == S.NONFINITE_INPUT and np.isin(np.delete(st, 2), [S.CONVERGED, S.MAX_ITERATIONS]).all()
+    assert np.isnan(np.asarray(sol.point[2])).all()
+    ok = np.delete(point_error(sol, G), 2)
+    assert (ok < 1e-6).all()
+    grad = jax.grad(lambda t: jnp.sum(f(poses, t).point[0]))(G.twists)
+    assert np.isfinite(np.asarray(grad)).all()
+
+
+def test_bad_input_raises_naming_argument():
+    tips = tips_for(3)
+    g = random_grasp(jax.random.PRNGKey(1), tips, 10)
+    with pytest.raises(ValueError, match="poses"):
+        cj.identify(tips, g.poses[..., :3, :], g.twists)
+    with pytest.raises(ValueError, match="twists"):
+        cj.identify(tips, g.poses, g.twists[..., :5])
+    with pytest.raises(ValueError, match="tips"):
+        cj.identify(tips[:2], g.poses, g.twists)
+    with pytest.raises(ValueError, match="poses: 1 samples are too few"):
+        cj.identify(tips, g.poses[:1], g.twists[:1])
+    with pytest.raises(ValueError, match="contact"):
+        cj.identify(tips, g.poses, g.twists, contact="glued")
+    with pytest.raises(ValueError, match="init"):
+        cj.identify(tips, g.poses, g.twists, init=jnp.zeros((2, 2)))
+    with pytest.raises(ValueError, match="method"):
+        cj.identify(tips, g.poses, g.twists, contact="rolling", method="closed")
+
+
+def test_jit_vmap_and_plain_calls_agree():
+    tips = tips_for(3)
+    G = grasps(tips, 3, "rolling-twist", seed=8, twist_noise=0.02)
+    init = G.true_u + 0.1
+    plain = [cj.identify(tips, G.poses[b], G.twists[b], init=init[b]) for b in range(3)]
+    jitted = jax.jit(lambda p, v, i: cj.identify(tips, p, v, init=i))(G.poses[0], G.twists[0], init[0])
+    vm = jax.jit(jax.vmap(lambda p, v, i: cj.identify(tips, p, v, init=i)))(G.poses, G.twists, init)
+    for b in range(3):
+        np.testing.assert_allclose(plain[b].point, vm.point[b], atol=1e-12)
+        assert int(plain[b].status) == int(vm.status[b])
+    np.testing.assert_allclose(plain[0].point, jitted.point, atol=1e-12)
+    np.testing.assert_allclose(plain[0].cov, jitted.cov, rtol=1e-8, atol=1e-30)
+
+
+def test_closed_and_generic_give_the_same_minimizer_under_noise():
+    tips = tips_for(3)
+    G = grasps(tips, 4, "rolling-twist", seed=9, twist_noise=0.05)
+    f = lambda meth: jax.jit(jax.vmap(lambda p, v, i: cj.identify(tips, p, v, init=i, method=meth, max_iter=40)))  # noqa: E731
+    a = f("closed")(G.poses, G.twists, G.true_u)
+    b = f("generic")(G.poses, G.twists, G.true_u)
+    np.testing.assert_allclose(a.point, b.point, atol=1e-9)
+    np.testing.assert_allclose(a.cost, b.cost, rtol=1e-8)
+    assert float(jnp.min(a.cost)) > 0
+
+
+def test_float32_with_init():
+    tips = [cj.Sphere(jnp.float32(0.012), jnp.zeros(3, jnp.float32)) for _ in range(3)]
+    G = grasps(tips, 32, "rolling-twist", seed=10)
+    P, V, U = (x.astype(jnp.float32) for x in (G.poses, G.twists, G.true_u))
+    sol = jax.jit(jax.vmap(lambda p, v, i: cj.identify(tips, p, v, init=i)))(P, V, U + 0.15)
+    assert sol.point.dtype == jnp.float32
+    err = point_error(sol, G)
+    assert np.median(err) < 2e-6 and (err < 2e-5).mean() >= 0.95
+
+
+def test_unit_invariance():
+    tips = tips_for(3)
+    g = random_grasp(jax.random.PRNGKey(12), tips, 8, twist_noise=0.05)
+    a = cj.identify(tips, g.poses, g.twists, init=g.true_u)
+    k = 1000.0
+    tips_mm = [cj.Sphere.create(float(t.radius) * k) for t in tips]
+    poses = g.poses.at[..., :3, 3].multiply(k)
+    twists = g.twists.at[..., :3].multiply(k)
+    b = cj.identify(tips_mm, poses, twists, init=g.true_u)
+    np.testing.assert_allclose(b.point, a.point * k, rtol=1e-7, atol=1e-9)
+
+
+def test_covariance_predicts_the_error_scatter():
+    tips = tips_for(3)
+    G = grasps(tips, 64, "rolling-twist", seed=13, twist_noise=0.01)
+    sol = jax.jit(jax.vmap(lambda p, v, i: cj.identify(tips, p, v, init=i)))(G.poses, G.twists, G.true_u)
+    err = np.asarray(sol.point - G.true_point[:, 0])  # (B, n, 3)
+    # Mahalanobis distance of each contact error: chi^2 with 2 dof (points move in a surface)
+    C = np.asarray(sol.point_cov) + 1e-30 * np.eye(3)
+    d2 = np.einsum("bni,bnij,bnj->bn", err, np.linalg.pinv(C, hermitian=True, rcond=1e-8), err)
+    med = np.median(d2)
+    assert 0.5 < med < 3.0, med  # chi^2_2 median = 1.39
+
+
+def test_implicit_gradients_match_finite_differences():
+    tips = tips_for(3)
+    g = random_grasp(jax.random.PRNGKey(14), tips, 8, twist_noise=0.05)
+    sol0 = cj.identify(tips, g.poses, g.twists, init=g.true_u)
+
+    @jax.jit
+    def out(twists, radius):
+        t = [cj.Sphere(radius, tips[0].center)] + list(tips[1:])
+        s = cj.identify(t, g.poses, twists, init=sol0.u, max_iter=30, xtol=1e-14, ftol=0.0)
+        return jnp.concatenate([s.point.reshape(-1), s.normal.reshape(-1)])
+
+    r0 = tips[0].radius
+    rng = np.random.default_rng(0)
+    dirn = jnp.asarray(rng.normal(size=g.twists.shape))
+    o0, jd = jax.jvp(lambda t: out(t, r0), (g.twists,), (dirn,))  # forward mode (IFT JVP)
+    w = jnp.asarray(rng.normal(size=o0.shape))
+    (vjp_t,) = jax.vjp(lambda t: out(t, r0), g.twists)[1](w)  # reverse mode (transposed IFT)
+    np.testing.assert_allclose(jnp.vdot(w, jd), jnp.vdot(vjp_t, dirn), rtol=1e-9)
+    # central differences of re-solved problems; their error floor (~1e-5 relative) comes from
+    # the solver's own precision, so compare relative to the largest derivative
+    h = 1e-6
+    fd = (out(g.twists + h * dirn, r0) - out(g.twists - h * dirn, r0)) / (2 * h)
+    np.testing.assert_allclose(jd, fd, atol=2e-4 * float(jnp.abs(jd).max()))
+    assert float(jnp.abs(jd).max()) > 1e-2  # the derivative is not trivially zero
+    _, jr = jax.jvp(lambda r: out(g.twists, r), (r0,), (jnp.ones_like(r0),))
+    fd = (out(g.twists, r0 + h) - out(g.twists, r0 - h)) / (2 * h)
+    np.testing.assert_allclose(jr, fd, atol=2e-4 * float(jnp.abs(jr).max()))
