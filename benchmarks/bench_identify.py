@@ -70,6 +70,7 @@ def main(argv=None):
     ap.add_argument("--scipy-grasps", type=int, default=20)
     ap.add_argument("--methods", default="closed,generic")
     ap.add_argument("--dtypes", default="float32,float64")
+    ap.add_argument("--batches", default="1,16,256,1024,4096,16384,65536", help="comma-separated batch sizes")
     a = ap.parse_args(argv)
     if not a.no_pin:
         from contactjax.runtime import pin_to_one_core
@@ -96,10 +97,14 @@ def main(argv=None):
     def tile(x, B):
         return jnp.concatenate([x] * reps, 0)[:B] if B > x.shape[0] else x[:B]
 
-    rate_scipy = scipy_baseline(g, [0.012] * n, a.scipy_grasps)
-    print(f"scipy.optimize.least_squares (NumPy residual, per grasp): {rate_scipy:.1f} identifications/s")
+    try:
+        rate_scipy = scipy_baseline(g, [0.012] * n, a.scipy_grasps)
+        print(f"scipy.optimize.least_squares (NumPy residual, per grasp): {rate_scipy:.1f} identifications/s")
+    except ImportError:
+        rate_scipy = float("nan")
+        print("scipy not installed: no baseline")
     rows = []
-    batches = [b for b in (1, 16, 256, 1024, 4096, 16384, 65536) if a.min_batch <= b <= Bmax]
+    batches = [b for b in map(int, a.batches.split(",")) if a.min_batch <= b <= Bmax]
     print(f"{'method':<8}{'dtype':<9}{'batch':>7}{'compile s':>11}{'ident/s':>13}{'x scipy':>10}{'max err m':>11}")
     for method in a.methods.split(","):
         for dtype in a.dtypes.split(","):

@@ -120,52 +120,57 @@ def _select(c, a, b):
 
 
 class _LMState(NamedTuple):
-    anchors: tuple
-    cost: jax.Array  # ()
+    anchors: tuple  # accepted chart anchors, one per finger
+    cost: jax.Array  # () L at the accepted anchors
+    g: jax.Array  # (2n,) J^T r at the accepted anchors (their own chart)
+    A: jax.Array  # (2n, 2n) J^T J at the accepted anchors
+    deficient: jax.Array  # () bool: J~ rank deficient at some sample, accepted anchors
     lam: jax.Array  # () damping
     done: jax.Array  # () bool
     iters: jax.Array  # () int
 
 
+def _linearized(model, method, tips, anchors, meas, n, dtype):
+    r, J, deficient = _gn_system(model, method, tips, anchors, meas, n, dtype)
+    c = jnp.sum(r * r)
+    ok = jnp.isfinite(c)
+    return jnp.where(ok, c, jnp.inf), J.T @ r, J.T @ J, jnp.any(deficient)
+
+
 def _lm(model, method, tips, meas, anchors, iters, xtol, ftol):
-    """Fixed-count Levenberg-Marquardt with a convergence mask. Returns the final state."""
+    """Fixed-count Levenberg-Marquardt with a convergence mask.  Returns the final state.
+
+    Each iteration linearizes the residual once, at the trial point: if the trial is accepted
+    its J^T J and J^T r are already those of the next iterate, and if it is rejected the stored
+    ones are reused, so no separate evaluation of the trial cost is needed.
+    """
     n = len(tips)
     dtype = meas.d.dtype
-    size = jnp.stack([t.size() for t in tips]).astype(dtype)[:, None] * jnp.ones((1, 2), dtype)
-    size = size.reshape(-1)
-
-    def cost_at(anc, delta):
-        e, _ = residual(model, method, tips, anc, delta.reshape(-1, 2), meas)
-        c = jnp.sum(e * e)
-        return jnp.where(jnp.isfinite(c), c, jnp.inf)
-
-    c0 = cost_at(anchors, jnp.zeros((2 * n,), dtype))
+    size = jnp.repeat(jnp.stack([t.size() for t in tips]).astype(dtype), 2)  # (2n,)
+    eps = jnp.finfo(dtype).eps
+    # cost at which the residual is rounding noise: (10 eps)^2 times the weighted data energy
+    dv = meas.V[:, 1:] - meas.V[:, :1]
+    floor = (10 * eps) ** 2 * (jnp.sum(dv[..., :3] ** 2) / meas.ell**2 + jnp.sum(dv[..., 3:] ** 2))
 
     def step(s: _LMState, _):
-        r, J, _ = _gn_system(model, method, tips, s.anchors, meas, n, dtype)
-        g = J.T @ r
-        A = J.T @ J
-        D = jnp.diagonal(A)
+        D = jnp.diagonal(s.A)
         Dm = jnp.maximum(D, jnp.max(D) * 1e-9 + jnp.finfo(dtype).tiny)
-        delta, _ = spd_solve(A + s.lam * jnp.diag(Dm), -g, jnp.finfo(dtype).eps)
+        delta, _ = spd_solve(s.A + s.lam * jnp.diag(Dm), -s.g, eps)
         # keep each step within a fraction of the tip size (charts are local)
-        smax = jnp.max(jnp.abs(delta) / (0.5 * size))
-        delta = delta / jnp.maximum(1.0, smax)
-        c_new = cost_at(s.anchors, delta)
+        delta = delta / jnp.maximum(1.0, jnp.max(jnp.abs(delta) / (0.5 * size)))
+        trial = tuple(tip.recenter(a, d) for tip, a, d in zip(tips, s.anchors, delta.reshape(-1, 2)))
+        c_new, g_new, A_new, def_new = _linearized(model, method, tips, trial, meas, n, dtype)
         accept = (c_new < s.cost) & ~s.done
-        new_anchors = tuple(
-            tip.recenter(a, d) for tip, a, d in zip(tips, s.anchors, delta.reshape(-1, 2))
-        )
-        anchors = _select(accept, new_anchors, s.anchors)
         small_step = jnp.max(jnp.abs(delta) / size) <= xtol
         stalled = (s.cost - c_new) <= ftol * s.cost
-        done = s.done | (accept & (small_step | stalled)) | (s.cost <= 0)
+        done = s.done | (accept & (small_step | stalled)) | (s.cost <= floor)
         lam = jnp.where(accept, jnp.maximum(s.lam / 3.0, 1e-12), jnp.minimum(s.lam * 4.0, 1e12))
-        cost = jnp.where(accept, c_new, s.cost)
+        new = _select(accept, (trial, c_new, g_new, A_new, def_new), (s.anchors, s.cost, s.g, s.A, s.deficient))
         it = s.iters + jnp.where(s.done, 0, 1)
-        return _LMState(anchors, cost, lam, done, it), None
+        return _LMState(*new, lam, done, it), None
 
-    s0 = _LMState(anchors, c0, jnp.asarray(1e-3, dtype), jnp.asarray(False), jnp.asarray(0, jnp.int32))
+    c0, g0, A0, d0 = _linearized(model, method, tips, anchors, meas, n, dtype)
+    s0 = _LMState(anchors, c0, g0, A0, d0, jnp.asarray(1e-3, dtype), jnp.asarray(False), jnp.asarray(0, jnp.int32))
     s, _ = jax.lax.scan(step, s0, None, length=iters)
     return s
 
@@ -373,10 +378,11 @@ def _identify_jit(cfg: _Config, tips, poses, twists, init, length_scale) -> Solu
     # --- the solution as a differentiable function of (tips, meas) ------------------------
     delta = _ift_delta(model, method, tips, meas, anchors)
     s, F = contact_geometry(tips, anchors, delta, True)  # (n, 3), (n, 3, 3)
-    _, J, deficient = _gn_system(model, method, nd_tips, anchors, nd_meas, n, dtype)
     e, _ = residual(model, method, tips, anchors, delta, meas)
     cost = jnp.sum(e * e)
-    A = J.T @ J
+    A, deficient = state.A, state.deficient  # J^T J at the final anchors (delta = 0)
+    if not any(j >= 3 for j in model.free):  # anchors may have been flipped by _facing
+        _, _, A, deficient = _linearized(model, method, nd_tips, anchors, nd_meas, n, dtype)
     # information scale of this grasp: data energy over the squared tip sizes, so that an
     # information matrix that vanishes (no motion carries information about u) reads as singular
     wdv = jnp.concatenate([nd_meas.V[:, 1:, :3] - nd_meas.V[:, :1, :3]], -1) / nd_meas.ell
