@@ -1,15 +1,8 @@
 import os
 
-# Pin each test process to one core before XLA starts its thread pools: on our 2-core CPUs,
-# large vmapped XLA computations have stalled forever at 0 % CPU with the default threading,
-# and single-core pinning avoided every stall seen (DEVELOPMENT.md, "Known hazards").  Under
-# pytest-xdist each worker takes its own core, so the two cores are still both used.
+import jax
+
 from contactjax.runtime import pin_to_one_core
-
-_worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
-pin_to_one_core(int(_worker[2:]) if _worker.startswith("gw") else 0)
-
-import jax  # noqa: E402
 
 # exactness tests run in float64; float32 tests ask for it explicitly
 jax.config.update("jax_enable_x64", True)
@@ -20,3 +13,18 @@ SCALE = float(os.environ.get("CONTACTJAX_TEST_SCALE", "1"))
 
 def batch(n):
     return max(1, int(n * SCALE))
+
+
+def pytest_configure(config):
+    """Pin each test process to one core before XLA starts its thread pools (at the first
+    computation, after this hook): on our 2-core CPUs large vmapped XLA computations have
+    stalled forever at 0 % CPU with the default threading, and single-core pinning avoided every
+    stall seen (DEVELOPMENT.md, "Known hazards").  Each pytest-xdist worker takes its own core,
+    so `pytest -n 2` still uses both."""
+    workerinput = getattr(config, "workerinput", None)
+    if workerinput is not None:
+        wid = workerinput["workerid"]
+        pin_to_one_core(int(wid[2:]) if wid[2:].isdigit() else 0)
+    elif not getattr(config.option, "numprocesses", None):
+        pin_to_one_core(0)  # a plain (non-xdist) run
+    # else: the xdist controller runs no tests; pinning it would pin the workers it spawns

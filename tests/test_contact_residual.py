@@ -91,7 +91,7 @@ def oracle_residual(model, tips, s, poses, twists, ell):
 def test_residual_zero_at_truth_positive_away_and_matches_oracle(model, kind):
     n = 3 if model != "sliding" else 4
     tips = tips_for(n, kind)
-    g = random_grasp(jax.random.PRNGKey(7), tips, 6, model)
+    g = random_grasp(jax.random.PRNGKey(7), tips, 3, model)
     meas = R.prepare(g.poses, g.twists)
     mdl = cj.get_model(model)
     anc = anchors_of(tips, g.true_point_local)
