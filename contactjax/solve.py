@@ -315,8 +315,8 @@ def identify(
             f"poses: {m} samples are too few for n = {n} fingers with {model.name!r}; need m >= {min_samples(n, model, method)}"
         )
     eps = float(jnp.finfo(dtype).eps)
-    xtol = (1e-10 if dtype == jnp.float64 else 3e-6) if xtol is None else float(xtol)
-    ftol = (1e-14 if dtype == jnp.float64 else 1e-7) if ftol is None else float(ftol)
+    xtol = (1e-9 if dtype == jnp.float64 else 3e-6) if xtol is None else float(xtol)
+    ftol = (1e-12 if dtype == jnp.float64 else 1e-7) if ftol is None else float(ftol)
     cfg = _Config(model, method, int(max_iter), int(n_starts), int(start_iter), xtol, ftol, max(1e-10, 100.0 * eps))
     init = None if init is None else jnp.asarray(init, dtype)
     tips = tuple(jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x, t) for t in tips)
