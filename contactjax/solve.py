@@ -137,6 +137,12 @@ def _linearized(model, method, tips, anchors, meas, n, dtype):
     return jnp.where(ok, c, jnp.inf), J.T @ r, J.T @ J, jnp.any(deficient)
 
 
+def _data_energy(meas):
+    """Sum over samples of |W Delta v|^2 (eq. 6, weighted): the scale of L for this grasp."""
+    dv = meas.V[:, 1:] - meas.V[:, :1]
+    return jnp.sum(dv[..., :3] ** 2) / meas.ell**2 + jnp.sum(dv[..., 3:] ** 2)
+
+
 def _lm(model, method, tips, meas, anchors, iters, xtol, ftol):
     """Fixed-count Levenberg-Marquardt with a convergence mask.  Returns the final state.
 
@@ -149,8 +155,7 @@ def _lm(model, method, tips, meas, anchors, iters, xtol, ftol):
     size = jnp.repeat(jnp.stack([t.size() for t in tips]).astype(dtype), 2)  # (2n,)
     eps = jnp.finfo(dtype).eps
     # cost at which the residual is rounding noise: (10 eps)^2 times the weighted data energy
-    dv = meas.V[:, 1:] - meas.V[:, :1]
-    floor = (10 * eps) ** 2 * (jnp.sum(dv[..., :3] ** 2) / meas.ell**2 + jnp.sum(dv[..., 3:] ** 2))
+    floor = (10 * eps) ** 2 * _data_energy(meas)
 
     def step(s: _LMState, _):
         D = jnp.diagonal(s.A)
@@ -368,8 +373,7 @@ def _identify_jit(cfg: _Config, tips, poses, twists, init, length_scale) -> Solu
         if use_relax:
             anchors = _lm(relax, "closed", nd_tips, nd_meas, anchors, max_iter, xtol, ftol).anchors
     else:
-        u0 = init
-        anchors = tuple(t.anchor_from_u(u0[i]) for i, t in enumerate(nd_tips))
+        anchors = tuple(t.anchor_from_u(init[i]) for i, t in enumerate(nd_tips))
     state = _lm(model, method, nd_tips, nd_meas, anchors, max_iter, xtol, ftol)
     anchors = jax.lax.stop_gradient(state.anchors)
     if not any(j >= 3 for j in model.free):
@@ -385,10 +389,8 @@ def _identify_jit(cfg: _Config, tips, poses, twists, init, length_scale) -> Solu
         _, _, A, deficient = _linearized(model, method, nd_tips, anchors, nd_meas, n, dtype)
     # information scale of this grasp: data energy over the squared tip sizes, so that an
     # information matrix that vanishes (no motion carries information about u) reads as singular
-    wdv = jnp.concatenate([nd_meas.V[:, 1:, :3] - nd_meas.V[:, :1, :3]], -1) / nd_meas.ell
-    energy = jnp.sum(wdv**2) + jnp.sum((nd_meas.V[:, 1:, 3:] - nd_meas.V[:, :1, 3:]) ** 2)
     tip_size = jnp.min(jnp.stack([t.size() for t in nd_tips]))
-    Ainv_cols, rcond = _spd_inverse(A, energy / tip_size**2)
+    Ainv_cols, rcond = _spd_inverse(A, _data_energy(nd_meas) / tip_size**2)
     _, rank = residual_dim(model, n, method)
     dof = max(m * rank - 2 * n, 1)
     sigma2 = jax.lax.stop_gradient(cost) / dof
