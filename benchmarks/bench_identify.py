@@ -6,7 +6,7 @@ compile time (first call) and warm throughput (best of a few calls).  The baseli
 straightforward NumPy residual (eq. 7 with an explicit stacked J~ and lstsq per sample) solved
 per grasp by scipy.optimize.least_squares, timed on a few grasps in the same run.
 
-    python benchmarks/bench_identify.py [--max-batch 65536] [--json out.json] [--no-pin]
+    python benchmarks/bench_identify.py [--batches 1,256,4096] [--json out.json] [--markdown benchmarks/RESULTS.md] [--no-pin]
 """
 
 from __future__ import annotations
@@ -66,6 +66,7 @@ def main(argv=None):
     ap.add_argument("--max-batch", type=int, default=65536)
     ap.add_argument("--min-batch", type=int, default=1)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--markdown", default=None, help="append the table (with command, machine, date) to this file, e.g. benchmarks/RESULTS.md")
     ap.add_argument("--no-pin", action="store_true", help="do not pin to one core (GPU runs, or to compare)")
     ap.add_argument("--scipy-grasps", type=int, default=20)
     ap.add_argument("--methods", default="closed,generic")
@@ -129,6 +130,23 @@ def main(argv=None):
                 rows.append(dict(method=method, dtype=dtype, batch=B, compile_s=tc, rate=rate, vs_scipy=rate / rate_scipy, max_err=err))
                 print(f"{method:<8}{dtype:<9}{B:>7}{tc:>11.2f}{rate:>13.0f}{rate / rate_scipy:>10.0f}{err:>11.1e}")
                 sys.stdout.flush()
+    if a.markdown:
+        cmd = "python " + " ".join(sys.argv)
+        lines = [
+            "",
+            f"### bench_identify run {time.strftime('%Y-%m-%d %H:%M')} on {dev.platform}:{dev.device_kind}, jax {jax.__version__}",
+            "",
+            f"Command: `{cmd}`; scipy baseline in the same run: {rate_scipy:.1f} /s.",
+            "",
+            "| method | dtype | batch | compile s | identifications/s | x scipy | max err m |",
+            "|---|---|---:|---:|---:|---:|---:|",
+        ]
+        lines += [
+            f"| {r['method']} | {r['dtype']} | {r['batch']} | {r['compile_s']:.1f} | {r['rate']:.0f} | {r['vs_scipy']:.0f} | {r['max_err']:.1e} |"
+            for r in rows
+        ]
+        with open(a.markdown, "a") as fh:
+            fh.write("\n".join(lines) + "\n")
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(dict(device=str(dev), jax=jax.__version__, scipy_rate=rate_scipy, rows=rows), fh, indent=1)
