@@ -376,17 +376,17 @@ def _identify_jit(cfg: _Config, tips, poses, twists, init, length_scale) -> Solu
         anchors = tuple(t.anchor_from_u(init[i]) for i, t in enumerate(nd_tips))
     state = _lm(model, method, nd_tips, nd_meas, anchors, max_iter, xtol, ftol)
     anchors = jax.lax.stop_gradient(state.anchors)
+    A, deficient = state.A, state.deficient  # J^T J at the final anchors (delta = 0)
     if not any(j >= 3 for j in model.free):
+        # no free rotation (sliding): pick the side facing the grasp, then relinearize there
         anchors = _facing(nd_tips, anchors, poses_c[0])
+        _, _, A, deficient = _linearized(model, method, nd_tips, anchors, nd_meas, n, dtype)
 
     # --- the solution as a differentiable function of (tips, meas) ------------------------
     delta = _ift_delta(model, method, tips, meas, anchors)
     s, F = contact_geometry(tips, anchors, delta, True)  # (n, 3), (n, 3, 3)
     e, _ = residual(model, method, tips, anchors, delta, meas)
     cost = jnp.sum(e * e)
-    A, deficient = state.A, state.deficient  # J^T J at the final anchors (delta = 0)
-    if not any(j >= 3 for j in model.free):  # anchors may have been flipped by _facing
-        _, _, A, deficient = _linearized(model, method, nd_tips, anchors, nd_meas, n, dtype)
     # information scale of this grasp: data energy over the squared tip sizes, so that an
     # information matrix that vanishes (no motion carries information about u) reads as singular
     tip_size = jnp.min(jnp.stack([t.size() for t in nd_tips]))

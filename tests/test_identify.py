@@ -90,7 +90,7 @@ def test_underdetermined_and_degenerate_and_nonfinite():
     # NaN in one grasp of a batch: that grasp is flagged and NaN, the others are untouched
     G = grasps(tips, 4, "rolling-twist", seed=4)
     poses = G.poses.at[2, 3, 1, 0, 0].set(jnp.nan)
-    f = jax.jit(jax.vmap(lambda p, v: cj.identify(tips, p, v, init=G.true_u[0] * 0 + 0.3 * jnp.ones((3, 2)))))
+    f = jax.jit(jax.vmap(lambda p, v: cj.identify(tips, p, v, init=0.3 * jnp.ones((3, 2)))))
     sol0 = f(G.poses, G.twists)
     sol = f(poses, G.twists)
     np.testing.assert_array_equal(np.delete(np.asarray(sol.point), 2, 0), np.delete(np.asarray(sol0.point), 2, 0))
