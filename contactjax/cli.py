@@ -1,5 +1,8 @@
 """Command-line front end (thin: parse, call the library, write files).
 
+``contactjax identify MODEL.xml LOG.npz --tips G1,G2,... --out OUT.npz`` identifies the contact
+points of a hand's fingertips from a joint log (README: "Identify contacts from a joint log").
+
 ``contactjax demo [--out DIR] [--grasps N]`` runs an identification example end to end on
 exact and noisy synthetic grasps of a three-finger hand with spherical tips (the paper's setup),
 prints a table and writes a figure of the error landscape L(u) (cf. the paper's fig. 7).
@@ -106,6 +109,98 @@ def cmd_demo(args):
     return 0
 
 
+def cmd_identify(args):
+    from .runtime import pin_to_one_core
+
+    pin_to_one_core(0)  # the known XLA-CPU stall hazard on 2-core machines (DEVELOPMENT.md)
+    import jax
+
+    from .runtime import enable_compilation_cache
+
+    enable_compilation_cache()  # a second run of the same problem shape skips compilation
+    if args.dtype not in ("float32", "float64"):
+        raise CLIError(f"--dtype must be float32 or float64, got {args.dtype!r}")
+    jax.config.update("jax_enable_x64", args.dtype == "float64")
+    import jax.numpy as jnp
+    import numpy as np
+
+    from .contact import get_model
+    from .hands import Hand
+    from .io import load_log, save_npz
+    from .runtime import chunked_vmap
+    from .solve import Status, identify, min_samples
+
+    try:
+        model = get_model(args.contact)
+    except ValueError as e:
+        raise CLIError(f"--contact: {e}") from None
+    if args.starts < 1:
+        raise CLIError("--starts must be a positive integer")
+    if args.window is not None and args.window < 1:
+        raise CLIError("--window must be a positive integer")
+    out_dir = os.path.dirname(os.path.abspath(args.out))
+    if not os.path.isdir(out_dir):
+        raise CLIError(f"--out: folder does not exist: {out_dir}")
+    hand = Hand.from_mjcf(args.model, args.tips)
+    log = load_log(args.log, hand.nq, hand.nv)
+    T, n = log["qpos"].shape[0], hand.n
+    K = T if args.window is None else args.window
+    need = min_samples(n, model)
+    if K < need:
+        what = f"--window {K}" if args.window is not None else f"the log's {T} samples"
+        raise CLIError(f"{what}: too few samples for {n} fingers with {model.name!r} contacts (need at least {need})")
+    if K > T:
+        raise CLIError(f"--window {K} is longer than the log ({T} samples)")
+    W = T // K
+    dtype = jnp.dtype(args.dtype)
+    t0 = time.time()
+    print(f"contactjax identify: {n} tips ({', '.join(hand.tip_names)}), {T} samples -> {W} window(s) of {K}, contact {model.name!r}, {args.dtype}")
+    poses, twists = hand.log_kinematics(jnp.asarray(log["qpos"], dtype), jnp.asarray(log["qvel"], dtype))
+    print(f"  fingertip kinematics (MJX): {time.time() - t0:.1f} s")
+    poses = poses[: W * K].reshape(W, K, n, 4, 4)
+    twists = twists[: W * K].reshape(W, K, n, 6)
+    surfaces = [jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), s) for s in hand.surfaces]
+    t1 = time.time()
+    ident = chunked_vmap(lambda p, v: identify(surfaces, p, v, model.free, n_starts=args.starts), chunk=min(W, 256))
+    sol = jax.tree_util.tree_map(np.asarray, ident(poses, twists))
+    print(f"  identification: {time.time() - t1:.1f} s (compilation included)")
+    starts = np.arange(W) * K
+    out = dict(
+        point=sol.point, point_local=sol.point_local, normal=sol.normal, normal_local=sol.normal_local, u=sol.u,
+        frame=sol.frame, cost=sol.cost, status=sol.status, iterations=sol.iterations, rcond=sol.rcond,
+        point_cov=sol.point_cov, u_cov=sol.u_cov, object_twist=sol.object_twist, window_start=starts,
+        tips=np.asarray(hand.tip_names), contact=np.asarray(model.name),
+        status_names=np.asarray([s.name.lower() for s in Status]),
+    )
+    if "time" in log:
+        out["window_time"] = log["time"][starts]
+    save_npz(args.out, out)
+
+    counts = np.bincount(sol.status, minlength=len(Status))
+    print("  status: " + ", ".join(f"{s.name.lower()} {counts[s]}" for s in Status if counts[s]))
+    sd = np.sqrt(np.maximum(np.trace(sol.point_cov, axis1=-2, axis2=-1), 0.0)) * 1e3  # (W, n) mm
+    true = log.get("true_point_local")
+    rows = range(W) if W <= 4 else ()
+    for w in rows:
+        print(f"  window {w} (samples {starts[w]}..{starts[w] + K - 1}), cost {sol.cost[w]:.2e}, status {Status(int(sol.status[w])).name.lower()}")
+        for i, name in enumerate(hand.tip_names):
+            p = sol.point_local[w, i] * 1e3
+            line = f"    {name:<14} point in tip frame [{p[0]:8.3f} {p[1]:8.3f} {p[2]:8.3f}] mm  +- {sd[w, i]:.2e} mm"
+            if true is not None and np.shape(true)[-2:] == (n, 3):
+                tl = np.asarray(true).reshape(-1, n, 3)
+                ref = tl[min(starts[w], tl.shape[0] - 1)] if tl.shape[0] > 1 else tl[0]
+                line += f"  (error vs log's truth {np.linalg.norm(sol.point_local[w, i] - ref[i]) * 1e3:.1e} mm)"
+            print(line)
+    if W > 4:
+        med = np.nanmedian(sd, axis=0)
+        print("  median 1-sigma point uncertainty per tip [mm]: " + ", ".join(f"{nm} {v:.2e}" for nm, v in zip(hand.tip_names, med)))
+    if T > W * K:
+        print(f"  note: the last {T - W * K} samples do not fill a window and were not used")
+    codes = "; ".join(f"{s.value} {s.name.lower()}" for s in Status)
+    print(f"wrote {args.out} ({W} windows; status codes: {codes})")
+    return 0
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="contactjax", description="contact point identification from joint data")
     sub = p.add_subparsers(dest="command", required=True)
@@ -113,8 +208,18 @@ def build_parser():
     d.add_argument("--out", default="demo_out", help="folder for the figures (default: demo_out)")
     d.add_argument("--grasps", type=int, default=512, help="grasps per noise level (default: 512)")
     d.set_defaults(func=cmd_demo)
-    return p
 
+    i = sub.add_parser("identify", help="contact points of a hand's fingertips from a joint log (qpos, qvel)")
+    i.add_argument("model", metavar="MODEL.xml", help="MJCF model of the hand (and scene)")
+    i.add_argument("log", metavar="LOG.npz", help="joint log: qpos (T, nq), qvel (T, nv), optional time (T,)")
+    i.add_argument("--tips", required=True, help="comma-separated fingertip geom names (sphere, ellipsoid, capsule)")
+    i.add_argument("--out", required=True, metavar="OUT.npz", help="result file")
+    i.add_argument("--contact", default="rolling-twist", help="rolling-twist (default), rolling or sliding")
+    i.add_argument("--window", type=int, default=None, metavar="K", help="identify each run of K samples separately")
+    i.add_argument("--dtype", default="float64", help="float64 (default) or float32")
+    i.add_argument("--starts", type=int, default=32, help="multi-start count of the global search (default 32)")
+    i.set_defaults(func=cmd_identify)
+    return p
 
 
 def main(argv=None):

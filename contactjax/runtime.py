@@ -15,7 +15,7 @@ import os
 import jax
 import jax.numpy as jnp
 
-__all__ = ["pin_to_one_core", "chunked_vmap"]
+__all__ = ["pin_to_one_core", "chunked_vmap", "enable_compilation_cache"]
 
 
 def pin_to_one_core(index: int = 0) -> int | None:
@@ -30,6 +30,26 @@ def pin_to_one_core(index: int = 0) -> int | None:
     core = cores[index % len(cores)]
     os.sched_setaffinity(0, {core})
     return core
+
+
+def enable_compilation_cache(path: str | None = None) -> str | None:
+    """Keep XLA's compiled programs on disk so that a second run skips compilation.
+
+    contactjax's programs are large unrolled element-wise code: an ``identify`` call compiles for
+    15-40 s on one core and then runs in milliseconds, so front ends (CLI, scripts) turn this on.
+    Folder: ``path``, else ``$CONTACTJAX_CACHE``, else ``~/.cache/contactjax/xla``.  Set
+    ``CONTACTJAX_NO_CACHE=1`` to skip.  Returns the folder used, or None.
+    """
+    if os.environ.get("CONTACTJAX_NO_CACHE"):
+        return None
+    path = path or os.environ.get("CONTACTJAX_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "contactjax", "xla")
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError:
+        return None  # a read-only home: run without the cache
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return path
 
 
 def chunked_vmap(fn, chunk: int = 1024):

@@ -15,6 +15,19 @@ def batch(n):
     return max(1, int(n * SCALE))
 
 
+def _compilation_cache(config):
+    """One XLA compilation cache per test session, shared by the xdist workers: a program that
+    two tests (or workers) compile is compiled once.  The controller makes the folder (a fresh
+    one, so CI timings stay honest) and the workers inherit it through the environment."""
+    import tempfile
+
+    from contactjax.runtime import enable_compilation_cache
+
+    if getattr(config, "workerinput", None) is None and "CONTACTJAX_CACHE" not in os.environ:
+        os.environ["CONTACTJAX_CACHE"] = tempfile.mkdtemp(prefix="contactjax-xla-")
+    enable_compilation_cache(os.environ["CONTACTJAX_CACHE"])
+
+
 def pytest_configure(config):
     """Pin each test process to one core before XLA starts its thread pools (at the first
     computation, after this hook): on our 2-core CPUs large vmapped XLA computations have
@@ -28,3 +41,4 @@ def pytest_configure(config):
     elif not getattr(config.option, "numprocesses", None):
         pin_to_one_core(0)  # a plain (non-xdist) run
     # else: the xdist controller runs no tests; pinning it would pin the workers it spawns
+    _compilation_cache(config)

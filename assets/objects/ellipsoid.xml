@@ -1,0 +1,10 @@
+<!-- Object "ellipsoid": one free body, geom "object" (written by scripts/make_scenes.py). -->
+<mujoco model="ellipsoid">
+  <compiler angle="degree"/>
+  <worldbody>
+    <body name="object" pos="0 0 0" euler="0 0 0">
+      <freejoint name="object_free"/>
+      <geom name="object" type="ellipsoid" size="0.026 0.03 0.034" mass="0.15" condim="3" friction="1 0.005 0.0001" rgba="0.3 0.6 0.9 1"/>
+    </body>
+  </worldbody>
+</mujoco>

@@ -1,0 +1,67 @@
+"""Joint logs in and results out (npz).  Validation with messages that name the problem.
+
+LOG.npz: ``qpos`` (T, nq) and ``qvel`` (T, nv) in the model's own ordering, optional ``time``
+(T,); any ``true_*`` arrays (ground truth written by the simulators) are passed through.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+
+import numpy as np
+
+__all__ = ["load_log", "save_npz"]
+
+
+def load_log(path, nq: int, nv: int, name: str = "LOG") -> dict:
+    """Read and check a joint log.  Raises ValueError naming ``name`` and the problem."""
+    if not os.path.isfile(path):
+        raise ValueError(f"{name}: no such file: {path}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: np.asarray(z[k]) for k in z.files}
+    except Exception as e:  # zipfile.BadZipFile, ValueError, pickle refusals, ...
+        raise ValueError(f"{name}: {path} is not a readable npz file ({type(e).__name__})") from None
+    for key in ("qpos", "qvel"):
+        if key not in data:
+            raise ValueError(f"{name}: {path} has no array {key!r} (found: {', '.join(sorted(data)) or 'nothing'})")
+    qpos, qvel = data["qpos"], data["qvel"]
+    for key, arr, width, dim in (("qpos", qpos, nq, "nq"), ("qvel", qvel, nv, "nv")):
+        if arr.ndim != 2:
+            raise ValueError(f"{name}: {key} must be 2-D (T, {width}), got shape {arr.shape}")
+        if arr.shape[1] != width:
+            raise ValueError(f"{name}: {key} has {arr.shape[1]} columns but the model has {dim} = {width}")
+        if not np.issubdtype(arr.dtype, np.number):
+            raise ValueError(f"{name}: {key} is not numeric (dtype {arr.dtype})")
+    if qpos.shape[0] != qvel.shape[0]:
+        raise ValueError(f"{name}: qpos has {qpos.shape[0]} samples but qvel has {qvel.shape[0]}")
+    for key, arr in (("qpos", qpos), ("qvel", qvel)):
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            t, j = np.argwhere(bad)[0]
+            raise ValueError(f"{name}: {key} has {int(bad.sum())} non-finite values (first at sample {t}, column {j})")
+    if "time" in data:
+        time = np.asarray(data["time"], float)
+        if time.shape != (qpos.shape[0],):
+            raise ValueError(f"{name}: time must have shape ({qpos.shape[0]},), got {time.shape}")
+    data["qpos"] = qpos.astype(float)
+    data["qvel"] = qvel.astype(float)
+    return data
+
+
+def save_npz(path, arrays: dict, name: str = "--out") -> None:
+    """Write ``arrays`` to ``path`` atomically (a temporary file in the same folder, then a
+    rename), so that an interrupted or failed run leaves nothing half-written."""
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise ValueError(f"{name}: folder does not exist: {folder}")
+    fd, tmp = tempfile.mkstemp(suffix=".npz", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise

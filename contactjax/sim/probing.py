@@ -1,0 +1,217 @@
+"""Exact test motions at one grasp configuration, through MuJoCo C (the identification oracle).
+
+The paper identifies the contacts from m test motions at one configuration (eq. 9: u constant).
+:func:`probing_log` makes such a joint log for a hand model: the hand holds still at ``qpos``
+while the object is moved with m random twists; every fingertip keeps its contact (rolling with
+twist, rolling or sliding) at a given point of its tip, and the joint velocities that do so are
+solved from MuJoCo C's Jacobians (``mj_jac``) - independent of the MJX path of
+:mod:`contactjax.hands`, so the identification of such a log is an end-to-end test of both.
+
+For finger i with own (not shared) independent dofs a and contact-motion basis G_i (the columns of
+J_c,i of eq. 3 selected by the contact model's free set), the log satisfies
+
+    J_i E (qdot_shared + a) = V_o - G_i w_i          (eq. 3 with V_f,i = J_i qdot)
+
+for free w_i.  Shared dofs (a wrist) get a random common motion.  Where the fingers cannot
+follow an arbitrary object twist (fewer dofs than constraints), V_o is drawn from the twists
+they can follow (the intersection of the fingers' feasible sets).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..contact import get_model
+
+__all__ = ["grasp_contacts", "probing_log", "tip_contact_frames", "twist_jacobian"]
+
+
+def _hat(p):
+    return np.array([[0.0, -p[2], p[1]], [p[2], 0.0, -p[0]], [-p[1], p[0], 0.0]])
+
+
+def twist_jacobian(model, data, point, body):
+    """(6, nv) map qdot -> [v; w] (world origin convention) of ``body``, from mj_jac at ``point``."""
+    import mujoco
+
+    jacp = np.zeros((3, model.nv))
+    jacr = np.zeros((3, model.nv))
+    mujoco.mj_jac(model, data, jacp, jacr, np.asarray(point, float), int(body))
+    return np.vstack([jacp + _hat(point) @ jacr, jacr])  # v_origin = v_p + p x w
+
+
+def tip_contact_frames(hand, data, points_local):
+    """World contact frames (n, 4, 4) at tip-local points (geom frames), and (n, 3) local normals."""
+    import jax.numpy as jnp
+
+    frames, normals = [], []
+    for i, (g, surf) in enumerate(zip(hand.tip_geoms, hand.surfaces)):
+        s = jnp.asarray(points_local[i], float)
+        p = surf.project(s)
+        anchor = surf.anchor_from_point(p)
+        pc, F = surf.chart_frame(anchor, jnp.zeros((2,), p.dtype))
+        Tf = np.eye(4)
+        Tf[:3, :3] = data.geom_xmat[g].reshape(3, 3)
+        Tf[:3, 3] = data.geom_xpos[g]
+        Tc = np.eye(4)
+        Tc[:3, :3] = np.asarray(F)
+        Tc[:3, 3] = np.asarray(pc)
+        frames.append(Tf @ Tc)
+        normals.append(np.asarray(F[:, 2]))
+    return np.stack(frames), np.stack(normals)
+
+
+def _null(A, tol=1e-10):
+    """Orthonormal basis (columns) of the null space of A."""
+    if A.shape[0] == 0:
+        return np.eye(A.shape[1])
+    U, S, Vt = np.linalg.svd(A)
+    rank = int(np.sum(S > tol * max(1.0, S[0] if S.size else 1.0)))
+    return Vt[rank:].T
+
+
+def probing_log(
+    hand,
+    qpos,
+    points_local,
+    m,
+    *,
+    contact="rolling-twist",
+    seed=0,
+    omega=0.5,
+    speed=0.02,
+    shared_scale=1.0,
+    qpos_noise=0.0,
+    qvel_noise=0.0,
+):
+    """m exact test motions of the object at the hand configuration ``qpos``.
+
+    Args:
+      hand: :class:`contactjax.hands.Hand`.
+      qpos: (nq,) configuration (coupled joints are set from their drivers).
+      points_local: (n, 3) contact points in each tip geom's frame (projected onto the tip).
+      m: number of samples.
+      contact: contact model the fingers keep (name or free set, as in ``identify``).
+      seed: NumPy seed.  omega: rad/s of the object's angular velocity.  speed: m/s of the
+        velocity of the grasp centre.  shared_scale: rad/s of the shared dofs' common motion
+        (0: a fixed wrist).
+      qpos_noise, qvel_noise: std of Gaussian noise added to the logged qpos (rad or m) and qvel
+        (rad/s or m/s); the ground truth is that of the noise-free motion.
+    Returns:
+      dict with ``qpos`` (m, nq), ``qvel`` (m, nv), ``time`` (m,), ``true_point`` (n, 3) world,
+      ``true_point_local`` (n, 3), ``true_normal`` (n, 3) world, ``true_normal_local`` (n, 3),
+      ``true_u`` (n, 2), ``object_twist`` (m, 6), and ``max_constraint_error`` (the largest
+      |J_i qdot - V_o + G_i w_i| over samples and fingers, m/s; ~1e-15 when exact).
+    """
+    import jax.numpy as jnp
+    import mujoco
+
+    model = get_model(contact)
+    mj = hand.model
+    rng = np.random.default_rng(seed)
+    q = hand.coupled_qpos(qpos)
+    d = mujoco.MjData(mj)
+    d.qpos[:] = q
+    mujoco.mj_kinematics(mj, d)
+    mujoco.mj_comPos(mj, d)
+    Tc, normals_local = tip_contact_frames(hand, d, np.asarray(points_local, float))
+    n = hand.n
+    E, free = hand.coupling_matrix(q)  # qvel = E @ qvel[free]
+    free_set = {int(f): k for k, f in enumerate(free)}
+    owner = {}
+    for i, dofs in enumerate(hand.tip_dofs):
+        for j in dofs:
+            owner.setdefault(j, set()).add(i)
+    shared = [j for j in free if len(owner.get(int(j), ())) > 1]
+    own = [[j for j in free if owner.get(int(j), set()) == {i}] for i in range(n)]
+
+    J, G = [], []
+    from ..spatial import adjoint
+
+    for i in range(n):
+        J.append(twist_jacobian(mj, d, Tc[i, :3, 3], hand.tip_bodies[i]) @ E)  # (6, k_free)
+        G.append(np.asarray(adjoint(jnp.asarray(Tc[i])))[:, list(model.free)])
+    # feasible object twists: for each finger, the left null space of [J_own, G] constrains V_o
+    rows = []
+    for i in range(n):
+        A = np.hstack([J[i][:, [free_set[int(j)] for j in own[i]]], G[i]])
+        N = _null(A.T)  # (6, r): N^T A = 0
+        rows.append(N.T)
+    C = np.vstack(rows) if rows else np.zeros((0, 6))
+    center = Tc[:, :3, 3].mean(0)
+    qvel, Vos, worst = [], [], 0.0
+    for _k in range(m):
+        a_sh = np.zeros(len(free))
+        for j in shared:
+            a_sh[free_set[int(j)]] = shared_scale * rng.normal()
+        Vsh = [J[i] @ a_sh for i in range(n)]  # each finger's twist from the shared motion
+        # V_o with C (V_o - Vsh_i) = 0 for each finger's rows: C V_o = stacked (N_i^T Vsh_i)
+        rhs = np.concatenate([rows[i] @ Vsh[i] for i in range(n)]) if C.shape[0] else np.zeros(0)
+        w = omega * rng.normal(size=3)
+        vc = speed * rng.normal(size=3)
+        V_des = np.concatenate([vc + np.cross(center, w), w])  # velocity of the centre is vc
+        if C.shape[0]:
+            Vp = np.linalg.lstsq(C, rhs, rcond=None)[0]
+            Z = _null(C)
+            Vo = Vp + Z @ (Z.T @ (V_des - Vp))
+        else:
+            Vo = V_des
+        a = a_sh.copy()
+        for i in range(n):
+            cols = [free_set[int(j)] for j in own[i]]
+            A = np.hstack([J[i][:, cols], G[i]])
+            # a random solution where the finger is redundant (least squares + null motion)
+            x = np.linalg.lstsq(A, Vo - Vsh[i], rcond=None)[0]
+            Zi = _null(A)
+            if Zi.shape[1]:
+                x = x + Zi @ (0.1 * omega * rng.normal(size=Zi.shape[1]))
+            a[cols] = x[: len(cols)]
+        qd = E @ a
+        for i in range(n):
+            Vf = twist_jacobian(mj, d, Tc[i, :3, 3], hand.tip_bodies[i]) @ qd
+            rel = Vo - Vf
+            wfit = np.linalg.lstsq(G[i], rel, rcond=None)[0]
+            worst = max(worst, float(np.max(np.abs(G[i] @ wfit - rel))))
+        qvel.append(qd)
+        Vos.append(Vo)
+    qvel = np.stack(qvel)
+    qpos_log = np.repeat(q[None], m, 0)
+    if qpos_noise:
+        qpos_log = qpos_log + qpos_noise * rng.normal(size=qpos_log.shape)
+    if qvel_noise:
+        qvel = qvel + qvel_noise * rng.normal(size=qvel.shape)
+    s_local = np.stack([np.asarray(surf.project(jnp.asarray(points_local[i], float))) for i, surf in enumerate(hand.surfaces)])
+    u = np.stack([np.asarray(surf.to_u(jnp.asarray(s_local[i]))) for i, surf in enumerate(hand.surfaces)])
+    return dict(
+        qpos=qpos_log,
+        qvel=qvel,
+        time=np.arange(m) * 0.025,
+        true_point=Tc[:, :3, 3].copy(),
+        true_point_local=s_local,
+        true_normal=Tc[:, :3, 2].copy(),
+        true_normal_local=normals_local,
+        true_u=u,
+        object_twist=np.stack(Vos),
+        max_constraint_error=worst,
+    )
+
+
+def grasp_contacts(hand, qpos, object_geom="object"):
+    """Contact points (n, 3) in each tip geom's frame where the tips touch ``object_geom`` at
+    ``qpos`` (the nearest points of ``mj_geomDistance``), and the distances (n,)."""
+    import mujoco
+
+    mj = hand.model
+    d = mujoco.MjData(mj)
+    d.qpos[:] = qpos
+    mujoco.mj_kinematics(mj, d)
+    obj = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_GEOM, object_geom)
+    if obj < 0:
+        raise ValueError(f"object_geom: no geom named {object_geom!r}")
+    pts, dist = [], []
+    for g in hand.tip_geoms:
+        ft = np.zeros(6)
+        dist.append(mujoco.mj_geomDistance(mj, d, int(g), obj, 1.0, ft))
+        R = d.geom_xmat[g].reshape(3, 3)
+        pts.append(R.T @ (ft[:3] - d.geom_xpos[g]))
+    return np.stack(pts), np.asarray(dist)

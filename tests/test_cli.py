@@ -1,0 +1,153 @@
+"""`contactjax identify` end to end on exact logs made through MuJoCo C, and its bad-input errors."""
+
+import os
+
+import numpy as np
+import pytest
+
+from contactjax.cli import main
+from contactjax.hands import Hand
+from contactjax.sim import grasp_contacts, probing_log
+
+ASSETS = os.path.join(os.path.dirname(__file__), "..", "assets")
+DLR = os.path.join(ASSETS, "scenes/dlr3_sphere.xml")
+DLR_TIPS = "f1_tip,f2_tip,f3_tip"
+
+
+def make_log(path, scene, tips, m, seed=0, **kw):
+    hand = Hand.from_mjcf(os.path.join(ASSETS, "scenes", scene), tips)
+    q = hand.model.key_qpos[0]
+    pts, _ = grasp_contacts(hand, q)
+    log = probing_log(hand, q, pts, m, seed=seed)
+    log.update(kw)
+    np.savez(path, **{k: v for k, v in log.items() if k != "max_constraint_error"})
+    return hand, log
+
+
+def test_identify_dlr_windows(tmp_path, capsys):
+    """Two windows of 12 exact samples each (different test motions, same grasp) and a leftover."""
+    h, a = make_log(tmp_path / "a.npz", "dlr3_sphere.xml", DLR_TIPS, 12, seed=1)
+    _, b = make_log(tmp_path / "b.npz", "dlr3_sphere.xml", DLR_TIPS, 17, seed=2)
+    log = {k: np.concatenate([a[k], b[k]]) for k in ("qpos", "qvel", "time")}
+    np.savez(tmp_path / "log.npz", **log)
+    out = tmp_path / "out.npz"
+    rc = main(["identify", DLR, str(tmp_path / "log.npz"), "--tips", DLR_TIPS, "--out", str(out), "--window", "12"])
+    text = capsys.readouterr().out
+    assert rc == 0
+    assert "2 window(s) of 12" in text and "last 5 samples" in text
+    r = np.load(out)
+    assert r["point"].shape == (2, 3, 3) and r["point_cov"].shape == (2, 3, 3, 3) and r["u"].shape == (2, 3, 2)
+    assert list(r["status"]) == [0, 0] and list(r["window_start"]) == [0, 12]
+    for w in range(2):
+        np.testing.assert_allclose(r["point"][w], a["true_point"], atol=1e-6)
+        np.testing.assert_allclose(r["point_local"][w], a["true_point_local"], atol=1e-6)
+        np.testing.assert_allclose(r["normal"][w], a["true_normal"], atol=1e-6)
+    assert list(r["tips"]) == DLR_TIPS.split(",")
+
+
+def test_identify_allegro_whole_log(tmp_path, capsys):
+    """The four-finger hand (ellipsoid and capsule tips, shared wrist dofs): all T samples as one
+    test configuration (eq. 9), ground truth printed beside the estimate."""
+    scene = os.path.join(ASSETS, "scenes/allegro4_ellipsoid.xml")
+    tips = "index_tip,middle_tip,ring_tip,thumb_tip"
+    _, log = make_log(tmp_path / "log.npz", "allegro4_ellipsoid.xml", tips, 12, seed=5)
+    out = tmp_path / "out.npz"
+    assert main(["identify", scene, str(tmp_path / "log.npz"), "--tips", tips, "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "error vs log's truth" in text
+    r = np.load(out)
+    assert r["point"].shape == (1, 4, 3) and int(r["status"][0]) == 0
+    np.testing.assert_allclose(r["point"][0], log["true_point"], atol=1e-6)
+    np.testing.assert_allclose(r["point_local"][0], log["true_point_local"], atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def good_log(tmp_path_factory):
+    d = tmp_path_factory.mktemp("log")
+    make_log(d / "log.npz", "dlr3_sphere.xml", DLR_TIPS, 8)
+    return d / "log.npz"
+
+
+def _edit(good_log, tmp_path, **changes):
+    z = dict(np.load(good_log))
+    z.update(changes)
+    p = tmp_path / "edited.npz"
+    np.savez(p, **z)
+    return str(p)
+
+
+@pytest.mark.parametrize(
+    "case,match",
+    [
+        ("missing_model", "MODEL: no such file"),
+        ("missing_log", "LOG: no such file"),
+        ("unknown_geom", "no geom named 'f9_tip'"),
+        ("box_tip", "is a cylinder; fingertips must be"),
+        ("qpos_width", "qpos has 18 columns but the model has nq = 19"),
+        ("qvel_width", "qvel has 17 columns"),
+        ("nan", "non-finite values (first at sample 2, column 4)"),
+        ("too_short", "too few samples"),
+        ("window_short", "--window 1: too few samples"),
+        ("no_qvel", "has no array 'qvel'"),
+        ("not_npz", "not a readable npz"),
+        ("bad_contact", "--contact"),
+        ("out_folder", "--out: folder does not exist"),
+    ],
+)
+def test_identify_bad_input(case, match, good_log, tmp_path, capsys):
+    z = np.load(good_log)
+    log, model, tips, extra = str(good_log), DLR, DLR_TIPS, []
+    out = tmp_path / "out.npz"
+    if case == "missing_model":
+        model = str(tmp_path / "nope.xml")
+    elif case == "missing_log":
+        log = str(tmp_path / "nope.npz")
+    elif case == "unknown_geom":
+        tips = "f1_tip,f9_tip"
+    elif case == "box_tip":
+        tips = "f1_tip,palm"
+    elif case == "qpos_width":
+        log = _edit(good_log, tmp_path, qpos=z["qpos"][:, :-1])
+    elif case == "qvel_width":
+        log = _edit(good_log, tmp_path, qvel=z["qvel"][:, :-1])
+    elif case == "nan":
+        q = z["qvel"].copy()
+        q[2, 4] = np.nan
+        log = _edit(good_log, tmp_path, qvel=q)
+    elif case == "too_short":
+        log = _edit(good_log, tmp_path, qpos=z["qpos"][:1], qvel=z["qvel"][:1], time=z["time"][:1])
+    elif case == "window_short":
+        extra = ["--window", "1"]
+    elif case == "no_qvel":
+        p = tmp_path / "q.npz"
+        np.savez(p, qpos=z["qpos"])
+        log = str(p)
+    elif case == "not_npz":
+        p = tmp_path / "x.npz"
+        p.write_text("hello")
+        log = str(p)
+    elif case == "bad_contact":
+        extra = ["--contact", "glued"]
+    elif case == "out_folder":
+        out = tmp_path / "no" / "out.npz"
+    rc = main(["identify", model, log, "--tips", tips, "--out", str(out), *extra])
+    err = capsys.readouterr().err
+    assert rc == 2
+    lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("contactjax identify: error:"), err
+    assert match in lines[0]
+    assert "Traceback" not in err
+    assert not out.exists()
+
+
+def test_cli_exit_code_as_a_process(tmp_path):
+    """The installed entry point: one readable line and exit status 2, no traceback."""
+    import subprocess
+    import sys
+
+    r = subprocess.run(
+        [sys.executable, "-m", "contactjax.cli", "identify", str(tmp_path / "m.xml"), "x.npz", "--tips", "a,b", "--out", str(tmp_path / "o.npz")],
+        capture_output=True, text=True, timeout=120, env={**os.environ, "CONTACTJAX_NO_PIN": "1"},
+    )
+    assert r.returncode == 2
+    assert "Traceback" not in r.stderr and "MODEL: no such file" in r.stderr
