@@ -120,7 +120,8 @@ def cmd_identify(args):
     enable_compilation_cache()  # a second run of the same problem shape skips compilation
     if args.dtype not in ("float32", "float64"):
         raise CLIError(f"--dtype must be float32 or float64, got {args.dtype!r}")
-    jax.config.update("jax_enable_x64", args.dtype == "float64")
+    if args.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)  # (never switched off here: a host program may need it)
     import jax.numpy as jnp
     import numpy as np
 

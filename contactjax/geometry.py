@@ -166,6 +166,10 @@ class Sphere(_ConvexSurface):
     def project(self, x):
         return self.center + self.radius * safe_normalize(x - self.center)
 
+    def closest(self, x):
+        """Nearest surface point to x (3,) (for a sphere: the radial projection)."""
+        return self.project(x)
+
     def normal_at(self, p):
         return safe_normalize(p - self.center)
 
@@ -209,6 +213,24 @@ class Ellipsoid(_ConvexSurface):
     def project(self, x):
         y = safe_normalize(self._local(x) / self.radii)
         return self.center + matvec(self.rotation, self.radii * y)
+
+    def closest(self, x, iterations=40):
+        """Nearest surface point to x (3,): y_j = a_j^2 x_j / (a_j^2 + lam) with lam the root of
+        sum (a_j x_j / (a_j^2 + lam))^2 = 1, by Newton from lam = 0 (monotone for points outside;
+        a fixed count, so it vmaps; points near the surface converge in a few steps)."""
+        xl = self._local(x)
+        a2 = self.radii**2
+        lo = -0.99 * jnp.min(a2)
+
+        def step(lam, _):
+            q = self.radii * xl / (a2 + lam)
+            f = jnp.sum(q * q) - 1.0
+            df = -2.0 * jnp.sum(q * q / (a2 + lam))
+            lam = jnp.maximum(lam - f / jnp.where(df < 0, df, -1.0), lo)
+            return lam, None
+
+        lam, _ = jax.lax.scan(step, jnp.zeros((), xl.dtype), None, length=iterations)
+        return self.center + matvec(self.rotation, a2 * xl / (a2 + lam))
 
     def normal_at(self, p):
         return matvec(self.rotation, safe_normalize(self._local(p) / self.radii**2))
@@ -276,6 +298,10 @@ class Capsule(_ConvexSurface):
         y = self._local(x)
         a = self._axis_point(y)
         return self._world(a + self.radius * safe_normalize(y - a))
+
+    def closest(self, x):
+        """Nearest surface point to x (3,) (for a capsule: the projection from the axis)."""
+        return self.project(x)
 
     def normal_at(self, p):
         y = self._local(p)
