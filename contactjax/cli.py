@@ -143,7 +143,7 @@ def cmd_identify(args):
     if not os.path.isdir(out_dir):
         raise CLIError(f"--out: folder does not exist: {out_dir}")
     hand = Hand.from_mjcf(args.model, args.tips)
-    log = load_log(args.log, hand.nq, hand.nv)
+    log = load_log(args.log, hand.nq, hand.nv, grasp=args.grasp)
     T, n = log["qpos"].shape[0], hand.n
     K = T if args.window is None else args.window
     need = min_samples(n, model)
@@ -202,6 +202,85 @@ def cmd_identify(args):
     return 0
 
 
+def cmd_simulate(args):
+    from .runtime import enable_compilation_cache, pin_to_one_core
+
+    pin_to_one_core(0)
+    import jax
+
+    enable_compilation_cache()
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    from .hands import Hand
+    from .io import save_npz
+    from .sim.kinematic import RollingScene, paper_motion, rich_motion, simulate
+
+    if args.engine != "kinematic":
+        raise CLIError(f"--engine {args.engine}: only the kinematic engine exists so far (MJX physics rollouts: issue 4, open)")
+    if args.grasps < 1:
+        raise CLIError("--grasps must be a positive integer")
+    if not args.seconds > 0:
+        raise CLIError("--seconds must be positive")
+    if args.motion not in ("paper", "rich"):
+        raise CLIError(f"--motion must be paper or rich, got {args.motion!r}")
+    out_dir = os.path.dirname(os.path.abspath(args.out))
+    if not os.path.isdir(out_dir):
+        raise CLIError(f"--out: folder does not exist: {out_dir}")
+    hand = Hand.from_mjcf(args.scene, args.tips)
+    if hand.model.nkey < 1:
+        raise CLIError(f"--scene: {args.scene} has no keyframe (key 0 must be a grasp with every tip touching the object)")
+    scene = RollingScene.from_hand(hand, args.object)
+    q0 = np.asarray(hand.model.key_qpos[0])
+    from .sim.probing import grasp_contacts
+
+    _, dist = grasp_contacts(hand, q0, args.object)
+    if np.abs(dist).max() > 1e-6:
+        raise CLIError(f"--scene: in keyframe 0 not every tip touches {args.object!r} (distances {np.round(dist, 6).tolist()} m)")
+
+    def motion(k):
+        if args.motion == "paper":
+            return paper_motion(seed=args.seed + k)
+        return rich_motion(args.seconds, seed=args.seed + k)
+
+    motions = [motion(k) for k in range(args.grasps)]
+    batch = jax.tree_util.tree_map(lambda *xs: np.stack(xs), *motions)
+    chunk = min(args.grasps, 64)
+    sim = jax.jit(jax.vmap(lambda mo: simulate(scene, q0, mo, args.seconds, substeps=args.substeps)))
+    print(f"contactjax simulate: {args.grasps} grasp(s), {args.seconds:g} s of {args.motion!r} motion, {hand.n} rolling contacts, kinematic engine")
+    t0 = time.time()
+    outs = []
+    for start in range(0, args.grasps, chunk):
+        stop = min(start + chunk, args.grasps)
+        part = jax.tree_util.tree_map(lambda x, start=start, stop=stop: np.concatenate([x[start:stop], np.repeat(x[stop - 1 : stop], chunk - (stop - start), 0)]), batch)
+        res = jax.tree_util.tree_map(lambda x, n=stop - start: np.asarray(x)[:n], sim(part))
+        outs.append(res)
+        _progress(stop, args.grasps, "simulating", t0)
+    res = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+    el = time.time() - t0
+    rng = np.random.default_rng(args.seed)
+    gap = np.abs(res["gap"]).max(axis=(1, 2))
+    valid = np.isfinite(res["qvel"]).all(axis=(1, 2)) & (gap < 1e-6)
+    clean_qpos, clean_qvel = res["qpos"], res["qvel"]
+    if args.qpos_noise:
+        res["qpos"] = clean_qpos + args.qpos_noise * rng.normal(size=clean_qpos.shape)
+    if args.qvel_noise:
+        res["qvel"] = clean_qvel + args.qvel_noise * rng.normal(size=clean_qvel.shape)
+    res["time"] = res["time"][0]
+    res["valid"] = valid
+    res["tips"] = np.asarray(hand.tip_names)
+    if args.grasps == 1:
+        res = {k: (v[0] if k not in ("time", "tips") else v) for k, v in res.items()}
+    save_npz(args.out, res)
+    T = res["time"].shape[0]
+    steps = args.grasps * (T - 1)
+    print(f"  {steps} grasp-steps in {el:.1f} s ({steps / el:,.0f}/s including compilation); max |gap| {gap.max():.1e} m")
+    print(f"  valid grasps (finite, every contact kept to 1e-6 m): {int(valid.sum())}/{args.grasps}")
+    shape = "(T, ...)" if args.grasps == 1 else "(N, T, ...): pick one grasp with contactjax identify --grasp K"
+    print(f"wrote {args.out}: qpos, qvel, time, true_point, true_normal, true_point_local, true_u, ... {shape}")
+    return 0
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="contactjax", description="contact point identification from joint data")
     sub = p.add_subparsers(dest="command", required=True)
@@ -219,7 +298,23 @@ def build_parser():
     i.add_argument("--window", type=int, default=None, metavar="K", help="identify each run of K samples separately")
     i.add_argument("--dtype", default="float64", help="float64 (default) or float32")
     i.add_argument("--starts", type=int, default=32, help="multi-start count of the global search (default 32)")
+    i.add_argument("--grasp", type=int, default=None, metavar="K", help="for a log of several grasps (qpos (N, T, nq)): the grasp to use")
     i.set_defaults(func=cmd_identify)
+
+    sm = sub.add_parser("simulate", help="ground-truth logs: fingers rolling on a moved object")
+    sm.add_argument("--engine", default="kinematic", help="kinematic (exact rolling with twist); mjx: not yet")
+    sm.add_argument("--scene", required=True, metavar="SCENE.xml", help="MJCF with the hand, a free object and keyframe 0 = a grasp")
+    sm.add_argument("--tips", required=True, help="comma-separated fingertip geom names")
+    sm.add_argument("--object", default="object", help="object geom name (default: object)")
+    sm.add_argument("--motion", default="paper", help="paper (section 5: four 7.5 s sine segments) or rich (every twist component its own frequency)")
+    sm.add_argument("--seconds", type=float, default=30.0)
+    sm.add_argument("--grasps", type=int, default=1, help="number of grasps (random motions, seeds --seed + k)")
+    sm.add_argument("--seed", type=int, default=0)
+    sm.add_argument("--substeps", type=int, default=5, help="RK4 steps per 25 ms log interval")
+    sm.add_argument("--qpos-noise", type=float, default=0.0, help="std of Gaussian noise on the logged qpos (rad)")
+    sm.add_argument("--qvel-noise", type=float, default=0.0, help="std of Gaussian noise on the logged qvel (rad/s)")
+    sm.add_argument("--out", required=True, metavar="OUT.npz")
+    sm.set_defaults(func=cmd_simulate)
     return p
 
 

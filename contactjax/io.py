@@ -14,8 +14,11 @@ import numpy as np
 __all__ = ["load_log", "save_npz"]
 
 
-def load_log(path, nq: int, nv: int, name: str = "LOG") -> dict:
-    """Read and check a joint log.  Raises ValueError naming ``name`` and the problem."""
+def load_log(path, nq: int, nv: int, name: str = "LOG", grasp: int | None = None) -> dict:
+    """Read and check a joint log.  Raises ValueError naming ``name`` and the problem.
+
+    A log of several grasps (``qpos`` (N, T, nq), as ``contactjax simulate --grasps N`` writes)
+    needs ``grasp``: that grasp's arrays are returned (every array with leading axis N is sliced)."""
     if not os.path.isfile(path):
         raise ValueError(f"{name}: no such file: {path}")
     try:
@@ -27,6 +30,16 @@ def load_log(path, nq: int, nv: int, name: str = "LOG") -> dict:
         if key not in data:
             raise ValueError(f"{name}: {path} has no array {key!r} (found: {', '.join(sorted(data)) or 'nothing'})")
     qpos, qvel = data["qpos"], data["qvel"]
+    if qpos.ndim == 3:
+        N = qpos.shape[0]
+        if grasp is None:
+            raise ValueError(f"{name}: {path} holds {N} grasps (qpos {qpos.shape}); pick one with --grasp K")
+        if not 0 <= grasp < N:
+            raise ValueError(f"--grasp {grasp}: the log holds grasps 0..{N - 1}")
+        data = {k: (v[grasp] if v.ndim >= 1 and v.shape[0] == N and k != "time" else v) for k, v in data.items()}
+        qpos, qvel = data["qpos"], data["qvel"]
+    elif grasp not in (None, 0):
+        raise ValueError(f"--grasp {grasp}: the log holds one grasp")
     for key, arr, width, dim in (("qpos", qpos, nq, "nq"), ("qvel", qvel, nv, "nv")):
         if arr.ndim != 2:
             raise ValueError(f"{name}: {key} must be 2-D (T, {width}), got shape {arr.shape}")

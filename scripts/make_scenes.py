@@ -35,18 +35,18 @@ OBJECTS = {
 # scene name: (hand file, tips, object, object pos, object euler (deg), closing direction per tip:
 # {joint: closed angle (deg)}; joints not named stay at 0)
 SCENES = {
-    "dlr3_sphere": ("dlr3.xml", ["f1_tip", "f2_tip", "f3_tip"], "sphere", (0, 0, 0.085), (0, 0, 0),
-                    [{"f1_mcp": 40, "f1_pip": 50}, {"f2_mcp": 40, "f2_pip": 50}, {"f3_mcp": 40, "f3_pip": 50}]),
-    "dlr3_ellipsoid": ("dlr3.xml", ["f1_tip", "f2_tip", "f3_tip"], "ellipsoid", (0, 0.004, 0.08), (10, 0, 20),
-                       [{"f1_mcp": 40, "f1_pip": 50, "f1_abd": 8}, {"f2_mcp": 40, "f2_pip": 50}, {"f3_mcp": 40, "f3_pip": 50, "f3_abd": -5}]),
+    "dlr3_sphere": ("dlr3.xml", ["f1_tip", "f2_tip", "f3_tip"], "sphere", (0, 0, 0.07), (0, 0, 0),
+                    [{"f1_mcp": 20, "f1_pip": 90}, {"f2_mcp": 20, "f2_pip": 90}, {"f3_mcp": 20, "f3_pip": 90}]),
+    "dlr3_ellipsoid": ("dlr3.xml", ["f1_tip", "f2_tip", "f3_tip"], "ellipsoid", (0, 0.004, 0.07), (10, 0, 20),
+                       [{"f1_mcp": 20, "f1_pip": 90, "f1_abd": 8}, {"f2_mcp": 20, "f2_pip": 90}, {"f3_mcp": 20, "f3_pip": 90, "f3_abd": -5}]),
     "allegro4_cylinder": ("allegro4.xml", ["index_tip", "middle_tip", "ring_tip", "thumb_tip"], "cylinder", (0.05, 0, 0.16), (90, 0, 0),
                           [{"index_mcp": 60, "index_pip": 50, "index_dip": 40}, {"middle_mcp": 60, "middle_pip": 50, "middle_dip": 40},
                            {"ring_mcp": 60, "ring_pip": 50, "ring_dip": 40}, {"thumb_pip": 60, "thumb_dip": 50}]),
     "allegro4_ellipsoid": ("allegro4.xml", ["index_tip", "middle_tip", "ring_tip", "thumb_tip"], "ellipsoid_long", (0.05, 0, 0.16), (0, 0, 0),
                            [{"index_mcp": 60, "index_pip": 50, "index_dip": 40, "index_abd": 5}, {"middle_mcp": 60, "middle_pip": 50, "middle_dip": 40},
                             {"ring_mcp": 60, "ring_pip": 50, "ring_dip": 40, "ring_abd": -5}, {"thumb_pip": 60, "thumb_dip": 50, "thumb_rot": 10}]),
-    "dlr3_box": ("dlr3.xml", ["f1_tip", "f2_tip", "f3_tip"], "box", (0, 0, 0.085), (0, 0, 15),
-                 [{"f1_mcp": 40, "f1_pip": 50}, {"f2_mcp": 40, "f2_pip": 50}, {"f3_mcp": 40, "f3_pip": 50}]),
+    "dlr3_box": ("dlr3.xml", ["f1_tip", "f2_tip", "f3_tip"], "box", (0, 0, 0.07), (0, 0, 15),
+                 [{"f1_mcp": 20, "f1_pip": 90}, {"f2_mcp": 20, "f2_pip": 90}, {"f3_mcp": 20, "f3_pip": 90}]),
 }
 
 

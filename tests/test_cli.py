@@ -151,3 +151,24 @@ def test_cli_exit_code_as_a_process(tmp_path):
     )
     assert r.returncode == 2
     assert "Traceback" not in r.stderr and "MODEL: no such file" in r.stderr
+
+
+def test_simulate_then_identify_the_log(tmp_path, capsys):
+    """`contactjax simulate` (kinematic engine) writes a multi-grasp log that `identify` reads
+    with --grasp; its ground truth lies on the tips and every contact is kept."""
+    out = tmp_path / "sim.npz"
+    args = ["simulate", "--scene", DLR, "--tips", DLR_TIPS, "--seconds", "0.25", "--grasps", "2", "--motion", "rich", "--out", str(out)]
+    assert main(args) == 0
+    text = capsys.readouterr().out
+    assert "valid grasps (finite, every contact kept to 1e-6 m): 2/2" in text
+    z = np.load(out)
+    assert z["qpos"].shape == (2, 11, 19) and z["qvel"].shape == (2, 11, 18) and z["time"].shape == (11,)
+    assert z["true_point"].shape == (2, 11, 3, 3) and z["valid"].all() and np.abs(z["gap"]).max() < 1e-9
+    assert not np.allclose(z["qpos"][0], z["qpos"][1])  # different random motions
+    # a multi-grasp log needs --grasp; with it, the log loads (bad-input path, no solve)
+    rc = main(["identify", DLR, str(out), "--tips", DLR_TIPS, "--out", str(tmp_path / "id.npz")])
+    assert rc == 2 and "holds 2 grasps" in capsys.readouterr().err
+    rc = main(["identify", DLR, str(out), "--tips", DLR_TIPS, "--grasp", "5", "--out", str(tmp_path / "id.npz")])
+    assert rc == 2 and "--grasp 5" in capsys.readouterr().err
+    rc = main(["simulate", "--engine", "mjx", "--scene", DLR, "--tips", DLR_TIPS, "--out", str(tmp_path / "x.npz")])
+    assert rc == 2 and "only the kinematic engine" in capsys.readouterr().err

@@ -18,8 +18,8 @@
   </default>
   <worldbody>
     <body name="palm" pos="0 0 0">
-      <geom name="palm" type="cylinder" size="0.06 0.01" contype="0" conaffinity="0" rgba="0.4 0.4 0.45 1"/>
-    <body name="f1_base" pos="-0.0000 -0.0450 0.01" euler="0 0 270">
+      <geom name="palm" type="cylinder" size="0.08 0.01" contype="0" conaffinity="0" rgba="0.4 0.4 0.45 1"/>
+    <body name="f1_base" pos="0.0000 -0.0700 0.01" euler="0 0 270">
       <joint name="f1_abd" axis="1 0 0" range="-30 30"/>
       <joint name="f1_mcp" axis="0 -1 0" range="-10 90"/>
       <geom class="link" fromto="0 0 0 0 0 0.055" size="0.009"/>
@@ -33,7 +33,7 @@
         </body>
       </body>
     </body>
-    <body name="f2_base" pos="0.0390 0.0225 0.01" euler="0 0 30">
+    <body name="f2_base" pos="0.0606 0.0350 0.01" euler="0 0 30">
       <joint name="f2_abd" axis="1 0 0" range="-30 30"/>
       <joint name="f2_mcp" axis="0 -1 0" range="-10 90"/>
       <geom class="link" fromto="0 0 0 0 0 0.055" size="0.009"/>
@@ -47,7 +47,7 @@
         </body>
       </body>
     </body>
-    <body name="f3_base" pos="-0.0390 0.0225 0.01" euler="0 0 150">
+    <body name="f3_base" pos="-0.0606 0.0350 0.01" euler="0 0 150">
       <joint name="f3_abd" axis="1 0 0" range="-30 30"/>
       <joint name="f3_mcp" axis="0 -1 0" range="-10 90"/>
       <geom class="link" fromto="0 0 0 0 0 0.055" size="0.009"/>

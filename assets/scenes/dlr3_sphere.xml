@@ -3,12 +3,12 @@
 <mujoco model="dlr3_sphere">
   <include file="../hands/dlr3.xml"/>
   <worldbody>
-    <body name="object" pos="0 0 0.085" euler="0 0 0">
+    <body name="object" pos="0 0 0.07" euler="0 0 0">
       <freejoint name="object_free"/>
       <geom name="object" type="sphere" size="0.03" mass="0.15" condim="3" friction="1 0.005 0.0001" rgba="0.3 0.6 0.9 1"/>
     </body>
   </worldbody>
   <keyframe>
-    <key name="grasp" qpos="0 0.075081407079 0.0938517588488 0.0938517588488 0 0.07519472727 0.0939934090875 0.0939934090875 0 0.07519472727 0.0939934090875 0.0939934090875 0 0 0.085 1 0 0 0"/>
+    <key name="grasp" qpos="0 0.106602543223 0.479711444505 0.479711444505 0 0.106568555151 0.47955849818 0.47955849818 0 0.106568555151 0.47955849818 0.47955849818 0 0 0.07 1 0 0 0"/>
   </keyframe>
 </mujoco>

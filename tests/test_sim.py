@@ -1,0 +1,106 @@
+"""The kinematic rolling simulator against MuJoCo C: no slip, no drift, reversibility, and the
+engine's residual on its samples."""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import contactjax as cj
+from contactjax.hands import Hand
+from contactjax.residual import prepare, residual
+from contactjax.sim import twist_jacobian
+from contactjax.sim.kinematic import RollingScene, paper_motion, rich_motion, simulate
+
+ASSETS = os.path.join(os.path.dirname(__file__), "..", "assets")
+SECONDS = 1.0
+# one xdist worker runs this file's tests, so the module fixture (a ~25 s compile) runs once
+pytestmark = pytest.mark.xdist_group("kinematic_sim")
+
+
+@pytest.fixture(scope="module")
+def run():
+    hand = Hand.from_mjcf(os.path.join(ASSETS, "scenes/dlr3_sphere.xml"), "f1_tip,f2_tip,f3_tip")
+    scene = RollingScene.from_hand(hand)
+    sim = jax.jit(lambda q, mo: simulate(scene, q, mo, SECONDS, substeps=5))
+    motion = rich_motion(SECONDS, speed=0.01, omega=0.3, seed=1)
+    out = jax.tree_util.tree_map(np.asarray, sim(hand.model.key_qpos[0], motion))
+    return hand, scene, sim, motion, out
+
+
+def test_no_slip_against_mujoco_c(run):
+    """At every logged sample the tip's and the object's material points at the contact have the
+    same velocity (MuJoCo C Jacobians of the logged qpos/qvel: the logged qvel is the exact
+    constraint velocity; the gap stabilization acts only inside the integrator)."""
+    hand, scene, _, _, out = run
+    m = hand.model
+    d = mujoco.MjData(m)
+    obj_body = m.geom_bodyid[scene.obj_geom]
+    worst_t, worst_n = 0.0, 0.0
+    for k in range(0, len(out["time"]), 5):
+        d.qpos[:] = out["qpos"][k]
+        d.qvel[:] = out["qvel"][k]
+        mujoco.mj_forward(m, d)
+        for i in range(hand.n):
+            c, n = out["true_point"][k, i], out["true_normal"][k, i]
+            vf = twist_jacobian(m, d, c, hand.tip_bodies[i]) @ d.qvel
+            vo = twist_jacobian(m, d, c, obj_body) @ d.qvel  # the object through its free joint
+            dv = (vf[:3] + np.cross(vf[3:], c)) - (vo[:3] + np.cross(vo[3:], c))
+            worst_n = max(worst_n, abs(dv @ n))
+            worst_t = max(worst_t, np.linalg.norm(dv - (dv @ n) * n))
+        # the logged contact really is on both surfaces: MuJoCo's own distance is ~0
+        for g in hand.tip_geoms:
+            assert abs(mujoco.mj_geomDistance(m, d, int(g), scene.obj_geom, 1.0, None)) < 1e-8
+    assert worst_t < 1e-10
+    assert worst_n < 1e-10
+
+
+def test_contact_drift_and_motion(run):
+    _, _, _, _, out = run
+    assert np.abs(out["gap"]).max() < 1e-7
+    # the contacts really roll: they move on the tips and on the object
+    assert np.linalg.norm(out["true_point_local"][-1] - out["true_point_local"][0], axis=-1).min() > 5e-4
+    assert np.linalg.norm(out["true_point_object"][-1] - out["true_point_object"][0], axis=-1).min() > 5e-4
+    # u is the tip's own parameter of the logged local point
+    tip = cj.Sphere.create(0.012)
+    np.testing.assert_allclose(jax.vmap(tip.point)(jnp.asarray(out["true_u"][-1])), out["true_point_local"][-1], atol=1e-12)
+
+
+def test_engine_residual_vanishes_on_each_sample(run):
+    """One logged sample at its own true contact points: the engine's residual (eq. 7) through
+    the MJX kinematics of the logged qpos/qvel is zero."""
+    hand, _, _, _, out = run
+    model = cj.get_model("rolling-twist")
+    for k in (0, len(out["time"]) // 2, len(out["time"]) - 1):
+        P, V = hand.tip_kinematics(out["qpos"][k], out["qvel"][k])
+        meas = prepare(P[None], V[None])
+        anchors = tuple(t.anchor_from_point(jnp.asarray(s)) for t, s in zip(hand.surfaces, out["true_point_local"][k]))
+        e, _ = residual(model, "closed", tuple(hand.surfaces), anchors, jnp.zeros((3, 2)), meas)
+        scale = np.abs(np.asarray(V)).max()
+        assert np.abs(np.asarray(e)).max() < 1e-9 * scale
+
+
+def test_reversed_motion_returns_to_the_start(run):
+    hand, _, sim, motion, out = run
+    back = jax.tree_util.tree_map(np.asarray, sim(out["qpos"][-1], motion.reversed(SECONDS)))
+    np.testing.assert_allclose(back["qpos"][-1], out["qpos"][0], atol=1e-7)
+    np.testing.assert_allclose(back["true_point_local"][-1], out["true_point_local"][0], atol=1e-7)
+    np.testing.assert_allclose(back["object_twist"][::-1], -out["object_twist"], atol=1e-12)
+
+
+def test_paper_motion_is_four_sine_segments():
+    mo = paper_motion(seed=3)
+    t = jnp.linspace(0.0, 30.0, 1201)[:-1]
+    V = np.asarray(jax.vmap(mo)(t))
+    seg = np.asarray(t) // 7.5
+    for s in range(4):
+        Vs = V[seg == s]
+        # one fixed direction per segment (rank 1), one full period (zero mean, zero at the ends)
+        sv = np.linalg.svd(Vs, compute_uv=False)
+        assert sv[1] < 1e-9 * sv[0]
+        assert np.abs(Vs.mean(0)).max() < 1e-3 * np.abs(Vs).max()
+    dirs = [np.linalg.svd(V[seg == s])[2][0] for s in range(4)]
+    assert all(abs(dirs[a] @ dirs[b]) < 0.99 for a in range(4) for b in range(a))
