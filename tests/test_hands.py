@@ -160,6 +160,8 @@ def test_moving_base_gives_the_same_contacts_as_the_fixed_hand():
     moving = Hand.from_mjcf(with_free_base(path), DLR_TIPS)
     assert all(len(d) == 10 for d in moving.tip_dofs)  # 6 base + 4 finger dofs
     qm = np.concatenate([[0.02, -0.01, 0.03, np.cos(0.2), 0.0, np.sin(0.2), 0.0], q])
+    # seed 3 is a log on which the global search with whole-surface starts failed (14.7 mm off, status
+    # max_iterations); the facing starts of solve._start_anchors find it
     logs = [probing_log(fixed, q, pts, 10, seed=3), probing_log(moving, qm, pts, 10, seed=4, shared_scale=1.0)]
     assert logs[1]["max_constraint_error"] < 1e-12
     assert np.abs(logs[1]["qvel"][:, :6]).min() > 0  # the base really moves

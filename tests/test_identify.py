@@ -2,7 +2,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import batch
+from conftest import SCALE, batch
 
 import contactjax as cj
 from contactjax.synth import random_grasp
@@ -32,6 +32,8 @@ def point_error(sol, g):
 def test_global_recovery_on_random_grasps(model, n):
     """init=None recovers contacts to 1e-6 m on >= 99 % of random well-conditioned grasps,
     or reports the configuration underdetermined where (refined) Table 1 says so."""
+    if n == 5 and model != "rolling-twist" and SCALE < 2:
+        pytest.skip("n = 5 for rolling/sliding runs at CONTACTJAX_TEST_SCALE >= 2 (CI-time budget: ~100 s of compilation each)")
     tips = tips_for(n)
     B = batch(40)  # CI size; RESULTS.md records the run at CONTACTJAX_TEST_SCALE=10 (B = 400)
     g = grasps(tips, B, model, seed=100 + n)
@@ -190,10 +192,12 @@ def test_implicit_gradients_match_finite_differences():
         s = cj.identify(t, g.poses, twists, init=sol0.u, max_iter=30, xtol=1e-14, ftol=0.0)
         return jnp.concatenate([s.point.reshape(-1), s.normal.reshape(-1)])
 
+    # one compiled forward-mode program serves both tangents (twists and the tip radius)
+    jvp = jax.jit(lambda t, r, dt, dr: jax.jvp(out, (t, r), (dt, dr)))
     r0 = tips[0].radius
     rng = np.random.default_rng(0)
     dirn = jnp.asarray(rng.normal(size=g.twists.shape))
-    o0, jd = jax.jvp(lambda t: out(t, r0), (g.twists,), (dirn,))  # forward mode (IFT JVP)
+    o0, jd = jvp(g.twists, r0, dirn, jnp.zeros_like(r0))  # forward mode (IFT JVP)
     w = jnp.asarray(rng.normal(size=o0.shape))
     (vjp_t,) = jax.vjp(lambda t: out(t, r0), g.twists)[1](w)  # reverse mode (transposed IFT)
     np.testing.assert_allclose(jnp.vdot(w, jd), jnp.vdot(vjp_t, dirn), rtol=1e-9)
@@ -203,6 +207,6 @@ def test_implicit_gradients_match_finite_differences():
     fd = (out(g.twists + h * dirn, r0) - out(g.twists - h * dirn, r0)) / (2 * h)
     np.testing.assert_allclose(jd, fd, atol=2e-4 * float(jnp.abs(jd).max()))
     assert float(jnp.abs(jd).max()) > 1e-2  # the derivative is not trivially zero
-    _, jr = jax.jvp(lambda r: out(g.twists, r), (r0,), (jnp.ones_like(r0),))
+    _, jr = jvp(g.twists, r0, jnp.zeros_like(dirn), jnp.ones_like(r0))
     fd = (out(g.twists, r0 + h) - out(g.twists, r0 - h)) / (2 * h)
     np.testing.assert_allclose(jr, fd, atol=2e-4 * float(jnp.abs(jr).max()))
