@@ -30,9 +30,26 @@ from .geometry import Capsule, Ellipsoid, Sphere
 from .runtime import chunked_vmap
 from .spatial import cross
 
-__all__ = ["Hand", "Coupling", "load_model"]
+__all__ = ["Hand", "Coupling", "geom_surface", "load_model"]
 
 _GEOM_NAMES = {0: "plane", 1: "hfield", 2: "sphere", 3: "capsule", 4: "ellipsoid", 5: "cylinder", 6: "box", 7: "mesh", 8: "sdf"}
+
+
+def geom_surface(model, geom: int, arg: str = "tips"):
+    """Engine surface of a MuJoCo geom (sphere, ellipsoid, capsule) in the geom's own frame;
+    ValueError naming ``arg`` for any other geom type."""
+    kind = int(model.geom_type[geom])
+    size = np.asarray(model.geom_size[geom], float)
+    if kind == 2:
+        return Sphere.create(size[0])
+    if kind == 4:
+        return Ellipsoid.create(size[:3])
+    if kind == 3:
+        return Capsule.create(size[0], size[1])
+    import mujoco
+
+    name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, geom)
+    raise ValueError(f"{arg}: geom {name!r} is a {_GEOM_NAMES.get(kind, kind)}; it must be a sphere, ellipsoid or capsule geom")
 
 
 def _mjx():
@@ -149,18 +166,7 @@ class Hand:
             if g < 0:
                 known = ", ".join(n for n in names if n) or "(no named geoms)"
                 raise ValueError(f"tips: no geom named {t!r} in the model (named geoms: {known})")
-            kind = int(m.geom_type[g])
-            size = np.asarray(m.geom_size[g], float)
-            if kind == 2:
-                surf = Sphere.create(size[0])
-            elif kind == 4:
-                surf = Ellipsoid.create(size[:3])
-            elif kind == 3:
-                surf = Capsule.create(size[0], size[1])
-            else:
-                raise ValueError(
-                    f"tips: geom {t!r} is a {_GEOM_NAMES.get(kind, kind)}; fingertips must be sphere, ellipsoid or capsule geoms"
-                )
+            surf = geom_surface(m, g, "tips")
             b = int(m.geom_bodyid[g])
             chain = []
             bb = b

@@ -168,7 +168,11 @@ def _lm(model, method, tips, meas, anchors, iters, xtol, ftol):
         accept = (c_new < s.cost) & ~s.done
         small_step = jnp.max(jnp.abs(delta) / size) <= xtol
         stalled = (s.cost - c_new) <= ftol * s.cost
-        done = s.done | (accept & (small_step | stalled)) | (s.cost <= floor)
+        # a rejected trial whose lightly damped step is already below xtol: the minimum is
+        # reached to within xtol and the rejection is rounding noise in the cost (seen on exact
+        # MJX logs: cost 2e-26, every tiny step rejected, status max_iterations at the truth)
+        settled = ~accept & small_step & (s.lam <= 1.0)
+        done = s.done | (accept & (small_step | stalled)) | settled | (s.cost <= floor)
         lam = jnp.where(accept, jnp.maximum(s.lam / 3.0, 1e-12), jnp.minimum(s.lam * 4.0, 1e12))
         new = _select(accept, (trial, c_new, g_new, A_new, def_new), (s.anchors, s.cost, s.g, s.A, s.deficient))
         it = s.iters + jnp.where(s.done, 0, 1)

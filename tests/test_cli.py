@@ -82,7 +82,7 @@ def _edit(good_log, tmp_path, **changes):
         ("missing_model", "MODEL: no such file"),
         ("missing_log", "LOG: no such file"),
         ("unknown_geom", "no geom named 'f9_tip'"),
-        ("box_tip", "is a cylinder; fingertips must be"),
+        ("box_tip", "is a cylinder; it must be a sphere"),
         ("qpos_width", "qpos has 18 columns but the model has nq = 19"),
         ("qvel_width", "qvel has 17 columns"),
         ("nan", "non-finite values (first at sample 2, column 4)"),

@@ -120,25 +120,14 @@ class RollingScene(NamedTuple):
     def from_hand(hand, object_geom="object", obj_surface=None):
         import mujoco
 
-        from ..hands import Hand  # noqa: F401  (type only)
-
         m = hand.model
         g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, object_geom)
         if g < 0:
             raise ValueError(f"object_geom: no geom named {object_geom!r}")
-        size = np.asarray(m.geom_size[g], float)
-        kind = int(m.geom_type[g])
         if obj_surface is None:
-            from ..geometry import Capsule, Ellipsoid
+            from ..hands import geom_surface
 
-            if kind == 2:
-                obj_surface = Sphere.create(size[0])
-            elif kind == 4:
-                obj_surface = Ellipsoid.create(size[:3])
-            elif kind == 3:
-                obj_surface = Capsule.create(size[0], size[1])
-            else:
-                raise ValueError(f"object_geom: {object_geom!r} must be a sphere, ellipsoid or capsule for the kinematic simulator")
+            obj_surface = geom_surface(m, g, "object_geom")
         if not isinstance(obj_surface, Sphere) and not all(isinstance(t, Sphere) for t in hand.surfaces):
             raise ValueError("obj_surface: a non-spherical object needs spherical fingertips (closest points are exact only then)")
         b = int(m.geom_bodyid[g])
