@@ -3,7 +3,8 @@
     python scripts/plot_rolling.py [--out assets/figures/rolling_paper.png] [--motion paper|rich]
 
 Top: the true latitude u2 of each fingertip's contact (degrees) over the 30 s - the quantity of
-the paper's fig. 8.  Middle: longitude u1.  Bottom: |gap| of every contact (log scale), the
+the paper's fig. 8.  Middle: change of the longitude u1 from its start (the contacts sit near
+u1 = 180 deg, where the value wraps).  Bottom: |gap| of every contact (log scale), the
 constraint drift of the integrator.  The grey lines mark the 7.5 s motion segments.
 """
 
@@ -46,13 +47,14 @@ def main():
     fig, ax = plt.subplots(3, 1, figsize=(8, 7.5), sharex=True)
     for i, name in enumerate(hand.tip_names):
         ax[0].plot(t, np.degrees(out["true_u"][:, i, 1]), label=name)
-        ax[1].plot(t, np.degrees(np.unwrap(out["true_u"][:, i, 0])), label=name)
+        lon = np.unwrap(out["true_u"][:, i, 0])
+        ax[1].plot(t, np.degrees(lon - lon[0]), label=name)
         ax[2].semilogy(t, np.abs(out["gap"][:, i]) + 1e-18, label=name)
     ax[0].set_ylabel("latitude u2 [deg]")
-    ax[1].set_ylabel("longitude u1 [deg]")
+    ax[1].set_ylabel("longitude change u1 - u1(0) [deg]")
     ax[2].set_ylabel("|gap| [m]")
     ax[2].set_xlabel("time [s]")
-    ax[0].set_title(f"true contacts on the tips, {args.motion} motion, kinematic rolling with twist (DLR-like hand, sphere)")
+    ax[0].set_title(f"true contacts on the tips: {args.motion} motion, DLR-like hand on a sphere (kinematic engine)", fontsize=10)
     if args.motion == "paper":
         for a in ax:
             for s in (7.5, 15.0, 22.5):
