@@ -115,7 +115,7 @@ def main():
         with open(args.markdown, "a") as fh:
             fh.write(f"\n### Hand kinematics (MJX) and the kinematic simulator: {device}, {meta['date']}\n\n")
             fh.write(f"Command: `{meta['command']}` (jax {meta['jax']}, mujoco {meta['mujoco']}, {meta['cpus']} CPUs, pinned to one core: {meta['pinned']}).\n\n")
-            fh.write("| hand | dtype | batch | MJX tips/s (configs) | compile s | MuJoCo C loop /s (same run) | ratio |\n|---|---|---:|---:|---:|---:|---:|\n")
+            fh.write("| hand | dtype | batch | MJX configurations/s (all tips) | compile s | MuJoCo C from a Python loop /s (same run) | ratio |\n|---|---|---:|---:|---:|---:|---:|\n")
             for r in rows:
                 fh.write(f"| {r['hand']} | {r['dtype']} | {r['batch']} | {r['per_s']:,.0f} | {r['compile_s']:.1f} | {r['c_per_s']:,.0f} | {r['ratio']:.2f} |\n")
             fh.write("\n| simulate (dlr3, paper motion) batch | grasp-steps/s | compile s | max gap m |\n|---:|---:|---:|---:|\n")
