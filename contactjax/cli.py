@@ -160,7 +160,7 @@ def cmd_identify(args):
     print(f"  fingertip kinematics (MJX): {time.time() - t0:.1f} s")
     poses = poses[: W * K].reshape(W, K, n, 4, 4)
     twists = twists[: W * K].reshape(W, K, n, 6)
-    surfaces = [jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), s) for s in hand.surfaces]
+    surfaces = hand.surfaces  # identify casts the surfaces to the data's dtype
     t1 = time.time()
     ident = chunked_vmap(lambda p, v: identify(surfaces, p, v, model.free, n_starts=args.starts), chunk=min(W, 256))
     sol = jax.tree_util.tree_map(np.asarray, ident(poses, twists))
@@ -214,6 +214,7 @@ def cmd_simulate(args):
 
     from .hands import Hand
     from .io import save_npz
+    from .runtime import chunked_vmap
     from .sim.kinematic import RollingScene, paper_motion, rich_motion, simulate
 
     if args.engine != "kinematic":
@@ -245,18 +246,11 @@ def cmd_simulate(args):
 
     motions = [motion(k) for k in range(args.grasps)]
     batch = jax.tree_util.tree_map(lambda *xs: np.stack(xs), *motions)
-    chunk = min(args.grasps, 64)
-    sim = jax.jit(jax.vmap(lambda mo: simulate(scene, q0, mo, args.seconds, substeps=args.substeps)))
     print(f"contactjax simulate: {args.grasps} grasp(s), {args.seconds:g} s of {args.motion!r} motion, {hand.n} rolling contacts, kinematic engine")
     t0 = time.time()
-    outs = []
-    for start in range(0, args.grasps, chunk):
-        stop = min(start + chunk, args.grasps)
-        part = jax.tree_util.tree_map(lambda x, start=start, stop=stop: np.concatenate([x[start:stop], np.repeat(x[stop - 1 : stop], chunk - (stop - start), 0)]), batch)
-        res = jax.tree_util.tree_map(lambda x, n=stop - start: np.asarray(x)[:n], sim(part))
-        outs.append(res)
-        _progress(stop, args.grasps, "simulating", t0)
-    res = {k: np.concatenate([o[k] for o in outs]) for k in outs[0]}
+    sim = chunked_vmap(lambda mo: simulate(scene, q0, mo, args.seconds, substeps=args.substeps), chunk=min(args.grasps, 64),
+                       on_chunk=lambda done, total: _progress(done, total, "simulating", t0))
+    res = {k: np.asarray(v) for k, v in sim(batch).items()}
     el = time.time() - t0
     rng = np.random.default_rng(args.seed)
     gap = np.abs(res["gap"]).max(axis=(1, 2))

@@ -28,7 +28,7 @@ import numpy as np
 
 from .geometry import Capsule, Ellipsoid, Sphere
 from .runtime import chunked_vmap
-from .spatial import cross
+from .spatial import cross, pose
 
 __all__ = ["Hand", "Coupling", "geom_surface", "load_model"]
 
@@ -100,12 +100,6 @@ class Coupling:
     coef: tuple  # polycoef c_0 .. c_4
 
 
-def _mat_to_pose(x, R):
-    top = jnp.concatenate([R, x[:, None]], axis=1)
-    bottom = jnp.zeros((1, 4), x.dtype).at[0, 3].set(1.0)
-    return jnp.concatenate([top, bottom], axis=0)
-
-
 @dataclass(frozen=True, eq=False)
 class Hand:
     """A hand model: fingertip surfaces and MJX kinematics.  Build with :meth:`from_mjcf`.
@@ -126,7 +120,7 @@ class Hand:
     surfaces: tuple
     tip_dofs: tuple
     couplings: tuple
-    _mjx: dict = field(default_factory=dict, repr=False)
+    _mjx: dict = field(default_factory=dict, repr=False)  # MJX models per dtype, jitted log functions
 
     @property
     def n(self) -> int:
@@ -222,6 +216,7 @@ class Hand:
                     mx = mjx.put_model(m, impl="jax")
             except NotImplementedError as e:  # e.g. an explicit <pair> of an unsupported kind
                 raise ValueError(f"MODEL: MJX cannot load this model for kinematics: {_first_line(e)}") from None
+            with jax.ensure_compile_time_eval():
                 mx = jax.tree_util.tree_map(lambda x: x.astype(dtype) if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating) else x, mx)
             self._mjx[key] = mx
         return self._mjx[key]
@@ -233,7 +228,8 @@ class Hand:
           qpos: (nq,) joint positions in the model's ordering.  qvel: (nv,) joint velocities.
         Returns:
           poses (n, 4, 4): world pose T_w^f of each tip geom frame.
-          twists (n, 6): spatial twist [v; w] of each tip (world origin convention).
+          twists (n, 6): spatial twist [v; w] of each tip (world origin convention), i.e.
+            V_f,i = J_f,i(theta) theta_dot of eq. 3, in m/s and rad/s.
         """
         mjx = _mjx()
         qpos = jnp.asarray(qpos)
@@ -249,14 +245,18 @@ class Hand:
             jacp, jacr = mjx.jac(mx, d, x, int(b))  # (nv, 3) each: velocity of x, angular
             w = jacr.T @ d.qvel
             v = jacp.T @ d.qvel - cross(w, x)  # velocity of the point at the world origin
-            poses.append(_mat_to_pose(x, R))
+            poses.append(pose(R, x))
             twists.append(jnp.concatenate([v, w]))
-        return jnp.stack(poses), jnp.stack(twists)
+        # (mjx.jac builds some float64 intermediates when x64 is on: return the asked-for dtype)
+        return jnp.stack(poses).astype(dtype), jnp.stack(twists).astype(dtype)
 
     def log_kinematics(self, qpos, qvel, chunk: int = 1024):
         """poses (T, n, 4, 4), twists (T, n, 6) of a joint log (T, nq), (T, nv), chunked."""
-        fn = chunked_vmap(self.tip_kinematics, chunk=min(chunk, max(1, int(np.shape(qpos)[0]))))
-        return fn(jnp.asarray(qpos), jnp.asarray(qvel))
+        chunk = min(chunk, max(1, int(np.shape(qpos)[0])))
+        key = ("log_kinematics", chunk)  # one jitted program per chunk size, reused across calls
+        if key not in self._mjx:
+            self._mjx[key] = chunked_vmap(self.tip_kinematics, chunk=chunk)
+        return self._mjx[key](jnp.asarray(qpos), jnp.asarray(qvel))
 
     # ----------------------------------------------------------------------------------------
     def coupling_matrix(self, qpos) -> tuple[np.ndarray, np.ndarray]:

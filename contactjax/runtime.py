@@ -52,11 +52,12 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     return path
 
 
-def chunked_vmap(fn, chunk: int = 1024):
+def chunked_vmap(fn, chunk: int = 1024, on_chunk=None):
     """``vmap(fn)`` over the leading axis of every argument, evaluated ``chunk`` grasps at a
     time (a jitted vmap per chunk, results concatenated), so that memory and XLA's working set
     stay bounded for any batch size.  The last chunk is padded by repeating its final element
-    (and trimmed), so one compiled program serves every chunk."""
+    (and trimmed), so one compiled program serves every chunk.  ``on_chunk(done, total)`` is
+    called after each chunk (progress bars)."""
     vf = jax.jit(jax.vmap(fn))
 
     def run(*args):
@@ -74,6 +75,8 @@ def chunked_vmap(fn, chunk: int = 1024):
 
             out = vf(*jax.tree_util.tree_map(take, args))
             outs.append(jax.tree_util.tree_map(lambda y, n=stop - start: y[:n], out))
+            if on_chunk is not None:
+                on_chunk(stop, B)
         return jax.tree_util.tree_map(lambda *ys: jnp.concatenate(ys, 0), *outs)
 
     return run

@@ -57,6 +57,12 @@ def matvec(R, x):
     return jnp.sum(R * x[..., None, :], axis=-1)
 
 
+def pose(R, d):
+    """(4, 4) homogeneous transform from a rotation R (3, 3) and a translation d (3,)."""
+    T = jnp.eye(4, dtype=jnp.result_type(R, d))
+    return T.at[:3, :3].set(R).at[:3, 3].set(d)
+
+
 def adjoint(T):
     """gamma_2^{-1} of eq. 4: the (6, 6) map of body twists of frame T to world twists.
 

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from .contact import get_model
-from .spatial import adjoint, safe_normalize, tangent_basis
+from .spatial import adjoint, pose, safe_normalize, tangent_basis
 
 __all__ = ["Grasp", "random_grasp", "rotation_exp", "tips_on_object"]
 
@@ -46,11 +46,6 @@ def rotation_exp(w):
     b = jnp.where(small, 0.5 - th2 / 24.0, (1.0 - jnp.cos(th)) / th2s)
     K = jnp.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]], dtype=w.dtype)
     return jnp.eye(3, dtype=w.dtype) + a * K + b * (K @ K)
-
-
-def _pose(R, d):
-    T = jnp.eye(4, dtype=R.dtype)
-    return T.at[:3, :3].set(R).at[:3, 3].set(d)
 
 
 def _rot_to(a, b):
@@ -88,7 +83,7 @@ def tips_on_object(key, tips, true_points_local, object_radius, spread=1.0, coll
         s = true_points_local[i]
         nu = tip_normal(tip, s)
         R = rotation_exp(obj_normal[i] * spins[i]) @ _rot_to(nu, -obj_normal[i])
-        poses.append(_pose(R, contact_w[i] - R @ s))
+        poses.append(pose(R, contact_w[i] - R @ s))
     return jnp.stack(poses)
 
 
@@ -159,7 +154,7 @@ def random_grasp(
     def finger(Tk, tip, s, vck):
         anchor = tip.anchor_from_point(s)
         p, F = tip.chart_frame(anchor, jnp.zeros((2,), dtype))
-        Tc = Tk @ _pose(F, p)
+        Tc = Tk @ pose(F, p)
         Jc = adjoint(Tc)[:, list(model.free)]
         return Jc @ vck, Tc[:3, 3], Tc[:3, 2]
 

@@ -37,7 +37,7 @@ import numpy as np
 
 from ..geometry import Sphere
 from ..linalg import spd_solve
-from ..spatial import cross, hat, matvec
+from ..spatial import cross, hat, matvec, pose
 
 __all__ = ["Motion", "paper_motion", "rich_motion", "RollingScene", "simulate"]
 
@@ -276,7 +276,6 @@ def simulate(scene: RollingScene, qpos0, motion: Motion, seconds: float, *, dt_l
     import mujoco
 
     m = hand.model
-    dd = mujoco.MjData(m)
     if scene.obj_qpos >= 0:
         def obj_pose_from_qpos(q):
             p = q[scene.obj_qpos : scene.obj_qpos + 3]
@@ -287,6 +286,7 @@ def simulate(scene: RollingScene, qpos0, motion: Motion, seconds: float, *, dt_l
 
         Ro0, po0 = obj_pose_from_qpos(qpos0)
     else:
+        dd = mujoco.MjData(m)
         mujoco.mj_kinematics(m, dd)
         Ro0 = jnp.asarray(dd.geom_xmat[scene.obj_geom].reshape(3, 3))
         po0 = jnp.asarray(dd.geom_xpos[scene.obj_geom])
@@ -321,7 +321,7 @@ def simulate(scene: RollingScene, qpos0, motion: Motion, seconds: float, *, dt_l
         yo = jnp.stack([x[4] for x in cons])
         u = jnp.stack([tip.to_u(sl[i]) for i, tip in enumerate(hand.surfaces)])
         uo = jax.vmap(obj.to_u)(yo)
-        Tobj = jnp.eye(4, dtype=q.dtype).at[:3, :3].set(s.Ro).at[:3, 3].set(s.po)
+        Tobj = pose(s.Ro, s.po)
         Vo = jnp.concatenate([vc - cross(w, s.po), w])
         return dict(qpos=q, qvel=qvel, time=t, true_point=c, true_normal=n, true_point_local=sl, true_u=u,
                     true_point_object=yo, true_u_object=uo, gap=gap, object_pose=Tobj, object_twist=Vo)

@@ -22,12 +22,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..contact import get_model
+from ..spatial import adjoint, hat
 
 __all__ = ["grasp_contacts", "probing_log", "tip_contact_frames", "twist_jacobian"]
-
-
-def _hat(p):
-    return np.array([[0.0, -p[2], p[1]], [p[2], 0.0, -p[0]], [-p[1], p[0], 0.0]])
 
 
 def twist_jacobian(model, data, point, body):
@@ -37,7 +34,7 @@ def twist_jacobian(model, data, point, body):
     jacp = np.zeros((3, model.nv))
     jacr = np.zeros((3, model.nv))
     mujoco.mj_jac(model, data, jacp, jacr, np.asarray(point, float), int(body))
-    return np.vstack([jacp + _hat(point) @ jacr, jacr])  # v_origin = v_p + p x w
+    return np.vstack([jacp + np.asarray(hat(np.asarray(point, float))) @ jacr, jacr])  # v_origin = v_p + p x w
 
 
 def tip_contact_frames(hand, data, points_local):
@@ -126,8 +123,6 @@ def probing_log(
     own = [[j for j in free if owner.get(int(j), set()) == {i}] for i in range(n)]
 
     J, G = [], []
-    from ..spatial import adjoint
-
     for i in range(n):
         J.append(twist_jacobian(mj, d, Tc[i, :3, 3], hand.tip_bodies[i]) @ E)  # (6, k_free)
         G.append(np.asarray(adjoint(jnp.asarray(Tc[i])))[:, list(model.free)])
