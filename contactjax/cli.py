@@ -3,9 +3,11 @@
 ``contactjax identify MODEL.xml LOG.npz --tips G1,G2,... --out OUT.npz`` identifies the contact
 points of a hand's fingertips from a joint log (README: "Identify contacts from a joint log").
 
-``contactjax demo [--out DIR] [--grasps N]`` runs an identification example end to end on
-exact and noisy synthetic grasps of a three-finger hand with spherical tips (the paper's setup),
-prints a table and writes a figure of the error landscape L(u) (cf. the paper's fig. 7).
+``contactjax demo [--out DIR] [--seeds N] [--rich]`` reproduces the paper's section-5 simulation
+end to end (:mod:`contactjax.reproduce`): table beside the paper's figures, figures 7-9.
+
+``contactjax track MODEL.xml LOG.npz --tips ... --out OUT.npz`` runs the online observer
+(:mod:`contactjax.observer`) over a joint log.
 """
 
 from __future__ import annotations
@@ -30,82 +32,125 @@ def _progress(i, total, label, t0):
 
 
 def cmd_demo(args):
-    from .runtime import pin_to_one_core
+    from .runtime import enable_compilation_cache, pin_to_one_core
 
     pin_to_one_core(0)  # the known XLA-CPU stall hazard on 2-core machines (DEVELOPMENT.md)
     import jax
 
+    enable_compilation_cache()
     jax.config.update("jax_enable_x64", True)
+
+    from . import reproduce
+
+    if args.seeds < 1:
+        raise CLIError("--seeds must be a positive integer")
+    out_dir = os.path.abspath(args.out)
+    print("contactjax demo: the paper's section-5 simulation (Haidacher & Hirzinger 2002) reproduced.")
+    print("DLR-Hand-II-like hand, 12 mm spherical tips on a 30 mm sphere moved for 30 s (four 7.5 s sine")
+    print("segments), 25 ms sampling; the online observer sees joint angles and velocities only (object size")
+    print("unknown), finger 2's latitude starts at 33 deg.  Ground truth: the exact rolling simulator.\n")
+    t0 = time.time()
+    stages = ["simulating", "fingertip", "observer", "error landscapes"]
+    if args.rich:
+        stages = stages[:3] + stages[:3] + stages[3:]
+    state = {"i": 0}
+
+    def progress(label):
+        state["i"] += 1
+        sys.stdout.write(f"  [{state['i']}/{len(stages)}] {time.time() - t0:6.1f} s  {label}\n")
+        sys.stdout.flush()
+
+    res = reproduce.run(noise_seeds=args.seeds, rich=args.rich, progress=progress)
+    paths = reproduce.figures(res, out_dir)
+    print(f"  done in {time.time() - t0:.1f} s (compilation included; a second run reuses the compilation cache)\n")
+    print(reproduce.table(res))
+    print(f"\nfigures in {out_dir}: " + ", ".join(os.path.basename(p) for p in paths))
+    return 0
+
+
+def cmd_track(args):
+    from .runtime import enable_compilation_cache, pin_to_one_core
+
+    pin_to_one_core(0)
+    import jax
+
+    enable_compilation_cache()
+    if args.dtype not in ("float32", "float64"):
+        raise CLIError(f"--dtype must be float32 or float64, got {args.dtype!r}")
+    if args.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
     import numpy as np
 
-    import contactjax as cj
-    from contactjax.runtime import chunked_vmap
+    from .hands import Hand
+    from .io import load_log, save_npz
+    from .observer import ObserverWeights, track
+    from .solve import Status, identify, min_samples
 
-    if args.grasps < 1:
-        raise CLIError("--grasps must be a positive integer")
-    os.makedirs(args.out, exist_ok=True)
-    tips = [cj.Sphere.create(0.012) for _ in range(3)]
-    m = 10
-    print(f"contactjax demo: {args.grasps} random three-finger grasps (12 mm spherical tips, m = {m} samples,")
-    print("rolling with twist), contact points identified from fingertip poses and twists alone, init=None.\n")
-    rows = []
-    ident = chunked_vmap(lambda p, v: cj.identify(tips, p, v), chunk=min(args.grasps, 128))
-    levels = [("exact", 0.0), ("noise 0.1 %", 1e-3), ("noise 1 %", 1e-2)]
+    out_dir = os.path.dirname(os.path.abspath(args.out))
+    if not os.path.isdir(out_dir):
+        raise CLIError(f"--out: folder does not exist: {out_dir}")
+    for name in ("meas_std", "init_std", "process_std", "curvature_std"):
+        v = getattr(args, name)
+        if v is not None and not (np.isfinite(v) and v >= 0):
+            raise CLIError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
+    if args.meas_std is not None and args.meas_std <= 0:
+        raise CLIError("--meas-std must be > 0")
+    if args.iterations < 1:
+        raise CLIError("--iterations must be a positive integer")
+    if not (np.isfinite(args.dt) and args.dt > 0):
+        raise CLIError(f"--dt must be a positive number of seconds, got {args.dt}")
+    hand = Hand.from_mjcf(args.model, args.tips)
+    log = load_log(args.log, hand.nq, hand.nv, grasp=args.grasp)
+    T, n = log["qpos"].shape[0], hand.n
+    dtype = jnp.dtype(args.dtype)
+    need = min_samples(n, "rolling-twist")
+    if args.init_window < need:
+        raise CLIError(f"--init-window must be at least {need} samples for {n} fingers")
+    if args.init_window > T:
+        raise CLIError(f"--init-window {args.init_window} is longer than the log ({T} samples)")
     t0 = time.time()
-    for li, (label, sigma) in enumerate(levels):
-        keys = jax.random.split(jax.random.PRNGKey(li), args.grasps)
-        g = jax.vmap(lambda k, sigma=sigma: cj.synth.random_grasp(k, tips, m, twist_noise=sigma))(keys)
-        sol = ident(g.poses, g.twists)
-        err = np.linalg.norm(np.asarray(sol.point - g.true_point[:, 0]), axis=-1).ravel() * 1e3
-        nerr = np.degrees(np.arccos(np.clip(np.sum(np.asarray(sol.normal) * np.asarray(g.true_normal[:, 0]), -1), -1, 1))).ravel()
-        st = np.bincount(np.asarray(sol.status), minlength=len(cj.Status))
-        rows.append((label, np.median(err), np.percentile(err, 95), np.median(nerr), st[cj.Status.CONVERGED] / args.grasps))
-        _progress(li + 1, len(levels), "identifying", t0)
-    el = time.time() - t0
-    print(f"\n{'data':<14}{'median error':>14}{'95th pct':>12}{'normal err':>12}{'converged':>11}")
-    for label, med, p95, nmed, conv in rows:
-        print(f"{label:<14}{med:>11.2e} mm{p95:>9.2e} mm{nmed:>10.2e} deg{conv:>9.0%}")
-    print(f"\n{3 * args.grasps} identifications in {el:.1f} s (including compilation).")
-    print("noise: Gaussian on the fingertip twists, std relative to the motion (1 % = 0.01 rad/s on 1 rad/s).")
-
-    # error landscape of finger 2 over its global parameters (others at the truth), cf. fig. 7
-    from .residual import objective, prepare
-
-    g = cj.synth.random_grasp(jax.random.PRNGKey(7), tips, m)
-    meas = prepare(g.poses, g.twists)
-    model = cj.get_model("rolling-twist")
-    lon = jnp.linspace(-jnp.pi, jnp.pi, 121)
-    lat = jnp.linspace(-jnp.pi / 2 + 1e-3, jnp.pi / 2 - 1e-3, 61)
-    U = jnp.stack(jnp.meshgrid(lon, lat, indexing="xy"), -1)
-
-    def L_at(u):
-        anc = tuple(t.anchor_from_point(s) for t, s in zip(tips, g.true_point_local))
-        anc = (anc[0], tips[1].point(u), anc[2])
-        return objective(model, "closed", tips, anc, jnp.zeros((3, 2)), meas)
-
-    Lg = np.asarray(jax.jit(jax.vmap(jax.vmap(L_at)))(U))
-    path = os.path.join(args.out, "landscape.png")
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:  # pragma: no cover - matplotlib is a dependency of the plot extra
-        print("matplotlib not installed: no figure written")
-        return 0
-    fig, ax = plt.subplots(figsize=(7, 3.6))
-    im = ax.pcolormesh(np.degrees(lon), np.degrees(lat), np.log10(Lg + 1e-12), shading="auto", cmap="viridis")
-    tu = np.degrees(np.asarray(g.true_u[1]))
-    ax.plot(tu[0], tu[1], "r*", ms=14, label="true contact")
-    ax.set_xlabel("longitude u1 of finger 2 [deg]")
-    ax.set_ylabel("latitude u2 [deg]")
-    ax.set_title("log10 L(u) over finger 2's tip (eq. 9), other fingers at the truth")
-    ax.legend(loc="lower right")
-    fig.colorbar(im, ax=ax)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    print(f"figure: {path}")
+    print(f"contactjax track: {n} tips ({', '.join(hand.tip_names)}), {T} samples, {args.dtype}")
+    poses, twists = hand.log_kinematics(jnp.asarray(log["qpos"], dtype), jnp.asarray(log["qvel"], dtype))
+    print(f"  fingertip kinematics (MJX): {time.time() - t0:.1f} s")
+    if args.init is not None:
+        try:
+            u0 = np.asarray([float(x) for x in args.init.split(",")], float).reshape(n, 2)
+        except ValueError:
+            raise CLIError(f"--init: expected {2 * n} comma-separated numbers (u1,u2 per tip, radians), got {args.init!r}") from None
+        how = "--init"
+    else:
+        K = args.init_window
+        sol0 = identify(hand.surfaces, poses[:K], twists[:K])
+        u0 = np.asarray(sol0.u)
+        if not np.all(np.isfinite(u0)):
+            raise CLIError(f"the first {K} samples do not identify the contacts (status {Status(int(sol0.status)).name.lower()}); pass --init")
+        how = f"identify on the first {K} samples (status {Status(int(sol0.status)).name.lower()})"
+    print(f"  initial contacts: {how}")
+    kw = {k: getattr(args, k) for k in ("meas_std", "init_std", "process_std", "curvature_std") if getattr(args, k) is not None}
+    if args.object_curvature is not None:
+        kw["object_curvature"] = args.object_curvature
+    weights = ObserverWeights(**kw)
+    t1 = time.time()
+    times = jnp.asarray(log["time"], dtype) if "time" in log else None
+    est = track(hand.surfaces, poses, twists, jnp.asarray(u0, dtype), times, dt=args.dt, weights=weights, iterations=args.iterations)
+    est = jax.tree_util.tree_map(np.asarray, est)
+    print(f"  observer: {time.time() - t1:.1f} s (compilation included)")
+    out = {k: v for k, v in est._asdict().items()}
+    out.update(tips=np.asarray(hand.tip_names), contact=np.asarray("rolling-twist"), status_names=np.asarray([s.name.lower() for s in Status]))
+    if "time" in log:
+        out["time"] = log["time"]
+    save_npz(args.out, out)
+    counts = np.bincount(est.status.ravel(), minlength=len(Status))
+    print("  status per step: " + ", ".join(f"{s.name.lower()} {counts[s]}" for s in Status if counts[s]))
+    true = log.get("true_point_local")
+    for i, name in enumerate(hand.tip_names):
+        p = est.point_local[-1, i] * 1e3
+        line = f"    {name:<14} last point in tip frame [{p[0]:8.3f} {p[1]:8.3f} {p[2]:8.3f}] mm, object curvature {est.curvature[-1, i]:.1f} 1/m"
+        if true is not None and np.shape(true) == (T, n, 3):
+            line += f"  (error vs log's truth {np.linalg.norm(est.point_local[-1, i] - true[-1, i]) * 1e3:.3f} mm)"
+        print(line)
+    print(f"wrote {args.out}")
     return 0
 
 
@@ -278,10 +323,29 @@ def cmd_simulate(args):
 def build_parser():
     p = argparse.ArgumentParser(prog="contactjax", description="contact point identification from joint data")
     sub = p.add_subparsers(dest="command", required=True)
-    d = sub.add_parser("demo", help="identification example on synthetic grasps: table and figure")
+    d = sub.add_parser("demo", help="the paper's section-5 simulation reproduced: table and figures 7-9")
     d.add_argument("--out", default="demo_out", help="folder for the figures (default: demo_out)")
-    d.add_argument("--grasps", type=int, default=512, help="grasps per noise level (default: 512)")
+    d.add_argument("--seeds", type=int, default=8, help="noisy logs per joint-noise level (default: 8)")
+    d.add_argument("--rich", action="store_true", help="also run a richer probing motion (adds about 40 s)")
     d.set_defaults(func=cmd_demo)
+
+    tr = sub.add_parser("track", help="online observer (sec. 4): contact estimates at every sample of a joint log")
+    tr.add_argument("model", metavar="MODEL.xml", help="MJCF model of the hand (and scene)")
+    tr.add_argument("log", metavar="LOG.npz", help="joint log: qpos (T, nq), qvel (T, nv), optional time (T,)")
+    tr.add_argument("--tips", required=True, help="comma-separated fingertip geom names")
+    tr.add_argument("--out", required=True, metavar="OUT.npz")
+    tr.add_argument("--init", default=None, help="initial u (radians), u1,u2 per tip; default: identify on the first samples")
+    tr.add_argument("--init-window", type=int, default=40, help="samples for the initial identification (default: 40)")
+    tr.add_argument("--dt", type=float, default=0.025, help="sample interval when the log has no time (default: 0.025 s)")
+    tr.add_argument("--iterations", type=int, default=1, help="Levenberg-Marquardt iterations per cycle (default: 1)")
+    tr.add_argument("--meas-std", type=float, default=None, help="data-term std (rad/s, weighted twist; default 3e-4)")
+    tr.add_argument("--init-std", type=float, default=None, help="initial contact std along the tip (m; default 5e-3)")
+    tr.add_argument("--process-std", type=float, default=None, help="contact random walk (m/sqrt(s); default 5e-5)")
+    tr.add_argument("--object-curvature", type=float, default=None, help="prior object curvature at the contacts (1/m; default 0)")
+    tr.add_argument("--curvature-std", type=float, default=None, help="its prior std (1/m; 0 = known; default 50)")
+    tr.add_argument("--dtype", default="float64")
+    tr.add_argument("--grasp", type=int, default=None, help="grasp index of a batched log (from contactjax simulate --grasps)")
+    tr.set_defaults(func=cmd_track)
 
     i = sub.add_parser("identify", help="contact points of a hand's fingertips from a joint log (qpos, qvel)")
     i.add_argument("model", metavar="MODEL.xml", help="MJCF model of the hand (and scene)")

@@ -35,10 +35,10 @@ import jax
 import jax.numpy as jnp
 
 from .contact import ContactModel
-from .linalg import mgs_basis, project_out, spd_solve
+from .linalg import cholesky, mgs_basis, project_out, spd_solve
 from .spatial import cross, matvec, shift_twist
 
-__all__ = ["Measurements", "prepare", "contact_geometry", "residual", "residual_dim", "objective", "object_twist"]
+__all__ = ["Measurements", "prepare", "contact_geometry", "residual", "residual_dim", "objective", "object_twist", "closed_residual_given_w"]
 
 
 class Measurements(NamedTuple):
@@ -123,12 +123,38 @@ def _closed_one(p, V, ell, rcond_tol):
         b = b + cross(M(gi), di)
         parts.append((pi, di, gi, si))
     w, rc = spd_solve(H, -b, rcond_tol)
-    es = []
-    for pi, di, gi, si in parts:
-        a = jnp.sqrt(si)
-        r = gi + cross(di, w)
-        es.append((r / a + pi * (jnp.sum(pi * r) / (ell2 * a * (a + 1.0)))) / ell)
+    es = [_whiten(pi, si, gi + cross(di, w), ell) for pi, di, gi, si in parts]
     return jnp.concatenate(es), rc < rcond_tol, w
+
+
+def _whiten(pi, si, r, ell):
+    """M_i^{1/2} r / ell with M_i = (I + p p^T / ell^2) / s_i, s_i = 1 + |p|^2 / ell^2."""
+    a = jnp.sqrt(si)
+    return (r / a + pi * (jnp.sum(pi * r) / (ell * ell * a * (a + 1.0)))) / ell
+
+
+def closed_residual_given_w(p, V, ell, w):
+    """The closed-form rolling-with-twist residual of one sample for a *given* relative angular
+    velocity w (3,) (object w.r.t. finger 1) instead of the minimizing one: e (3(n-1),) with
+    e_i = M_i^{1/2} (g_i + d_i x w) / ell (notation of the module docstring); its sum of squares
+    minimized over w is L of eq. 8.  p: (n, 3) centred contact points, V: (n, 6) centred twists.
+    Also returns ``deficient``: the contacts constrain w only partly (collinear contacts)."""
+    p1 = p[0]
+    v1, w1 = V[0, :3], V[0, 3:]
+    es, H = [], jnp.zeros((3, 3), p.dtype)
+    eye = jnp.eye(3, dtype=p.dtype)
+    for i in range(1, p.shape[0]):
+        pi = p[i]
+        di = pi - p1
+        gi = V[i, :3] + cross(V[i, 3:], pi) - (v1 + cross(w1, pi))
+        si = 1.0 + jnp.sum(pi * pi) / (ell * ell)
+        es.append(_whiten(pi, si, gi + cross(di, w), ell))
+        H = H + jnp.stack([cross(di, eye[j]) for j in range(3)], -1).T @ jnp.stack([cross(di, eye[j]) for j in range(3)], -1)
+    # rank of sum hat(d_i)^T hat(d_i) (unweighted; M_i is positive definite, so the same rank)
+    scale = jnp.max(jnp.diagonal(H))
+    _, min_piv = cholesky(H, jnp.finfo(p.dtype).tiny)
+    rc = min_piv / jnp.where(scale > 0, scale, 1.0)
+    return jnp.concatenate(es), ~(rc >= jnp.maximum(1e-10, _tol(p.dtype)))
 
 
 def _free_columns(model, p, Rc, ell):

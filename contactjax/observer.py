@@ -1,0 +1,435 @@
+"""Online contact observer (section 4): track the contact parameters while the object rolls.
+
+The paper's observer ("dual to Kalman filtering", fig. 5) minimizes, once per sampling cycle, a
+chi-function with three terms: the mismatch between the measured relative finger twists and
+J~_c(u) v~_c (eq. 6), the change of u from its previous estimate, and - weighted little - the
+change of the contact velocity.  We keep that structure and make the weights and the motion model
+explicit, which is what lets the estimate follow rolling instead of lagging it:
+
+**State** (:class:`ObserverState`): per finger a chart anchor on the tip (the current contact
+estimate), the covariance P (2n, 2n) of the chart coordinates about the anchors, and the object's
+angular velocity relative to finger 1, w (3,) (the rolling-with-twist contact velocities of all
+fingers follow from w and the fingertip twists, see :mod:`contactjax.residual`).
+
+**Correction** at sample k (``iterations`` Levenberg-Marquardt steps, default 1) on
+
+    chi(delta, w) = |e_k(delta, w)|^2 / sigma_m^2  +  delta^T P^{-1} delta  +  |w - w_prev|^2 / sigma_w^2
+
+with e_k the closed-form rolling-with-twist residual of sample k for a *given* w (the velocities
+of the contact points as points of one rigid body, weighted as in :mod:`contactjax.residual`):
+the first term is eq. 6-8 for one sample, the second the paper's "mismatch between a previous
+estimate and the recent one" with the weight of an information matrix, the third the paper's
+small penalty on the contact velocity.  Afterwards P <- (delta block of H^{-1}), H the
+Gauss-Newton Hessian of chi: the information of every past sample is carried by P, so a single
+sample per cycle suffices and the observer is an iterated extended Kalman filter on the contact
+parameters.
+
+**Prediction** to the next sample (rolling contact kinematics, Montana 1988): the contact point
+moves on the fingertip with tangential velocity
+
+    s_dot = (K_f + kappa_o I)^{-1} B^T ((omega_o - omega_f) x n)          (in the tangent basis B)
+
+where K_f is the fingertip's curvature (shape operator, by autodiff of the surface normal),
+kappa_o an assumed object curvature (1/m; default 0 = locally flat, the fastest-rolling case)
+and omega_o - omega_f the estimated relative angular velocity.  For two spheres of radii a, b this
+is the exact s_dot = ab/(a+b) omega x n.  P is transported to the new chart and grows by process
+noise: a random walk ``process_std`` (m/sqrt(s)) plus ``curvature_rel`` times the predicted
+displacement (the uncertainty of the assumed curvature).
+
+Everything is pure and jittable; :func:`track` runs a whole log under ``lax.scan`` and vmaps
+over grasps (use :func:`contactjax.runtime.chunked_vmap`).  Samples with NaN/inf poses, twists
+or time step are skipped: the previous estimate is held and the step says so in its status.
+
+Limitations: rolling with twist only (the paper's setup, the closed form); a user
+:class:`~contactjax.geometry.FunctionSurface`'s chart coordinates are its u, so ``init_std`` and
+``process_std`` are then in u units.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .linalg import cho_solve, cholesky
+from .residual import closed_residual_given_w
+from .solve import Status
+from .spatial import cross, matvec, shift_twist
+
+__all__ = ["ObserverWeights", "ObserverState", "Estimate", "observer_init", "observer_step", "track"]
+
+
+class ObserverWeights(NamedTuple):
+    """Tunable numbers of the observer (traced: changing them does not recompile).
+
+    meas_std: () rad/s, standard deviation of the weighted relative twist (linear parts divided
+      by the length scale); sets the weight of the data term.
+    w_std: () rad/s, change of the relative angular velocity w allowed per cycle (the paper's
+      small contact-velocity penalty; large = weighted little).
+    init_std: () m, standard deviation of the initial contact estimate along the tip surface.
+    process_std: () m/sqrt(s), random walk of the contact on the tip beyond the rolling model.
+    curvature_rel: () relative error of the rolling model's predicted displacement.
+    object_curvature: () 1/m, prior mean of the object's curvature at the contacts (0 = flat).
+    curvature_std: () 1/m, prior standard deviation of that curvature; it is estimated online
+      (0 = known exactly).
+    curvature_walk: () 1/m/sqrt(s), random walk of the curvature (objects of varying curvature).
+    noise_gain: () the data term's standard deviation is sqrt(meas_std^2 + noise_gain^2 s2),
+      s2 a running estimate (time constant ``noise_tau``) of the variance of the corrected
+      residual.  On noisy data one sample's linearization is itself noisy (errors in variables:
+      the residual's Jacobian is made of the measured twists), and a filter that weights it by
+      the bare noise level is overconfident and diverges (measured: 15 mm off at 0.2 % twist
+      noise); inflating by about 10 keeps it stable, and on exact data s2 ~ 0 changes nothing.
+    noise_tau: () s, time constant of that running estimate.
+    """
+
+    meas_std: float = 3e-4
+    w_std: float = 1.0
+    init_std: float = 5e-3
+    process_std: float = 5e-5
+    curvature_rel: float = 0.05
+    object_curvature: float = 0.0
+    curvature_std: float = 50.0
+    curvature_walk: float = 1.0
+    noise_gain: float = 10.0
+    noise_tau: float = 1.0
+
+
+class ObserverState(NamedTuple):
+    """anchors: tuple of n chart anchors ((3,) for built-in shapes): the current contact estimate.
+    kappa: (n,) estimated object curvature at each contact (1/m).
+    P: (3n, 3n) covariance of [chart coordinates about the anchors (2n, m); kappa times the tip
+      size (n, dimensionless)].  w: (3,) object angular velocity relative to finger 1 (rad/s).
+    lam: () Levenberg-Marquardt damping.  ell: () length scale of the twist weighting (m), fixed
+      from the first sample.  s2: () running variance of the corrected residual (rad^2/s^2)."""
+
+    anchors: tuple
+    kappa: jax.Array
+    P: jax.Array
+    w: jax.Array
+    lam: jax.Array
+    ell: jax.Array
+    s2: jax.Array
+
+
+def _spd_inv(A):
+    """Inverse of a small SPD matrix by the unrolled Cholesky of :mod:`contactjax.linalg`."""
+    k = A.shape[0]
+    scale = jnp.max(jnp.diagonal(A))
+    scale = jnp.where(scale > 0, scale, 1.0)
+    L, min_piv = cholesky(A, jnp.finfo(A.dtype).eps * scale)
+    eye = jnp.eye(k, dtype=A.dtype)
+    Ainv = jnp.stack([cho_solve(L, eye[:, j]) for j in range(k)], -1)
+    return 0.5 * (Ainv + Ainv.T), min_piv / scale
+
+
+def _sizes(tips, dtype):
+    return jnp.repeat(jnp.stack([t.size() for t in tips]).astype(dtype), 2)
+
+
+def observer_init(tips, u0, pose0, weights: ObserverWeights | None = None, w0=None) -> ObserverState:
+    """Initial state from global surface parameters u0 (n, 2) and the first fingertip poses
+    pose0 (n, 4, 4) (for the length scale; see :func:`contactjax.residual.prepare`)."""
+    tips = tuple(tips)
+    weights = ObserverWeights() if weights is None else weights
+    n = len(tips)
+    dtype = jnp.result_type(pose0.dtype, float)
+    anchors = tuple(t.anchor_from_u(jnp.asarray(u0[i], dtype)) for i, t in enumerate(tips))
+    d = pose0[:, :3, 3]
+    dl = d - jnp.mean(d, 0)
+    ell = jnp.sqrt(jnp.mean(jnp.sum(dl * dl, -1)))
+    ell = jnp.where(ell > 0, ell, 1.0).astype(dtype)
+    size = jnp.stack([t.size() for t in tips]).astype(dtype)
+    var_d = jnp.full((2 * n,), jnp.asarray(weights.init_std, dtype) ** 2)
+    var_k = jnp.maximum(jnp.asarray(weights.curvature_std, dtype) * size, 1e-6) ** 2
+    P = jnp.diag(jnp.concatenate([var_d, var_k]))
+    kappa = jnp.full((n,), jnp.asarray(weights.object_curvature, dtype))
+    w = jnp.zeros((3,), dtype) if w0 is None else jnp.asarray(w0, dtype)
+    return ObserverState(anchors, kappa, P, w, jnp.asarray(1e-3, dtype), ell, jnp.zeros((), dtype))
+
+
+def _sample(pose, twist):
+    """Centre one sample as in :func:`contactjax.residual.prepare`: R (n,3,3), d (n,3), V (n,6), c (3,)."""
+    R, d = pose[:, :3, :3], pose[:, :3, 3]
+    c = jnp.mean(d, 0)
+    return R, d - c, shift_twist(twist, c), c
+
+
+def _chi_parts(tips, anchors, delta, w, R, d, V, ell):
+    s = jnp.stack([t.chart(a, delta[i]) for i, (t, a) in enumerate(zip(tips, anchors))])
+    p = matvec(R, s) + d
+    return closed_residual_given_w(p, V, ell, w)
+
+
+def _transport(tips, old, new, delta):
+    """Block-diagonal T (2n, 2n) with d(delta_new) = T d(delta_old) where chart_old(delta) and
+    chart_new(0) are the same point (charts re-centred by ``delta``)."""
+    n = len(tips)
+    dtype = delta.dtype
+    T = jnp.zeros((2 * n, 2 * n), dtype)
+    z = jnp.zeros((2,), dtype)
+    for i, t in enumerate(tips):
+        S_old = jax.jacfwd(lambda x, t=t, a=old[i]: t.chart(a, x))(delta[i])  # (3, 2)
+        S_new = jax.jacfwd(lambda x, t=t, a=new[i]: t.chart(a, x))(z)
+        G = S_new.T @ S_new
+        Ti = _solve2(G, S_new.T @ S_old)
+        T = T.at[2 * i : 2 * i + 2, 2 * i : 2 * i + 2].set(Ti)
+    return T
+
+
+def _solve2(A, B):
+    """A^{-1} B for a 2x2 A (closed form, determinant floored)."""
+    det = A[0, 0] * A[1, 1] - A[0, 1] * A[1, 0]
+    tiny = jnp.finfo(A.dtype).tiny
+    det = jnp.where(jnp.abs(det) > tiny, det, tiny)
+    inv = jnp.array([[A[1, 1], -A[0, 1]], [-A[1, 0], A[0, 0]]]) / det
+    return inv @ B
+
+
+def _rolling_step(tip, anchor, omega_rel_local, kappa_o, dt):
+    """Chart displacement (2,) of the contact on one tip over dt under relative angular velocity
+    omega_rel_local (3,) (object w.r.t. fingertip, tip coordinates): Montana's rolling kinematics."""
+    dtype = omega_rel_local.dtype
+    z = jnp.zeros((2,), dtype)
+    S = jax.jacfwd(lambda x: tip.chart(anchor, x))(z)  # (3, 2) tangent vectors of the chart
+    _, F = tip.chart_frame(anchor, z)
+    nrm = lambda x: tip.chart_frame(anchor, x)[1][:, 2]  # noqa: E731
+    N = jax.jacfwd(nrm)(z)  # (3, 2) d n / d delta
+    B = F[:, :2]
+    BS = B.T @ S  # (2, 2): tangent-basis coordinates of the chart's partials
+    K = _solve2(BS.T, (B.T @ N).T).T  # shape operator in basis B: dn = K ds
+    K = 0.5 * (K + K.T)
+    size = tip.size()
+    # convex objects: kappa >= 0 through a smooth floor (a hard max has zero gradient below 0,
+    # and the curvature is learned through this derivative), plus 1 / (100 tip sizes): a flat
+    # direction of the tip (a capsule's axis) against a flat object has no rolling kinematics
+    sc = 0.02 / size
+    k_eff = sc * jax.nn.softplus(kappa_o / sc)
+    A = K + (k_eff + 1e-2 / size) * jnp.eye(2, dtype=dtype)
+    b = B.T @ cross(omega_rel_local, F[:, 2])
+    v = _solve2(A, b[:, None])[:, 0]
+    return dt * _solve2(BS, v[:, None])[:, 0]
+
+
+class Estimate(NamedTuple):
+    """Observer output: the fields of :class:`contactjax.Solution` for one sample (leading axis T
+    from :func:`track`), plus ``curvature`` (n,) the estimated object curvature at each contact
+    (1/m).  ``cov`` is the (3n, 3n) state covariance (see :class:`ObserverState`)."""
+
+    u: jax.Array
+    point_local: jax.Array
+    normal_local: jax.Array
+    point: jax.Array
+    normal: jax.Array
+    frame: jax.Array
+    object_twist: jax.Array
+    contact_velocity: jax.Array
+    cost: jax.Array
+    iterations: jax.Array
+    status: jax.Array
+    rcond: jax.Array
+    cov: jax.Array
+    point_cov: jax.Array
+    u_cov: jax.Array
+    curvature: jax.Array
+
+
+def _describe(tips, anchors, kappa, w, P, pose, twist, ell):
+    """The estimate (an :class:`Estimate`, status/iterations/rcond left zero) at the anchors for
+    one sample; also the residual e, the collinearity flag and the object's angular velocity."""
+    dtype = P.dtype
+    R, d, V, _ = _sample(pose, twist)
+    z2 = jnp.zeros((2,), dtype)
+    s_list, F_list = zip(*[t.chart_frame(a, z2) for t, a in zip(tips, anchors)])
+    s, F = jnp.stack(s_list), jnp.stack(F_list)
+    e, deficient = closed_residual_given_w(matvec(R, s) + d, V, ell, w)
+    Rw, dw = pose[:, :3, :3], pose[:, :3, 3]
+    point = matvec(Rw, s) + dw
+    frame = jnp.einsum("nij,njk->nik", Rw, F)
+    # object twist: omega_o = omega_f1 + w, and the object point at p_1 moves with finger 1
+    omega_o = twist[0, 3:] + w
+    v_o = twist[0, :3] + cross(twist[0, 3:], point[0]) - cross(omega_o, point[0])
+    Vo = jnp.concatenate([v_o, omega_o])
+    u = jnp.stack([t.to_u(s[i]) for i, t in enumerate(tips)])
+    point_cov, u_cov = [], []
+    for i, t in enumerate(tips):
+        Ti = jax.jacfwd(lambda x_, t=t, a=anchors[i]: t.chart(a, x_))(z2)
+        C = P[2 * i : 2 * i + 2, 2 * i : 2 * i + 2]
+        point_cov.append(Rw[i] @ (Ti @ C @ Ti.T) @ Rw[i].T)
+        Fu = jax.jacfwd(t.point)(jax.lax.stop_gradient(u[i]))
+        G = Fu.T @ Fu
+        det = G[0, 0] * G[1, 1] - G[0, 1] * G[1, 0]
+        regular = det > 1e-9 * (jnp.trace(G) ** 2 + jnp.finfo(dtype).tiny)
+        Du = _solve2(jnp.where(regular, G, jnp.eye(2, dtype=dtype)), Fu.T @ Ti)
+        u_cov.append(jnp.where(regular, Du @ C @ Du.T, jnp.inf))
+    zero = jnp.zeros((), dtype)
+    est = Estimate(
+        u=u, point_local=s, normal_local=F[:, :, 2], point=point, normal=frame[:, :, 2], frame=frame,
+        object_twist=Vo, contact_velocity=Vo[None, :] - twist, cost=jnp.sum(e * e),
+        iterations=jnp.zeros((), jnp.int32), status=jnp.zeros((), jnp.int32), rcond=zero, cov=P,
+        point_cov=jnp.stack(point_cov), u_cov=jnp.stack(u_cov), curvature=kappa,
+    )
+    return est, e, deficient, omega_o
+
+
+def observer_step(tips, state: ObserverState, pose, twist, dt, weights: ObserverWeights | None = None, iterations: int = 1):
+    """One observer cycle: correct with the sample (pose, twist) at t_k, then predict to t_k + dt.
+
+    Args:
+      tips: n fingertip surfaces (static structure).  state: :class:`ObserverState` at t_k
+        (predicted).  pose: (n, 4, 4) fingertip poses at t_k.  twist: (n, 6) fingertip spatial
+        twists at t_k (world convention).  dt: () time to the next sample (0: no prediction).
+      weights: :class:`ObserverWeights`.  iterations: LM iterations per cycle (static).
+    Returns:
+      (state at t_k + dt, estimate at t_k): the estimate has the fields of
+      :class:`contactjax.Solution` for one sample (``object_twist`` (6,), ``contact_velocity``
+      (n, 6), ``cov`` (3n, 3n) the state covariance); ``cost`` is the data mismatch |e_k|^2
+      (rad^2/s^2); ``status`` a :class:`contactjax.Status` code: CONVERGED (the last step was
+      accepted or below tolerance), MAX_ITERATIONS (the last trial step was rejected),
+      DEGENERATE (collinear contacts: the sample constrains w only partly), NONFINITE_INPUT
+      (sample skipped, state held).
+    """
+    tips = tuple(tips)
+    weights = ObserverWeights() if weights is None else weights
+    n = len(tips)
+    dtype = state.P.dtype
+    pose = jnp.asarray(pose, dtype)
+    twist = jnp.asarray(twist, dtype)
+    dt = jnp.asarray(dt, dtype)
+    wt = ObserverWeights(*[jnp.asarray(x, dtype) for x in weights])
+    finite = jnp.all(jnp.isfinite(pose)) & jnp.all(jnp.isfinite(twist)) & jnp.isfinite(dt)
+    # harmless stand-ins so that no NaN reaches any arithmetic (the result is discarded)
+    eye = jnp.broadcast_to(jnp.eye(4, dtype=dtype), pose.shape).at[:, :3, 3].set(jnp.eye(n, 3, dtype=dtype) * 0.05)
+    pose_c = jnp.where(finite, pose, eye)
+    twist_c = jnp.where(finite, twist, 0.0)
+    dt_c = jnp.where(finite, dt, 0.0)
+    R, d, V, _ = _sample(pose_c, twist_c)
+    ell = state.ell
+    tsize = jnp.stack([t.size() for t in tips]).astype(dtype)  # (n,)
+    size = jnp.repeat(tsize, 2)
+    N = 3 * n  # state dimension: chart coordinates and scaled curvatures
+
+    Lam, _ = _spd_inv(state.P)  # information of the prediction
+    inv_sm2 = 1.0 / (wt.meas_std**2 + wt.noise_gain**2 * state.s2)
+    inv_sw2 = 1.0 / wt.w_std**2
+    anchors = state.anchors
+
+    def data(x):
+        return _chi_parts(tips, anchors, x[: 2 * n].reshape(n, 2), x[N:], R, d, V, ell)[0]
+
+    def chi_of(x, r):
+        y, dw = x[:N], x[N:] - state.w
+        return inv_sm2 * jnp.sum(r * r) + y @ Lam @ y + inv_sw2 * jnp.sum(dw * dw)
+
+    # x = [delta (2n); curvature change times tip size (n); w (3)]
+    x = jnp.concatenate([jnp.zeros((N,), dtype), state.w])
+    lam = state.lam
+    accepted = small = jnp.asarray(False)
+    H = None
+    for _ in range(iterations):
+        r, J = data(x), jax.jacfwd(data)(x)
+        chi = chi_of(x, r)
+        H = inv_sm2 * (J.T @ J)
+        H = H.at[:N, :N].add(Lam).at[N:, N:].add(inv_sw2 * jnp.eye(3, dtype=dtype))
+        g = inv_sm2 * (J.T @ r) + jnp.concatenate([Lam @ x[:N], inv_sw2 * (x[N:] - state.w)])
+        Dg = jnp.diagonal(H)
+        step = -cho_solve(cholesky(H + lam * jnp.diag(Dg), jnp.finfo(dtype).eps * jnp.max(Dg))[0], g)
+        # keep each chart step within half a tip size (charts are local)
+        step = step / jnp.maximum(1.0, jnp.max(jnp.abs(step[: 2 * n]) / (0.5 * size)))
+        trial = x + step
+        chi_t = chi_of(trial, data(trial))
+        accepted = jnp.isfinite(chi_t) & (chi_t < chi)
+        small = jnp.max(jnp.abs(step[: 2 * n]) / size) <= 1e-6
+        x = jnp.where(accepted, trial, x)
+        lam = jnp.where(accepted, jnp.maximum(lam / 3.0, 1e-9), jnp.minimum(lam * 4.0, 1e9))
+
+    delta, w = x[: 2 * n].reshape(n, 2), x[N:]
+    # convex objects: curvature projected onto [0, 10 / tip size]
+    kappa = jnp.clip(state.kappa + x[2 * n : N] / tsize, 0.0, 10.0 / tsize)
+    # posterior covariance: the state block of H^{-1} (H from the last linearization)
+    Hinv, rc = _spd_inv(H)
+    new_anchors = tuple(t.recenter(a, delta[i]) for i, (t, a) in enumerate(zip(tips, anchors)))
+    T = jnp.eye(N, dtype=dtype).at[: 2 * n, : 2 * n].set(_transport(tips, anchors, new_anchors, delta))
+    P_post = T @ Hinv[:N, :N] @ T.T
+
+    # --- estimate at t_k, at the new anchors --------------------------------------------------
+    est, e, deficient, omega_o = _describe(tips, new_anchors, kappa, w, P_post, pose_c, twist_c, ell)
+    Rw = pose_c[:, :3, :3]
+    status = jnp.where(accepted | small, Status.CONVERGED, Status.MAX_ITERATIONS)
+    status = jnp.where(deficient, Status.DEGENERATE, status)
+    status = jnp.where(finite, status, Status.NONFINITE_INPUT).astype(jnp.int32)
+    est = est._replace(iterations=jnp.asarray(iterations, jnp.int32), status=status, rcond=rc)
+
+    # --- prediction to t_k + dt (EKF: F P F^T + Q, F = d(state_k+1)/d(state_k)) ---------------
+    disp, G = [], jnp.zeros((2 * n, n), dtype)
+    for i, t in enumerate(tips):
+        omega_rel = matvec(Rw[i].T, omega_o - twist_c[i, 3:])
+        step_i = lambda k, t=t, a=new_anchors[i], om=omega_rel: _rolling_step(t, a, om, k, dt_c)  # noqa: E731
+        di, gi = jax.jvp(step_i, (kappa[i],), (1.0 / tsize[i],))
+        disp.append(di)
+        G = G.at[2 * i : 2 * i + 2, i].set(gi)
+    disp = jnp.stack(disp)  # (n, 2)
+    pred_anchors = tuple(t.recenter(a, disp[i]) for i, (t, a) in enumerate(zip(tips, new_anchors)))
+    T2 = _transport(tips, new_anchors, pred_anchors, disp)
+    Fm = jnp.eye(N, dtype=dtype).at[: 2 * n, : 2 * n].set(T2).at[: 2 * n, 2 * n :].set(T2 @ G)
+    q_d = wt.process_std**2 * dt_c + (wt.curvature_rel**2) * jnp.repeat(jnp.sum(disp * disp, -1), 2)
+    q_k = (wt.curvature_walk * tsize) ** 2 * dt_c
+    P_pred = Fm @ P_post @ Fm.T + jnp.diag(jnp.concatenate([q_d, q_k]))
+    # running variance of the corrected residual per constrained component (3(n-1) - 3 of them)
+    a = jnp.where(dt_c > 0, dt_c / (wt.noise_tau + dt_c), 0.0)
+    s2 = (1.0 - a) * state.s2 + a * jnp.sum(e * e) / max(3 * (n - 1) - 3, 1)
+    new_state = ObserverState(pred_anchors, kappa, 0.5 * (P_pred + P_pred.T), w, lam, ell, s2)
+
+    # a skipped sample holds the state (its uncertainty still grows with the elapsed time)
+    h = jnp.where(jnp.isfinite(dt), dt, 0.0)
+    grow = jnp.concatenate([jnp.full((2 * n,), wt.process_std**2 * h), (wt.curvature_walk * tsize) ** 2 * h])
+    held = state._replace(P=state.P + jnp.diag(grow))
+    new_state = jax.tree_util.tree_map(lambda a, b: jnp.where(finite, a, b), new_state, held)
+    return new_state, est
+
+
+def track(tips, poses, twists, u0, times=None, *, dt=0.025, weights: ObserverWeights | None = None, iterations: int = 1, w0=None) -> Estimate:
+    """Run the observer over a whole log (``lax.scan``); vmap it over grasps.
+
+    Args:
+      tips: n fingertip surfaces.  poses: (T, n, 4, 4) fingertip poses.  twists: (T, n, 6)
+        fingertip spatial twists.  u0: (n, 2) initial global surface parameters (e.g. from
+        :func:`contactjax.identify` on the first samples).  times: optional (T,) sample times
+        (s); otherwise samples are ``dt`` apart.  weights, iterations: see :func:`observer_step`.
+    Returns:
+      :class:`Estimate` with leading axis T: the estimate at every sample (samples with
+      non-finite input repeat the previous estimate, status NONFINITE_INPUT).
+    """
+    tips = tuple(tips)
+    weights = ObserverWeights() if weights is None else weights
+    poses = jnp.asarray(poses)
+    dtype = jnp.result_type(poses.dtype, float)
+    poses = poses.astype(dtype)
+    twists = jnp.asarray(twists, dtype)
+    Tn = poses.shape[0]
+    if times is None:
+        dts = jnp.full((Tn,), dt, dtype).at[-1].set(0.0)
+    else:
+        times = jnp.asarray(times, dtype)
+        dts = jnp.concatenate([jnp.diff(times), jnp.zeros((1,), dtype)])
+    tips = tuple(jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x, t) for t in tips)
+    # the first finite sample sets the length scale
+    ok = jnp.all(jnp.isfinite(poses), axis=(1, 2, 3))
+    first = jnp.argmax(ok)
+    state = observer_init(tips, jnp.asarray(u0, dtype), jnp.where(ok[first], poses[first], jnp.eye(4, dtype=dtype)), weights, w0)
+
+    def body(carry, inp):
+        st, last = carry
+        p, v, h = inp
+        st, est = observer_step(tips, st, p, v, h, weights, iterations)
+        keep = est.status == Status.NONFINITE_INPUT
+        est = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, b, a), est, last)
+        est = est._replace(status=jnp.where(keep, Status.NONFINITE_INPUT, est.status).astype(jnp.int32))
+        return (st, est), est
+
+    # the "previous estimate" before the first sample: the initial guess at the first finite
+    # pose (repeated while leading samples are non-finite)
+    pose0 = jnp.where(ok[first], poses[first], jnp.broadcast_to(jnp.eye(4, dtype=dtype), poses.shape[1:]))
+    est0 = _describe(tips, state.anchors, state.kappa, state.w, state.P, pose0, jnp.zeros_like(twists[0]), state.ell)[0]
+    (_, _), ests = jax.lax.scan(body, (state, est0), (poses, twists, dts))
+    return ests
