@@ -334,7 +334,7 @@ def build_parser():
     tr.add_argument("log", metavar="LOG.npz", help="joint log: qpos (T, nq), qvel (T, nv), optional time (T,)")
     tr.add_argument("--tips", required=True, help="comma-separated fingertip geom names")
     tr.add_argument("--out", required=True, metavar="OUT.npz")
-    tr.add_argument("--init", default=None, help="initial u (radians), u1,u2 per tip; default: identify on the first samples")
+    tr.add_argument("--init", default=None, help="initial u (radians), u1,u2 per tip, as --init=...; default: identify on the first samples")
     tr.add_argument("--init-window", type=int, default=40, help="samples for the initial identification (default: 40)")
     tr.add_argument("--dt", type=float, default=0.025, help="sample interval when the log has no time (default: 0.025 s)")
     tr.add_argument("--iterations", type=int, default=1, help="Levenberg-Marquardt iterations per cycle (default: 1)")

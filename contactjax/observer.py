@@ -123,17 +123,22 @@ def _spd_inv(A):
     return 0.5 * (Ainv + Ainv.T), min_piv / scale
 
 
-def _sizes(tips, dtype):
-    return jnp.repeat(jnp.stack([t.size() for t in tips]).astype(dtype), 2)
+def _cast_tips(tips, dtype):
+    """The surfaces' float leaves in the data's dtype (one dtype through the whole cycle)."""
+    def cast(x):
+        x = jnp.asarray(x)
+        return x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
+
+    return tuple(jax.tree_util.tree_map(cast, t) for t in tips)
 
 
 def observer_init(tips, u0, pose0, weights: ObserverWeights | None = None, w0=None) -> ObserverState:
     """Initial state from global surface parameters u0 (n, 2) and the first fingertip poses
     pose0 (n, 4, 4) (for the length scale; see :func:`contactjax.residual.prepare`)."""
-    tips = tuple(tips)
     weights = ObserverWeights() if weights is None else weights
     n = len(tips)
     dtype = jnp.result_type(pose0.dtype, float)
+    tips = _cast_tips(tips, dtype)
     anchors = tuple(t.anchor_from_u(jnp.asarray(u0[i], dtype)) for i, t in enumerate(tips))
     d = pose0[:, :3, 3]
     dl = d - jnp.mean(d, 0)
@@ -289,10 +294,10 @@ def observer_step(tips, state: ObserverState, pose, twist, dt, weights: Observer
       DEGENERATE (collinear contacts: the sample constrains w only partly), NONFINITE_INPUT
       (sample skipped, state held).
     """
-    tips = tuple(tips)
     weights = ObserverWeights() if weights is None else weights
     n = len(tips)
     dtype = state.P.dtype
+    tips = _cast_tips(tips, dtype)
     pose = jnp.asarray(pose, dtype)
     twist = jnp.asarray(twist, dtype)
     dt = jnp.asarray(dt, dtype)
@@ -412,7 +417,7 @@ def track(tips, poses, twists, u0, times=None, *, dt=0.025, weights: ObserverWei
     else:
         times = jnp.asarray(times, dtype)
         dts = jnp.concatenate([jnp.diff(times), jnp.zeros((1,), dtype)])
-    tips = tuple(jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x, t) for t in tips)
+    tips = _cast_tips(tips, dtype)
     # the first finite sample sets the length scale
     ok = jnp.all(jnp.isfinite(poses), axis=(1, 2, 3))
     first = jnp.argmax(ok)
