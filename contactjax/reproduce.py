@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-__all__ = ["PAPER", "NOISE_LEVELS", "run", "figures", "table"]
+__all__ = ["PAPER", "NOISE_LEVELS", "run", "figures", "table", "batched_observer"]
 
 #: the paper's reported figures (sec. 5)
 PAPER = {"lat_err_deg": "5-7", "lon_err_deg": "about 20", "area_mm2": "about 2", "cycle_ms": "about 5"}
@@ -46,7 +46,6 @@ def run(seconds: float = 30.0, start_lat_deg: float = 33.0, noise_seeds: int = 8
     import jax.numpy as jnp
 
     from .hands import Hand
-    from .observer import ObserverWeights, track
     from .sim.kinematic import RollingScene, paper_motion, rich_motion, simulate
 
     say = progress or (lambda label: None)
@@ -57,9 +56,8 @@ def run(seconds: float = 30.0, start_lat_deg: float = 33.0, noise_seeds: int = 8
     motions = {"paper": paper_motion(seed=0)}
     if rich:
         motions["rich"] = rich_motion(seconds, seed=0)
-    weights = ObserverWeights()
     # one compiled program: every log (noise-free and noisy) runs through the vmapped observer
-    v_track = jax.jit(jax.vmap(lambda p, v, u0: track(tips, p, v, u0, weights=weights)))
+    v_track = batched_observer(tips)
     rng = np.random.default_rng(0)
     for name, mo in motions.items():
         say(f"simulating the {name} motion ({seconds:g} s, exact rolling)")
@@ -111,6 +109,24 @@ def run(seconds: float = 30.0, start_lat_deg: float = 33.0, noise_seeds: int = 8
     return out
 
 
+_BATCHED = {}
+
+
+def batched_observer(tips, weights=None):
+    """``jit(vmap(track))`` for these tips (one compiled program per tips/weights, reused):
+    (poses (B, T, n, 4, 4), twists (B, T, n, 6), u0 (B, n, 2)) -> Estimate with axes (B, T)."""
+    import jax
+
+    from .observer import ObserverWeights, track
+
+    weights = ObserverWeights() if weights is None else weights
+    leaves = [(type(t).__name__, tuple(np.asarray(x).tobytes() for x in jax.tree_util.tree_leaves(t))) for t in tips]
+    key = (tuple(leaves), tuple(float(x) for x in weights))  # by value: surfaces hold arrays
+    if key not in _BATCHED:
+        _BATCHED[key] = jax.jit(jax.vmap(lambda p, v, u0: track(tips, p, v, u0, weights=weights)))
+    return _BATCHED[key]
+
+
 def _landscapes(tips, poses, twists, sim, finger=1, n_lon=121, n_lat=81):
     """L over finger's (u1, u2) with the other contacts at the truth, at the peak velocity of each
     of the four 7.5 s segments (a single sample: L vanishes along a curve through the truth)."""
@@ -125,21 +141,26 @@ def _landscapes(tips, poses, twists, sim, finger=1, n_lon=121, n_lat=81):
     ks = [int(round((s * 7.5 + 1.875) / 0.025)) for s in range(4)]
     lat = np.radians(np.linspace(-60, 85, n_lat))
     grids, lons, truth = [], [], []
+
+    @jax.jit
+    def grid(U, P, V, pts):
+        meas = prepare(P, V)
+        anc = [t.anchor_from_point(s) for t, s in zip(tips, pts)]
+
+        def L(u):
+            a = list(anc)
+            a[finger] = tips[finger].point(u)
+            return objective(model, "closed", tips, tuple(a), jnp.zeros((len(tips), 2)), meas)
+
+        return jax.vmap(jax.vmap(L))(U)
+
     for k in ks:
         lon0 = tu[k, finger, 0]
         lon = lon0 + np.radians(np.linspace(-90, 90, n_lon))  # centred on this sample's truth
         lons.append(lon)
         truth.append(tu[k, finger])
-        meas = prepare(jnp.asarray(poses[k : k + 1]), jnp.asarray(twists[k : k + 1]))
-        anc = [t.anchor_from_point(jnp.asarray(s)) for t, s in zip(tips, sim["true_point_local"][k])]
-
-        def L(u, anc=anc, meas=meas):
-            a = list(anc)
-            a[finger] = tips[finger].point(u)
-            return objective(model, "closed", tips, tuple(a), jnp.zeros((len(tips), 2)), meas)
-
         U = jnp.stack(jnp.meshgrid(jnp.asarray(lon), jnp.asarray(lat), indexing="xy"), -1)
-        grids.append(np.asarray(jax.jit(jax.vmap(jax.vmap(L)))(U)))
+        grids.append(np.asarray(grid(U, jnp.asarray(poses[k : k + 1]), jnp.asarray(twists[k : k + 1]), jnp.asarray(sim["true_point_local"][k]))))
     return dict(lon=np.stack(lons), lat=lat, L=np.stack(grids), samples=np.asarray(ks), truth=np.stack(truth),
                 twist=sim["object_twist"][ks])
 

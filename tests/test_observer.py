@@ -11,7 +11,7 @@ import pytest
 
 from contactjax import reproduce
 from contactjax.cli import main
-from contactjax.observer import ObserverWeights, _rolling_step, observer_init, observer_step, track
+from contactjax.observer import ObserverWeights, _rolling_step, observer_init, observer_step
 from contactjax.residual import closed_residual_given_w
 from contactjax.solve import Status
 from contactjax.spatial import matvec
@@ -96,7 +96,14 @@ def test_nan_samples_hold_the_estimate_and_recover(res):
     P[[0, 300, 650]] = np.nan
     V[[301, 302]] = np.inf
     u0 = res["paper"]["u0"]
-    est = jax.tree_util.tree_map(np.asarray, track(hand.surfaces, P, V, u0, sim["time"]))
+    # through the demo's compiled batch program (4 logs: this one and 3 clean copies)
+    B = 4
+    Pb = np.concatenate([P[None], np.repeat(res["poses"][None], B - 1, 0)])
+    Vb = np.concatenate([V[None], np.repeat(res["twists"][None], B - 1, 0)])
+    out = reproduce.batched_observer(hand.surfaces)(Pb, Vb, np.repeat(u0[None], B, 0))
+    est = jax.tree_util.tree_map(lambda a: np.asarray(a)[0], out)
+    clean = jax.tree_util.tree_map(lambda a: np.asarray(a)[1], out)
+    np.testing.assert_array_equal(clean.u, res["paper"]["est"].u)  # the batch members are independent
     for name, x in est._asdict().items():
         if name != "u_cov":
             assert np.all(np.isfinite(x)), name
