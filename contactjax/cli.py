@@ -340,7 +340,7 @@ def build_parser():
     tr.add_argument("--iterations", type=int, default=1, help="Levenberg-Marquardt iterations per cycle (default: 1)")
     tr.add_argument("--meas-std", type=float, default=None, help="data-term std (rad/s, weighted twist; default 3e-4)")
     tr.add_argument("--init-std", type=float, default=None, help="initial contact std along the tip (m; default 5e-3)")
-    tr.add_argument("--process-std", type=float, default=None, help="contact random walk (m/sqrt(s); default 5e-5)")
+    tr.add_argument("--process-std", type=float, default=None, help="contact random walk (m/sqrt(s); default 2e-4)")
     tr.add_argument("--object-curvature", type=float, default=None, help="prior object curvature at the contacts (1/m; default 0)")
     tr.add_argument("--curvature-std", type=float, default=None, help="its prior std (1/m; 0 = known; default 50)")
     tr.add_argument("--dtype", default="float64")

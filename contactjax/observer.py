@@ -86,7 +86,7 @@ class ObserverWeights(NamedTuple):
     meas_std: float = 3e-4
     w_std: float = 1.0
     init_std: float = 5e-3
-    process_std: float = 5e-5
+    process_std: float = 2e-4
     curvature_rel: float = 0.05
     object_curvature: float = 0.0
     curvature_std: float = 50.0
