@@ -262,8 +262,8 @@ def cmd_simulate(args):
     from .runtime import chunked_vmap
     from .sim.kinematic import RollingScene, paper_motion, rich_motion, simulate
 
-    if args.engine != "kinematic":
-        raise CLIError(f"--engine {args.engine}: only the kinematic engine exists so far (MJX physics rollouts: issue 4, open)")
+    if args.engine not in ("kinematic", "mjx"):
+        raise CLIError(f"--engine must be kinematic or mjx, got {args.engine!r}")
     if args.grasps < 1:
         raise CLIError("--grasps must be a positive integer")
     if not args.seconds > 0:
@@ -276,6 +276,8 @@ def cmd_simulate(args):
     hand = Hand.from_mjcf(args.scene, args.tips)
     if hand.model.nkey < 1:
         raise CLIError(f"--scene: {args.scene} has no keyframe (key 0 must be a grasp with every tip touching the object)")
+    if args.engine == "mjx":
+        return _simulate_mjx(args, hand)
     scene = RollingScene.from_hand(hand, args.object)
     q0 = np.asarray(hand.model.key_qpos[0])
     from .sim.probing import grasp_contacts
@@ -320,6 +322,53 @@ def cmd_simulate(args):
     return 0
 
 
+def _simulate_mjx(args, hand):
+    import jax
+    import numpy as np
+
+    from .io import save_npz
+    from .runtime import chunked_vmap
+    from .sim.physics import PhysicsScene, random_disturbance, rollout
+
+    for name in ("force", "torque"):
+        v = getattr(args, name)
+        if not (np.isfinite(v) and v >= 0):
+            raise CLIError(f"--{name} must be a finite number >= 0, got {v}")
+    scene = PhysicsScene.from_hand(hand, args.object)
+    keys = jax.random.split(jax.random.PRNGKey(args.seed), args.grasps)
+    dist = jax.vmap(lambda k: random_disturbance(k, force=args.force, torque=args.torque))(keys)
+    print(f"contactjax simulate: {args.grasps} grasp(s), {args.seconds:g} s, MJX physics (random wrench up to {args.force:g} N / {args.torque:g} N m, "
+          f"random squeeze and object size)")
+    t0 = time.time()
+    sim = chunked_vmap(lambda d: rollout(scene, d, args.seconds), chunk=min(args.grasps, 32),
+                       on_chunk=lambda done, total: _progress(done, total, "simulating", t0))
+    res = {k: np.asarray(v) for k, v in sim(dist).items()}
+    el = time.time() - t0
+    rng = np.random.default_rng(args.seed)
+    if args.qpos_noise:
+        res["qpos"] = res["qpos"] + args.qpos_noise * rng.normal(size=res["qpos"].shape)
+    if args.qvel_noise:
+        res["qvel"] = res["qvel"] + args.qvel_noise * rng.normal(size=res["qvel"].shape)
+    res["time"] = res["time"][0]
+    res["tips"] = np.asarray(hand.tip_names)
+    for k, v in dist._asdict().items():
+        res[f"disturbance_{k}"] = np.asarray(v)
+    valid = res["valid"]
+    T = res["time"].shape[0]
+    steps = args.grasps * (T - 1)
+    if args.grasps == 1:
+        res = {k: (v[0] if k not in ("time", "tips") else v) for k, v in res.items()}
+    save_npz(args.out, res)
+    print(f"  {steps} grasp-steps in {el:.1f} s ({steps / el:,.0f}/s including compilation)")
+    slip = np.asarray(res["slip"]).reshape(-1)
+    print(f"  slip at the contacts: median {np.median(slip) * 1e3:.2f} mm/s, max {slip.max() * 1e3:.2f} mm/s (tangential, tip vs object)")
+    print(f"  valid grasps: {int(np.sum(valid))}/{args.grasps} (flagged: lost contact {int(np.sum(res['lost_contact']))}, "
+          f"dropped {int(np.sum(res['dropped']))}, non-finite {int(np.sum(res['nonfinite']))})")
+    shape = "(T, ...)" if args.grasps == 1 else "(N, T, ...): pick one grasp with --grasp K"
+    print(f"wrote {args.out}: qpos, qvel, time, true_point, true_normal, true_point_local, true_u, slip, dist, valid, ... {shape}")
+    return 0
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="contactjax", description="contact point identification from joint data")
     sub = p.add_subparsers(dest="command", required=True)
@@ -360,7 +409,7 @@ def build_parser():
     i.set_defaults(func=cmd_identify)
 
     sm = sub.add_parser("simulate", help="ground-truth logs: fingers rolling on a moved object")
-    sm.add_argument("--engine", default="kinematic", help="kinematic (exact rolling with twist); mjx: not yet")
+    sm.add_argument("--engine", default="kinematic", help="kinematic (exact rolling with twist) or mjx (physics: squeeze + random wrench)")
     sm.add_argument("--scene", required=True, metavar="SCENE.xml", help="MJCF with the hand, a free object and keyframe 0 = a grasp")
     sm.add_argument("--tips", required=True, help="comma-separated fingertip geom names")
     sm.add_argument("--object", default="object", help="object geom name (default: object)")
@@ -371,6 +420,8 @@ def build_parser():
     sm.add_argument("--substeps", type=int, default=5, help="RK4 steps per 25 ms log interval")
     sm.add_argument("--qpos-noise", type=float, default=0.0, help="std of Gaussian noise on the logged qpos (rad)")
     sm.add_argument("--qvel-noise", type=float, default=0.0, help="std of Gaussian noise on the logged qvel (rad/s)")
+    sm.add_argument("--force", type=float, default=0.5, help="mjx: max wrench force per component (N, default 0.5)")
+    sm.add_argument("--torque", type=float, default=0.04, help="mjx: max wrench torque per component (N m, default 0.04)")
     sm.add_argument("--out", required=True, metavar="OUT.npz")
     sm.set_defaults(func=cmd_simulate)
     return p

@@ -45,6 +45,11 @@ SCENES = {
     "allegro4_ellipsoid": ("allegro4.xml", ["index_tip", "middle_tip", "ring_tip", "thumb_tip"], "ellipsoid_long", (0.05, 0, 0.16), (0, 0, 0),
                            [{"index_mcp": 60, "index_pip": 50, "index_dip": 40, "index_abd": 5}, {"middle_mcp": 60, "middle_pip": 50, "middle_dip": 40},
                             {"ring_mcp": 60, "ring_pip": 50, "ring_dip": 40, "ring_abd": -5}, {"thumb_pip": 60, "thumb_dip": 50, "thumb_rot": 10}]),
+    # for physics rollouts (contactjax.sim.physics): the object sits higher, so that the contacts
+    # lie near its equator and a squeeze holds it by friction (in "dlr3_sphere" the tips touch
+    # 44 deg above the equator, at the edge of the friction cone: squeezing expels the object)
+    "dlr3_sphere_hold": ("dlr3.xml", ["f1_tip", "f2_tip", "f3_tip"], "sphere", (0, 0, 0.098), (0, 0, 0),
+                         [{"f1_mcp": 20, "f1_pip": 90}, {"f2_mcp": 20, "f2_pip": 90}, {"f3_mcp": 20, "f3_pip": 90}]),
     "dlr3_box": ("dlr3.xml", ["f1_tip", "f2_tip", "f3_tip"], "box", (0, 0, 0.07), (0, 0, 15),
                  [{"f1_mcp": 20, "f1_pip": 90}, {"f2_mcp": 20, "f2_pip": 90}, {"f3_mcp": 20, "f3_pip": 90}]),
 }

@@ -170,5 +170,5 @@ def test_simulate_then_identify_the_log(tmp_path, capsys):
     assert rc == 2 and "holds 2 grasps" in capsys.readouterr().err
     rc = main(["identify", DLR, str(out), "--tips", DLR_TIPS, "--grasp", "5", "--out", str(tmp_path / "id.npz")])
     assert rc == 2 and "--grasp 5" in capsys.readouterr().err
-    rc = main(["simulate", "--engine", "mjx", "--scene", DLR, "--tips", DLR_TIPS, "--out", str(tmp_path / "x.npz")])
-    assert rc == 2 and "only the kinematic engine" in capsys.readouterr().err
+    rc = main(["simulate", "--engine", "bullet", "--scene", DLR, "--tips", DLR_TIPS, "--out", str(tmp_path / "x.npz")])
+    assert rc == 2 and "--engine must be kinematic or mjx" in capsys.readouterr().err

@@ -1,0 +1,248 @@
+"""MJX physics rollouts of a grasp: fingers under joint impedance (position servo) control squeeze
+a free object that an external, time-varying wrench moves, so that the fingertips roll on it.
+Ground truth from MJX's own contacts; the log format is the kinematic simulator's, plus ``slip``.
+
+Physics and contact settings (documented choices, measured in ``benchmarks/RESULTS.md``):
+
+* The scene's MJCF is used as is: the embedded hands have ``cone="elliptic"``, ``impratio="10"``
+  and condim 3 tip geoms (sliding friction 1, no torsional or rolling friction), i.e. the
+  contacts may roll and twist freely but resist sliding -- rolling with twist, the paper's
+  model.  Slip is not zero in a soft-constraint simulator; it is measured (``slip``: tangential
+  speed of the tip's material point relative to the object's at the contact) and reported.
+* Control: every position actuator holds its joint's keyframe angle plus ``squeeze`` (rad) in
+  the closing direction, so that the fingers press on the object (joint impedance kp of the MJCF).
+* Disturbance: an external wrench on the object body (``xfrc_applied``), a sum of sines per
+  component (random amplitude direction, frequency and phase per grasp), ramped in over the first
+  second; the object's weight is compensated by the same channel (a hand holding an object
+  against gravity is a different experiment).
+* Per grasp random: wrench, squeeze, and the object size (``size_scale``: the object geom is
+  scaled and the fingers close onto it during a settling phase before logging starts).
+* Flags per grasp: ``lost_contact`` (some tip separated by more than 0.5 mm, or its contact
+  left MJX's contact set), ``dropped`` (the object moved more than 3 cm from its start),
+  ``nonfinite``; ``valid`` = none of them.  Nothing is silently kept or dropped.
+
+Truth per logged sample and tip: ``true_point`` (MJX contact position, the midpoint of the
+penetration), ``true_normal`` (tip outward normal, world), ``true_point_local`` (that point
+projected onto the tip surface, tip geom frame), ``true_u``, ``dist`` (MJX signed distance, m),
+``slip`` (m/s).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..spatial import matvec
+
+__all__ = ["PhysicsScene", "Disturbance", "random_disturbance", "rollout"]
+
+
+class Disturbance(NamedTuple):
+    """Per-grasp random inputs (traced; vmap over a leading axis).
+
+    amp: (6,) wrench amplitudes [force N; torque N m] (world).  freq: (6,) Hz.  phase: (6,) rad.
+    squeeze: () rad added to every actuated joint's target in the closing direction.
+    size_scale: () object geom size factor (<= 1: the fingers close onto it while settling).
+    """
+
+    amp: jax.Array
+    freq: jax.Array
+    phase: jax.Array
+    squeeze: jax.Array
+    size_scale: jax.Array
+
+
+def random_disturbance(key, force=0.5, torque=0.04, squeeze=(0.08, 0.15), size_scale=(0.92, 1.0)):
+    """A random :class:`Disturbance`: force and torque of random directions with magnitudes up
+    to ``force`` (N) and ``torque`` (N m) per component, 0.2-0.6 Hz, random phases."""
+    k = jax.random.split(key, 5)
+    amp = jax.random.uniform(k[0], (6,), minval=-1.0, maxval=1.0) * jnp.array([force] * 3 + [torque] * 3)
+    freq = jax.random.uniform(k[1], (6,), minval=0.2, maxval=0.6)
+    phase = jax.random.uniform(k[2], (6,), minval=0.0, maxval=2 * jnp.pi)
+    sq = jax.random.uniform(k[3], (), minval=squeeze[0], maxval=squeeze[1])
+    sc = jax.random.uniform(k[4], (), minval=size_scale[0], maxval=size_scale[1])
+    return Disturbance(amp, freq, phase, sq, sc)
+
+
+class PhysicsScene(NamedTuple):
+    """Static description of an MJX rollout (built by :meth:`from_hand`)."""
+
+    hand: object
+    obj_geom: int
+    obj_body: int
+    contact_index: tuple  # per tip: index into MJX's contact arrays of the (tip, object) pair
+    tip_is_geom1: tuple  # per tip: MJX's normal points from geom1 to geom2
+    act_qpos: np.ndarray  # (nu,) qpos address of each actuator's joint
+    act_sign: np.ndarray  # (nu,) signed alignment of each actuated joint's tip motion with the object direction
+    obj_qpos: int
+    mass: float
+    timestep: float
+    model: object  # the MjModel actually simulated (timestep and contact softness applied)
+
+    @staticmethod
+    def from_hand(hand, object_geom="object", timestep=0.0025, solref=(0.005, 1.0)):
+        """``hand``: a :class:`contactjax.hands.Hand` of a scene (hand + free object + keyframe 0
+        grasp).  ``timestep``: physics step (s), a divisor of the log interval.  ``solref``: contact
+        (time constant s, damping ratio) of the tips and the object -- stiffer than MuJoCo's
+        default 0.02 s, which lets a squeezed grasp creep (measured: 0.5 mm/s of slip at rest)."""
+        import mujoco
+
+        from ..hands import _mjx
+
+        mjx = _mjx()
+        m = hand.model
+        g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, object_geom)
+        if g < 0:
+            raise ValueError(f"object_geom: no geom named {object_geom!r}")
+        b = int(m.geom_bodyid[g])
+        jadr = int(m.body_jntadr[b])
+        if not (m.body_jntnum[b] == 1 and int(m.jnt_type[jadr]) == int(mujoco.mjtJoint.mjJNT_FREE)):
+            raise ValueError(f"object_geom: {object_geom!r} must sit on a body with a free joint")
+        if m.nu < 1 or m.nkey < 1:
+            raise ValueError("hand: the scene needs position actuators and a keyframe 0 (the grasp)")
+        m2 = _copy_model(m)
+        m2.opt.timestep = timestep
+        if solref is not None:
+            for gg in list(hand.tip_geoms) + [g]:
+                m2.geom_solref[int(gg)] = solref
+        mx = mjx.put_model(m2)
+        d = mjx.make_data(mx).replace(qpos=jnp.asarray(m.key_qpos[0]))
+        d = jax.jit(mjx.forward)(mx, d)
+        geom = np.asarray(d._impl.contact.geom)
+        idx, first = [], []
+        for tg in hand.tip_geoms:
+            hit = [k for k in range(geom.shape[0]) if set(geom[k].tolist()) == {int(tg), g}]
+            if not hit:
+                raise ValueError(f"tips: MJX has no contact pair between tip geom {int(tg)} and {object_geom!r} (check contype/conaffinity)")
+            idx.append(hit[0])
+            first.append(bool(geom[hit[0], 0] == int(tg)))
+        # closing direction of each actuated joint: the one that moves its tip toward the object
+        dd = mujoco.MjData(m)
+        dd.qpos[:] = m.key_qpos[0]
+        mujoco.mj_forward(m, dd)
+        act_q, sign = [], []
+        for a in range(m.nu):
+            j = int(m.actuator_trnid[a, 0])
+            act_q.append(int(m.jnt_qposadr[j]))
+            dof = int(m.jnt_dofadr[j])
+            s = 0.0
+            for i, tb in enumerate(hand.tip_bodies):
+                jacp = np.zeros((3, m.nv))
+                mujoco.mj_jac(m, dd, jacp, None, dd.geom_xpos[hand.tip_geoms[i]], int(tb))
+                col = jacp[:, dof]
+                if np.linalg.norm(col) > 0:
+                    to_obj = dd.geom_xpos[g] - dd.geom_xpos[hand.tip_geoms[i]]
+                    # signed alignment of the joint's tip motion with the direction to the object:
+                    # flexion joints squeeze, abduction joints (sideways) hardly
+                    s = float(col @ to_obj / (np.linalg.norm(col) * np.linalg.norm(to_obj)))
+            sign.append(s)
+        mass = float(m.body_subtreemass[b])
+        return PhysicsScene(hand, g, b, tuple(idx), tuple(first), np.asarray(act_q), np.asarray(sign),
+                            int(m.jnt_qposadr[jadr]), mass, float(timestep), m2)
+
+
+def _copy_model(m):
+    import copy
+
+    return copy.deepcopy(m)
+
+
+def rollout(scene: PhysicsScene, dist: Disturbance, seconds: float, *, dt_log: float = 0.025, settle: float = 0.5):
+    """One MJX rollout; jit/vmap-able over ``dist``.
+
+    Returns a dict with leading axis T = round(seconds / dt_log) + 1: ``qpos``, ``qvel``,
+    ``time``, ``true_point``, ``true_normal``, ``true_point_local``, ``true_u`` (n, ...),
+    ``dist`` (T, n), ``slip`` (T, n), ``object_pose`` (T, 4, 4); and per-grasp flags
+    ``lost_contact``, ``dropped``, ``nonfinite``, ``valid``, ``max_slip`` (m/s).
+    """
+    from ..hands import _mjx
+
+    mjx = _mjx()
+    hand = scene.hand
+    m = scene.model
+    mx = mjx.put_model(m)
+    sub = int(round(dt_log / scene.timestep))
+    if abs(sub * scene.timestep - dt_log) > 1e-12:
+        raise ValueError(f"dt_log: {dt_log} s is not a multiple of the physics timestep {scene.timestep} s")
+    T = int(round(seconds / dt_log)) + 1
+    n_settle = int(round(settle / scene.timestep))
+    dtype = jnp.result_type(float)
+    # per-grasp object size (the model is a pytree: its geom_size is traced here)
+    size = mx.geom_size.at[scene.obj_geom].multiply(dist.size_scale)
+    mx = mx.replace(geom_size=size, geom_rbound=mx.geom_rbound.at[scene.obj_geom].multiply(dist.size_scale))
+    q0 = jnp.asarray(m.key_qpos[0], dtype)
+    ctrl = q0[jnp.asarray(scene.act_qpos)] + dist.squeeze * jnp.asarray(scene.act_sign, dtype)
+    lo, hi = jnp.asarray(m.actuator_ctrlrange[:, 0]), jnp.asarray(m.actuator_ctrlrange[:, 1])
+    ctrl = jnp.clip(ctrl, lo, hi)
+    g = jnp.asarray(m.opt.gravity, dtype)
+    weight = -scene.mass * g  # compensating force on the object
+
+    def wrench(t):
+        ramp = jnp.clip(t, 0.0, 1.0)
+        w = ramp * dist.amp * jnp.sin(2 * jnp.pi * dist.freq * t + dist.phase)
+        return w.at[:3].add(weight)
+
+    def step(d, t):
+        xfrc = jnp.zeros((m.nbody, 6), dtype).at[scene.obj_body].set(wrench(t))
+        d = d.replace(ctrl=ctrl, xfrc_applied=xfrc)
+        return mjx.step(mx, d)
+
+    def settle_step(d, _):
+        xfrc = jnp.zeros((m.nbody, 6), dtype).at[scene.obj_body, :3].set(weight)
+        return mjx.step(mx, d.replace(ctrl=ctrl, xfrc_applied=xfrc)), None
+
+    d0 = mjx.make_data(mx).replace(qpos=q0, ctrl=ctrl)
+    d0, _ = jax.lax.scan(settle_step, d0, None, length=n_settle)
+    p_start = d0.xpos[scene.obj_body]
+
+    def record(d, t):
+        # after mjx.step, d's contacts and poses belong to the state *before* the integration;
+        # one forward pass makes them those of the logged (qpos, qvel)
+        d = mjx.forward(mx, d)
+        c = d._impl.contact
+        pts, nrm, loc, us, dists, slips = [], [], [], [], [], []
+        for i, tip in enumerate(hand.surfaces):
+            k = scene.contact_index[i]
+            pos = c.pos[k]
+            nw = c.frame[k, 0] * (1.0 if scene.tip_is_geom1[i] else -1.0)
+            gi = int(hand.tip_geoms[i])
+            R, x = d.geom_xmat[gi], d.geom_xpos[gi]
+            sl = tip.project(matvec(R.T, pos - x))
+            jt, _ = mjx.jac(mx, d, pos, int(hand.tip_bodies[i]))
+            jo, _ = mjx.jac(mx, d, pos, scene.obj_body)
+            dv = (jt - jo).T @ d.qvel
+            tang = dv - jnp.sum(dv * nw) * nw
+            pts.append(pos)
+            nrm.append(nw)
+            loc.append(sl)
+            us.append(tip.to_u(sl))
+            dists.append(c.dist[k])
+            slips.append(jnp.sqrt(jnp.sum(tang * tang) + 1e-30))
+        Tobj = jnp.eye(4, dtype=dtype).at[:3, :3].set(d.xmat[scene.obj_body]).at[:3, 3].set(d.xpos[scene.obj_body])
+        return dict(qpos=d.qpos, qvel=d.qvel, time=t, true_point=jnp.stack(pts), true_normal=jnp.stack(nrm),
+                    true_point_local=jnp.stack(loc), true_u=jnp.stack(us), dist=jnp.stack(dists),
+                    slip=jnp.stack(slips), object_pose=Tobj)
+
+    def log_step(d, k):
+        t0 = k * dt_log
+        rec = record(d, t0)
+
+        def inner(d, j):
+            return step(d, t0 + j * scene.timestep), None
+
+        d, _ = jax.lax.scan(inner, d, jnp.arange(sub))
+        return d, rec
+
+    dT, recs = jax.lax.scan(log_step, d0, jnp.arange(T - 1))
+    last = record(dT, jnp.asarray((T - 1) * dt_log, dtype))
+    out = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]], 0), recs, last)
+    moved = jnp.max(jnp.linalg.norm(out["object_pose"][:, :3, 3] - p_start, axis=-1))
+    nonfinite = ~(jnp.all(jnp.isfinite(out["qpos"])) & jnp.all(jnp.isfinite(out["qvel"])))
+    lost = jnp.any(out["dist"] > 5e-4)
+    dropped = moved > 0.03
+    out.update(lost_contact=lost, dropped=dropped, nonfinite=nonfinite, valid=~(lost | dropped | nonfinite),
+               max_slip=jnp.max(out["slip"]), object_travel=moved)
+    return out

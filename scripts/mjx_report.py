@@ -1,0 +1,79 @@
+"""MJX physics rollouts: throughput, slip, flags, and the estimators against MJX ground truth.
+
+    python scripts/mjx_report.py [--grasps 64] [--seconds 10] [--observe 8]
+
+Rolls out ``--grasps`` random grasps of ``assets/scenes/dlr3_sphere_hold.xml`` (squeeze, random
+wrench, random object size; contactjax.sim.physics), prints grasp-steps/s (25 ms log steps of 10
+physics steps, compilation timed separately), the slip at the contacts, the flags, and for the
+first ``--observe`` valid grasps the contact-point error of (a) the online observer started 10
+deg off in finger 2's latitude and (b) identify (init=None) on the first 1 s window.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--grasps", type=int, default=64)
+    ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--observe", type=int, default=8)
+    args = ap.parse_args()
+    from contactjax.runtime import enable_compilation_cache, pin_to_one_core
+
+    pin_to_one_core(0)
+    import jax
+
+    enable_compilation_cache()
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+    import numpy as np
+
+    from contactjax import identify
+    from contactjax.hands import Hand
+    from contactjax.observer import track
+    from contactjax.sim.physics import PhysicsScene, random_disturbance, rollout
+
+    root = os.path.join(os.path.dirname(__file__), "..", "assets")
+    hand = Hand.from_mjcf(os.path.join(root, "scenes", "dlr3_sphere_hold.xml"), "f1_tip,f2_tip,f3_tip")
+    scene = PhysicsScene.from_hand(hand)
+    B = args.grasps
+    dist = jax.vmap(random_disturbance)(jax.random.split(jax.random.PRNGKey(0), B))
+    f = jax.jit(jax.vmap(lambda d: rollout(scene, d, args.seconds)))
+    t = time.time()
+    jax.block_until_ready(f(dist))
+    first = time.time() - t
+    t = time.time()
+    out = jax.tree_util.tree_map(np.asarray, f(dist))
+    el = time.time() - t
+    T = out["time"].shape[1]
+    print(f"MJX rollouts: {B} grasps x {args.seconds:g} s: {B * (T - 1) / el:,.0f} grasp-steps/s "
+          f"({B * (T - 1) * 10 / el:,.0f} physics steps/s), first call {first:.1f} s (compile + run), run {el:.1f} s")
+    v = out["valid"]
+    print(f"flags: valid {int(v.sum())}/{B}, lost contact {int(out['lost_contact'].sum())}, dropped {int(out['dropped'].sum())}, non-finite {int(out['nonfinite'].sum())}")
+    sl = out["slip"][v]
+    sp = np.linalg.norm(np.diff(out["true_point_local"][v], axis=1), axis=-1) / 0.025
+    print(f"slip (valid grasps): median {np.median(sl) * 1e3:.2f} mm/s, 95th pct {np.percentile(sl, 95) * 1e3:.2f}, max {sl.max() * 1e3:.2f}; "
+          f"contact speed on the tips: median {np.median(sp) * 1e3:.2f} mm/s; penetration median {-np.median(out['dist'][v]) * 1e3:.3f} mm")
+    eo, ei = [], []
+    for b in np.flatnonzero(v)[: args.observe]:
+        P, V = hand.log_kinematics(jnp.asarray(out["qpos"][b]), jnp.asarray(out["qvel"][b]))
+        u0 = out["true_u"][b, 0].copy()
+        u0[1, 1] += np.radians(10.0)
+        est = track(hand.surfaces, P, V, u0)
+        pe = np.linalg.norm(np.asarray(est.point_local) - out["true_point_local"][b], axis=-1)
+        eo.append(np.median(pe[-int(2.0 / 0.025):], axis=0).max())
+        sol = identify(hand.surfaces, P[:40], V[:40])
+        ei.append(np.linalg.norm(np.asarray(sol.point_local) - out["true_point_local"][b, 0], axis=-1).max())
+    print(f"observer (last 2 s, worst finger, median over time), {len(eo)} grasps: median {np.median(eo) * 1e3:.2f} mm, max {np.max(eo) * 1e3:.2f} mm")
+    print(f"identify on the first 1 s (init=None, worst finger), {len(ei)} grasps: median {np.median(ei) * 1e3:.2f} mm, max {np.max(ei) * 1e3:.2f} mm")
+
+
+if __name__ == "__main__":
+    main()
