@@ -54,7 +54,7 @@ import jax.numpy as jnp
 
 from .linalg import cho_solve, cholesky
 from .residual import closed_residual_given_w
-from .solve import Status
+from .solve import Solution, Status
 from .spatial import cross, matvec, shift_twist
 
 __all__ = ["ObserverWeights", "ObserverState", "Estimate", "observer_init", "observer_step", "track"]
@@ -216,27 +216,11 @@ def _rolling_step(tip, anchor, omega_rel_local, kappa_o, dt):
     return dt * _solve2(BS, v[:, None])[:, 0]
 
 
-class Estimate(NamedTuple):
-    """Observer output: the fields of :class:`contactjax.Solution` for one sample (leading axis T
-    from :func:`track`), plus ``curvature`` (n,) the estimated object curvature at each contact
-    (1/m).  ``cov`` is the (3n, 3n) state covariance (see :class:`ObserverState`)."""
-
-    u: jax.Array
-    point_local: jax.Array
-    normal_local: jax.Array
-    point: jax.Array
-    normal: jax.Array
-    frame: jax.Array
-    object_twist: jax.Array
-    contact_velocity: jax.Array
-    cost: jax.Array
-    iterations: jax.Array
-    status: jax.Array
-    rcond: jax.Array
-    cov: jax.Array
-    point_cov: jax.Array
-    u_cov: jax.Array
-    curvature: jax.Array
+# the fields of contactjax.Solution (one sample per step), plus the estimated object curvature
+Estimate = NamedTuple("Estimate", [*((f, jax.Array) for f in Solution._fields), ("curvature", jax.Array)])
+Estimate.__doc__ = """Observer output: the fields of :class:`contactjax.Solution` for one sample (leading axis T
+from :func:`track`), plus ``curvature`` (n,) the estimated object curvature at each contact
+(1/m).  ``cov`` is the (3n, 3n) state covariance (see :class:`ObserverState`)."""
 
 
 def _describe(tips, anchors, kappa, w, P, pose, twist, ell):
