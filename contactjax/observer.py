@@ -54,7 +54,7 @@ import jax.numpy as jnp
 
 from .linalg import cho_solve, cholesky
 from .residual import closed_residual_given_w
-from .solve import Solution, Status
+from .solve import Solution, Status, _spd_inverse, local_covariances
 from .spatial import cross, matvec, shift_twist
 
 __all__ = ["ObserverWeights", "ObserverState", "Estimate", "observer_init", "observer_step", "track"]
@@ -113,14 +113,9 @@ class ObserverState(NamedTuple):
 
 
 def _spd_inv(A):
-    """Inverse of a small SPD matrix by the unrolled Cholesky of :mod:`contactjax.linalg`."""
-    k = A.shape[0]
-    scale = jnp.max(jnp.diagonal(A))
-    scale = jnp.where(scale > 0, scale, 1.0)
-    L, min_piv = cholesky(A, jnp.finfo(A.dtype).eps * scale)
-    eye = jnp.eye(k, dtype=A.dtype)
-    Ainv = jnp.stack([cho_solve(L, eye[:, j]) for j in range(k)], -1)
-    return 0.5 * (Ainv + Ainv.T), min_piv / scale
+    """(A^{-1} symmetrized, rcond) of a small SPD matrix (unrolled Cholesky, no LAPACK)."""
+    Ainv, rc = _spd_inverse(A, 0.0)
+    return 0.5 * (Ainv + Ainv.T), rc
 
 
 def _cast_tips(tips, dtype):
@@ -240,17 +235,8 @@ def _describe(tips, anchors, kappa, w, P, pose, twist, ell):
     v_o = twist[0, :3] + cross(twist[0, 3:], point[0]) - cross(omega_o, point[0])
     Vo = jnp.concatenate([v_o, omega_o])
     u = jnp.stack([t.to_u(s[i]) for i, t in enumerate(tips)])
-    point_cov, u_cov = [], []
-    for i, t in enumerate(tips):
-        Ti = jax.jacfwd(lambda x_, t=t, a=anchors[i]: t.chart(a, x_))(z2)
-        C = P[2 * i : 2 * i + 2, 2 * i : 2 * i + 2]
-        point_cov.append(Rw[i] @ (Ti @ C @ Ti.T) @ Rw[i].T)
-        Fu = jax.jacfwd(t.point)(jax.lax.stop_gradient(u[i]))
-        G = Fu.T @ Fu
-        det = G[0, 0] * G[1, 1] - G[0, 1] * G[1, 0]
-        regular = det > 1e-9 * (jnp.trace(G) ** 2 + jnp.finfo(dtype).tiny)
-        Du = _solve2(jnp.where(regular, G, jnp.eye(2, dtype=dtype)), Fu.T @ Ti)
-        u_cov.append(jnp.where(regular, Du @ C @ Du.T, jnp.inf))
+    covs = [local_covariances(t, anchors[i], u[i], P[2 * i : 2 * i + 2, 2 * i : 2 * i + 2], Rw[i], 1e-9) for i, t in enumerate(tips)]
+    point_cov, u_cov = [c[0] for c in covs], [c[1] for c in covs]
     zero = jnp.zeros((), dtype)
     est = Estimate(
         u=u, point_local=s, normal_local=F[:, :, 2], point=point, normal=frame[:, :, 2], frame=frame,
@@ -343,7 +329,6 @@ def observer_step(tips, state: ObserverState, pose, twist, dt, weights: Observer
 
     # --- estimate at t_k, at the new anchors --------------------------------------------------
     est, e, deficient, omega_o = _describe(tips, new_anchors, kappa, w, P_post, pose_c, twist_c, ell)
-    Rw = pose_c[:, :3, :3]
     status = jnp.where(accepted | small, Status.CONVERGED, Status.MAX_ITERATIONS)
     status = jnp.where(deficient, Status.DEGENERATE, status)
     status = jnp.where(finite, status, Status.NONFINITE_INPUT).astype(jnp.int32)
@@ -352,7 +337,7 @@ def observer_step(tips, state: ObserverState, pose, twist, dt, weights: Observer
     # --- prediction to t_k + dt (EKF: F P F^T + Q, F = d(state_k+1)/d(state_k)) ---------------
     disp, G = [], jnp.zeros((2 * n, n), dtype)
     for i, t in enumerate(tips):
-        omega_rel = matvec(Rw[i].T, omega_o - twist_c[i, 3:])
+        omega_rel = matvec(R[i].T, omega_o - twist_c[i, 3:])
         step_i = lambda k, t=t, a=new_anchors[i], om=omega_rel: _rolling_step(t, a, om, k, dt_c)  # noqa: E731
         di, gi = jax.jvp(step_i, (kappa[i],), (1.0 / tsize[i],))
         disp.append(di)

@@ -424,20 +424,8 @@ def _identify_jit(cfg: _Config, tips, poses, twists, init, length_scale) -> Solu
     u = jnp.stack([t.to_u(s[i]) for i, t in enumerate(tips)])
 
     # covariances of points and u from the chart Jacobians ds/d delta (3, 2) per finger
-    Ts = [jax.jacfwd(lambda d, t=t, a=a: t.chart(a, d))(jnp.zeros((2,), dtype)) for t, a in zip(nd_tips, anchors)]
-    point_cov, u_cov = [], []
-    for i, (t, Ti) in enumerate(zip(nd_tips, Ts)):
-        C = cov[2 * i : 2 * i + 2, 2 * i : 2 * i + 2]
-        Pl = Ti @ C @ Ti.T
-        point_cov.append(R0[i] @ Pl @ R0[i].T)
-        Fu = jax.jacfwd(t.point)(jax.lax.stop_gradient(u[i]))  # (3, 2)
-        G = Fu.T @ Fu
-        det = G[0, 0] * G[1, 1] - G[0, 1] * G[1, 0]
-        regular = det > (1e3 * eps) * (jnp.trace(G) ** 2 + jnp.finfo(dtype).tiny)
-        Ginv = jnp.array([[G[1, 1], -G[0, 1]], [-G[1, 0], G[0, 0]]]) / jnp.where(regular, det, 1.0)
-        Du = Ginv @ Fu.T @ Ti
-        u_cov.append(jnp.where(regular, Du @ C @ Du.T, jnp.inf))
-    point_cov, u_cov = jnp.stack(point_cov), jnp.stack(u_cov)
+    covs = [local_covariances(t, a, u[i], cov[2 * i : 2 * i + 2, 2 * i : 2 * i + 2], R0[i], 1e3 * eps) for i, (t, a) in enumerate(zip(nd_tips, anchors))]
+    point_cov, u_cov = jnp.stack([c[0] for c in covs]), jnp.stack([c[1] for c in covs])
 
     Vo = object_twist(model, tips, anchors, delta, meas)
     contact_velocity = Vo[:, None, :] - twists_c
@@ -471,6 +459,23 @@ def _identify_jit(cfg: _Config, tips, poses, twists, init, length_scale) -> Solu
     )
     floats = {k: nanify(v) for k, v in sol._asdict().items() if k not in ("iterations", "status")}
     return sol._replace(**floats)
+
+
+def local_covariances(tip, anchor, u, C, R, reg_tol):
+    """(point covariance (3, 3) in world coordinates, u covariance (2, 2)) of one finger from
+    the covariance C (2, 2) of its chart coordinates about ``anchor``; R (3, 3) the fingertip
+    rotation, u (2,) its global parameters.  u_cov is +inf where the global parameterization is
+    singular (det of its metric below ``reg_tol`` times trace^2: the poles of a sphere)."""
+    dtype = C.dtype
+    Ti = jax.jacfwd(lambda d: tip.chart(anchor, d))(jnp.zeros((2,), dtype))  # (3, 2) ds/d delta
+    point_cov = R @ (Ti @ C @ Ti.T) @ R.T
+    Fu = jax.jacfwd(tip.point)(jax.lax.stop_gradient(u))  # (3, 2)
+    G = Fu.T @ Fu
+    det = G[0, 0] * G[1, 1] - G[0, 1] * G[1, 0]
+    regular = det > reg_tol * (jnp.trace(G) ** 2 + jnp.finfo(dtype).tiny)
+    Ginv = jnp.array([[G[1, 1], -G[0, 1]], [-G[1, 0], G[0, 0]]]) / jnp.where(regular, det, 1.0)
+    Du = Ginv @ Fu.T @ Ti
+    return point_cov, jnp.where(regular, Du @ C @ Du.T, jnp.inf)
 
 
 def _spd_inverse(A, ref):

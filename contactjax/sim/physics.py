@@ -88,6 +88,8 @@ class PhysicsScene(NamedTuple):
         grasp).  ``timestep``: physics step (s), a divisor of the log interval.  ``solref``: contact
         (time constant s, damping ratio) of the tips and the object -- stiffer than MuJoCo's
         default 0.02 s, which lets a squeezed grasp creep (measured: 0.5 mm/s of slip at rest)."""
+        import copy
+
         import mujoco
 
         from ..hands import _mjx
@@ -103,7 +105,7 @@ class PhysicsScene(NamedTuple):
             raise ValueError(f"object_geom: {object_geom!r} must sit on a body with a free joint")
         if m.nu < 1 or m.nkey < 1:
             raise ValueError("hand: the scene needs position actuators and a keyframe 0 (the grasp)")
-        m2 = _copy_model(m)
+        m2 = copy.deepcopy(m)  # the hand's model stays untouched
         m2.opt.timestep = timestep
         if solref is not None:
             for gg in list(hand.tip_geoms) + [g]:
@@ -142,12 +144,6 @@ class PhysicsScene(NamedTuple):
         mass = float(m.body_subtreemass[b])
         return PhysicsScene(hand, g, b, tuple(idx), tuple(first), np.asarray(act_q), np.asarray(sign),
                             int(m.jnt_qposadr[jadr]), mass, float(timestep), m2)
-
-
-def _copy_model(m):
-    import copy
-
-    return copy.deepcopy(m)
 
 
 def rollout(scene: PhysicsScene, dist: Disturbance, seconds: float, *, dt_log: float = 0.025, settle: float = 0.5):
