@@ -8,6 +8,12 @@ end to end (:mod:`contactjax.reproduce`): table beside the paper's figures, figu
 
 ``contactjax track MODEL.xml LOG.npz --tips ... --out OUT.npz`` runs the online observer
 (:mod:`contactjax.observer`) over a joint log.
+
+``contactjax study CONFIG.toml [--out DIR]`` runs a Monte-Carlo sensitivity study
+(:mod:`contactjax.study`): CSV, figures, resumable.
+
+``contactjax design --scene SCENE.xml --tips ... --out OUT.npz`` optimises probing motions
+(:mod:`contactjax.design`) and checks them against random motions of the same budget.
 """
 
 from __future__ import annotations
@@ -369,6 +375,130 @@ def _simulate_mjx(args, hand):
     return 0
 
 
+def cmd_study(args):
+    from .runtime import enable_compilation_cache, pin_to_one_core
+
+    if not args.no_pin:
+        pin_to_one_core(0)  # the known XLA-CPU stall hazard on 2-core machines (DEVELOPMENT.md)
+    import jax
+
+    enable_compilation_cache()
+    from . import study
+
+    cfg = study.load_config(args.config)
+    if cfg.dtype == "float64":
+        jax.config.update("jax_enable_x64", True)
+    out_dir = os.path.abspath(args.out or os.path.splitext(os.path.basename(args.config))[0] + "_out")
+    parent = os.path.dirname(out_dir)
+    if not os.path.isdir(parent):
+        raise CLIError(f"--out: folder does not exist: {parent}")
+    ncells = len(study.cells(cfg))
+    devs = jax.devices()
+    swept = ", ".join(f"{k} ({len(v)})" for k, v in cfg.factors.items()) or "none"
+    print(f"contactjax study {cfg.name!r}: {ncells} cell(s) x {cfg.grasps} grasps, source {cfg.source}, {cfg.dtype}; factors: {swept}")
+    print(f"  grasp axis sharded over {len(devs)} {devs[0].platform} device(s), chunks of {cfg.chunk}; results in {out_dir}")
+    t0 = time.time()
+    try:
+        rows = study.run_study(cfg, out_dir, progress=lambda d, b, label: _progress(d, b, f"{label:<22}", t0))
+    except KeyboardInterrupt:
+        sys.stdout.write("\n")
+        raise CLIError(f"interrupted: finished cells are kept in {out_dir}/cells; re-run the same command to resume") from None
+    names = list(cfg.factors)
+    head = [*names, "median mm", "p90 mm", "normal deg", "success", "iters"]
+    print("  " + "  ".join(f"{h:>12}" for h in head))
+    for r in rows:
+        vals = [str(r[k]) for k in names] + [f"{r['point_err_median_mm']:.3g}", f"{r['point_err_p90_mm']:.3g}",
+                                             f"{r['normal_err_median_deg']:.3g}", f"{r['success_rate']:.3f}", f"{r['mean_iterations']:.1f}"]
+        print("  " + "  ".join(f"{v:>12}" for v in vals))
+    bad = sum(r["infeasible"] for r in rows)
+    if bad:
+        print(f"  note: {bad} grasp(s) could not follow their motion (counted as failures)")
+    figs = study.plots(rows, cfg, out_dir)
+    print(f"wrote {os.path.join(out_dir, 'results.csv')}" + (f" and {len(figs)} figure(s): " + ", ".join(os.path.basename(f) for f in figs) if figs else ""))
+    return 0
+
+
+def cmd_design(args):
+    from .runtime import enable_compilation_cache, pin_to_one_core
+
+    pin_to_one_core(0)  # the known XLA-CPU stall hazard on 2-core machines (DEVELOPMENT.md)
+    import jax
+
+    enable_compilation_cache()
+    jax.config.update("jax_enable_x64", True)
+    import numpy as np
+
+    from . import design, study
+    from .io import save_npz
+
+    checks = [("--m", args.m, 2), ("--grasps", args.grasps, 1), ("--steps", args.steps, 1), ("--restarts", args.restarts, 1),
+              ("--eval-grasps", args.eval_grasps, 0)]
+    for name, v, lo in checks:
+        if v < lo:
+            raise CLIError(f"{name} must be an integer >= {lo}, got {v}")
+    for name, v in (("--joint-speed", args.joint_speed), ("--lr", args.lr)):
+        if not v > 0:
+            raise CLIError(f"{name} must be positive, got {v}")
+    for name, v in (("--max-joint-speed", args.max_joint_speed), ("--qpos-noise", args.qpos_noise), ("--qvel-noise", args.qvel_noise)):
+        if not v >= 0:
+            raise CLIError(f"{name} must be >= 0, got {v}")
+    if args.criterion not in ("a", "d"):
+        raise CLIError(f"--criterion must be a (A-optimal: expected squared error) or d (log-det), got {args.criterion!r}")
+    out_dir = os.path.dirname(os.path.abspath(args.out))
+    if not os.path.isdir(out_dir):
+        raise CLIError(f"--out: folder does not exist: {out_dir}")
+    if args.max_joint_speed and args.max_joint_speed < args.joint_speed:
+        raise CLIError("--max-joint-speed must be at least --joint-speed (the RMS budget)")
+    try:
+        hand, setup, s0 = study.load_hand_grasp(args.scene, args.tips, args.keyframe, args.object)
+    except ValueError as e:
+        raise CLIError(f"--{e}" if str(e).startswith("keyframe") else str(e)) from None
+    spec = design.DesignSpec(m=args.m, joint_speed=args.joint_speed, max_joint_speed=args.max_joint_speed,
+                             qpos_jitter=args.qpos_jitter, point_jitter_deg=args.point_jitter_deg, criterion=args.criterion)
+    print(f"contactjax design: {args.m} probing motions for {hand.n} tips ({', '.join(hand.tip_names)}), RMS joint speed "
+          f"{args.joint_speed:g} rad/s, criterion {'A-optimal' if args.criterion == 'a' else 'D-optimal'}, {args.grasps} design grasps")
+    t0 = time.time()
+    res = design.design(hand, setup, s0, spec, grasps=args.grasps, steps=args.steps, restarts=args.restarts, lr=args.lr, seed=args.seed,
+                        progress=lambda i, n: _progress(i, n, "optimising", t0))
+    h = res["history"]
+    print(f"  criterion: random motions {np.array2string(res['criterion_random'], precision=2)} -> designed {h[res['best_restart'], -1]:.2f}"
+          f" (restart {res['best_restart']}; {time.time() - t0:.0f} s)")
+    # the designed motion at the keyframe itself (object twists and joint velocities)
+    import jax.numpy as jnp
+
+    g0 = study.hand_grasp(hand, setup, s0, jax.random.PRNGKey(0), jnp.asarray(0.0), jnp.asarray(0.0))
+    qvel0, scale = design._budget_qvel(hand, setup, g0, jnp.asarray(res["x"]), args.joint_speed)
+    Vo = np.asarray(study.motion_twists(jnp.asarray(res["x"]), g0.centre, g0.ell) * scale)  # qvel is linear in Vo
+    out = dict(motion=res["x"], object_twist=Vo, qvel=np.asarray(qvel0), qpos=np.asarray(g0.q), history=h,
+               criterion_random=res["criterion_random"], tips=np.asarray(hand.tip_names), joint_speed=np.asarray(args.joint_speed),
+               grasp_centre=np.asarray(g0.centre), grasp_size=np.asarray(g0.ell))
+    if args.eval_grasps:
+        t1 = time.time()
+        print(f"  Monte-Carlo check: {args.eval_grasps} held-out grasps, qpos noise {args.qpos_noise:g} rad, qvel noise {args.qvel_noise:g} rad/s, "
+              f"identify started {args.init_error_deg:g} deg off")
+        ev = design.evaluate(hand, setup, s0, spec, res["x"], grasps=args.eval_grasps, qpos_noise=args.qpos_noise,
+                             qvel_noise=args.qvel_noise, init_error_deg=args.init_error_deg, seed=args.seed + 1)
+        rows = []
+        for name in design.ARMS:
+            e = ev[f"err_{name}"] * 1e3
+            conv = float(np.mean(ev[f"status_{name}"] == 0))
+            rows.append((name, np.median(e), np.percentile(e, 90), conv, float(np.median(ev[f"max_qvel_{name}"]))))
+            out[f"eval_err_{name}"] = ev[f"err_{name}"]
+            out[f"eval_status_{name}"] = ev[f"status_{name}"]
+        print(f"  {'motions':<19} {'median mm':>10} {'p90 mm':>10} {'converged':>10} {'max |qdot|':>11}")
+        for r in rows:
+            print(f"  {r[0]:<19} {r[1]:>10.3f} {r[2]:>10.3f} {r[3]:>10.3f} {r[4]:>11.3f}")
+        print(f"  median error ratio random / designed: {rows[1][1] / rows[0][1]:.2f}x; random translations / designed: "
+              f"{rows[2][1] / rows[0][1]:.2f}x ({time.time() - t1:.0f} s)")
+        out["ratio"] = np.asarray(rows[1][1] / rows[0][1])
+        out["ratio_translation"] = np.asarray(rows[2][1] / rows[0][1])
+    save_npz(args.out, out)
+    fig = os.path.splitext(args.out)[0] + "_report.png"
+    design.report_figure(out, fig, title=f"{hand.n}-finger hand, m = {args.m}, RMS joint speed {args.joint_speed:g} rad/s")
+    print(f"wrote {args.out} (motion, object_twist, qvel at the keyframe, history, eval_*) and {fig}")
+    return 0
+
+
 def build_parser():
     p = argparse.ArgumentParser(prog="contactjax", description="contact point identification from joint data")
     sub = p.add_subparsers(dest="command", required=True)
@@ -424,6 +554,35 @@ def build_parser():
     sm.add_argument("--torque", type=float, default=0.04, help="mjx: max wrench torque per component (N m, default 0.04)")
     sm.add_argument("--out", required=True, metavar="OUT.npz")
     sm.set_defaults(func=cmd_simulate)
+
+    st = sub.add_parser("study", help="Monte-Carlo sensitivity study over factors from a TOML config")
+    st.add_argument("config", metavar="CONFIG.toml", help="study config (see assets/studies/)")
+    st.add_argument("--out", default=None, help="result folder (default: CONFIG_out); re-running resumes it")
+    st.add_argument("--no-pin", action="store_true", help="do not pin to one CPU core (GPUs, or many host devices)")
+    st.set_defaults(func=cmd_study)
+
+    de = sub.add_parser("design", help="optimal probing motions (optax) for a hand at a grasp keyframe, checked by Monte-Carlo")
+    de.add_argument("--scene", required=True, metavar="SCENE.xml", help="MJCF with the hand, an object and a grasp keyframe")
+    de.add_argument("--tips", required=True, help="comma-separated fingertip geom names")
+    de.add_argument("--keyframe", default="grasp")
+    de.add_argument("--object", default="object", help="object geom name (default: object)")
+    de.add_argument("--m", type=int, default=6, help="number of test motions (default 6)")
+    de.add_argument("--joint-speed", type=float, default=0.2, help="budget: RMS joint speed over the motions (rad/s, default 0.2)")
+    de.add_argument("--max-joint-speed", type=float, default=0.0, help="per-joint speed bound (rad/s; 0 = none)")
+    de.add_argument("--criterion", default="a", help="a (A-optimal, default) or d (D-optimal)")
+    de.add_argument("--grasps", type=int, default=32, help="design grasps about the keyframe (default 32)")
+    de.add_argument("--qpos-jitter", type=float, default=0.05, help="grasp distribution: joint jitter (rad, default 0.05)")
+    de.add_argument("--point-jitter-deg", type=float, default=15.0, help="grasp distribution: contact-point jitter (deg, default 15)")
+    de.add_argument("--steps", type=int, default=200, help="Adam steps per restart (default 200)")
+    de.add_argument("--restarts", type=int, default=2)
+    de.add_argument("--lr", type=float, default=0.05)
+    de.add_argument("--eval-grasps", type=int, default=1024, help="Monte-Carlo check size (0: skip)")
+    de.add_argument("--qpos-noise", type=float, default=5e-5, help="check: encoder noise on qpos (rad)")
+    de.add_argument("--qvel-noise", type=float, default=3e-3, help="check: noise on qvel (rad/s)")
+    de.add_argument("--init-error-deg", type=float, default=10.0, help="check: identify's initial-guess error (deg)")
+    de.add_argument("--seed", type=int, default=0)
+    de.add_argument("--out", required=True, metavar="OUT.npz")
+    de.set_defaults(func=cmd_design)
     return p
 
 

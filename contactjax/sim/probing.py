@@ -22,9 +22,9 @@ from __future__ import annotations
 import numpy as np
 
 from ..contact import get_model
-from ..spatial import adjoint, hat
+from ..spatial import adjoint, hat, safe_norm
 
-__all__ = ["grasp_contacts", "probing_log", "tip_contact_frames", "twist_jacobian"]
+__all__ = ["ProbeSetup", "coupled_qpos_traced", "grasp_contacts", "probing_log", "tip_contact_frames", "traced_qvel", "twist_jacobian"]
 
 
 def twist_jacobian(model, data, point, body):
@@ -210,3 +210,99 @@ def grasp_contacts(hand, qpos, object_geom="object"):
         R = d.geom_xmat[g].reshape(3, 3)
         pts.append(R.T @ (ft[:3] - d.geom_xpos[g]))
     return np.stack(pts), np.asarray(dist)
+
+
+# ------------------------------------------------------------------------------------------------
+# Traced probing (JAX): the same test motions, differentiable and vmappable, for studies and the
+# design of probing motions.  Restricted to rolling with twist (the fingers of a hand with >= 3
+# own dofs can follow any object twist: 3 equations per finger) and linear joint couplings.
+
+
+class ProbeSetup:
+    """Static data of a hand for :func:`traced_qvel` (NumPy; built once per hand).
+
+    E (nv, k): coupling velocity map (qvel = E @ qvel[free]), constant for linear couplings.
+    own (n,) tuples of columns of E that only finger i moves (shared dofs are held still).
+    chain_qpos (p,) qpos indices of the hinge/slide joints of the tip chains (encoder noise goes
+    there).  free_qpos (k,) qpos indices of the independent dofs (configuration jitter).
+    """
+
+    def __init__(self, hand, qpos):
+        mj = hand.model
+        q = hand.coupled_qpos(qpos)
+        for c in hand.couplings:
+            if any(abs(x) > 0 for x in c.coef[2:]):
+                raise ValueError(f"MODEL: coupling {c.name!r} is non-linear; traced probing needs linear couplings")
+        E, free = hand.coupling_matrix(q)
+        owner = {}
+        for i, dofs in enumerate(hand.tip_dofs):
+            for j in dofs:
+                owner.setdefault(j, set()).add(i)
+        own = tuple(tuple(k for k, f in enumerate(free) if owner.get(int(f), set()) == {i}) for i in range(hand.n))
+        for i, cols in enumerate(own):
+            if len(cols) < 3:
+                raise ValueError(f"tips: finger {hand.tip_names[i]!r} has {len(cols)} own dofs; following an object twist with rolling contact needs >= 3")
+        dof_qpos = np.asarray([mj.jnt_qposadr[mj.dof_jntid[d]] for d in range(mj.nv)])
+        chain = sorted({int(d) for dofs in hand.tip_dofs for d in dofs if int(mj.jnt_type[mj.dof_jntid[d]]) in (2, 3)})
+        self.q = q
+        self.E = E
+        self.free = free
+        self.own = own
+        self.chain_qpos = dof_qpos[chain]
+        self.free_qpos = np.asarray([dof_qpos[f] for f in free if int(f) in chain], int)
+        self.free_chain = np.asarray([k for k, f in enumerate(free) if int(f) in chain], int)
+
+
+def coupled_qpos_traced(hand, q):
+    """:meth:`Hand.coupled_qpos` for a traced q (nq,)."""
+
+    for _ in range(len(hand.couplings) + 1):
+        for c in hand.couplings:
+            x = q[c.ind_qpos] - c.ref[1]
+            q = q.at[c.dep_qpos].set(c.ref[0] + sum(c.coef[k] * x**k for k in range(5)))
+    return q
+
+
+def traced_qvel(hand, setup, q, s_local, Vo):
+    """Joint velocities that move every tip with the object, keeping rolling-with-twist contact.
+
+    Each finger's contact material point (tip-local ``s_local[i]``) moves like the object point
+    it touches: J_p,i(q) E_i a_i = v_o + w_o x p_i (3 equations, eq. 3 with the angular
+    components free); a_i is the minimum-norm solution (exact for >= 3 own dofs at a regular
+    configuration).  Shared dofs are held still.
+
+    Args:
+      hand: :class:`contactjax.hands.Hand`.  setup: :class:`ProbeSetup`.
+      q: (nq,) configuration (couplings satisfied).  s_local: (n, 3) tip-local contact points.
+      Vo: (m, 6) object twists [v; w] (world origin convention).
+    Returns:
+      qvel (m, nv), poses (n, 4, 4) of the tips at q, and err (m,): the largest contact-point
+      velocity mismatch |J_p,i qdot - v_o(p_i)| (m/s), ~1e-16 where the fingers can follow.
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from ..linalg import spd_solve
+
+    nv = hand.nv
+    dtype = Vo.dtype
+    zeros = jnp.zeros((nv,), dtype)
+    poses, _ = hand.tip_kinematics(q, zeros)
+    J = jax.jacfwd(lambda qd: hand.tip_kinematics(q, qd)[1])(zeros)  # (n, 6, nv): twist per qdot
+    E = jnp.asarray(setup.E, dtype)
+    a = jnp.zeros((Vo.shape[0], E.shape[1]), dtype)
+    for i, cols in enumerate(setup.own):
+        p = poses[i, :3, :3] @ s_local[i] + poses[i, :3, 3]
+        Jp = (J[i, :3] - hat(p) @ J[i, 3:]) @ E[:, list(cols)]  # (3, k_i): velocity of the point p
+        b = Vo[:, :3] - jnp.cross(p, Vo[:, 3:])  # (m, 3): v_o + w_o x p
+        G = Jp @ Jp.T
+        y, _ = jax.vmap(lambda bk, G=G: spd_solve(G, bk, 1e-12))(b)
+        a = a.at[:, list(cols)].set(y @ Jp)
+    qvel = a @ E.T
+    err = jnp.zeros((Vo.shape[0],), dtype)
+    for i in range(hand.n):
+        p = poses[i, :3, :3] @ s_local[i] + poses[i, :3, 3]
+        Jp = J[i, :3] - hat(p) @ J[i, 3:]
+        b = Vo[:, :3] - jnp.cross(p, Vo[:, 3:])
+        err = jnp.maximum(err, safe_norm(qvel @ Jp.T - b))
+    return qvel, poses, err

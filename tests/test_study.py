@@ -1,0 +1,199 @@
+"""Monte-Carlo studies: config validation, exact cells, resume, sharding, traced probing."""
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from contactjax import study
+from contactjax.cli import main
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCENE = os.path.join(ROOT, "assets", "scenes", "dlr3_sphere.xml")
+TIPS = "f1_tip,f2_tip,f3_tip"
+pytestmark = pytest.mark.xdist_group("study")
+
+
+@pytest.mark.parametrize(
+    "raw, needle",
+    [
+        ({"study": {"source": "fem"}}, "source"),
+        ({"study": {"grasps": 0}}, "grasps"),
+        ({"study": {"dtype": "float16"}}, "dtype"),
+        ({"study": {"colour": 1}}, "colour"),
+        ({"factors": {"noise": [1]}}, "noise"),
+        ({"factors": {"m": [4, 0]}}, "m"),
+        ({"factors": {"m": []}}, "m"),
+        ({"factors": {"twist_noise": [0.1, 0.1]}}, "repeated"),
+        ({"factors": {"twist_noise": [-1.0]}}, "twist_noise"),
+        ({"factors": {"tip_shape": ["cube"]}}, "tip_shape"),
+        ({"factors": {"init_error_deg": ["local"]}}, "init_error_deg"),
+        ({"factors": {"qvel_noise": [0.1]}}, "qvel_noise"),  # a hand factor in a synth study
+        ({"study": {"source": "hand"}}, "[hand]"),
+        ({"study": {"source": "hand"}, "hand": {"model": "/no/such.xml", "tips": TIPS}}, "model"),
+        ({"study": {"source": "hand"}, "hand": {"model": SCENE, "tips": TIPS}, "factors": {"contact_true": ["sliding"]}}, "contact_true"),
+        ({"tables": {}}, "tables"),
+    ],
+)
+def test_bad_config_names_the_key(raw, needle):
+    with pytest.raises(ValueError, match="CONFIG") as e:
+        study.parse_config(raw, "x.toml")
+    assert needle in str(e.value)
+
+
+def test_cli_bad_config_is_one_line(tmp_path, capsys):
+    p = tmp_path / "bad.toml"
+    p.write_text("[factors]\nm = [3, 'many']\n")
+    assert main(["study", str(p), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "m = 'many'" in err
+    p.write_text("[factors\n")
+    assert main(["study", str(p)]) == 2
+    assert "not valid TOML" in capsys.readouterr().err
+
+
+def test_cells_are_the_full_factorial():
+    cfg = study.parse_config({"base": {"m": 7}, "factors": {"twist_noise": [0.0, 0.1], "fingers": [3, 4, 5]}})
+    cs = study.cells(cfg)
+    assert len(cs) == 6 and all(c["m"] == 7 for c in cs)
+    assert {(c["twist_noise"], c["fingers"]) for c in cs} == {(a, b) for a in (0.0, 0.1) for b in (3, 4, 5)}
+    assert len({cfg.hash_of(c) for c in cs}) == 6  # each cell its own result file
+
+
+def test_traced_probing_matches_mujoco_c():
+    """The JAX joint velocities of a rolling-with-twist test motion against the MuJoCo C oracle
+    (sim.probing.probing_log solves the same constraints from mj_jac)."""
+    from contactjax.sim.probing import grasp_contacts, probing_log, traced_qvel
+
+    hand, setup, s0 = study.load_hand_grasp(SCENE, TIPS)
+    log = probing_log(hand, setup.q, s0, 5, seed=3)
+    qv, _, err = jax.jit(lambda q, s, V: traced_qvel(hand, setup, q, s, V))(
+        jnp.asarray(setup.q), jnp.asarray(log["true_point_local"]), jnp.asarray(log["object_twist"]))
+    assert np.abs(np.asarray(qv) - log["qvel"]).max() < 1e-12 * max(1.0, np.abs(log["qvel"]).max())
+    assert float(jnp.max(err)) < 1e-14
+    assert np.allclose(grasp_contacts(hand, setup.q)[0], s0)
+
+
+def _write(tmp_path, name, text):
+    p = tmp_path / name
+    p.write_text(textwrap.dedent(text))
+    return str(p)
+
+
+SYNTH = """
+    [study]
+    name = "tiny"
+    source = "synth"
+    grasps = 40
+    chunk = 7
+    [base]
+    m = 8
+    init_error_deg = 10
+    [factors]
+    twist_noise = {levels}
+"""
+
+
+@pytest.fixture(scope="module")
+def synth_study(tmp_path_factory):
+    """One small synth study through the CLI (shared: its cell files are the one-device
+    reference of the sharding test)."""
+    tmp = tmp_path_factory.mktemp("study")
+    cfg = _write(tmp, "tiny.toml", SYNTH.format(levels="[0.0, 0.02]"))
+    out = str(tmp / "out")
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert main(["study", cfg, "--out", out]) == 0
+    return tmp, cfg, out, buf.getvalue()
+
+
+def _rows(out):
+    import csv
+
+    with open(os.path.join(out, "results.csv")) as f:
+        return list(csv.DictReader(f))
+
+
+def test_study_cli_exact_noisy_and_resume(synth_study, capsys):
+    tmp, cfg, out, text = synth_study
+    rows = _rows(out)
+    assert [float(r["twist_noise"]) for r in rows] == [0.0, 0.02]
+    exact, noisy = rows
+    assert float(exact["point_err_p90_mm"]) < 1e-6 and float(exact["success_rate"]) == 1.0  # exact data: the truth
+    assert 0.01 < float(noisy["point_err_median_mm"]) < 5.0 and float(noisy["normal_err_median_deg"]) > 0.01
+    assert int(exact["grasps"]) == 40 and os.path.isfile(os.path.join(out, "error_vs_twist_noise.png"))
+    assert "twist_noise" in text and "wrote" in text
+    files = sorted(os.listdir(os.path.join(out, "cells")))
+    with np.load(os.path.join(out, "cells", files[0])) as z:
+        assert z["point_err"].shape == (40, 3)  # every grasp kept (the padded last chunk trimmed)
+    mtimes = {f: os.path.getmtime(os.path.join(out, "cells", f)) for f in files}
+    # resume: a re-run recomputes nothing; a new level computes only its own cell
+    out2 = str(tmp / "out2")
+    import shutil
+
+    shutil.copytree(out, out2)
+    cfg2 = _write(tmp, "tiny2.toml", SYNTH.format(levels="[0.0, 0.02, 0.04]"))
+    assert main(["study", cfg2, "--out", out2]) == 0
+    text = capsys.readouterr().out
+    assert text.count("(resumed)") >= 2
+    assert {f: os.path.getmtime(os.path.join(out2, "cells", f)) for f in files} == mtimes
+    rows = _rows(out2)
+    assert len(rows) == 3 and float(rows[2]["point_err_median_mm"]) > float(rows[1]["point_err_median_mm"])
+
+
+def test_hand_study_exact_and_noisy(tmp_path):
+    """The hand source (jittered grasps, MJX kinematics of the joint log): exact logs give the
+    truth; encoder noise gives errors, never NaN."""
+    cfg = study.parse_config({
+        "study": {"source": "hand", "grasps": 16, "chunk": 16},
+        "hand": {"model": SCENE, "tips": TIPS}, "base": {"m": 8},
+        "factors": {"qvel_noise": [0.0, 3e-3]}}, "x.toml")
+    rows = study.run_study(cfg, str(tmp_path / "o"))
+    exact, noisy = rows
+    assert exact["point_err_p90_mm"] < 1e-6 and exact["success_rate"] == 1.0 and exact["infeasible"] == 0
+    assert 0.02 < noisy["point_err_median_mm"] < 5.0 and np.isfinite(noisy["normal_err_p90_deg"])
+
+
+SHARD = r"""
+import json, os, sys
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+import jax, numpy as np
+jax.config.update("jax_enable_x64", True)
+from contactjax.runtime import enable_compilation_cache, pin_to_one_core
+pin_to_one_core(0); enable_compilation_cache(os.environ.get("CONTACTJAX_CACHE"))
+from contactjax import study
+cfg = study.load_config(sys.argv[1])
+c = study.cells(cfg)[1]
+runner = study._Runner(cfg)
+r = runner.run_cell(c)
+print(json.dumps(dict(devices=len(jax.devices()), chunk=runner.chunk, hash=cfg.hash_of(c),
+                      **{k: np.asarray(v, float).tolist() for k, v in r.items()})))
+"""
+
+
+def test_sharded_over_four_host_devices_matches_one(synth_study):
+    """The grasp axis sharded over 4 forced host devices (a fresh process: the flag must precede
+    jax's start) gives the per-grasp results of the one-device CLI run, to rounding."""
+    tmp, cfg, out, _ = synth_study
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    p = subprocess.run([sys.executable, "-c", SHARD, cfg], capture_output=True, text=True, env=env, timeout=280)
+    assert p.returncode == 0, p.stderr[-2000:]
+    r = json.loads(p.stdout.strip().splitlines()[-1])
+    assert r["devices"] == 4 and r["chunk"] == 28  # 7 grasps per device per step, 2 steps (padded) for 40
+    with np.load(os.path.join(out, "cells", r["hash"] + ".npz")) as z:
+        ref = {k: z[k] for k in ("point_err", "status", "iterations")}
+    pe = np.asarray(r["point_err"])
+    assert pe.shape == (40, 3) and np.isfinite(pe).all()
+    assert (np.asarray(r["status"]) == ref["status"]).all()
+    assert np.abs(pe - ref["point_err"]).max() < 1e-10
+    # an LM at a tolerance boundary may take another step under a different device layout
+    assert abs(np.mean(r["iterations"]) - ref["iterations"].mean()) <= 0.25
