@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["cholesky", "cho_solve", "spd_solve", "mgs_basis", "project_out"]
+__all__ = ["cholesky", "cho_solve", "spd_solve", "small_spd_inverse", "small_spd_solve", "mgs_basis", "project_out"]
 
 
 def cholesky(A, floor):
@@ -100,3 +100,121 @@ def project_out(basis, x):
     for q in basis:
         x = x - jnp.sum(q * x) * q
     return x
+
+
+# ------------------------------------------------------------------------------------------------
+# Unbatched fast path.  Unrolled code is what vectorizes across a vmapped batch, but for ONE
+# problem it is thousands of scalar kernels: the observer's two 9x9/12x12 inverses and its 12x12
+# step solve took ~75 % of a one-grasp cycle (benchmarks/RESULTS.md, "observer latency").  These
+# wrappers pick the implementation by batching: unbatched -> one LAPACK call (a custom call);
+# under vmap -> the unrolled code above (no LAPACK under vmap: the stall hazard).
+
+
+def _lapack_factor(A, floor):
+    """Lower Cholesky factor by LAPACK; a matrix that is not numerically PD is factored with
+    ``floor`` added to its diagonal (the unrolled code's clamped pivots play the same role)."""
+    eye = jnp.eye(A.shape[-1], dtype=A.dtype)
+    L1 = jnp.linalg.cholesky(A)
+    L2 = jnp.linalg.cholesky(A + floor * eye)
+    finite = jnp.all(jnp.isfinite(L1))
+    piv = jnp.where(finite, jnp.min(jnp.where(finite, jnp.diagonal(L1), 1.0)) ** 2, 0.0)  # not PD: 0, as unrolled
+    ok = finite & (piv > floor)
+    return jnp.where(ok, L1, L2), piv
+
+
+def _unrolled_inverse(A, rel_floor):
+    k = A.shape[-1]
+    scale = jnp.max(jnp.diagonal(A))
+    scale = jnp.where(scale > 0, scale, 1.0)
+    L, min_piv = cholesky(A, rel_floor * scale)
+    eye = jnp.eye(k, dtype=A.dtype)
+    return jnp.stack([cho_solve(L, eye[:, j]) for j in range(k)], -1), min_piv / scale
+
+
+def _lapack_inverse(A, rel_floor):
+    from jax.scipy.linalg import cho_solve as lapack_cho_solve
+
+    scale = jnp.max(jnp.diagonal(A))
+    scale = jnp.where(scale > 0, scale, 1.0)
+    L, min_piv = _lapack_factor(A, rel_floor * scale)
+    return lapack_cho_solve((L, True), jnp.eye(A.shape[-1], dtype=A.dtype)), min_piv / scale
+
+
+def _unrolled_solve(A, b, rel_floor):
+    return spd_solve(A, b, rel_floor)
+
+
+def _lapack_solve(A, b, rel_floor):
+    from jax.scipy.linalg import cho_solve as lapack_cho_solve
+
+    scale = jnp.max(jnp.diagonal(A))
+    scale = jnp.where(scale > 0, scale, 1.0)
+    L, min_piv = _lapack_factor(A, rel_floor * scale)
+    return lapack_cho_solve((L, True), b), min_piv / scale
+
+
+def _by_batching(unbatched, batched):
+    import jax
+    from jax.custom_batching import custom_vmap
+
+    @custom_vmap
+    def f(*args):
+        return unbatched(*args)
+
+    @f.def_vmap
+    def _rule(axis_size, in_batched, *args):
+        args = [a if bt else jnp.broadcast_to(a, (axis_size, *jnp.shape(a))) for a, bt in zip(args, in_batched)]
+        out = jax.vmap(batched)(*args)
+        return out, jax.tree_util.tree_map(lambda _: True, out)
+
+    return f
+
+
+_inverse_cv = _by_batching(_lapack_inverse, _unrolled_inverse)
+_solve_cv = _by_batching(_lapack_solve, _unrolled_solve)
+
+
+def _custom_jvp_inverse():
+    import jax
+
+    @jax.custom_jvp
+    def inv(A, rel_floor):
+        return _inverse_cv(A, rel_floor)
+
+    @inv.defjvp
+    def _jvp(primals, tangents):
+        A, rel_floor = primals
+        dA, _ = tangents
+        Ai, rc = inv(A, rel_floor)
+        return (Ai, rc), (-Ai @ dA @ Ai, jnp.zeros_like(rc))
+
+    @jax.custom_jvp
+    def solve(A, b, rel_floor):
+        return _solve_cv(A, b, rel_floor)
+
+    @solve.defjvp
+    def _jvp_s(primals, tangents):
+        A, b, rel_floor = primals
+        dA, db, _ = tangents
+        x, rc = solve(A, b, rel_floor)
+        Ai, _ = inv(A, rel_floor)  # the tangent map must be plain matmuls (transposable for grad)
+        return (x, rc), (Ai @ (db - dA @ x), jnp.zeros_like(rc))
+
+    return inv, solve
+
+
+_inv_ad, _solve_ad = _custom_jvp_inverse()
+
+
+def small_spd_inverse(A, rel_floor):
+    """(A^{-1}, rcond) of a small symmetric positive (semi)definite A (k, k): one LAPACK
+    Cholesky for an unbatched call, the unrolled :func:`cholesky` under ``vmap``; pivots below
+    ``rel_floor * max(diag A)`` are floored either way.  Differentiable (forward and reverse:
+    d(A^-1) = -A^-1 dA A^-1)."""
+    return _inv_ad(A, jnp.asarray(rel_floor, A.dtype))
+
+
+def small_spd_solve(A, b, rel_floor):
+    """(A^{-1} b, rcond) like :func:`spd_solve`, with the unbatched LAPACK fast path of
+    :func:`small_spd_inverse`."""
+    return _solve_ad(A, b, jnp.asarray(rel_floor, A.dtype))

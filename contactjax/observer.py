@@ -52,9 +52,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from .linalg import cho_solve, cholesky
+from .linalg import small_spd_inverse, small_spd_solve
 from .residual import closed_residual_given_w
-from .solve import Solution, Status, _spd_inverse, local_covariances
+from .solve import Solution, Status, local_covariances
 from .spatial import cross, matvec, shift_twist
 
 __all__ = ["ObserverWeights", "ObserverState", "Estimate", "observer_init", "observer_step", "track"]
@@ -113,8 +113,9 @@ class ObserverState(NamedTuple):
 
 
 def _spd_inv(A):
-    """(A^{-1} symmetrized, rcond) of a small SPD matrix (unrolled Cholesky, no LAPACK)."""
-    Ainv, rc = _spd_inverse(A, 0.0)
+    """(A^{-1} symmetrized, rcond) of a small SPD matrix: one LAPACK call for one grasp, the
+    unrolled Cholesky under vmap (:func:`contactjax.linalg.small_spd_inverse`)."""
+    Ainv, rc = small_spd_inverse(A, jnp.finfo(A.dtype).eps)
     return 0.5 * (Ainv + Ainv.T), rc
 
 
@@ -308,7 +309,7 @@ def observer_step(tips, state: ObserverState, pose, twist, dt, weights: Observer
         H = H.at[:N, :N].add(Lam).at[N:, N:].add(inv_sw2 * jnp.eye(3, dtype=dtype))
         g = inv_sm2 * (J.T @ r) + jnp.concatenate([Lam @ x[:N], inv_sw2 * (x[N:] - state.w)])
         Dg = jnp.diagonal(H)
-        step = -cho_solve(cholesky(H + lam * jnp.diag(Dg), jnp.finfo(dtype).eps * jnp.max(Dg))[0], g)
+        step = -small_spd_solve(H + lam * jnp.diag(Dg), g, jnp.finfo(dtype).eps)[0]
         # keep each chart step within half a tip size (charts are local)
         step = step / jnp.maximum(1.0, jnp.max(jnp.abs(step[: 2 * n]) / (0.5 * size)))
         trial = x + step
