@@ -266,7 +266,7 @@ def cmd_simulate(args):
     from .hands import Hand
     from .io import save_npz
     from .runtime import chunked_vmap
-    from .sim.kinematic import RollingScene, paper_motion, rich_motion, simulate
+    from .sim.kinematic import RollingScene, paper_motion, resize_grasp, rich_motion, scaled_object, simulate
 
     if args.engine not in ("kinematic", "mjx"):
         raise CLIError(f"--engine must be kinematic or mjx, got {args.engine!r}")
@@ -299,15 +299,41 @@ def cmd_simulate(args):
 
     motions = [motion(k) for k in range(args.grasps)]
     batch = jax.tree_util.tree_map(lambda *xs: np.stack(xs), *motions)
-    print(f"contactjax simulate: {args.grasps} grasp(s), {args.seconds:g} s of {args.motion!r} motion, {hand.n} rolling contacts, kinematic engine")
-    t0 = time.time()
-    sim = chunked_vmap(lambda mo: simulate(scene, q0, mo, args.seconds, substeps=args.substeps), chunk=min(args.grasps, 64),
-                       on_chunk=lambda done, total: _progress(done, total, "simulating", t0))
-    res = {k: np.asarray(v) for k, v in sim(batch).items()}
-    el = time.time() - t0
     rng = np.random.default_rng(args.seed)
+    scales = None
+    if args.object_scale is not None:
+        try:
+            lo, hi = (float(x) for x in args.object_scale.split(","))
+        except ValueError:
+            raise CLIError(f"--object-scale must be LO,HI (e.g. 0.8,1.2), got {args.object_scale!r}") from None
+        if not 0 < lo <= hi:
+            raise CLIError(f"--object-scale: need 0 < LO <= HI, got {args.object_scale!r}")
+        try:
+            scaled_object(scene.obj, 1.0)
+        except ValueError as e:
+            raise CLIError(f"--object-scale: {e}") from None
+        scales = rng.uniform(lo, hi, size=args.grasps)
+    sized = "" if scales is None else f", object scaled by {args.object_scale.replace(',', '..')}"
+    print(f"contactjax simulate: {args.grasps} grasp(s), {args.seconds:g} s of {args.motion!r} motion, {hand.n} rolling contacts, kinematic engine{sized}")
+    t0 = time.time()
+
+    def one(mo, k):
+        if scales is None:
+            return simulate(scene, q0, mo, args.seconds, substeps=args.substeps)
+        obj = scaled_object(scene.obj, k)
+        q, g = resize_grasp(scene, q0, obj)  # close (or open) every finger onto the resized object
+        out = simulate(scene, q, mo, args.seconds, substeps=args.substeps, obj=obj)
+        return dict(out, initial_gap=g)
+
+    sim = chunked_vmap(one, chunk=min(args.grasps, 64), on_chunk=lambda done, total: _progress(done, total, "simulating", t0))
+    res = {k: np.asarray(v) for k, v in sim(batch, np.ones(args.grasps) if scales is None else scales).items()}
+    el = time.time() - t0
+    if scales is not None:
+        res["object_scale"] = scales
     gap = np.abs(res["gap"]).max(axis=(1, 2))
     valid = np.isfinite(res["qvel"]).all(axis=(1, 2)) & (gap < 1e-6)
+    if "initial_gap" in res:  # a finger that could not reach the resized object
+        valid &= np.abs(res["initial_gap"]).max(axis=1) < 1e-9
     clean_qpos, clean_qvel = res["qpos"], res["qvel"]
     if args.qpos_noise:
         res["qpos"] = clean_qpos + args.qpos_noise * rng.normal(size=clean_qpos.shape)
@@ -548,6 +574,8 @@ def build_parser():
     sm.add_argument("--grasps", type=int, default=1, help="number of grasps (random motions, seeds --seed + k)")
     sm.add_argument("--seed", type=int, default=0)
     sm.add_argument("--substeps", type=int, default=5, help="RK4 steps per 25 ms log interval")
+    sm.add_argument("--object-scale", default=None, metavar="LO,HI",
+                    help="kinematic: scale the object by a random factor in [LO, HI] per grasp; the fingers close onto it")
     sm.add_argument("--qpos-noise", type=float, default=0.0, help="std of Gaussian noise on the logged qpos (rad)")
     sm.add_argument("--qvel-noise", type=float, default=0.0, help="std of Gaussian noise on the logged qvel (rad/s)")
     sm.add_argument("--force", type=float, default=0.5, help="mjx: max wrench force per component (N, default 0.5)")

@@ -155,9 +155,12 @@ def test_cli_exit_code_as_a_process(tmp_path):
 
 def test_simulate_then_identify_the_log(tmp_path, capsys):
     """`contactjax simulate` (kinematic engine) writes a multi-grasp log that `identify` reads
-    with --grasp; its ground truth lies on the tips and every contact is kept."""
+    with --grasp; its ground truth lies on the tips and every contact is kept.  With
+    --object-scale every grasp holds a resized object: the fingers close onto it (resize_grasp)
+    and the contacts lie on the resized sphere."""
     out = tmp_path / "sim.npz"
-    args = ["simulate", "--scene", DLR, "--tips", DLR_TIPS, "--seconds", "0.25", "--grasps", "2", "--motion", "rich", "--out", str(out)]
+    args = ["simulate", "--scene", DLR, "--tips", DLR_TIPS, "--seconds", "0.25", "--grasps", "2", "--motion", "rich",
+            "--object-scale", "0.8,1.2", "--out", str(out)]
     assert main(args) == 0
     text = capsys.readouterr().out
     assert "valid grasps (finite, every contact kept to 1e-6 m): 2/2" in text
@@ -165,6 +168,13 @@ def test_simulate_then_identify_the_log(tmp_path, capsys):
     assert z["qpos"].shape == (2, 11, 19) and z["qvel"].shape == (2, 11, 18) and z["time"].shape == (11,)
     assert z["true_point"].shape == (2, 11, 3, 3) and z["valid"].all() and np.abs(z["gap"]).max() < 1e-9
     assert not np.allclose(z["qpos"][0], z["qpos"][1])  # different random motions
+    k = z["object_scale"]
+    assert k.shape == (2,) and np.all((0.8 <= k) & (k <= 1.2)) and abs(k[0] - k[1]) > 1e-6
+    r = np.linalg.norm(z["true_point"] - z["object_pose"][:, :, None, :3, 3], axis=-1)  # (2, T, n)
+    assert np.abs(r - 0.03 * k[:, None, None]).max() < 1e-9  # on the resized 30 mm sphere
+    assert np.abs(z["initial_gap"]).max() < 1e-12
+    rc = main(["simulate", "--scene", DLR, "--tips", DLR_TIPS, "--object-scale", "1.2", "--out", str(tmp_path / "y.npz")])
+    assert rc == 2 and "--object-scale must be LO,HI" in capsys.readouterr().err
     # a multi-grasp log needs --grasp; with it, the log loads (bad-input path, no solve)
     rc = main(["identify", DLR, str(out), "--tips", DLR_TIPS, "--out", str(tmp_path / "id.npz")])
     assert rc == 2 and "holds 2 grasps" in capsys.readouterr().err

@@ -266,7 +266,9 @@ def simulate(scene: RollingScene, qpos0, motion: Motion, seconds: float, *, dt_l
     """
     hand = scene.hand
     mx = hand.mjx_model(jnp.result_type(float))
-    obj = scene.obj if obj is None else obj
+    if obj is not None:  # the contacts, the constraint velocities and the log all use it
+        scene = scene._replace(obj=obj)
+    obj = scene.obj
     qpos0 = jnp.asarray(qpos0, jnp.result_type(float))
     dt = dt_log / substeps
     tau = 2.0 * dt if tau is None else tau
@@ -340,6 +342,65 @@ def simulate(scene: RollingScene, qpos0, motion: Motion, seconds: float, *, dt_l
     sT, recs = jax.lax.scan(log_step, s0, jnp.arange(T - 1))
     last = record(sT, jnp.asarray((T - 1) * dt_log, qpos0.dtype))
     return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]], 0), recs, last)
+
+
+def scaled_object(obj, scale):
+    """The object surface scaled about its centre by ``scale`` (traced): Sphere and Ellipsoid."""
+    import dataclasses
+
+    from ..geometry import Ellipsoid
+
+    if isinstance(obj, Sphere):
+        return dataclasses.replace(obj, radius=obj.radius * scale)
+    if isinstance(obj, Ellipsoid):
+        return dataclasses.replace(obj, radii=obj.radii * scale)
+    raise ValueError(f"obj: cannot scale a {type(obj).__name__} object (Sphere or Ellipsoid)")
+
+
+def resize_grasp(scene: RollingScene, qpos0, obj, iterations: int = 12):
+    """A grasp of a resized object: each finger moves along the direction of its own independent
+    joints that closes its gap fastest (at ``qpos0``) until its tip touches ``obj`` (Newton on
+    the step length, ``iterations`` fixed; traced, vmap-able over ``obj``'s numbers).
+
+    The object keeps its pose from ``qpos0`` (a free joint is needed).  Returns (qpos (nq,),
+    gaps (n,) in m, ~1e-15 when every finger reached it).
+    """
+    from ..hands import _mjx
+    from .probing import coupled_qpos_traced
+
+    if scene.obj_qpos < 0:
+        raise ValueError("scene: resize_grasp needs an object on a free joint")
+    hand, m = scene.hand, scene.hand.model
+    mjx = _mjx()
+    dtype = jnp.result_type(float)
+    mx = hand.mjx_model(dtype)
+    q0 = coupled_qpos_traced(hand, jnp.asarray(qpos0, dtype))
+    Tbg = jnp.asarray(scene.body_from_geom, dtype)
+    Rb = _quat_to_mat(q0[scene.obj_qpos + 3 : scene.obj_qpos + 7] / jnp.linalg.norm(q0[scene.obj_qpos + 3 : scene.obj_qpos + 7]))
+    Ro, po = Rb @ Tbg[:3, :3], q0[scene.obj_qpos : scene.obj_qpos + 3] + matvec(Rb, Tbg[:3, 3])
+    sc = scene._replace(obj=obj)
+
+    def gaps(q):
+        d = mjx.kinematics(mx, mjx.make_data(mx).replace(qpos=q))
+        return jnp.stack([c[2] for c in _contacts(sc, d, Ro, po, obj)])
+
+    free_qpos = [int(m.jnt_qposadr[m.dof_jntid[int(scene.free[k])]]) for k in range(len(scene.free))]
+    q = q0
+    for i, cols in enumerate(scene.own):
+        idx = jnp.asarray([free_qpos[k] for k in cols])
+
+        def gap_i(x, i=i, idx=idx):
+            return gaps(coupled_qpos_traced(hand, q0.at[idx].set(x)))[i]
+
+        g = jax.grad(gap_i)(q0[idx])
+        direction = -g / jnp.linalg.norm(g)
+        def newton(_, s, idx=idx, direction=direction, gap_i=gap_i):  # a loop, not unrolled: one compiled body
+            f, df = jax.jvp(lambda s: gap_i(q0[idx] + s * direction), (s,), (jnp.ones((), dtype),))
+            return s - f / jnp.where(jnp.abs(df) > 1e-12, df, 1e-12)
+
+        s = jax.lax.fori_loop(0, iterations, newton, jnp.zeros((), dtype))
+        q = coupled_qpos_traced(hand, q.at[idx].set(q0[idx] + s * direction))
+    return q, gaps(q)
 
 
 def _quat_to_mat(q):
