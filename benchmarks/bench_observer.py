@@ -41,6 +41,9 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--markdown", default=None)
     ap.add_argument("--no-pin", action="store_true")
+    ap.add_argument("--unrolled", action="store_true",
+                    help="before/after: force the observer's small SPD algebra onto the unrolled path even for one grasp "
+                         "(the code before the LAPACK fast path); run it beside a default run")
     args = ap.parse_args()
     from contactjax.runtime import pin_to_one_core
 
@@ -53,8 +56,15 @@ def main():
     import numpy as np
 
     from contactjax import identify
+    from contactjax import observer as _obs
     from contactjax.hands import Hand
     from contactjax.observer import track
+
+    if args.unrolled:  # the pre-fast-path code: unrolled Cholesky inverses and solve for every call
+        from contactjax import linalg as _la
+
+        _obs.small_spd_inverse = _la._unrolled_inverse
+        _obs.small_spd_solve = _la._unrolled_solve
     from contactjax.runtime import chunked_vmap
     from contactjax.sim.kinematic import RollingScene, paper_motion, simulate
 
@@ -76,7 +86,13 @@ def main():
             Pb = jnp.broadcast_to(P, (B,) + P.shape)
             Vb = jnp.broadcast_to(V, (B,) + V.shape)
             ub = jnp.broadcast_to(u0, (B,) + u0.shape)
-            obs = chunked_vmap(lambda p, v, u: track(hand.surfaces, p, v, u).u, chunk=min(B, args.chunk))
+            if B == 1:  # one grasp: the unbatched program a controller would run (not a vmap of size 1)
+                one = jax.jit(lambda p, v, u: track(hand.surfaces, p[0], v[0], u[0]).u[None])
+
+                def obs(p, v, u, one=one):
+                    return one(p, v, u)
+            else:
+                obs = chunked_vmap(lambda p, v, u: track(hand.surfaces, p, v, u).u, chunk=min(B, args.chunk))
             t = time.perf_counter()
             jax.block_until_ready(obs(Pb, Vb, ub))
             comp = time.perf_counter() - t
@@ -96,7 +112,7 @@ def main():
     if args.markdown:
         cmd = "python benchmarks/bench_observer.py " + " ".join(sys.argv[1:])
         with open(args.markdown, "a") as f:
-            f.write(f"\n### Observer ({dev.platform}: {dev.device_kind}; {time.strftime('%Y-%m-%d')})\n\n`{cmd}`\n\n{table}\n")
+            f.write(f"\n### Observer ({dev.platform}: {dev.device_kind}; {time.strftime('%Y-%m-%d')}){' [unrolled small algebra]' if args.unrolled else ''}\n\n`{cmd}`\n\n{table}\n")
 
 
 if __name__ == "__main__":

@@ -82,7 +82,11 @@ def main(argv=None):
     model = get_model("rolling-twist")
     rows = []
     print(f"{'solver':<12}{'dtype':<9}{'batch':>7}{'compile s':>11}{'ident/s':>12}{'x scipy':>10}{'cj/optx':>9}{'max err m':>11}{'steps':>7}")
-    for dtype in a.dtypes.split(","):
+    # float64 first; float32 then runs with x64 off, as a float32 user would (optimistix's LM
+    # otherwise mixes in float64 damping terms and lineax refuses the mixed structure)
+    for dtype in sorted(a.dtypes.split(","), key=lambda d: d != "float64"):
+        if dtype == "float32":
+            jax.config.update("jax_enable_x64", False)
         dt = jnp.dtype(dtype)
         tips = [cj.Sphere(jnp.asarray(0.012, dt), jnp.zeros(3, dt)) for _ in range(n)]
         tol = 1e-10 if dt == jnp.float64 else 1e-6
