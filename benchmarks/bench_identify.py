@@ -11,13 +11,14 @@ per grasp by scipy.optimize.least_squares, timed on a few grasps in the same run
 
 from __future__ import annotations
 
-import argparse
 import json
-import platform
 import sys
 import time
 
 import numpy as np
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from _common import parser, start, synth_batch  # noqa: E402
 
 
 def scipy_baseline(g, tips_r, k_grasps):
@@ -62,41 +63,22 @@ def scipy_baseline(g, tips_r, k_grasps):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser()
+    ap = parser()
     ap.add_argument("--max-batch", type=int, default=65536)
     ap.add_argument("--min-batch", type=int, default=1)
-    ap.add_argument("--json", default=None)
-    ap.add_argument("--markdown", default=None, help="append the table (with command, machine, date) to this file, e.g. benchmarks/RESULTS.md")
-    ap.add_argument("--no-pin", action="store_true", help="do not pin to one core (GPU runs, or to compare)")
     ap.add_argument("--scipy-grasps", type=int, default=20)
     ap.add_argument("--methods", default="closed,generic")
     ap.add_argument("--dtypes", default="float32,float64")
     ap.add_argument("--batches", default="1,16,256,1024,4096,16384,65536", help="comma-separated batch sizes")
     a = ap.parse_args(argv)
-    if not a.no_pin:
-        from contactjax.runtime import pin_to_one_core
-
-        pin_to_one_core(0)
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
+    jax, dev = start(a, "bench_identify")
     import jax.numpy as jnp
 
     import contactjax as cj
 
-    dev = jax.devices()[0]
-    print(f"# contactjax bench_identify  jax {jax.__version__}  device {dev.platform}:{dev.device_kind}  "
-          f"python {platform.python_version()}  {time.strftime('%Y-%m-%d %H:%M')}")
     n, m = 3, 10
     Bmax = a.max_batch
-    tips64 = [cj.Sphere.create(0.012) for _ in range(n)]
-    keys = jax.random.split(jax.random.PRNGKey(0), min(Bmax, 4096))
-    gen = jax.jit(jax.vmap(lambda k: cj.synth.random_grasp(k, tips64, m)))
-    g = gen(keys)
-    reps = -(-Bmax // g.poses.shape[0])
-
-    def tile(x, B):
-        return jnp.concatenate([x] * reps, 0)[:B] if B > x.shape[0] else x[:B]
+    g, tile = synth_batch(n, m, Bmax)
 
     try:
         rate_scipy = scipy_baseline(g, [0.012] * n, a.scipy_grasps)

@@ -19,15 +19,14 @@ so that a fast but unconverged solver is visible.
 
 from __future__ import annotations
 
-import argparse
 import json
-import platform
 import sys
 import time
 
 import numpy as np
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from _common import parser, start, synth_batch  # noqa: E402
 from bench_identify import scipy_baseline  # noqa: E402
 
 
@@ -46,37 +45,23 @@ def _time(f, *args, reps):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser()
+    ap = parser()
     ap.add_argument("--batches", default="1,256,4096")
     ap.add_argument("--dtypes", default="float32,float64")
     ap.add_argument("--scipy-grasps", type=int, default=20)
-    ap.add_argument("--json", default=None)
-    ap.add_argument("--markdown", default=None)
-    ap.add_argument("--no-pin", action="store_true")
     a = ap.parse_args(argv)
-    if not a.no_pin:
-        from contactjax.runtime import pin_to_one_core
-
-        pin_to_one_core(0)
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
     import optimistix as optx
+
+    jax, dev = start(a, "bench_peers", f"  optimistix {optx.__version__}")
+    import jax.numpy as jnp
 
     import contactjax as cj
     from contactjax.contact import get_model
     from contactjax.residual import prepare, residual
 
-    dev = jax.devices()[0]
-    print(f"# contactjax bench_peers  jax {jax.__version__}  optimistix {optx.__version__}  device {dev.platform}:{dev.device_kind}  "
-          f"python {platform.python_version()}  {time.strftime('%Y-%m-%d %H:%M')}")
     n, m = 3, 10
     batches = [int(b) for b in a.batches.split(",")]
-    Bmax = max(batches)
-    tips64 = [cj.Sphere.create(0.012) for _ in range(n)]
-    keys = jax.random.split(jax.random.PRNGKey(0), min(Bmax, 4096))
-    g = jax.jit(jax.vmap(lambda k: cj.synth.random_grasp(k, tips64, m)))(keys)
+    g, tile = synth_batch(n, m, max(batches))
     rate_scipy = scipy_baseline(g, [0.012] * n, a.scipy_grasps)
     print(f"scipy.optimize.least_squares (NumPy residual, per grasp): {rate_scipy:.1f} identifications/s")
     model = get_model("rolling-twist")
@@ -105,8 +90,7 @@ def main(argv=None):
         f_cj = jax.jit(jax.vmap(lambda p, v, i, tips=tips: cj.identify(tips, p, v, init=i, method="closed", max_iter=10).point_local))
         f_ox = jax.jit(jax.vmap(optx_one))
         for B in batches:
-            reps = -(-B // g.poses.shape[0])
-            P, V, U, S = (jnp.concatenate([x] * reps, 0)[:B].astype(dt) for x in (g.poses, g.twists, g.true_u, g.true_point_local))
+            P, V, U, S = (tile(x, B).astype(dt) for x in (g.poses, g.twists, g.true_u, g.true_point_local))
             U0 = U + 0.1
             nrep = 3 if B >= 4096 else 5
             pl, tc_cj, t_cj = _time(f_cj, P, V, U0, reps=nrep)

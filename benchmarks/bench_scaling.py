@@ -10,50 +10,38 @@ batch is the number a user needs to size a chunk.
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import time
 
 import numpy as np
 
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from _common import parser, start, synth_batch  # noqa: E402
+
 
 def main(argv=None):
-    ap = argparse.ArgumentParser()
+    ap = parser()
     ap.add_argument("--ns", default="3,4,5")
     ap.add_argument("--ms", default="5,10,20,40")
     ap.add_argument("--batches", default="256,4096")
     ap.add_argument("--dtype", default="float32")
-    ap.add_argument("--json", default=None)
-    ap.add_argument("--markdown", default=None)
-    ap.add_argument("--no-pin", action="store_true")
     a = ap.parse_args(argv)
-    if not a.no_pin:
-        from contactjax.runtime import pin_to_one_core
-
-        pin_to_one_core(0)
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
+    jax, dev = start(a, "bench_scaling", f"  {a.dtype}")
     import jax.numpy as jnp
 
     import contactjax as cj
 
-    dev = jax.devices()[0]
     dt = jnp.dtype(a.dtype)
-    print(f"# contactjax bench_scaling  jax {jax.__version__}  device {dev.platform}:{dev.device_kind}  {a.dtype}  {time.strftime('%Y-%m-%d %H:%M')}")
     print(f"{'n':>3}{'m':>5}{'batch':>8}{'compile s':>11}{'ident/s':>11}{'us/grasp':>10}{'bytes/grasp':>13}{'temp MB':>10}")
     rows = []
     for n in map(int, a.ns.split(",")):
-        tips64 = [cj.Sphere.create(0.012) for _ in range(n)]
         tips = [cj.Sphere(jnp.asarray(0.012, dt), jnp.zeros(3, dt)) for _ in range(n)]
         for m in map(int, a.ms.split(",")):
-            gen = jax.jit(jax.vmap(lambda k, tips64=tips64, m=m: cj.synth.random_grasp(k, tips64, m)))
             f = jax.jit(jax.vmap(lambda p, v, i, tips=tips: cj.identify(tips, p, v, init=i, method="closed", max_iter=10).point_local))
             for B in map(int, a.batches.split(",")):
-                g = gen(jax.random.split(jax.random.PRNGKey(n * 100 + m), min(B, 4096)))
-                reps = -(-B // g.poses.shape[0])
-                P, V, U = (jnp.concatenate([x] * reps, 0)[:B].astype(dt) for x in (g.poses, g.twists, g.true_u))
+                g, tile = synth_batch(n, m, B, seed=n * 100 + m)
+                P, V, U = (tile(x, B).astype(dt) for x in (g.poses, g.twists, g.true_u))
                 U = U + 0.1
                 t0 = time.perf_counter()
                 comp = f.lower(P, V, U).compile()

@@ -1,0 +1,52 @@
+"""What every benchmark script shares: the common options, the process set-up (pinning, x64,
+the header line) and the exact synthetic batch of the identification problem."""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+
+
+def parser(**defaults) -> argparse.ArgumentParser:
+    """An ArgumentParser with --json, --markdown and --no-pin (and the caller's own options)."""
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--json", default=None, help="save raw numbers to this file")
+    ap.add_argument("--markdown", default=None, help="append the table (with command, machine, date) to this file, e.g. benchmarks/RESULTS.md")
+    ap.add_argument("--no-pin", action="store_true", help="do not pin to one core (GPU runs, or to compare)")
+    return ap
+
+
+def start(args, name: str, extra: str = ""):
+    """Pin to one core unless --no-pin (the XLA-CPU stall hazard, DEVELOPMENT.md), enable x64,
+    print the header line; returns (jax, device)."""
+    if not args.no_pin:
+        from contactjax.runtime import pin_to_one_core
+
+        pin_to_one_core(0)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    dev = jax.devices()[0]
+    print(f"# contactjax {name}  jax {jax.__version__}{extra}  device {dev.platform}:{dev.device_kind}  "
+          f"python {platform.python_version()}  {time.strftime('%Y-%m-%d %H:%M')}")
+    return jax, dev
+
+
+def synth_batch(n: int, m: int, batch: int, seed: int = 0, radius: float = 0.012):
+    """Exact rolling-with-twist grasps of n spherical tips, m samples: (distinct grasps (at most
+    4096, a :class:`contactjax.synth.Grasp` batch), tile(x, B) repeating them to B)."""
+    import jax
+    import jax.numpy as jnp
+
+    import contactjax as cj
+
+    tips = [cj.Sphere.create(radius) for _ in range(n)]
+    keys = jax.random.split(jax.random.PRNGKey(seed), min(batch, 4096))
+    g = jax.jit(jax.vmap(lambda k: cj.synth.random_grasp(k, tips, m)))(keys)
+
+    def tile(x, B):
+        reps = -(-B // x.shape[0])
+        return jnp.concatenate([x] * reps, 0)[:B] if B > x.shape[0] else x[:B]
+
+    return g, tile
