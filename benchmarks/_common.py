@@ -50,3 +50,23 @@ def synth_batch(n: int, m: int, batch: int, seed: int = 0, radius: float = 0.012
         return jnp.concatenate([x] * reps, 0)[:B] if B > x.shape[0] else x[:B]
 
     return g, tile
+
+
+def save(args, dev, title: str, note: str, columns: list, cells: list, payload: dict) -> None:
+    """Append a markdown table (title with date and device, the exact command, ``note``) to
+    --markdown and dump ``payload`` (plus the device and jax version) to --json."""
+    import json
+    import sys
+
+    import jax
+
+    if args.markdown:
+        lines = ["", f"### {title} run {time.strftime('%Y-%m-%d %H:%M')} on {dev.platform}:{dev.device_kind}, jax {jax.__version__}", "",
+                 f"Command: `python {' '.join(sys.argv)}`{'; ' + note if note else ''}", "",
+                 "| " + " | ".join(columns) + " |", "|" + "|".join("---" if i == 0 else "---:" for i in range(len(columns))) + "|"]
+        lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in cells]
+        with open(args.markdown, "a") as fh:
+            fh.write("\n".join(lines) + "\n")
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(dict(device=str(dev), jax=jax.__version__, **payload), fh, indent=1)

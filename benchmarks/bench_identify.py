@@ -11,14 +11,13 @@ per grasp by scipy.optimize.least_squares, timed on a few grasps in the same run
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 
 import numpy as np
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from _common import parser, start, synth_batch  # noqa: E402
+from _common import parser, save, start, synth_batch  # noqa: E402
 
 
 def scipy_baseline(g, tips_r, k_grasps):
@@ -112,27 +111,11 @@ def main(argv=None):
                 rows.append(dict(method=method, dtype=dtype, batch=B, compile_s=tc, rate=rate, vs_scipy=rate / rate_scipy, max_err=err))
                 print(f"{method:<8}{dtype:<9}{B:>7}{tc:>11.2f}{rate:>13.0f}{rate / rate_scipy:>10.0f}{err:>11.1e}")
                 sys.stdout.flush()
-    if a.markdown:
-        cmd = "python " + " ".join(sys.argv)
-        lines = [
-            "",
-            f"### bench_identify run {time.strftime('%Y-%m-%d %H:%M')} on {dev.platform}:{dev.device_kind}, jax {jax.__version__}",
-            "",
-            f"Command: `{cmd}`; scipy baseline in the same run: {rate_scipy:.1f} /s.",
-            "",
-            "| method | dtype | batch | compile s | identifications/s | x scipy | max err m |",
-            "|---|---|---:|---:|---:|---:|---:|",
-        ]
-        lines += [
-            f"| {r['method']} | {r['dtype']} | {r['batch']} | {r['compile_s']:.1f} | {r['rate']:.0f} | {r['vs_scipy']:.0f} | {r['max_err']:.1e} |"
-            for r in rows
-        ]
-        with open(a.markdown, "a") as fh:
-            fh.write("\n".join(lines) + "\n")
-    if a.json:
-        with open(a.json, "w") as fh:
-            json.dump(dict(device=str(dev), jax=jax.__version__, scipy_rate=rate_scipy, rows=rows), fh, indent=1)
-
+    save(a, dev, "bench_identify", f"scipy baseline in the same run: {rate_scipy:.1f} /s",
+         ["method", "dtype", "batch", "compile s", "identifications/s", "x scipy", "max err m"],
+         [[r["method"], r["dtype"], r["batch"], f"{r['compile_s']:.1f}", f"{r['rate']:.0f}", f"{r['vs_scipy']:.0f}", f"{r['max_err']:.1e}"]
+          for r in rows],
+         dict(scipy_rate=rate_scipy, rows=rows))
 
 if __name__ == "__main__":
     main()

@@ -19,14 +19,13 @@ so that a fast but unconverged solver is visible.
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 
 import numpy as np
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from _common import parser, start, synth_batch  # noqa: E402
+from _common import parser, save, start, synth_batch  # noqa: E402
 from bench_identify import scipy_baseline  # noqa: E402
 
 
@@ -104,19 +103,11 @@ def main(argv=None):
                                  cj_over_optx=r_cj / r_ox, max_err=err, steps=st))
                 print(f"{name:<12}{dtype:<9}{B:>7}{tc:>11.2f}{r:>12.0f}{r / rate_scipy:>10.0f}{r_cj / r_ox:>9.2f}{err:>11.1e}{st:>7.0f}")
                 sys.stdout.flush()
-    if a.markdown:
-        lines = ["", f"### bench_peers run {time.strftime('%Y-%m-%d %H:%M')} on {dev.platform}:{dev.device_kind}, jax {jax.__version__}, "
-                 f"optimistix {optx.__version__}", "", f"Command: `python {' '.join(sys.argv)}`; scipy in the same run: {rate_scipy:.1f} /s.", "",
-                 "| solver | dtype | batch | compile s | identifications/s | x scipy | contactjax / optimistix | max err m | steps |",
-                 "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
-        lines += [f"| {r['solver']} | {r['dtype']} | {r['batch']} | {r['compile_s']:.1f} | {r['rate']:,.0f} | {r['vs_scipy']:,.0f} | "
-                  f"{r['cj_over_optx']:.2f} | {r['max_err']:.1e} | {r['steps']:.0f} |" for r in rows]
-        with open(a.markdown, "a") as fh:
-            fh.write("\n".join(lines) + "\n")
-    if a.json:
-        with open(a.json, "w") as fh:
-            json.dump(dict(device=str(dev), jax=jax.__version__, scipy_rate=rate_scipy, rows=rows), fh, indent=1)
-
+    save(a, dev, "bench_peers", f"optimistix {optx.__version__}; scipy in the same run: {rate_scipy:.1f} /s",
+         ["solver", "dtype", "batch", "compile s", "identifications/s", "x scipy", "contactjax / optimistix", "max err m", "steps"],
+         [[r["solver"], r["dtype"], r["batch"], f"{r['compile_s']:.1f}", f"{r['rate']:,.0f}", f"{r['vs_scipy']:,.0f}",
+           f"{r['cj_over_optx']:.2f}", f"{r['max_err']:.1e}", f"{r['steps']:.0f}"] for r in rows],
+         dict(scipy_rate=rate_scipy, rows=rows))
 
 if __name__ == "__main__":
     main()

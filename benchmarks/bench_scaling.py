@@ -10,14 +10,13 @@ batch is the number a user needs to size a chunk.
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 
 import numpy as np
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from _common import parser, start, synth_batch  # noqa: E402
+from _common import parser, save, start, synth_batch  # noqa: E402
 
 
 def main(argv=None):
@@ -62,19 +61,11 @@ def main(argv=None):
                 rows.append(r)
                 print(f"{n:>3}{m:>5}{B:>8}{tc:>11.1f}{r['rate']:>11.0f}{r['us_per_grasp']:>10.1f}{r['bytes_per_grasp']:>13.0f}{r['temp_mb']:>10.1f}")
                 sys.stdout.flush()
-    if a.markdown:
-        lines = ["", f"### bench_scaling run {time.strftime('%Y-%m-%d %H:%M')} on {dev.platform}:{dev.device_kind}, jax {jax.__version__}, {a.dtype}", "",
-                 f"Command: `python {' '.join(sys.argv)}`", "",
-                 "| n | m | batch | compile s | identifications/s | us/grasp | bytes/grasp (args+out+temp) | temp MB |",
-                 "|---:|---:|---:|---:|---:|---:|---:|---:|"]
-        lines += [f"| {r['n']} | {r['m']} | {r['batch']} | {r['compile_s']:.1f} | {r['rate']:,.0f} | {r['us_per_grasp']:.1f} | {r['bytes_per_grasp']:,.0f} | {r['temp_mb']:.1f} |"
-                  for r in rows]
-        with open(a.markdown, "a") as fh:
-            fh.write("\n".join(lines) + "\n")
-    if a.json:
-        with open(a.json, "w") as fh:
-            json.dump(dict(device=str(dev), jax=jax.__version__, dtype=a.dtype, rows=rows), fh, indent=1)
-
+    save(a, dev, "bench_scaling", a.dtype,
+         ["n", "m", "batch", "compile s", "identifications/s", "us/grasp", "bytes/grasp (args+out+temp)", "temp MB"],
+         [[r["n"], r["m"], r["batch"], f"{r['compile_s']:.1f}", f"{r['rate']:,.0f}", f"{r['us_per_grasp']:.1f}",
+           f"{r['bytes_per_grasp']:,.0f}", f"{r['temp_mb']:.1f}"] for r in rows],
+         dict(dtype=a.dtype, rows=rows))
 
 if __name__ == "__main__":
     main()
