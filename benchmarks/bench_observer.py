@@ -63,8 +63,8 @@ def main():
     if args.unrolled:  # the pre-fast-path code: unrolled Cholesky inverses and solve for every call
         from contactjax import linalg as _la
 
-        _obs.small_spd_inverse = _la._unrolled_inverse
-        _obs.small_spd_solve = _la._unrolled_solve
+        _obs.small_spd_inverse = _la.spd_inverse
+        _obs.small_spd_solve = _la.spd_solve
     from contactjax.runtime import chunked_vmap
     from contactjax.sim.kinematic import RollingScene, paper_motion, simulate
 

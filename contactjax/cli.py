@@ -489,15 +489,8 @@ def cmd_design(args):
     h = res["history"]
     print(f"  criterion: random motions {np.array2string(res['criterion_random'], precision=2)} -> designed {h[res['best_restart'], -1]:.2f}"
           f" (restart {res['best_restart']}; {time.time() - t0:.0f} s)")
-    # the designed motion at the keyframe itself (object twists and joint velocities)
-    import jax.numpy as jnp
-
-    g0 = study.hand_grasp(hand, setup, s0, jax.random.PRNGKey(0), jnp.asarray(0.0), jnp.asarray(0.0))
-    qvel0, scale = design._budget_qvel(hand, setup, g0, jnp.asarray(res["x"]), args.joint_speed)
-    Vo = np.asarray(study.motion_twists(jnp.asarray(res["x"]), g0.centre, g0.ell) * scale)  # qvel is linear in Vo
-    out = dict(motion=res["x"], object_twist=Vo, qvel=np.asarray(qvel0), qpos=np.asarray(g0.q), history=h,
-               criterion_random=res["criterion_random"], tips=np.asarray(hand.tip_names), joint_speed=np.asarray(args.joint_speed),
-               grasp_centre=np.asarray(g0.centre), grasp_size=np.asarray(g0.ell))
+    out = dict(motion=res["x"], history=h, criterion_random=res["criterion_random"], tips=np.asarray(hand.tip_names),
+               joint_speed=np.asarray(args.joint_speed), **design.keyframe_motion(hand, setup, s0, res["x"], args.joint_speed))
     if args.eval_grasps:
         t1 = time.time()
         print(f"  Monte-Carlo check: {args.eval_grasps} held-out grasps, qpos noise {args.qpos_noise:g} rad, qvel noise {args.qvel_noise:g} rad/s, "

@@ -33,11 +33,11 @@ import numpy as np
 
 from .contact import get_model
 from .residual import prepare, residual
-from .sim.probing import traced_qvel
+from .sim.probing import tip_jacobians, traced_qvel
 from .solve import _spd_inverse
 from .study import HandGrasp, hand_grasp, hand_measure, motion_twists
 
-__all__ = ["DesignSpec", "information", "criterion", "criterion_functions", "design", "design_grasps", "evaluate", "random_motions", "report_figure"]
+__all__ = ["DesignSpec", "information", "criterion", "criterion_functions", "design", "design_grasps", "evaluate", "keyframe_motion", "random_motions", "report_figure"]
 
 
 class DesignSpec(NamedTuple):
@@ -53,12 +53,12 @@ class DesignSpec(NamedTuple):
     criterion: str = "a"
 
 
-def _budget_qvel(hand, setup, g: HandGrasp, x, joint_speed):
-    """Joint velocities (m, nv) of motion x at grasp g, scaled to the RMS budget, and the scale."""
+def _budget_qvel(hand, setup, g: HandGrasp, x, joint_speed, kin=None):
+    """Joint velocities (m, nv) of motion x at grasp g, scaled to the RMS budget, and the scale.
+    ``kin``: ``tip_jacobians(hand, g.q)`` when the caller has it."""
     Vo = motion_twists(x, g.centre, g.ell)
-    qvel, _, _ = traced_qvel(hand, setup, g.q, g.s_true, Vo)
-    chain = np.asarray(sorted({int(d) for dofs in hand.tip_dofs for d in dofs}))
-    ms = jnp.mean(qvel[:, chain] ** 2)
+    qvel, _, _ = traced_qvel(hand, setup, g.q, g.s_true, Vo, kin=kin)
+    ms = jnp.mean(qvel[:, setup.chain_dofs] ** 2)
     scale = joint_speed / jnp.sqrt(jnp.where(ms > 0, ms, 1.0))
     return qvel * scale, scale
 
@@ -68,11 +68,10 @@ def information(hand, setup, g: HandGrasp, x, joint_speed):
     for motion x (m, 6) at the joint-speed budget, and the scaled joint velocities (m, nv).
 
     The tips hold still (one configuration, eq. 9), so their twists are J(q) qdot."""
-    qvel, _ = _budget_qvel(hand, setup, g, x, joint_speed)
     m, n = x.shape[0], hand.n
-    zeros = jnp.zeros((hand.nv,), x.dtype)
-    J = jax.jacfwd(lambda qd: hand.tip_kinematics(g.q, qd)[1])(zeros)  # (n, 6, nv)
-    twists = jnp.einsum("niv,mv->mni", J, qvel)
+    kin = tip_jacobians(hand, g.q)  # (n, 4, 4), (n, 6, nv): once, for the joint velocities and the twists
+    qvel, _ = _budget_qvel(hand, setup, g, x, joint_speed, kin=kin)
+    twists = jnp.einsum("niv,mv->mni", kin[1], qvel)
     poses = jnp.broadcast_to(g.poses, (m, n, 4, 4))
     meas = prepare(poses, twists)
     anchors = tuple(t.anchor_from_point(g.s_true[i]) for i, t in enumerate(g.tips))
@@ -109,6 +108,20 @@ def criterion(hand, setup, grasps: HandGrasp, x, spec: DesignSpec):
 
     c, pen = jax.vmap(one)(grasps)
     return jnp.mean(c) + 10.0 * jnp.mean(pen)
+
+
+def keyframe_motion(hand, setup, s0, x, joint_speed):
+    """A designed motion x (m, 6) at the keyframe itself, scaled to the budget: dict of
+    ``object_twist`` (m, 6) world-origin twists, ``qvel`` (m, nv) rad/s, ``qpos`` (nq,),
+    ``grasp_centre`` (3,) m and ``grasp_size`` () m (the l of x's [v_centre / l, w])."""
+    dtype = jnp.result_type(float)
+    zero = jnp.zeros((), dtype)
+    g0 = hand_grasp(hand, setup, s0, jax.random.PRNGKey(0), zero, zero)  # no jitter: the keyframe
+    x = jnp.asarray(x, dtype)
+    qvel, scale = _budget_qvel(hand, setup, g0, x, joint_speed)
+    Vo = motion_twists(x, g0.centre, g0.ell) * scale  # qvel is linear in the object twist
+    return dict(object_twist=np.asarray(Vo), qvel=np.asarray(qvel), qpos=np.asarray(g0.q),
+                grasp_centre=np.asarray(g0.centre), grasp_size=np.asarray(g0.ell))
 
 
 _FUNCS: dict = {}

@@ -37,6 +37,7 @@ __all__ = [
     "Capsule",
     "FunctionSurface",
     "frame_from_partials",
+    "cast_surfaces",
     "check_surface",
 ]
 
@@ -47,6 +48,17 @@ def _pytree(cls, meta=()):
     return jax.tree_util.register_dataclass(
         cls, data_fields=[f for f in fields if f not in meta], meta_fields=list(meta)
     )
+
+
+def cast_surfaces(tips, dtype):
+    """The surfaces' float leaves in ``dtype`` (one dtype through a whole computation); integer
+    and static fields are left alone."""
+
+    def cast(x):
+        x = jnp.asarray(x)
+        return x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
+
+    return tuple(jax.tree_util.tree_map(cast, t) for t in tips)
 
 
 def frame_from_partials(fu1, fu2):

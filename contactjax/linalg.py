@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["cholesky", "cho_solve", "spd_solve", "small_spd_inverse", "small_spd_solve", "mgs_basis", "project_out"]
+__all__ = ["cholesky", "cho_solve", "spd_solve", "spd_inverse", "small_spd_inverse", "small_spd_solve", "mgs_basis", "project_out"]
 
 
 def cholesky(A, floor):
@@ -110,47 +110,37 @@ def project_out(basis, x):
 # under vmap -> the unrolled code above (no LAPACK under vmap: the stall hazard).
 
 
-def _lapack_factor(A, floor):
-    """Lower Cholesky factor by LAPACK; a matrix that is not numerically PD is factored with
-    ``floor`` added to its diagonal (the unrolled code's clamped pivots play the same role)."""
-    eye = jnp.eye(A.shape[-1], dtype=A.dtype)
-    L1 = jnp.linalg.cholesky(A)
-    L2 = jnp.linalg.cholesky(A + floor * eye)
-    finite = jnp.all(jnp.isfinite(L1))
-    piv = jnp.where(finite, jnp.min(jnp.where(finite, jnp.diagonal(L1), 1.0)) ** 2, 0.0)  # not PD: 0, as unrolled
-    ok = finite & (piv > floor)
-    return jnp.where(ok, L1, L2), piv
-
-
-def _unrolled_inverse(A, rel_floor):
+def spd_inverse(A, rel_floor, ref=0.0):
+    """(A^{-1}, rcond) of a small symmetric positive (semi)definite A (k, k) by the unrolled
+    :func:`cholesky`: pivots floored at ``rel_floor * scale``, scale = max(max diag A, ref);
+    rcond = min pivot / scale (<= 0: numerically singular)."""
     k = A.shape[-1]
-    scale = jnp.max(jnp.diagonal(A))
+    scale = jnp.maximum(jnp.max(jnp.diagonal(A)), ref)
     scale = jnp.where(scale > 0, scale, 1.0)
     L, min_piv = cholesky(A, rel_floor * scale)
     eye = jnp.eye(k, dtype=A.dtype)
     return jnp.stack([cho_solve(L, eye[:, j]) for j in range(k)], -1), min_piv / scale
 
 
-def _lapack_inverse(A, rel_floor):
-    from jax.scipy.linalg import cho_solve as lapack_cho_solve
-
-    scale = jnp.max(jnp.diagonal(A))
-    scale = jnp.where(scale > 0, scale, 1.0)
-    L, min_piv = _lapack_factor(A, rel_floor * scale)
-    return lapack_cho_solve((L, True), jnp.eye(A.shape[-1], dtype=A.dtype)), min_piv / scale
-
-
-def _unrolled_solve(A, b, rel_floor):
-    return spd_solve(A, b, rel_floor)
-
-
 def _lapack_solve(A, b, rel_floor):
+    """LAPACK counterpart of :func:`spd_solve` (one unbatched problem; b (k,) or (k, r))."""
+    import jax
     from jax.scipy.linalg import cho_solve as lapack_cho_solve
 
     scale = jnp.max(jnp.diagonal(A))
     scale = jnp.where(scale > 0, scale, 1.0)
-    L, min_piv = _lapack_factor(A, rel_floor * scale)
-    return lapack_cho_solve((L, True), b), min_piv / scale
+    floor = rel_floor * scale
+    L = jnp.linalg.cholesky(A)
+    finite = jnp.all(jnp.isfinite(L))
+    piv = jnp.where(finite, jnp.min(jnp.where(finite, jnp.diagonal(L), 1.0)) ** 2, 0.0)  # not PD: 0, as unrolled
+    # not numerically PD: factor with the floor on the diagonal (the unrolled code clamps pivots);
+    # a real branch here, since this path never runs under vmap
+    L = jax.lax.cond(finite & (piv > floor), lambda: L, lambda: jnp.linalg.cholesky(A + floor * jnp.eye(A.shape[-1], dtype=A.dtype)))
+    return lapack_cho_solve((L, True), b), piv / scale
+
+
+def _lapack_inverse(A, rel_floor):
+    return _lapack_solve(A, jnp.eye(A.shape[-1], dtype=A.dtype), rel_floor)
 
 
 def _by_batching(unbatched, batched):
@@ -170,8 +160,8 @@ def _by_batching(unbatched, batched):
     return f
 
 
-_inverse_cv = _by_batching(_lapack_inverse, _unrolled_inverse)
-_solve_cv = _by_batching(_lapack_solve, _unrolled_solve)
+_inverse_cv = _by_batching(_lapack_inverse, spd_inverse)
+_solve_cv = _by_batching(_lapack_solve, spd_solve)
 
 
 def _custom_jvp_inverse():

@@ -52,6 +52,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .geometry import cast_surfaces
 from .linalg import small_spd_inverse, small_spd_solve
 from .residual import closed_residual_given_w
 from .solve import Solution, Status, local_covariances
@@ -119,22 +120,13 @@ def _spd_inv(A):
     return 0.5 * (Ainv + Ainv.T), rc
 
 
-def _cast_tips(tips, dtype):
-    """The surfaces' float leaves in the data's dtype (one dtype through the whole cycle)."""
-    def cast(x):
-        x = jnp.asarray(x)
-        return x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
-
-    return tuple(jax.tree_util.tree_map(cast, t) for t in tips)
-
-
 def observer_init(tips, u0, pose0, weights: ObserverWeights | None = None, w0=None) -> ObserverState:
     """Initial state from global surface parameters u0 (n, 2) and the first fingertip poses
     pose0 (n, 4, 4) (for the length scale; see :func:`contactjax.residual.prepare`)."""
     weights = ObserverWeights() if weights is None else weights
     n = len(tips)
     dtype = jnp.result_type(pose0.dtype, float)
-    tips = _cast_tips(tips, dtype)
+    tips = cast_surfaces(tips, dtype)
     anchors = tuple(t.anchor_from_u(jnp.asarray(u0[i], dtype)) for i, t in enumerate(tips))
     d = pose0[:, :3, 3]
     dl = d - jnp.mean(d, 0)
@@ -268,7 +260,7 @@ def observer_step(tips, state: ObserverState, pose, twist, dt, weights: Observer
     weights = ObserverWeights() if weights is None else weights
     n = len(tips)
     dtype = state.P.dtype
-    tips = _cast_tips(tips, dtype)
+    tips = cast_surfaces(tips, dtype)
     pose = jnp.asarray(pose, dtype)
     twist = jnp.asarray(twist, dtype)
     dt = jnp.asarray(dt, dtype)
@@ -387,7 +379,7 @@ def track(tips, poses, twists, u0, times=None, *, dt=0.025, weights: ObserverWei
     else:
         times = jnp.asarray(times, dtype)
         dts = jnp.concatenate([jnp.diff(times), jnp.zeros((1,), dtype)])
-    tips = _cast_tips(tips, dtype)
+    tips = cast_surfaces(tips, dtype)
     # the first finite sample sets the length scale
     ok = jnp.all(jnp.isfinite(poses), axis=(1, 2, 3))
     first = jnp.argmax(ok)

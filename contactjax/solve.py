@@ -23,7 +23,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .contact import MODELS, get_model, solvability
-from .linalg import cho_solve, cholesky, spd_solve
+from .geometry import cast_surfaces
+from .linalg import spd_inverse, spd_solve
 from .residual import contact_geometry, object_twist, prepare, residual, residual_dim
 from .spatial import matvec, safe_normalize
 
@@ -345,7 +346,7 @@ def identify(
     ftol = (1e-12 if dtype == jnp.float64 else 1e-7) if ftol is None else float(ftol)
     cfg = _Config(model, method, int(max_iter), int(n_starts), int(start_iter), xtol, ftol, max(1e-10, 100.0 * eps))
     init = None if init is None else jnp.asarray(init, dtype)
-    tips = tuple(jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x, t) for t in tips)
+    tips = cast_surfaces(tips, dtype)
     ls = None if length_scale is None else jnp.asarray(length_scale, dtype)
     return _identify_jit(cfg, tips, poses, twists, init, ls)
 
@@ -481,9 +482,4 @@ def local_covariances(tip, anchor, u, C, R, reg_tol):
 def _spd_inverse(A, ref):
     """(A^{-1}, rcond) for a small symmetric positive semidefinite A: one unrolled Cholesky
     factorization, k solves.  rcond = min pivot / max(max diagonal, ref)."""
-    k = A.shape[0]
-    scale = jnp.maximum(jnp.max(jnp.diagonal(A)), ref)
-    scale = jnp.where(scale > 0, scale, 1.0)
-    L, min_piv = cholesky(A, float(jnp.finfo(A.dtype).eps) * scale)
-    eye = jnp.eye(k, dtype=A.dtype)
-    return jnp.stack([cho_solve(L, eye[:, j]) for j in range(k)], -1), min_piv / scale
+    return spd_inverse(A, float(jnp.finfo(A.dtype).eps), ref)

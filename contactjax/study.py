@@ -41,6 +41,8 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+from .geometry import cast_surfaces
+
 __all__ = ["HandGrasp", "hand_grasp", "hand_measure", "load_hand_grasp", "motion_twists", "random_object_twists", "StudyConfig", "load_config", "cells", "run_study", "summarize", "write_csv", "plots", "FACTORS"]
 
 # name: (default, kind, sources).  kind: "int" static, "str" static, "float" traced,
@@ -108,8 +110,7 @@ def _err(msg):
 
 
 def _check_level(name, v):
-    kind, sources = FACTORS[name][1], FACTORS[name][2]
-    del sources
+    kind = FACTORS[name][1]
     if kind == "int":
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise _err(f"{name} = {v!r}: must be a positive integer")
@@ -228,7 +229,7 @@ def cells(cfg: StudyConfig) -> list[dict]:
 # one grasp (unbatched), traced
 
 
-def _static_key(cfg, cell):
+def _static_key(cell):
     return tuple((k, cell[k]) for k in sorted(cell) if FACTORS[k][1] in ("int", "str")) + (
         ("global", cell["init_error_deg"] == "global"),
     )
@@ -335,7 +336,7 @@ class _Program:
         poses, twists, err = hand_measure(hand, st, g, Vo, ks[2], prm["qpos_noise"], prm["qvel_noise"])
         sol = self._identify(g.tips, poses, twists, self._init(g.tips, g.s_true, prm, ks[3]))
         pe, ne = _errors(g.tips, sol, g.s_true)
-        scale = prm["omega"] * 0.05 + prm["speed"]
+        scale = prm["omega"] * 0.05 + prm["speed"]  # m/s: the motion's speed at a 5 cm lever
         return dict(point_err=pe, normal_err=ne, status=sol.status, iterations=sol.iterations,
                     infeasible=jax.numpy.max(err) > 1e-6 * jax.numpy.maximum(scale, 1e-12))
 
@@ -369,8 +370,7 @@ def hand_grasp(hand, setup, s0, key, qpos_jitter, point_jitter_deg) -> HandGrasp
     dtype = jnp.asarray(qpos_jitter).dtype
     n = hand.n
     ks = jax.random.split(key, 3)
-    tips = tuple(jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x, t)
-                 for t in hand.surfaces)
+    tips = cast_surfaces(hand.surfaces, dtype)
     q = jnp.asarray(setup.q, dtype)
     q = q.at[setup.free_qpos].add(qpos_jitter * jax.random.normal(ks[0], (len(setup.free_qpos),), dtype))
     q = coupled_qpos_traced(hand, q)
@@ -510,7 +510,7 @@ class _Runner:
         except ImportError:  # older jax
             from jax.experimental.shard_map import shard_map
 
-        key = _static_key(self.cfg, cell)
+        key = _static_key(cell)
         if key not in self._progs:
             prog = _Program(self.cfg, cell, self.hand, self.setup, self.s0)
             body = jax.vmap(prog, in_axes=(None, 0))

@@ -138,15 +138,9 @@ class RollingScene(NamedTuple):
         mujoco.mju_quat2Mat(R, m.geom_quat[g])
         Tbg[:3, :3] = R.reshape(3, 3)
         Tbg[:3, 3] = m.geom_pos[g]
-        E, free = hand.coupling_matrix(m.qpos0)
-        for c in hand.couplings:
-            if any(abs(x) > 0 for x in c.coef[2:]):
-                raise ValueError("hand: the kinematic simulator supports linear joint couplings only")
-        owner = {}
-        for i, dofs in enumerate(hand.tip_dofs):
-            for j in dofs:
-                owner.setdefault(j, set()).add(i)
-        own = tuple(tuple(k for k, j in enumerate(free) if owner.get(int(j), set()) == {i}) for i in range(hand.n))
+        from .probing import finger_dofs
+
+        E, free, own = finger_dofs(hand, m.qpos0, what="hand")
         return RollingScene(hand, obj_surface, g, int(m.jnt_qposadr[jadr]) if has_free else -1,
                             int(m.jnt_dofadr[jadr]) if has_free else -1, Tbg, own, E, free)
 
@@ -279,14 +273,7 @@ def simulate(scene: RollingScene, qpos0, motion: Motion, seconds: float, *, dt_l
 
     m = hand.model
     if scene.obj_qpos >= 0:
-        def obj_pose_from_qpos(q):
-            p = q[scene.obj_qpos : scene.obj_qpos + 3]
-            qu = q[scene.obj_qpos + 3 : scene.obj_qpos + 7]
-            Rb = _quat_to_mat(qu / jnp.linalg.norm(qu))
-            Tbg = jnp.asarray(scene.body_from_geom, q.dtype)
-            return Rb @ Tbg[:3, :3], p + matvec(Rb, Tbg[:3, 3])
-
-        Ro0, po0 = obj_pose_from_qpos(qpos0)
+        Ro0, po0 = _object_frame(scene, qpos0)
     else:
         dd = mujoco.MjData(m)
         mujoco.mj_kinematics(m, dd)
@@ -344,6 +331,15 @@ def simulate(scene: RollingScene, qpos0, motion: Motion, seconds: float, *, dt_l
     return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]], 0), recs, last)
 
 
+def _object_frame(scene: RollingScene, q):
+    """World rotation (3, 3) and position (3,) of the object geom frame from the free joint in q."""
+    p = q[scene.obj_qpos : scene.obj_qpos + 3]
+    qu = q[scene.obj_qpos + 3 : scene.obj_qpos + 7]
+    Rb = _quat_to_mat(qu / jnp.linalg.norm(qu))
+    Tbg = jnp.asarray(scene.body_from_geom, q.dtype)
+    return Rb @ Tbg[:3, :3], p + matvec(Rb, Tbg[:3, 3])
+
+
 def scaled_object(obj, scale):
     """The object surface scaled about its centre by ``scale`` (traced): Sphere and Ellipsoid."""
     import dataclasses
@@ -375,9 +371,7 @@ def resize_grasp(scene: RollingScene, qpos0, obj, iterations: int = 12):
     dtype = jnp.result_type(float)
     mx = hand.mjx_model(dtype)
     q0 = coupled_qpos_traced(hand, jnp.asarray(qpos0, dtype))
-    Tbg = jnp.asarray(scene.body_from_geom, dtype)
-    Rb = _quat_to_mat(q0[scene.obj_qpos + 3 : scene.obj_qpos + 7] / jnp.linalg.norm(q0[scene.obj_qpos + 3 : scene.obj_qpos + 7]))
-    Ro, po = Rb @ Tbg[:3, :3], q0[scene.obj_qpos : scene.obj_qpos + 3] + matvec(Rb, Tbg[:3, 3])
+    Ro, po = _object_frame(scene, q0)
     sc = scene._replace(obj=obj)
 
     def gaps(q):
@@ -394,6 +388,7 @@ def resize_grasp(scene: RollingScene, qpos0, obj, iterations: int = 12):
 
         g = jax.grad(gap_i)(q0[idx])
         direction = -g / jnp.linalg.norm(g)
+
         def newton(_, s, idx=idx, direction=direction, gap_i=gap_i):  # a loop, not unrolled: one compiled body
             f, df = jax.jvp(lambda s: gap_i(q0[idx] + s * direction), (s,), (jnp.ones((), dtype),))
             return s - f / jnp.where(jnp.abs(df) > 1e-12, df, 1e-12)

@@ -24,7 +24,7 @@ import numpy as np
 from ..contact import get_model
 from ..spatial import adjoint, hat, safe_norm
 
-__all__ = ["ProbeSetup", "coupled_qpos_traced", "grasp_contacts", "probing_log", "tip_contact_frames", "traced_qvel", "twist_jacobian"]
+__all__ = ["ProbeSetup", "coupled_qpos_traced", "finger_dofs", "grasp_contacts", "probing_log", "tip_contact_frames", "tip_jacobians", "traced_qvel", "twist_jacobian"]
 
 
 def twist_jacobian(model, data, point, body):
@@ -218,27 +218,37 @@ def grasp_contacts(hand, qpos, object_geom="object"):
 # own dofs can follow any object twist: 3 equations per finger) and linear joint couplings.
 
 
+def finger_dofs(hand, qpos, what="MODEL"):
+    """The coupling velocity map and each finger's own independent dofs (NumPy, static).
+
+    Returns (E (nv, k), free (k,), own): qvel = E @ qvel[free] (constant: linear couplings only,
+    else ValueError prefixed by ``what``); own[i] = the columns of E that only finger i moves
+    (shared dofs, e.g. a wrist, belong to no finger)."""
+    for c in hand.couplings:
+        if any(abs(x) > 0 for x in c.coef[2:]):
+            raise ValueError(f"{what}: coupling {c.name!r} is non-linear; only linear joint couplings are supported")
+    E, free = hand.coupling_matrix(qpos)
+    owner = {}
+    for i, dofs in enumerate(hand.tip_dofs):
+        for j in dofs:
+            owner.setdefault(j, set()).add(i)
+    own = tuple(tuple(k for k, f in enumerate(free) if owner.get(int(f), set()) == {i}) for i in range(hand.n))
+    return E, free, own
+
+
 class ProbeSetup:
     """Static data of a hand for :func:`traced_qvel` (NumPy; built once per hand).
 
-    E (nv, k): coupling velocity map (qvel = E @ qvel[free]), constant for linear couplings.
-    own (n,) tuples of columns of E that only finger i moves (shared dofs are held still).
-    chain_qpos (p,) qpos indices of the hinge/slide joints of the tip chains (encoder noise goes
-    there).  free_qpos (k,) qpos indices of the independent dofs (configuration jitter).
+    q (nq,) the configuration (couplings applied).  E (nv, k), free (k,), own: from
+    :func:`finger_dofs`.  chain_dofs (p,) dof indices of the hinge/slide joints of the tip chains
+    and chain_qpos (p,) their qpos indices (encoder noise goes there).  free_qpos qpos indices of
+    the independent chain dofs (configuration jitter).
     """
 
     def __init__(self, hand, qpos):
         mj = hand.model
         q = hand.coupled_qpos(qpos)
-        for c in hand.couplings:
-            if any(abs(x) > 0 for x in c.coef[2:]):
-                raise ValueError(f"MODEL: coupling {c.name!r} is non-linear; traced probing needs linear couplings")
-        E, free = hand.coupling_matrix(q)
-        owner = {}
-        for i, dofs in enumerate(hand.tip_dofs):
-            for j in dofs:
-                owner.setdefault(j, set()).add(i)
-        own = tuple(tuple(k for k, f in enumerate(free) if owner.get(int(f), set()) == {i}) for i in range(hand.n))
+        E, free, own = finger_dofs(hand, q)
         for i, cols in enumerate(own):
             if len(cols) < 3:
                 raise ValueError(f"tips: finger {hand.tip_names[i]!r} has {len(cols)} own dofs; following an object twist with rolling contact needs >= 3")
@@ -248,9 +258,21 @@ class ProbeSetup:
         self.E = E
         self.free = free
         self.own = own
+        self.chain_dofs = np.asarray(chain, int)
         self.chain_qpos = dof_qpos[chain]
         self.free_qpos = np.asarray([dof_qpos[f] for f in free if int(f) in chain], int)
-        self.free_chain = np.asarray([k for k, f in enumerate(free) if int(f) in chain], int)
+
+
+def tip_jacobians(hand, q):
+    """Tip poses (n, 4, 4) at q (nq,) and their twist Jacobians J (n, 6, nv), V_f,i = J_i qdot
+    (eq. 3's J_f(theta); MJX, world-origin convention)."""
+    import jax
+    import jax.numpy as jnp
+
+    zeros = jnp.zeros((hand.nv,), q.dtype)
+    poses, _ = hand.tip_kinematics(q, zeros)
+    J = jax.jacfwd(lambda qd: hand.tip_kinematics(q, qd)[1])(zeros)
+    return poses, J
 
 
 def coupled_qpos_traced(hand, q):
@@ -263,7 +285,7 @@ def coupled_qpos_traced(hand, q):
     return q
 
 
-def traced_qvel(hand, setup, q, s_local, Vo):
+def traced_qvel(hand, setup, q, s_local, Vo, kin=None):
     """Joint velocities that move every tip with the object, keeping rolling-with-twist contact.
 
     Each finger's contact material point (tip-local ``s_local[i]``) moves like the object point
@@ -275,6 +297,7 @@ def traced_qvel(hand, setup, q, s_local, Vo):
       hand: :class:`contactjax.hands.Hand`.  setup: :class:`ProbeSetup`.
       q: (nq,) configuration (couplings satisfied).  s_local: (n, 3) tip-local contact points.
       Vo: (m, 6) object twists [v; w] (world origin convention).
+      kin: optional ``tip_jacobians(hand, q)`` already computed by the caller.
     Returns:
       qvel (m, nv), poses (n, 4, 4) of the tips at q, and err (m,): the largest contact-point
       velocity mismatch |J_p,i qdot - v_o(p_i)| (m/s), ~1e-16 where the fingers can follow.
@@ -284,25 +307,19 @@ def traced_qvel(hand, setup, q, s_local, Vo):
 
     from ..linalg import spd_solve
 
-    nv = hand.nv
     dtype = Vo.dtype
-    zeros = jnp.zeros((nv,), dtype)
-    poses, _ = hand.tip_kinematics(q, zeros)
-    J = jax.jacfwd(lambda qd: hand.tip_kinematics(q, qd)[1])(zeros)  # (n, 6, nv): twist per qdot
+    poses, J = tip_jacobians(hand, q) if kin is None else kin
     E = jnp.asarray(setup.E, dtype)
     a = jnp.zeros((Vo.shape[0], E.shape[1]), dtype)
+    rows = []
     for i, cols in enumerate(setup.own):
         p = poses[i, :3, :3] @ s_local[i] + poses[i, :3, 3]
-        Jp = (J[i, :3] - hat(p) @ J[i, 3:]) @ E[:, list(cols)]  # (3, k_i): velocity of the point p
+        Jp = J[i, :3] - hat(p) @ J[i, 3:]  # (3, nv): velocity of the tip point p per qdot
         b = Vo[:, :3] - jnp.cross(p, Vo[:, 3:])  # (m, 3): v_o + w_o x p
-        G = Jp @ Jp.T
-        y, _ = jax.vmap(lambda bk, G=G: spd_solve(G, bk, 1e-12))(b)
-        a = a.at[:, list(cols)].set(y @ Jp)
+        rows.append((Jp, b))
+        A = Jp @ E[:, list(cols)]  # (3, k_i)
+        y, _ = jax.vmap(lambda bk, G=A @ A.T: spd_solve(G, bk, 1e-12))(b)
+        a = a.at[:, list(cols)].set(y @ A)
     qvel = a @ E.T
-    err = jnp.zeros((Vo.shape[0],), dtype)
-    for i in range(hand.n):
-        p = poses[i, :3, :3] @ s_local[i] + poses[i, :3, 3]
-        Jp = J[i, :3] - hat(p) @ J[i, 3:]
-        b = Vo[:, :3] - jnp.cross(p, Vo[:, 3:])
-        err = jnp.maximum(err, safe_norm(qvel @ Jp.T - b))
+    err = jnp.max(jnp.stack([safe_norm(qvel @ Jp.T - b) for Jp, b in rows]), 0)
     return qvel, poses, err
