@@ -330,12 +330,20 @@ def identify(
     Returns:
       :class:`Solution`.  jit- and vmap-able (vmap over leading batch axes of poses/twists/init).
     """
+    cfg, tips, dtype = _configure(tips, poses, twists, contact, method, init, max_iter, n_starts, start_iter, xtol, ftol)
+    init = None if init is None else jnp.asarray(init, dtype)
+    ls = None if length_scale is None else jnp.asarray(length_scale, dtype)
+    poses, twists = jnp.asarray(poses, dtype), jnp.asarray(twists, dtype)
+    return _identify_jit(cfg, tips, poses, twists, init, ls)
+
+
+def _configure(tips, poses, twists, contact, method, init, max_iter, n_starts, start_iter, xtol, ftol):
+    """Validate one grasp's inputs; (static _Config, tips cast to the working dtype, dtype)."""
     model = get_model(contact)
     method = _resolve_method(model, method)
     poses = jnp.asarray(poses)
     twists = jnp.asarray(twists)
     dtype = jnp.result_type(poses.dtype, twists.dtype, float)
-    poses, twists = poses.astype(dtype), twists.astype(dtype)
     tips, m, n = _validate(tips, poses, twists, model, init)
     if m < min_samples(n, model, method):
         raise ValueError(
@@ -345,10 +353,7 @@ def identify(
     xtol = (1e-9 if dtype == jnp.float64 else 3e-6) if xtol is None else float(xtol)
     ftol = (1e-12 if dtype == jnp.float64 else 1e-7) if ftol is None else float(ftol)
     cfg = _Config(model, method, int(max_iter), int(n_starts), int(start_iter), xtol, ftol, max(1e-10, 100.0 * eps))
-    init = None if init is None else jnp.asarray(init, dtype)
-    tips = cast_surfaces(tips, dtype)
-    ls = None if length_scale is None else jnp.asarray(length_scale, dtype)
-    return _identify_jit(cfg, tips, poses, twists, init, ls)
+    return cfg, cast_surfaces(tips, dtype), dtype
 
 
 class _Config(NamedTuple):
@@ -364,21 +369,25 @@ class _Config(NamedTuple):
     rcond_tol: float
 
 
-@partial(jax.jit, static_argnums=0)
-def _identify_jit(cfg: _Config, tips, poses, twists, init, length_scale) -> Solution:
-    model, method = cfg.model, cfg.method
-    max_iter, n_starts, start_iter, xtol, ftol, rcond_tol = cfg.max_iter, cfg.n_starts, cfg.start_iter, cfg.xtol, cfg.ftol, cfg.rcond_tol
-    m, n = poses.shape[:2]
+def _prepare(tips, poses, twists, length_scale):
+    """One grasp: (finite, poses, twists, Measurements).  Non-finite input is replaced by
+    harmless stand-ins (no NaN reaches any arithmetic) and flagged by ``finite``."""
+    n = poses.shape[1]
     dtype = poses.dtype
-    eps = float(jnp.finfo(dtype).eps)
-
-    # non-finite input: compute on harmless stand-ins (no NaN can reach any arithmetic), flag.
     finite = jnp.all(jnp.isfinite(poses)) & jnp.all(jnp.isfinite(twists))
     eye = jnp.broadcast_to(jnp.eye(4, dtype=dtype), poses.shape)
     stand_in = eye.at[..., :3, 3].set(jnp.eye(n, 3, dtype=dtype)[None] * 0.05)
     poses_c = jnp.where(finite, poses, stand_in)
     twists_c = jnp.where(finite, twists, 0.0)
-    meas = prepare(poses_c, twists_c, length_scale)
+    return finite, poses_c, twists_c, prepare(poses_c, twists_c, length_scale)
+
+
+@partial(jax.jit, static_argnums=0)
+def _identify_jit(cfg: _Config, tips, poses, twists, init, length_scale) -> Solution:
+    model, method = cfg.model, cfg.method
+    max_iter, n_starts, start_iter, xtol, ftol = cfg.max_iter, cfg.n_starts, cfg.start_iter, cfg.xtol, cfg.ftol
+    n = poses.shape[1]
+    finite, poses_c, twists_c, meas = _prepare(tips, poses, twists, length_scale)
     nd_tips = jax.lax.stop_gradient(tips)
     nd_meas = jax.lax.stop_gradient(meas)
     if init is None:
@@ -397,6 +406,20 @@ def _identify_jit(cfg: _Config, tips, poses, twists, init, length_scale) -> Solu
     else:
         anchors = tuple(t.anchor_from_u(init[i]) for i, t in enumerate(nd_tips))
     state = _lm(model, method, nd_tips, nd_meas, anchors, max_iter, xtol, ftol)
+    return _finish(cfg, tips, poses_c, twists_c, finite, meas, state)
+
+
+def _finish(cfg: _Config, tips, poses_c, twists_c, finite, meas, state: _LMState, per_sample=None) -> Solution:
+    """One grasp's :class:`Solution` from the final LM state (anchors, J^T J, flags): points,
+    frames, cost, covariances, object twist, status; differentiable in (tips, meas) through
+    the implicit function theorem.  Shared by ``identify`` and ``batch.identify_batch``, which
+    passes ``per_sample`` = (cost, object twist (m, 6)) computed structure-of-arrays."""
+    model, method, rcond_tol = cfg.model, cfg.method, cfg.rcond_tol
+    m, n = poses_c.shape[:2]
+    dtype = poses_c.dtype
+    eps = float(jnp.finfo(dtype).eps)
+    nd_tips = jax.lax.stop_gradient(tips)
+    nd_meas = jax.lax.stop_gradient(meas)
     anchors = jax.lax.stop_gradient(state.anchors)
     A, deficient = state.A, state.deficient  # J^T J at the final anchors (delta = 0)
     if not any(j >= 3 for j in model.free):
@@ -407,8 +430,11 @@ def _identify_jit(cfg: _Config, tips, poses, twists, init, length_scale) -> Solu
     # --- the solution as a differentiable function of (tips, meas) ------------------------
     delta = _ift_delta(model, method, tips, meas, anchors)
     s, F = contact_geometry(tips, anchors, delta, True)  # (n, 3), (n, 3, 3)
-    e, _ = residual(model, method, tips, anchors, delta, meas)
-    cost = jnp.sum(e * e)
+    if per_sample is None:
+        e, _ = residual(model, method, tips, anchors, delta, meas)
+        cost = jnp.sum(e * e)
+    else:
+        cost = per_sample[0]
     # information scale of this grasp: data energy over the squared tip sizes, so that an
     # information matrix that vanishes (no motion carries information about u) reads as singular
     tip_size = jnp.min(jnp.stack([t.size() for t in nd_tips]))
@@ -428,7 +454,7 @@ def _identify_jit(cfg: _Config, tips, poses, twists, init, length_scale) -> Solu
     covs = [local_covariances(t, a, u[i], cov[2 * i : 2 * i + 2, 2 * i : 2 * i + 2], R0[i], 1e3 * eps) for i, (t, a) in enumerate(zip(nd_tips, anchors))]
     point_cov, u_cov = jnp.stack([c[0] for c in covs]), jnp.stack([c[1] for c in covs])
 
-    Vo = object_twist(model, tips, anchors, delta, meas)
+    Vo = object_twist(model, tips, anchors, delta, meas) if per_sample is None else per_sample[1]
     contact_velocity = Vo[:, None, :] - twists_c
 
     degenerate = jnp.any(deficient) | (rcond < rcond_tol)

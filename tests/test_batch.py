@@ -1,0 +1,134 @@
+"""The structure-of-arrays batch solver (contactjax.batch) against the per-grasp engine.
+
+Oracles: the analytic cost and gradient against the closed-form residual and its autodiff
+gradient (fresh random, noisy data); the variable-projection Gauss-Newton matrix against the
+exact J^T J where the residual vanishes; identify_batch against jax.vmap(identify), field by
+field, on a batch that mixes exact, noisy, non-finite and degenerate grasps.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import contactjax as cj
+from contactjax import batch as B
+from contactjax import residual as R
+from contactjax import solve as S
+from contactjax.synth import random_grasp
+
+pytestmark = pytest.mark.xdist_group("batch")
+RT = cj.get_model("rolling-twist")
+
+
+def _grasps(tips, n_grasps, seed, m=8, **kw):
+    keys = jax.random.split(jax.random.PRNGKey(seed), n_grasps)
+    return jax.jit(jax.vmap(lambda k: random_grasp(k, tips, m, **kw)))(keys)
+
+
+def test_linearization_matches_autodiff(dtype="float64"):
+    """cost = L (eq. 9) and g = grad L / 2 exactly; Kaufman's Gauss-Newton matrix equals the
+    exact J^T J at the truth of exact data and stays within O(residual) of it elsewhere.
+    Mixed tip shapes (sphere, ellipsoid, capsule): the chart columns come from each surface.
+    (float64 only, for the compile budget; float32 runs end to end below.)"""
+    dt = jnp.dtype(dtype)
+    tips64 = [cj.Sphere.create(0.011), cj.Ellipsoid.create((0.009, 0.012, 0.014)), cj.Capsule.create(0.009, 0.01)]
+    seed = int(np.random.default_rng().integers(1 << 30))  # fresh inputs every run
+    tips = cj.geometry.cast_surfaces(tips64, dt)
+    tol = 1e-10 if dt == jnp.float64 else 2e-4
+
+    def lin_both(g, u):
+        meas = jax.vmap(R.prepare)(g.poses.astype(dt), g.twists.astype(dt))
+        anchors = tuple(jax.vmap(t.anchor_from_u)(u[:, i].astype(dt)) for i, t in enumerate(tips))
+        c, gg, A, d, _ = B._linearized(tips, anchors, B._soa(meas), 1e-5)
+
+        def ref(mz, anc):
+            f = lambda df: R.objective(RT, "closed", tips, anc, df.reshape(-1, 2), mz)  # noqa: E731
+            z = jnp.zeros((6,), dt)
+            _, _, A_exact, _ = S._linearized(RT, "closed", tips, anc, mz, 3, dt)
+            return f(z), jax.grad(f)(z) / 2, A_exact
+
+        c2, g2, A2 = jax.vmap(ref)(meas, anchors)
+        return c, gg.T, jnp.moveaxis(A, -1, 0), c2, g2, A2
+
+    noisy = _grasps(tips64, 6, seed, twist_noise=0.02)
+    c, g, A, c2, g2, A2 = jax.jit(lin_both)(noisy, noisy.true_u + 0.05)
+    np.testing.assert_allclose(c, c2, rtol=tol)
+    np.testing.assert_allclose(g, g2, rtol=50 * tol, atol=50 * tol * float(jnp.max(jnp.abs(g2))))
+    rel = float(jnp.max(jnp.abs(A - A2)) / jnp.max(jnp.abs(A2)))
+    assert rel < 0.05, rel  # away from a zero residual: Kaufman's matrix, O(residual) apart
+
+    exact = _grasps(tips64, 6, seed + 1)
+    _, _, A, c2, _, A2 = jax.jit(lin_both)(exact, exact.true_u)
+    assert float(jnp.max(c2)) < (1e-20 if dt == jnp.float64 else 1e-8)
+    np.testing.assert_allclose(A, A2, rtol=100 * tol, atol=100 * tol * float(jnp.max(jnp.abs(A2))))
+
+
+@pytest.fixture(scope="module")
+def mixed_batch():
+    """12 grasps (float64): 8 exact, 2 noisy, one with a NaN twist, one with collinear contacts."""
+    tips = [cj.Sphere.create(0.012) for _ in range(3)]
+    seed = int(np.random.default_rng().integers(1 << 30))
+    ex = _grasps(tips, 8, seed)
+    no = _grasps(tips, 2, seed + 1, twist_noise=0.02)
+    co = _grasps(tips, 2, seed + 2, collinear=True, pose_jitter=(0.0, 0.0))
+    cat = jax.tree_util.tree_map(lambda a, b, c: jnp.concatenate([a, b, c]), ex, no, co)
+    twists = cat.twists.at[10, 3, 1, 4].set(jnp.nan)  # grasp 10: non-finite input
+    init = cat.true_u + 0.1
+    sb = cj.identify_batch(tips, cat.poses, twists, init, max_iter=12, chunk=5)  # 3 blocks, padded
+    sv = jax.jit(jax.vmap(lambda p, v, u: cj.identify(tips, p, v, init=u, method="closed", max_iter=12)))(cat.poses, twists, init)
+    return cat, sb, sv
+
+
+def test_identify_batch_matches_vmapped_identify(mixed_batch):
+    g, sb, sv = mixed_batch
+    st_b, st_v = np.asarray(sb.status), np.asarray(sv.status)
+    assert (st_b[:8] == cj.Status.CONVERGED).all() and (st_v[:8] == cj.Status.CONVERGED).all()
+    assert st_b[10] == st_v[10] == cj.Status.NONFINITE_INPUT
+    assert st_b[11] == st_v[11] == cj.Status.DEGENERATE
+    assert np.isnan(np.asarray(sb.point[10])).all()  # flagged and NaN, never a silent number
+    ok = np.r_[0:10]
+    # exact grasps: both at the truth; noisy ones: the same minimum
+    np.testing.assert_allclose(sb.point_local[:8], g.true_point_local[:8], atol=1e-12)
+    for name, atol in [("point", 1e-9), ("normal", 1e-7), ("point_local", 1e-9), ("object_twist", 1e-7),
+                       ("contact_velocity", 1e-7)]:
+        np.testing.assert_allclose(getattr(sb, name)[ok], getattr(sv, name)[ok], atol=atol, err_msg=name)
+    np.testing.assert_allclose(sb.cost[ok], sv.cost[ok], rtol=1e-6, atol=1e-24)
+    # covariances sigma^2 (J^T J)^-1, sigma^2 = cost / dof: the information matrices agree where
+    # the residual vanishes (compared as cov / cost, since there the cost is rounding noise) and
+    # are O(residual) apart on noisy data
+    unit = lambda s: np.asarray(s.cov[:8]) / np.asarray(s.cost[:8])[:, None, None]  # noqa: E731
+    np.testing.assert_allclose(unit(sb), unit(sv), rtol=1e-5)
+    pc = np.asarray(sv.point_cov[8:10])
+    np.testing.assert_allclose(sb.point_cov[8:10], pc, rtol=0.05, atol=0.05 * np.abs(pc).max())
+    assert (np.asarray(sb.iterations)[:10] <= 12).all()
+    # the object twist is the truth on exact data
+    np.testing.assert_allclose(sb.object_twist[:8], g.object_twist[:8], atol=1e-10)
+
+
+def test_identify_batch_float32_converges():
+    tips = [cj.Sphere.create(0.012) for _ in range(3)]
+    g = _grasps(tips, 16, int(np.random.default_rng().integers(1 << 30)), m=10)
+    f32 = lambda x: x.astype(jnp.float32)  # noqa: E731
+    sol = cj.identify_batch(tips, f32(g.poses), f32(g.twists), f32(g.true_u + 0.1), max_iter=10)
+    assert sol.point.dtype == jnp.float32
+    assert (np.asarray(sol.status) == cj.Status.CONVERGED).mean() >= 15 / 16
+    assert float(jnp.max(jnp.abs(sol.point_local - g.true_point_local))) < 1e-6
+
+
+@pytest.mark.parametrize(
+    "what,kw,msg",
+    [
+        ("poses", dict(poses=np.zeros((4, 8, 3, 4))), "poses"),
+        ("twists", dict(twists=np.zeros((4, 8, 3, 5))), "twists"),
+        ("init", dict(init=np.zeros((4, 2, 2))), "init"),
+        ("chunk", dict(chunk=0), "chunk"),
+    ],
+)
+def test_identify_batch_bad_input_names_the_argument(what, kw, msg):
+    tips = [cj.Sphere.create(0.012) for _ in range(3)]
+    args = dict(poses=np.broadcast_to(np.eye(4), (4, 8, 3, 4, 4)), twists=np.zeros((4, 8, 3, 6)), init=np.zeros((4, 3, 2)))
+    chunk = kw.pop("chunk", -1)
+    args.update(kw)
+    with pytest.raises(ValueError, match=msg):
+        cj.identify_batch(tips, args["poses"], args["twists"], args["init"], chunk=chunk)
