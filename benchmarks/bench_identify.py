@@ -1,7 +1,9 @@
 """Batch identification throughput: contactjax vs scipy.optimize.least_squares, same run.
 
 Problem: n = 3 spherical tips, m = 10 samples, rolling with twist, given init (true u + 0.1 rad),
-a fixed 10 Levenberg-Marquardt iterations.  For each batch size, dtype and residual method:
+at most 10 Levenberg-Marquardt iterations.  Methods: ``batch`` = ``identify_batch`` (structure of
+arrays; the batch stops once every grasp has converged), ``closed``/``generic`` =
+``jax.vmap(identify)`` with that residual (a fixed 10 iterations, masked).  For each batch size, dtype and residual method:
 compile time (first call) and warm throughput (best of a few calls).  The baseline is a
 straightforward NumPy residual (eq. 7 with an explicit stacked J~ and lstsq per sample) solved
 per grasp by scipy.optimize.least_squares, timed on a few grasps in the same run.
@@ -66,7 +68,7 @@ def main(argv=None):
     ap.add_argument("--max-batch", type=int, default=65536)
     ap.add_argument("--min-batch", type=int, default=1)
     ap.add_argument("--scipy-grasps", type=int, default=20)
-    ap.add_argument("--methods", default="closed,generic")
+    ap.add_argument("--methods", default="batch,closed,generic", help="batch (identify_batch), closed, generic (vmap(identify))")
     ap.add_argument("--dtypes", default="float32,float64")
     ap.add_argument("--batches", default="1,16,256,1024,4096,16384,65536", help="comma-separated batch sizes")
     a = ap.parse_args(argv)
@@ -92,7 +94,10 @@ def main(argv=None):
         for dtype in a.dtypes.split(","):
             dt = jnp.dtype(dtype)
             tips = [cj.Sphere(jnp.asarray(0.012, dt), jnp.zeros(3, dt)) for _ in range(n)]
-            f = jax.jit(jax.vmap(lambda p, v, i: cj.identify(tips, p, v, init=i, method=method, max_iter=10)))
+            if method == "batch":  # structure-of-arrays identify_batch (its own jit and blocks)
+                f = lambda p, v, i, tips=tips: cj.identify_batch(tips, p, v, i, max_iter=10)  # noqa: E731
+            else:
+                f = jax.jit(jax.vmap(lambda p, v, i: cj.identify(tips, p, v, init=i, method=method, max_iter=10)))
             for B in batches:
                 P, V, U = (tile(x, B).astype(dt) for x in (g.poses, g.twists, g.true_u))
                 U = U + 0.1

@@ -4,6 +4,8 @@ Problem (as bench_identify): n = 3 spherical tips (12 mm), m = 10 exact samples,
 twist, started at the true u + 0.1 rad.  Solvers:
 
 * contactjax ``identify`` (closed-form residual, fixed 10 LM iterations, vmapped);
+* contactjax ``identify_batch`` (the same problem structure-of-arrays, analytic
+  variable-projection Jacobian, at most 10 iterations: the batch stops once all have converged);
 * ``optimistix.LevenbergMarquardt`` under ``jax.vmap`` on *the same residual*
   (``contactjax.residual.residual`` with the chart anchored at the global u, so autodiff gives
   its Jacobian in u), tolerance-terminated (a vmapped while loop: it runs as long as the slowest
@@ -65,7 +67,7 @@ def main(argv=None):
     print(f"scipy.optimize.least_squares (NumPy residual, per grasp): {rate_scipy:.1f} identifications/s")
     model = get_model("rolling-twist")
     rows = []
-    print(f"{'solver':<12}{'dtype':<9}{'batch':>7}{'compile s':>11}{'ident/s':>12}{'x scipy':>10}{'cj/optx':>9}{'max err m':>11}{'steps':>7}")
+    print(f"{'solver':<12}{'dtype':<9}{'batch':>7}{'compile s':>11}{'ident/s':>12}{'x scipy':>10}{'x optx':>9}{'max err m':>11}{'steps':>7}")
     # float64 first; float32 then runs with x64 off, as a float32 user would (optimistix's LM
     # otherwise mixes in float64 damping terms and lineax refuses the mixed structure)
     for dtype in sorted(a.dtypes.split(","), key=lambda d: d != "float64"):
@@ -88,23 +90,31 @@ def main(argv=None):
 
         f_cj = jax.jit(jax.vmap(lambda p, v, i, tips=tips: cj.identify(tips, p, v, init=i, method="closed", max_iter=10).point_local))
         f_ox = jax.jit(jax.vmap(optx_one))
+
+        def f_cb(p, v, i, tips=tips):
+            s = cj.identify_batch(tips, p, v, i, max_iter=10)
+            return s.point_local, s.iterations
+
         for B in batches:
             P, V, U, S = (tile(x, B).astype(dt) for x in (g.poses, g.twists, g.true_u, g.true_point_local))
             U0 = U + 0.1
             nrep = 3 if B >= 4096 else 5
             pl, tc_cj, t_cj = _time(f_cj, P, V, U0, reps=nrep)
             err_cj = float(jnp.max(jnp.abs(pl - S)))
+            (pb, its), tc_cb, t_cb = _time(f_cb, P, V, U0, reps=nrep)
+            err_cb = float(jnp.max(jnp.abs(pb - S)))
             (uy, steps), tc_ox, t_ox = _time(f_ox, P, V, U0, reps=nrep)
             pts = jnp.stack([jax.vmap(tips[i].point)(uy[:, i]) for i in range(n)], 1)
             err_ox = float(jnp.max(jnp.abs(pts - S)))
-            r_cj, r_ox = B / t_cj, B / t_ox
-            for name, tc, r, err, st in (("contactjax", tc_cj, r_cj, err_cj, 10), ("optimistix", tc_ox, r_ox, err_ox, float(jnp.max(steps)))):
+            r_cj, r_ox, r_cb = B / t_cj, B / t_ox, B / t_cb
+            for name, tc, r, err, st in (("contactjax", tc_cj, r_cj, err_cj, 10), ("cj-batch", tc_cb, r_cb, err_cb, float(jnp.max(its))),
+                                         ("optimistix", tc_ox, r_ox, err_ox, float(jnp.max(steps)))):
                 rows.append(dict(solver=name, dtype=dtype, batch=B, compile_s=tc, rate=r, vs_scipy=r / rate_scipy,
-                                 cj_over_optx=r_cj / r_ox, max_err=err, steps=st))
-                print(f"{name:<12}{dtype:<9}{B:>7}{tc:>11.2f}{r:>12.0f}{r / rate_scipy:>10.0f}{r_cj / r_ox:>9.2f}{err:>11.1e}{st:>7.0f}")
+                                 cj_over_optx=r / r_ox, max_err=err, steps=st))
+                print(f"{name:<12}{dtype:<9}{B:>7}{tc:>11.2f}{r:>12.0f}{r / rate_scipy:>10.0f}{r / r_ox:>9.2f}{err:>11.1e}{st:>7.0f}")
                 sys.stdout.flush()
     save(a, dev, "bench_peers", f"optimistix {optx.__version__}; scipy in the same run: {rate_scipy:.1f} /s",
-         ["solver", "dtype", "batch", "compile s", "identifications/s", "x scipy", "contactjax / optimistix", "max err m", "steps"],
+         ["solver", "dtype", "batch", "compile s", "identifications/s", "x scipy", "x optimistix", "max err m", "steps"],
          [[r["solver"], r["dtype"], r["batch"], f"{r['compile_s']:.1f}", f"{r['rate']:,.0f}", f"{r['vs_scipy']:,.0f}",
            f"{r['cj_over_optx']:.2f}", f"{r['max_err']:.1e}", f"{r['steps']:.0f}"] for r in rows],
          dict(scipy_rate=rate_scipy, rows=rows))

@@ -23,11 +23,16 @@ step() {  # step NAME CMD...: run, keep its log, report its exit status and wall
   echo "== $name rc=$? $((SECONDS - t0)) s"
   tail -n 25 "$OUT/$name.log"
 }
-step peers python3 benchmarks/bench_peers.py --no-pin --batches 1,1024,65536 \
+# each step has its own time limit, so that one stuck step still leaves the others' numbers
+step identify timeout 200 python3 benchmarks/bench_identify.py --no-pin --methods batch,closed \
+  --batches 65536,1048576 --max-batch 1048576 --dtypes float32 --json "$OUT/gpu_identify.json" --markdown "$OUT/gpu.md"
+step peers timeout 200 python3 benchmarks/bench_peers.py --no-pin --batches 65536 \
   --dtypes float32,float64 --json "$OUT/gpu_peers.json" --markdown "$OUT/gpu.md"
-step observer python3 benchmarks/bench_observer.py --no-pin --batches 1,4096,32768 \
-  --chunk 32768 --dtypes float32,float64 --markdown "$OUT/gpu.md"
-step scaling python3 benchmarks/bench_scaling.py --no-pin --ns 3,5 --ms 10,40 \
-  --batches 65536 --json "$OUT/gpu_scaling.json" --markdown "$OUT/gpu.md"
-step study python3 -m contactjax.cli study benchmarks/study_gpu.toml --no-pin --out /tmp/study_gpu
+step observer timeout 100 python3 benchmarks/bench_observer.py --no-pin --batches 1,32768 \
+  --chunk 32768 --dtypes float32 --markdown "$OUT/gpu.md"
+step study timeout 100 python3 -m contactjax.cli study benchmarks/study_gpu.toml --no-pin --out /tmp/study_gpu
 cp /tmp/study_gpu/results.csv "$OUT/gpu_study.csv" 2>/dev/null
+if [ "${SCALING:-0}" = 1 ]; then
+  step scaling timeout 200 python3 benchmarks/bench_scaling.py --no-pin --ns 3,5 --ms 10,40 \
+    --batches 65536 --json "$OUT/gpu_scaling.json" --markdown "$OUT/gpu.md"
+fi
