@@ -322,14 +322,14 @@ def _where(c, x, y):
     return jnp.where(c.reshape(c.shape + (1,) * (x.ndim - 1)), x, y)  # batch first
 
 
-def _lm_batch(tips, data, meas, anchors, iters, xtol, ftol, rcond_tol):
-    """The Levenberg-Marquardt loop of solve._lm on the whole batch at once."""
+def _lm_batch(tips, data, floor, anchors, iters, xtol, ftol, rcond_tol):
+    """The Levenberg-Marquardt loop of solve._lm on the whole batch at once.  floor: (B,) cost at
+    which a grasp's residual is rounding noise."""
     n = len(tips)
     k2 = 2 * n
     dtype = data.d.dtype
     eps = jnp.finfo(dtype).eps
     size = jnp.repeat(jnp.stack([t.size() for t in tips]).astype(dtype), 2)[:, None]  # (2n, 1)
-    floor = (10 * eps) ** 2 * jax.vmap(_solve._data_energy)(meas)  # (B,)
 
     def step(s: _BatchState, _):
         D = [s.A[j, j] for j in range(k2)]
@@ -374,15 +374,35 @@ def _lm_batch(tips, data, meas, anchors, iters, xtol, ftol, rcond_tol):
     return s
 
 
+def _global_starts(cfg, tips, data, floor, poses0):
+    """The global search of identify (init=None) for the whole batch: the same n_starts joint
+    starts per grasp (solve._start_anchors: seeds on the side of each tip facing the grasp), all
+    B * n_starts start problems solved side by side for start_iter iterations, the best per
+    grasp kept.  Returns anchors (n arrays, batch first)."""
+    S = cfg.n_starts
+    B = floor.shape[0]
+    starts = jax.vmap(lambda p0: _solve._start_anchors(tips, S, p0))(poses0)  # n of (B, S, ...)
+    flat = tuple(a.reshape((B * S,) + a.shape[2:]) for a in starts)
+    rep = jax.tree_util.tree_map(lambda x: jnp.repeat(x, S, axis=-1), data)  # grasp b -> b*S .. b*S+S-1
+    runs = _lm_batch(tips, rep, jnp.repeat(floor, S), flat, cfg.start_iter, cfg.xtol, cfg.ftol, cfg.rcond_tol)
+    cost = runs.cost.reshape(B, S)
+    best = jnp.argmin(jnp.where(jnp.isfinite(cost), cost, jnp.inf), axis=1)
+    return tuple(a.reshape((B, S) + a.shape[1:])[jnp.arange(B), best] for a in runs.anchors)
+
+
 def _identify_block(cfg, tips, poses, twists, init, full):
     # not differentiable (the per-sample outputs come from the analytic kernel, which has no
     # implicit-function JVP): for gradients use jax.vmap(identify)
     tips, poses, twists, init = jax.lax.stop_gradient((tips, poses, twists, init))
     finite, poses_c, twists_c, meas = jax.vmap(lambda p, v: _solve._prepare(tips, p, v, None))(poses, twists)
     nd_tips, nd_meas = tips, meas
-    anchors = tuple(jax.vmap(t.anchor_from_u)(init[:, i]) for i, t in enumerate(nd_tips))
     data = _soa(nd_meas)
-    st = _lm_batch(nd_tips, data, nd_meas, anchors, cfg.max_iter, cfg.xtol, cfg.ftol, cfg.rcond_tol)
+    floor = (10 * jnp.finfo(poses.dtype).eps) ** 2 * jax.vmap(_solve._data_energy)(nd_meas)  # (B,)
+    if init is None:
+        anchors = _global_starts(cfg, nd_tips, data, floor, poses_c[:, 0])
+    else:
+        anchors = tuple(jax.vmap(t.anchor_from_u)(init[:, i]) for i, t in enumerate(nd_tips))
+    st = _lm_batch(nd_tips, data, floor, anchors, cfg.max_iter, cfg.xtol, cfg.ftol, cfg.rcond_tol)
     state = _solve._LMState(st.anchors, st.cost, jnp.moveaxis(st.g, -1, 0), jnp.moveaxis(st.A, -1, 0), st.deficient, st.lam, st.done, st.iters)
     if not full:
         return state
@@ -413,11 +433,15 @@ def _identify_batch_jit(cfg, tips, poses, twists, init, full, chunk):
         x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)], 0) if pad else x
         return x.reshape((nb, chunk) + x.shape[1:])
 
-    out = jax.lax.map(lambda a: _identify_block(cfg, tips, *a, full), (blocks(poses), blocks(twists), blocks(init)))
+    if init is None:
+        out = jax.lax.map(lambda a: _identify_block(cfg, tips, *a, None, full), (blocks(poses), blocks(twists)))
+    else:
+        out = jax.lax.map(lambda a: _identify_block(cfg, tips, *a, full), (blocks(poses), blocks(twists), blocks(init)))
     return jax.tree_util.tree_map(lambda x: x.reshape((nb * chunk,) + x.shape[2:])[:B], out)
 
 
-def identify_batch(tips, poses, twists, init, *, max_iter: int = 20, xtol=None, ftol=None, chunk: int | None = -1):
+def identify_batch(tips, poses, twists, init=None, *, max_iter: int = 20, n_starts: int = 32, start_iter: int = 12,
+                   xtol=None, ftol=None, chunk: int | None = -1):
     """Identify the contacts of a batch of grasps from given starts (rolling with twist).
 
     The same problem and result as ``jax.vmap(identify)(..., contact="rolling-twist",
@@ -427,11 +451,15 @@ def identify_batch(tips, poses, twists, init, *, max_iter: int = 20, xtol=None, 
     Args:
       tips: sequence of n fingertip surfaces (shared by the batch).
       poses: (B, m, n, 4, 4) fingertip poses.  twists: (B, m, n, 6) fingertip twists (world
-        convention).  init: (B, n, 2) starting global surface parameters u.
-      max_iter, xtol, ftol: as :func:`contactjax.identify`.  The batch stops iterating as soon
+        convention).  init: (B, n, 2) starting global surface parameters u, or ``None``: the
+        global multi-start search of :func:`contactjax.identify` (``n_starts`` starts per grasp,
+        ``start_iter`` iterations each, all B * n_starts solved side by side, the best kept),
+        then ``max_iter`` iterations from the best start.
+      max_iter, n_starts, start_iter, xtol, ftol: as :func:`contactjax.identify`.  The batch stops iterating as soon
         as every grasp has converged (per-grasp results are those of the full count).
       chunk: grasps per structure-of-arrays block (blocks run one after another); ``None``: one
-        block; default: 4096 on the CPU (cache-sized), one block on accelerators.
+        block; default: 4096 on the CPU (cache-sized; 4096 // n_starts grasps with init=None),
+        one block on accelerators.
     Returns:
       :class:`contactjax.Solution` with a leading batch axis B on every field.  Not
       differentiable (inputs are stop_gradient'ed); for gradients use ``jax.vmap(identify)``.
@@ -441,17 +469,19 @@ def identify_batch(tips, poses, twists, init, *, max_iter: int = 20, xtol=None, 
     """
     poses = jnp.asarray(poses)
     twists = jnp.asarray(twists)
-    init = jnp.asarray(init)
     if poses.ndim != 5 or poses.shape[-2:] != (4, 4):
         raise ValueError(f"poses: expected shape (B, m, n, 4, 4), got {poses.shape}")
     if twists.shape != poses.shape[:3] + (6,):
         raise ValueError(f"twists: expected shape {poses.shape[:3] + (6,)}, got {twists.shape}")
     B, m, n = poses.shape[:3]
-    if init.shape != (B, n, 2):
-        raise ValueError(f"init: expected shape ({B}, {n}, 2), got {init.shape}")
-    cfg, tips, dtype = _solve._configure(tips, poses[0], twists[0], "rolling-twist", "closed", None, max_iter, 1, 1, xtol, ftol)
+    if init is not None:
+        init = jnp.asarray(init)
+        if init.shape != (B, n, 2):
+            raise ValueError(f"init: expected shape ({B}, {n}, 2), got {init.shape}")
+    cfg, tips, dtype = _solve._configure(tips, poses[0], twists[0], "rolling-twist", "closed", None, max_iter, n_starts, start_iter, xtol, ftol)
     if chunk == -1:
-        chunk = 4096 if jax.default_backend() == "cpu" else None
+        chunk = (4096 if init is not None else max(1, 4096 // int(n_starts))) if jax.default_backend() == "cpu" else None
     elif chunk is not None and int(chunk) < 1:
         raise ValueError(f"chunk: expected a positive number of grasps or None, got {chunk}")
-    return _identify_batch_jit(cfg, tips, poses.astype(dtype), twists.astype(dtype), init.astype(dtype), True, None if chunk is None else int(chunk))
+    init = None if init is None else init.astype(dtype)
+    return _identify_batch_jit(cfg, tips, poses.astype(dtype), twists.astype(dtype), init, True, None if chunk is None else int(chunk))

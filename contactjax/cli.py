@@ -213,8 +213,15 @@ def cmd_identify(args):
     twists = twists[: W * K].reshape(W, K, n, 6)
     surfaces = hand.surfaces  # identify casts the surfaces to the data's dtype
     t1 = time.time()
-    ident = chunked_vmap(lambda p, v: identify(surfaces, p, v, model.free, n_starts=args.starts), chunk=min(W, 256))
-    sol = jax.tree_util.tree_map(np.asarray, ident(poses, twists))
+    if model.name == "rolling-twist" and W > 1:
+        # many windows, rolling with twist: the structure-of-arrays batch solver (same results)
+        from .batch import identify_batch
+
+        sol = identify_batch(surfaces, poses, twists, None, n_starts=args.starts)
+    else:
+        ident = chunked_vmap(lambda p, v: identify(surfaces, p, v, model.free, n_starts=args.starts), chunk=min(W, 256))
+        sol = ident(poses, twists)
+    sol = jax.tree_util.tree_map(np.asarray, sol)
     print(f"  identification: {time.time() - t1:.1f} s (compilation included)")
     starts = np.arange(W) * K
     out = dict(

@@ -106,14 +106,18 @@ def test_identify_batch_matches_vmapped_identify(mixed_batch):
     np.testing.assert_allclose(sb.object_twist[:8], g.object_twist[:8], atol=1e-10)
 
 
-def test_identify_batch_float32_converges():
+def test_identify_batch_global_search_float32():
+    """init=None (multi-start over the whole tips, all starts side by side) in float32 on fresh
+    random exact grasps: the truth to 1e-6 m on >= 15 of 16 (one program for both properties,
+    for the CI compile budget); chunk=5 splits the 16 grasps into padded blocks of 5 x 32 starts."""
     tips = [cj.Sphere.create(0.012) for _ in range(3)]
     g = _grasps(tips, 16, int(np.random.default_rng().integers(1 << 30)), m=10)
     f32 = lambda x: x.astype(jnp.float32)  # noqa: E731
-    sol = cj.identify_batch(tips, f32(g.poses), f32(g.twists), f32(g.true_u + 0.1), max_iter=10)
+    sol = cj.identify_batch(tips, f32(g.poses), f32(g.twists), None, chunk=5)
     assert sol.point.dtype == jnp.float32
-    assert (np.asarray(sol.status) == cj.Status.CONVERGED).mean() >= 15 / 16
-    assert float(jnp.max(jnp.abs(sol.point_local - g.true_point_local))) < 1e-6
+    err = np.abs(np.asarray(sol.point_local - g.true_point_local)).max((-1, -2))
+    assert (err < 1e-6).sum() >= 15, err
+    assert (np.asarray(sol.status)[err < 1e-6] == cj.Status.CONVERGED).all()
 
 
 @pytest.mark.parametrize(
