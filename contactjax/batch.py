@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 
 from . import solve as _solve
+from .linalg import back_substitution, cholesky, forward_substitution
 
 __all__ = ["identify_batch", "closed_system"]
 
@@ -61,48 +62,6 @@ def _sub(a, b):
 
 def _scale(a, s):
     return (a[0] * s, a[1] * s, a[2] * s)
-
-
-def _chol(A, k, floor):
-    """Unrolled Cholesky of a symmetric k x k matrix given as A[i][j] arrays (i >= j used).
-    Pivots below ``floor`` are clamped; returns (L rows, smallest unclamped pivot)."""
-    L = [[None] * k for _ in range(k)]
-    min_piv = None
-    for j in range(k):
-        s = A[j][j]
-        for p in range(j):
-            s = s - L[j][p] * L[j][p]
-        min_piv = s if min_piv is None else jnp.minimum(min_piv, s)
-        d = jnp.sqrt(jnp.maximum(s, floor))
-        L[j][j] = d
-        inv = 1.0 / d
-        for i in range(j + 1, k):
-            t = A[i][j]
-            for p in range(j):
-                t = t - L[i][p] * L[j][p]
-            L[i][j] = t * inv
-    return L, min_piv
-
-
-def _forward(L, b):
-    y = []
-    for i in range(len(L)):
-        t = b[i]
-        for p in range(i):
-            t = t - L[i][p] * y[p]
-        y.append(t / L[i][i])
-    return y
-
-
-def _backward(L, y):
-    k = len(L)
-    x = [None] * k
-    for i in reversed(range(k)):
-        t = y[i]
-        for p in range(i + 1, k):
-            t = t - L[p][i] * x[p]
-        x[i] = t / L[i][i]
-    return x
 
 
 def _max_diag(A, k):
@@ -165,9 +124,9 @@ def closed_system(p, G, V, ell, rcond_tol):
         for c in range(r + 1, 3):
             H[r][c] = H[c][r]
     scale = _max_diag(H, 3)
-    Lh, min_piv = _chol(H, 3, rcond_tol * scale)
+    Lh, min_piv = cholesky(H, rcond_tol * scale)
     deficient = (min_piv / scale) < rcond_tol  # (m, B)
-    w = tuple(_backward(Lh, _forward(Lh, [-b[0], -b[1], -b[2]])))
+    w = tuple(back_substitution(Lh, forward_substitution(Lh, [-b[0], -b[1], -b[2]])))
 
     cost = 0.0
     res, B1, Bi, Aw = [], [], [], []
@@ -213,14 +172,19 @@ def closed_system(p, G, V, ell, rcond_tol):
             return B1[i_row][c]
         return Bi[i_row][c] if f == i_row + 1 else None
 
-    g = []
-    for j in range(k2):
-        s = 0.0
-        for ir in range(n - 1):
-            cj = col(ir, j)
-            if cj is not None:
-                s = s + _dot(cj, res[ir])
-        g.append(s)
+    def bt(x):
+        """B^T x for x given as one 3-vector per block row (finger i >= 2): 2n entries."""
+        out = []
+        for j in range(k2):
+            s = 0.0
+            for ir in range(n - 1):
+                cj = col(ir, j)
+                if cj is not None:
+                    s = s + _dot(cj, x[ir])
+            out.append(s)
+        return out
+
+    g = bt(res)
     BtB = [[None] * k2 for _ in range(k2)]
     for j in range(k2):
         for jj in range(j + 1):
@@ -231,18 +195,9 @@ def closed_system(p, G, V, ell, rcond_tol):
                     s = s + _dot(a_, b_)
             BtB[j][jj] = s
     # A^T B (3 x 2n), then Y = Lw^-1 A^T B with A^T A = H / ell^2 = (Lh / ell)(Lh / ell)^T
-    AtB = []
-    for r in range(3):
-        row = []
-        for j in range(k2):
-            s = 0.0
-            for ir in range(n - 1):
-                cj = col(ir, j)
-                if cj is not None:
-                    s = s + _dot(Aw[ir][r], cj)
-            row.append(s * ell)  # scaled so that the factor of A^T A is Lh (saves 9 divisions)
-        AtB.append(row)
-    Y = [_forward(Lh, [AtB[0][j], AtB[1][j], AtB[2][j]]) for j in range(k2)]
+    # (scaled by ell so that the factor of A^T A is Lh itself)
+    AtB = [[x * ell for x in bt([Aw[ir][r] for ir in range(n - 1)])] for r in range(3)]
+    Y = [forward_substitution(Lh, [AtB[0][j], AtB[1][j], AtB[2][j]]) for j in range(k2)]
     A = [[None] * k2 for _ in range(k2)]
     for j in range(k2):
         for jj in range(j + 1):
@@ -339,8 +294,8 @@ def _lm_batch(tips, data, floor, anchors, iters, xtol, ftol, rcond_tol):
         M = [[s.A[j, jj] for jj in range(k2)] for j in range(k2)]
         for j in range(k2):
             M[j][j] = M[j][j] + s.lam * jnp.maximum(D[j], Dmax * 1e-9 + jnp.finfo(dtype).tiny)
-        L, _ = _chol(M, k2, eps * _max_diag(M, k2))
-        delta = jnp.stack(_backward(L, _forward(L, [-s.g[j] for j in range(k2)])))  # (2n, B)
+        L, _ = cholesky(M, eps * _max_diag(M, k2))
+        delta = jnp.stack(back_substitution(L, forward_substitution(L, [-s.g[j] for j in range(k2)])))  # (2n, B)
         delta = delta / jnp.maximum(1.0, jnp.max(jnp.abs(delta) / (0.5 * size), axis=0))
         trial = tuple(jax.vmap(tip.recenter)(a, delta[2 * i : 2 * i + 2].T) for i, (tip, a) in enumerate(zip(tips, s.anchors)))
         c_new, g_new, A_new, def_new, _ = _linearized(tips, trial, data, rcond_tol)

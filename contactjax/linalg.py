@@ -11,50 +11,62 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["cholesky", "cho_solve", "spd_solve", "spd_inverse", "small_spd_inverse", "small_spd_solve", "mgs_basis", "project_out"]
+__all__ = ["cholesky", "forward_substitution", "back_substitution", "cho_solve", "spd_solve", "spd_inverse", "small_spd_inverse", "small_spd_solve", "mgs_basis", "project_out"]
 
 
 def cholesky(A, floor):
     """Lower Cholesky factor of a symmetric (k, k) A, as a list of rows of scalars.
 
-    Pivots below ``floor`` (a scalar, e.g. ``eps * trace``) are clamped to it, so the factor is
-    always finite; ``min_pivot`` (the smallest unclamped pivot) tells the caller how close A is
-    to singular.  Returns ``(L, min_pivot)`` with ``L[i][j]`` scalars for j <= i.
+    ``A`` is a (k, k) array or a k x k nested list; its entries may be arrays of any common
+    shape (contactjax.batch passes (B,) entries, one per grasp).  Pivots below ``floor`` (a
+    scalar, e.g. ``eps * trace``) are clamped to it, so the factor is always finite;
+    ``min_pivot`` (the smallest unclamped pivot) tells the caller how close A is to singular.
+    Returns ``(L, min_pivot)`` with ``L[i][j]`` scalars for j <= i.
     """
-    k = A.shape[-1]
+    k = len(A)
     L = [[None] * k for _ in range(k)]
     min_piv = None
     for j in range(k):
-        s = A[j, j]
+        s = A[j][j]
         for p in range(j):
             s = s - L[j][p] * L[j][p]
         min_piv = s if min_piv is None else jnp.minimum(min_piv, s)
         d = jnp.sqrt(jnp.maximum(s, floor))
         L[j][j] = d
         for i in range(j + 1, k):
-            t = A[i, j]
+            t = A[i][j]
             for p in range(j):
                 t = t - L[i][p] * L[j][p]
             L[i][j] = t / d
     return L, min_piv
 
 
-def cho_solve(L, b):
-    """Solve (L L^T) x = b for a factor from :func:`cholesky`; b has shape (k,)."""
-    k = len(L)
-    y = [None] * k
-    for i in range(k):
+def forward_substitution(L, b):
+    """y = L^-1 b for a factor from :func:`cholesky`; b: k entries; returns a list."""
+    y = []
+    for i in range(len(L)):
         t = b[i]
         for p in range(i):
             t = t - L[i][p] * y[p]
-        y[i] = t / L[i][i]
+        y.append(t / L[i][i])
+    return y
+
+
+def back_substitution(L, y):
+    """x = L^-T y for a factor from :func:`cholesky`; y: k entries; returns a list."""
+    k = len(L)
     x = [None] * k
     for i in reversed(range(k)):
         t = y[i]
         for p in range(i + 1, k):
             t = t - L[p][i] * x[p]
         x[i] = t / L[i][i]
-    return jnp.stack(x)
+    return x
+
+
+def cho_solve(L, b):
+    """Solve (L L^T) x = b for a factor from :func:`cholesky`; b has shape (k,)."""
+    return jnp.stack(back_substitution(L, forward_substitution(L, b)))
 
 
 def spd_solve(A, b, rel_floor):

@@ -106,14 +106,15 @@ def test_identify_batch_matches_vmapped_identify(mixed_batch):
     np.testing.assert_allclose(sb.object_twist[:8], g.object_twist[:8], atol=1e-10)
 
 
-def test_identify_batch_global_search_float32():
-    """init=None (multi-start over the whole tips, all starts side by side) in float32 on fresh
-    random exact grasps: the truth to 1e-6 m on >= 15 of 16 (one program for both properties,
-    for the CI compile budget); chunk=5 splits the 16 grasps into padded blocks of 5 x 32 starts."""
+def test_identify_batch_float32():
+    """float32 end to end on fresh random exact grasps, started 0.1 rad off: the truth to 1e-6 m
+    and converged on >= 15 of 16.  (The global search, init=None, runs through the batch path in
+    tests/test_cli.py::test_identify_dlr_windows against MuJoCo C logs; one program per test for
+    the CI compile budget.)"""
     tips = [cj.Sphere.create(0.012) for _ in range(3)]
     g = _grasps(tips, 16, int(np.random.default_rng().integers(1 << 30)), m=10)
     f32 = lambda x: x.astype(jnp.float32)  # noqa: E731
-    sol = cj.identify_batch(tips, f32(g.poses), f32(g.twists), None, chunk=5)
+    sol = cj.identify_batch(tips, f32(g.poses), f32(g.twists), f32(g.true_u + 0.1), max_iter=10)
     assert sol.point.dtype == jnp.float32
     err = np.abs(np.asarray(sol.point_local - g.true_point_local)).max((-1, -2))
     assert (err < 1e-6).sum() >= 15, err
