@@ -32,8 +32,8 @@ def point_error(sol, g):
 def test_global_recovery_on_random_grasps(model, n):
     """init=None recovers contacts to 1e-6 m on >= 99 % of random well-conditioned grasps,
     or reports the configuration underdetermined where (refined) Table 1 says so."""
-    if n >= 4 and model != "rolling-twist" and SCALE < 2:
-        pytest.skip("n >= 4 for rolling/sliding runs at CONTACTJAX_TEST_SCALE >= 2 (CI-time budget: 60-100 s of compilation each)")
+    if ((n >= 4 and model != "rolling-twist") or n >= 5) and SCALE < 2:
+        pytest.skip("n >= 4 for rolling/sliding and n = 5 for rolling-twist run at CONTACTJAX_TEST_SCALE >= 2 (CI-time budget: 60-100 s of compilation each)")
     tips = tips_for(n)
     B = batch(40)  # CI size; RESULTS.md records the run at CONTACTJAX_TEST_SCALE=10 (B = 400)
     g = grasps(tips, B, model, seed=100 + n)
