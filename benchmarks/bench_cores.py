@@ -11,6 +11,7 @@ The one-core rate of the same program is measured first, alone, as the baseline 
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import subprocess
@@ -77,8 +78,8 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=4096, help="grasps per worker")
     ap.add_argument("--dtype", default="float32")
     ap.add_argument("--reps", type=int, default=5)
-    ap.add_argument("--worker", type=int, default=None, help=argparse_hidden())
-    ap.add_argument("--sync", default="", help=argparse_hidden())
+    ap.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--sync", default="", help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.worker is not None:
         return worker(a.worker, a.batch, a.dtype, a.reps, a.sync)
@@ -93,19 +94,12 @@ def main(argv=None):
     for r in rows:
         print(f"{r[0]:<24}{r[1]:>20}{r[2]:>12}{r[3]:>11}")
 
-    class _Dev:
-        platform, device_kind = "cpu", f"{len(cores)} cores"
+    from types import SimpleNamespace
 
     from _common import save
 
-    save(a, _Dev(), "bench_cores", f"identify_batch, n = 3, m = 10, +0.1 rad starts, {a.dtype}, {a.batch} grasps per worker",
+    save(a, SimpleNamespace(platform="cpu", device_kind=f"{len(cores)} cores"), "bench_cores", f"identify_batch, n = 3, m = 10, +0.1 rad starts, {a.dtype}, {a.batch} grasps per worker",
          ["cores", "identifications/s", "x one core", "max err m"], rows, dict(one=one, all=allc))
-
-
-def argparse_hidden():
-    import argparse
-
-    return argparse.SUPPRESS
 
 
 if __name__ == "__main__":

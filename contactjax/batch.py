@@ -270,11 +270,9 @@ class _BatchState(NamedTuple):
     iters: jax.Array  # (B,) int32
 
 
-def _where(c, x, y):
-    """Select per grasp: c (B,) against x, y whose batch axis is first or last."""
-    if x.ndim == 0 or x.shape[-1] == c.shape[0] and (x.ndim == 1 or x.shape[0] != c.shape[0]):
-        return jnp.where(c, x, y)  # batch last (or 1-D)
-    return jnp.where(c.reshape(c.shape + (1,) * (x.ndim - 1)), x, y)  # batch first
+def _where_first(c, x, y):
+    """Select per grasp, c (B,), for x, y whose batch axis is first (chart anchors)."""
+    return jnp.where(c.reshape(c.shape + (1,) * (x.ndim - 1)), x, y)
 
 
 def _lm_batch(tips, data, floor, anchors, iters, xtol, ftol, rcond_tol):
@@ -305,9 +303,10 @@ def _lm_batch(tips, data, floor, anchors, iters, xtol, ftol, rcond_tol):
         settled = ~accept & small_step & (s.lam <= 1.0)  # see solve._lm
         done = s.done | (accept & (small_step | stalled)) | settled | (s.cost <= floor)
         lam = jnp.where(accept, jnp.maximum(s.lam / 3.0, 1e-12), jnp.minimum(s.lam * 4.0, 1e12))
-        new = jax.tree_util.tree_map(
-            lambda x, y: _where(accept, x, y), (trial, c_new, g_new, A_new, def_new), (s.anchors, s.cost, s.g, s.A, s.deficient)
-        )
+        # anchors carry the batch first, the linearization's arrays (g, A, ...) last
+        anchors = jax.tree_util.tree_map(lambda x, y: _where_first(accept, x, y), trial, s.anchors)
+        rest = jax.tree_util.tree_map(lambda x, y: jnp.where(accept, x, y), (c_new, g_new, A_new, def_new), (s.cost, s.g, s.A, s.deficient))
+        new = (anchors, *rest)
         it = s.iters + jnp.where(s.done, 0, 1).astype(jnp.int32)
         return _BatchState(*new, lam, done, it), None
 
@@ -345,42 +344,39 @@ def _global_starts(cfg, tips, data, floor, poses0):
     return tuple(a.reshape((B, S) + a.shape[1:])[jnp.arange(B), best] for a in runs.anchors)
 
 
-def _identify_block(cfg, tips, poses, twists, init, full):
+def _identify_block(cfg, tips, poses, twists, init):
     # not differentiable (the per-sample outputs come from the analytic kernel, which has no
     # implicit-function JVP): for gradients use jax.vmap(identify)
     tips, poses, twists, init = jax.lax.stop_gradient((tips, poses, twists, init))
     finite, poses_c, twists_c, meas = jax.vmap(lambda p, v: _solve._prepare(tips, p, v, None))(poses, twists)
-    nd_tips, nd_meas = tips, meas
-    data = _soa(nd_meas)
-    floor = (10 * jnp.finfo(poses.dtype).eps) ** 2 * jax.vmap(_solve._data_energy)(nd_meas)  # (B,)
+    data = _soa(meas)
+    floor = (10 * jnp.finfo(poses.dtype).eps) ** 2 * jax.vmap(_solve._data_energy)(meas)  # (B,)
     if init is None:
-        anchors = _global_starts(cfg, nd_tips, data, floor, poses_c[:, 0])
+        anchors = _global_starts(cfg, tips, data, floor, poses_c[:, 0])
     else:
-        anchors = tuple(jax.vmap(t.anchor_from_u)(init[:, i]) for i, t in enumerate(nd_tips))
-    st = _lm_batch(nd_tips, data, floor, anchors, cfg.max_iter, cfg.xtol, cfg.ftol, cfg.rcond_tol)
+        anchors = tuple(jax.vmap(t.anchor_from_u)(init[:, i]) for i, t in enumerate(tips))
+    st = _lm_batch(tips, data, floor, anchors, cfg.max_iter, cfg.xtol, cfg.ftol, cfg.rcond_tol)
     state = _solve._LMState(st.anchors, st.cost, jnp.moveaxis(st.g, -1, 0), jnp.moveaxis(st.A, -1, 0), st.deficient, st.lam, st.done, st.iters)
-    if not full:
-        return state
     # the per-sample outputs from one more structure-of-arrays evaluation at the solution: cost
     # and the object twist V_o = V_f,1 + [p_1 x w; w] (centred; the rolling-with-twist joint at
     # finger 1's contact), the same least-squares twist as residual.object_twist
-    cost, _, _, _, (w, p1) = _linearized(nd_tips, st.anchors, data, cfg.rcond_tol)
+    cost, _, _, _, (w, p1) = _linearized(tips, st.anchors, data, cfg.rcond_tol)
     w, p1 = jnp.moveaxis(w, -1, 0), jnp.moveaxis(p1, -1, 0)  # (B, 3, m)
     V1 = jnp.moveaxis(data.V[0], -1, 0)  # (B, 6, m)
     om = V1[:, 3:] + w
-    v = V1[:, :3] + jnp.cross(p1, w, axis=1) - jnp.cross(om, jnp.moveaxis(nd_meas.center, 1, 2), axis=1)
+    v = V1[:, :3] + jnp.cross(p1, w, axis=1) - jnp.cross(om, jnp.moveaxis(meas.center, 1, 2), axis=1)
     Vo = jnp.moveaxis(jnp.concatenate([v, om], 1), 1, 2)  # (B, m, 6), world convention
     return jax.vmap(lambda f, p, v_, mz, s, c, vo: _solve._finish(cfg, tips, p, v_, f, mz, s, (c, vo)))(finite, poses_c, twists_c, meas, state, cost, Vo)
 
 
-@partial(jax.jit, static_argnums=(0, 5, 6))
-def _identify_batch_jit(cfg, tips, poses, twists, init, full, chunk):
+@partial(jax.jit, static_argnums=(0, 5))
+def _identify_batch_jit(cfg, tips, poses, twists, init, chunk):
     """Blocks of ``chunk`` grasps one after another (lax.map), each solved structure-of-arrays:
     the working set of a block stays in cache (on one CPU core a block of 32 768 ran ~3x slower
     per grasp than one of 4 096).  The batch is padded with copies of its last grasp."""
     B = poses.shape[0]
     if chunk is None or B <= chunk:
-        return _identify_block(cfg, tips, poses, twists, init, full)
+        return _identify_block(cfg, tips, poses, twists, init)
     nb = -(-B // chunk)
     pad = nb * chunk - B
 
@@ -389,9 +385,9 @@ def _identify_batch_jit(cfg, tips, poses, twists, init, full, chunk):
         return x.reshape((nb, chunk) + x.shape[1:])
 
     if init is None:
-        out = jax.lax.map(lambda a: _identify_block(cfg, tips, *a, None, full), (blocks(poses), blocks(twists)))
+        out = jax.lax.map(lambda a: _identify_block(cfg, tips, *a, None), (blocks(poses), blocks(twists)))
     else:
-        out = jax.lax.map(lambda a: _identify_block(cfg, tips, *a, full), (blocks(poses), blocks(twists), blocks(init)))
+        out = jax.lax.map(lambda a: _identify_block(cfg, tips, *a), (blocks(poses), blocks(twists), blocks(init)))
     return jax.tree_util.tree_map(lambda x: x.reshape((nb * chunk,) + x.shape[2:])[:B], out)
 
 
@@ -439,4 +435,4 @@ def identify_batch(tips, poses, twists, init=None, *, max_iter: int = 20, n_star
     elif chunk is not None and int(chunk) < 1:
         raise ValueError(f"chunk: expected a positive number of grasps or None, got {chunk}")
     init = None if init is None else init.astype(dtype)
-    return _identify_batch_jit(cfg, tips, poses.astype(dtype), twists.astype(dtype), init, True, None if chunk is None else int(chunk))
+    return _identify_batch_jit(cfg, tips, poses.astype(dtype), twists.astype(dtype), init, None if chunk is None else int(chunk))

@@ -26,12 +26,12 @@ def _grasps(tips, n_grasps, seed, m=8, **kw):
     return jax.jit(jax.vmap(lambda k: random_grasp(k, tips, m, **kw)))(keys)
 
 
-def test_linearization_matches_autodiff(dtype="float64"):
+def test_linearization_matches_autodiff():
     """cost = L (eq. 9) and g = grad L / 2 exactly; Kaufman's Gauss-Newton matrix equals the
     exact J^T J at the truth of exact data and stays within O(residual) of it elsewhere.
     Mixed tip shapes (sphere, ellipsoid, capsule): the chart columns come from each surface.
     (float64 only, for the compile budget; float32 runs end to end below.)"""
-    dt = jnp.dtype(dtype)
+    dt = jnp.dtype("float64")
     tips64 = [cj.Sphere.create(0.011), cj.Ellipsoid.create((0.009, 0.012, 0.014)), cj.Capsule.create(0.009, 0.01)]
     seed = int(np.random.default_rng().integers(1 << 30))  # fresh inputs every run
     tips = cj.geometry.cast_surfaces(tips64, dt)
