@@ -118,8 +118,11 @@ def _closed_one(p, V, ell, rcond_tol):
         def M(x, pi=pi, si=si):
             return (x + pi * (jnp.sum(pi * x) / ell2)) / si
 
-        # H = sum hat(d)^T M hat(d): column j is (M (d x e_j)) x d
-        H = H + jnp.stack([cross(M(cross(di, eye[j])), di) for j in range(3)], -1)
+        # H = sum hat(d)^T M hat(d) = sum (|d|^2 I - d d^T + c c^T) / s with c = (p / ell) x d
+        # (M = (I + p p^T / ell^2) / s; hat(d)^T p = p x d): outer products, a fifth of the
+        # program of the column-by-column form, so XLA compiles identify faster
+        ci = cross(pi, di) / ell
+        H = H + (jnp.sum(di * di) * eye - di[:, None] * di[None, :] + ci[:, None] * ci[None, :]) / si
         b = b + cross(M(gi), di)
         parts.append((pi, di, gi, si))
     w, rc = spd_solve(H, -b, rcond_tol)

@@ -3,7 +3,9 @@
 A study is a full-factorial sweep over *factors* (noise, number of samples m, motion amplitude,
 tip shape and size, object size, number of fingers, true vs assumed contact model, initial-guess
 error); every *cell* of the sweep runs ``grasps`` random grasps through one jitted, vmapped
-program: draw the grasp -> make its measurements -> :func:`contactjax.identify` -> errors
+program: draw the grasp -> make its measurements -> identify the batch
+(:func:`contactjax.identify_batch` for rolling with twist, else a vmapped
+:func:`contactjax.identify`; ``[study] solver = "vmap"`` uses the latter for all) -> errors
 against the truth.  Two sources of grasps:
 
 * ``source = "synth"``: :func:`contactjax.synth.random_grasp` (exact twist-level data about a
@@ -69,6 +71,11 @@ FACTORS = {
     "point_jitter_deg": (15.0, "float", ("hand",)),  # random contact points about the keyframe's
 }
 TIP_SHAPES = ("sphere", "ellipsoid", "capsule")
+# "batch": cells that assume rolling with twist are solved by contactjax.identify_batch (the
+# structure-of-arrays solver, 15-28x the grasps/s of the vmapped one on the CPU); other contact
+# models, and every cell with "vmap", by jax.vmap(contactjax.identify).  Both find the same
+# minimum (tests/test_batch.py); covariances are not part of a study's results.
+SOLVERS = ("batch", "vmap")
 CONTACTS = ("rolling-twist", "rolling", "sliding")
 METRICS = (
     "point_err_median_mm", "point_err_p90_mm", "normal_err_median_deg", "normal_err_p90_deg",
@@ -95,11 +102,12 @@ class StudyConfig:
     hand_tips: tuple = ()
     hand_keyframe: str = "grasp"
     hand_object: str = "object"
+    solver: str = "batch"
     path: str = field(default="", compare=False)
 
     def hash_of(self, cell: dict) -> str:
         """Identity of one cell's results: everything that changes them (not chunk or path)."""
-        key = dict(v=1, source=self.source, grasps=self.grasps, seed=self.seed, dtype=self.dtype, max_iter=self.max_iter,
+        key = dict(v=1, solver=self.solver, source=self.source, grasps=self.grasps, seed=self.seed, dtype=self.dtype, max_iter=self.max_iter,
                    n_starts=self.n_starts, hand=[self.hand_model and os.path.abspath(self.hand_model), list(self.hand_tips),
                                                  self.hand_keyframe], cell={k: cell[k] for k in sorted(cell)})
         return hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
@@ -150,7 +158,7 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
     if unknown:
         raise _err(f"unknown table(s) {sorted(unknown)}; expected [study], [hand], [base], [factors]")
     st = dict(raw.get("study", {}))
-    known = {"name", "source", "grasps", "chunk", "seed", "dtype", "max_iter", "n_starts", "success_mm"}
+    known = {"name", "source", "grasps", "chunk", "seed", "dtype", "max_iter", "n_starts", "success_mm", "solver"}
     if set(st) - known:
         raise _err(f"[study] unknown key(s) {sorted(set(st) - known)}")
     source = st.get("source", "synth")
@@ -166,6 +174,9 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
     dtype = st.get("dtype", "float64")
     if dtype not in ("float32", "float64"):
         raise _err(f"[study] dtype = {dtype!r}: must be float32 or float64")
+    solver = st.get("solver", "batch")
+    if solver not in SOLVERS:
+        raise _err(f"[study] solver = {solver!r}: must be one of {', '.join(map(repr, SOLVERS))}")
     success = st.get("success_mm", 1.0)
     if isinstance(success, bool) or not isinstance(success, (int, float)) or not success > 0:
         raise _err(f"[study] success_mm = {success!r}: must be a positive number")
@@ -210,7 +221,7 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
         name=str(st.get("name", os.path.splitext(os.path.basename(path))[0] or "study")), source=source,
         grasps=pos_int("grasps", 1024), chunk=pos_int("chunk", 1024), seed=int(st.get("seed", 0)), dtype=dtype,
         max_iter=pos_int("max_iter", 20), n_starts=pos_int("n_starts", 32), success_mm=float(success), base=base,
-        factors=factors, hand_model=hand_model, hand_tips=tips, hand_keyframe=keyframe, hand_object=obj, path=path,
+        factors=factors, hand_model=hand_model, hand_tips=tips, hand_keyframe=keyframe, hand_object=obj, solver=solver, path=path,
     )
 
 
@@ -281,7 +292,10 @@ def _errors(tips, sol, s_true):
 
 
 class _Program:
-    """The per-grasp function of one static configuration: f(params, index) -> dict."""
+    """The program of one static configuration: f(params, indices (b,)) -> dict of (b, ...)
+    per-grasp arrays.  Data flow: per grasp (vmapped) draw the grasp and make its measurements;
+    the whole batch identified at once (:func:`contactjax.identify_batch` or a vmapped
+    :func:`contactjax.identify`); per grasp (vmapped) the errors against the truth."""
 
     def __init__(self, cfg: StudyConfig, cell: dict, hand=None, setup=None, s0=None):
         self.cfg, self.cell, self.hand, self.setup, self.s0 = cfg, cell, hand, setup, s0
@@ -289,25 +303,50 @@ class _Program:
     def __call__(self, prm, idx):
         import jax
 
-        key = jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed), idx)
-        return self._synth(prm, key) if self.cfg.source == "synth" else self._hand(prm, key)
+        meas = jax.vmap(self._measure, in_axes=(None, 0))(prm, idx)
+        tips = self._tips(prm)
+        sol = self._identify(tips, meas["poses"], meas["twists"], meas.get("init"))
+        pe, ne = jax.vmap(lambda sl, st: _errors(tips, sl, st))(sol, meas["s_true"])
+        return dict(point_err=pe, normal_err=ne, status=sol.status, iterations=sol.iterations, infeasible=meas["infeasible"])
+
+    def _tips(self, prm):
+        if self.cfg.source == "synth":
+            return _tip_set(self.cell["tip_shape"], self.cell["fingers"], prm["tip_radius"])
+        return cast_surfaces(self.hand.surfaces, prm["omega"].dtype)
 
     def _identify(self, tips, poses, twists, init):
+        """poses (b, m, n, 4, 4), twists (b, m, n, 6), init (b, n, 2) or None (global search)."""
+        import jax
+
+        from .batch import identify_batch
         from .contact import get_model
         from .solve import identify
 
-        return identify(tips, poses, twists, get_model(self.cell["contact_assumed"]).free, init,
-                        max_iter=self.cfg.max_iter, n_starts=self.cfg.n_starts)
+        contact = get_model(self.cell["contact_assumed"]).free
+        if self.cfg.solver == "batch" and self.cell["contact_assumed"] == "rolling-twist":
+            return identify_batch(tips, poses, twists, init, max_iter=self.cfg.max_iter, n_starts=self.cfg.n_starts)
+        one = lambda p, v, u: identify(tips, p, v, contact, u, max_iter=self.cfg.max_iter, n_starts=self.cfg.n_starts)  # noqa: E731
+        return jax.vmap(one, in_axes=(0, 0, None if init is None else 0))(poses, twists, init)
+
+    def _measure(self, prm, idx):
+        import jax
+
+        key = jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed), idx)
+        return self._synth(prm, key) if self.cfg.source == "synth" else self._hand(prm, key)
 
     def _init(self, tips, s_true, prm, key):
         import jax
         import jax.numpy as jnp
 
-        if self.cell["init_error_deg"] == "global":
-            return None
         ang = jnp.deg2rad(prm["init_error_deg"])
         keys = jax.random.split(key, len(tips))
         return jnp.stack([t.to_u(_tilt(t, s_true[i], ang, keys[i])) for i, t in enumerate(tips)])
+
+    def _out(self, tips, poses, twists, s_true, prm, key, infeasible):
+        out = dict(poses=poses, twists=twists, s_true=s_true, infeasible=infeasible)
+        if self.cell["init_error_deg"] != "global":
+            out["init"] = self._init(tips, s_true, prm, key)
+        return out
 
     def _synth(self, prm, key):
         import jax
@@ -316,15 +355,12 @@ class _Program:
 
         c = self.cell
         dtype = prm["omega"].dtype
-        tips = _tip_set(c["tip_shape"], c["fingers"], prm["tip_radius"])
+        tips = self._tips(prm)
         k1, k2 = jax.random.split(key)
         g = random_grasp(k1, tips, c["m"], c["contact_true"], object_radius=prm["object_radius"],
                          omega_scale=prm["omega"], v_scale=prm["speed"], twist_noise=prm["twist_noise"],
                          pose_noise=(prm["pose_noise_rad"], prm["pose_noise_m"]), dtype=dtype)
-        sol = self._identify(tips, g.poses, g.twists, self._init(tips, g.true_point_local, prm, k2))
-        pe, ne = _errors(tips, sol, g.true_point_local)
-        return dict(point_err=pe, normal_err=ne, status=sol.status, iterations=sol.iterations,
-                    infeasible=jax.numpy.zeros((), bool))
+        return self._out(tips, g.poses, g.twists, g.true_point_local, prm, k2, jax.numpy.zeros((), bool))
 
     def _hand(self, prm, key):
         import jax
@@ -334,11 +370,9 @@ class _Program:
         g = hand_grasp(hand, st, self.s0, ks[0], prm["qpos_jitter"], prm["point_jitter_deg"])
         Vo = random_object_twists(ks[1], c["m"], g.centre, prm["omega"], prm["speed"])
         poses, twists, err = hand_measure(hand, st, g, Vo, ks[2], prm["qpos_noise"], prm["qvel_noise"])
-        sol = self._identify(g.tips, poses, twists, self._init(g.tips, g.s_true, prm, ks[3]))
-        pe, ne = _errors(g.tips, sol, g.s_true)
         scale = prm["omega"] * 0.05 + prm["speed"]  # m/s: the motion's speed at a 5 cm lever
-        return dict(point_err=pe, normal_err=ne, status=sol.status, iterations=sol.iterations,
-                    infeasible=jax.numpy.max(err) > 1e-6 * jax.numpy.maximum(scale, 1e-12))
+        infeasible = jax.numpy.max(err) > 1e-6 * jax.numpy.maximum(scale, 1e-12)
+        return self._out(g.tips, poses, twists, g.s_true, prm, ks[3], infeasible)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -499,9 +533,9 @@ class _Runner:
                 raise _err(f"[hand] {e}") from None
 
     def program(self, cell):
-        """The chunk program of this cell's static configuration: ``shard_map`` of the vmapped
-        per-grasp function over the mesh (each device runs it on its own shard of grasp indices;
-        no communication), compiled once for all devices."""
+        """The chunk program of this cell's static configuration: ``shard_map`` of the batch
+        program (:class:`_Program`) over the mesh (each device runs it on its own shard of grasp
+        indices; no communication), compiled once for all devices."""
         import jax
         from jax.sharding import PartitionSpec
 
@@ -513,7 +547,7 @@ class _Runner:
         key = _static_key(cell)
         if key not in self._progs:
             prog = _Program(self.cfg, cell, self.hand, self.setup, self.s0)
-            body = jax.vmap(prog, in_axes=(None, 0))
+            body = prog  # batched over the shard's grasp indices inside
             try:  # the solver's scan carries start replicated and become per-device: skip the check
                 sm = shard_map(body, mesh=self.mesh, in_specs=(PartitionSpec(), PartitionSpec("grasps")),
                                out_specs=PartitionSpec("grasps"), check_vma=False)

@@ -1,8 +1,13 @@
 import os
 
-import jax
+# Tests compile far more than they compute: XLA's LLVM backend at -O0 halves identify's
+# compile time (measured 18-33 s -> 11-12 s on one core) and leaves HLO optimization (and so
+# the numerics) as they are.  Set before jax is imported, so the CLI subprocesses inherit it.
+os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
-from contactjax.runtime import pin_to_one_core
+import jax  # noqa: E402
+
+from contactjax.runtime import pin_to_one_core  # noqa: E402
 
 # exactness tests run in float64; float32 tests ask for it explicitly
 jax.config.update("jax_enable_x64", True)

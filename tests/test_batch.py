@@ -56,7 +56,10 @@ def test_linearization_matches_autodiff():
     np.testing.assert_allclose(c, c2, rtol=tol)
     np.testing.assert_allclose(g, g2, rtol=50 * tol, atol=50 * tol * float(jnp.max(jnp.abs(g2))))
     rel = float(jnp.max(jnp.abs(A - A2)) / jnp.max(jnp.abs(A2)))
-    assert rel < 0.05, rel  # away from a zero residual: Kaufman's matrix, O(residual) apart
+    # Away from a zero residual Kaufman's matrix is O(residual) apart from J^T J: at this noise
+    # the gap ranged over 0.01-0.054 in reruns with fresh seeds (0.05 failed about 1 run in 8);
+    # a wrong term would be O(1) off.  The exact-data check below is the tight one.
+    assert rel < 0.15, rel
 
     exact = _grasps(tips64, 6, seed + 1)
     _, _, A, c2, _, A2 = jax.jit(lin_both)(exact, exact.true_u)

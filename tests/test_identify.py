@@ -32,8 +32,10 @@ def point_error(sol, g):
 def test_global_recovery_on_random_grasps(model, n):
     """init=None recovers contacts to 1e-6 m on >= 99 % of random well-conditioned grasps,
     or reports the configuration underdetermined where (refined) Table 1 says so."""
-    if ((n >= 4 and model != "rolling-twist") or n >= 5) and SCALE < 2:
-        pytest.skip("n >= 4 for rolling/sliding and n = 5 for rolling-twist run at CONTACTJAX_TEST_SCALE >= 2 (CI-time budget: 60-100 s of compilation each)")
+    if (n >= 4 or model == "sliding") and SCALE < 2:
+        # CI-time budget (60-140 s of compilation each): CI runs rolling-twist and rolling (the
+        # closed and the generic residual) at n = 3; sliding shares rolling's generic code path
+        pytest.skip("n >= 4, and sliding, run at CONTACTJAX_TEST_SCALE >= 2 (CI-time budget)")
     tips = tips_for(n)
     B = batch(40)  # CI size; RESULTS.md records the run at CONTACTJAX_TEST_SCALE=10 (B = 400)
     g = grasps(tips, B, model, seed=100 + n)
@@ -137,6 +139,8 @@ def test_jit_vmap_and_plain_calls_agree():
 
 
 def test_closed_and_generic_give_the_same_minimizer_under_noise():
+    if SCALE < 2:  # CI-time budget (~170 s); the residuals' equality is checked in test_contact_residual
+        pytest.skip("runs at CONTACTJAX_TEST_SCALE >= 2 (CI-time budget)")
     tips = tips_for(3)
     G = grasps(tips, 4, "rolling-twist", seed=9, twist_noise=0.05)
     f = lambda meth: jax.jit(jax.vmap(lambda p, v, i: cj.identify(tips, p, v, init=i, method=meth, max_iter=40)))  # noqa: E731

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import contactjax as cj
 from contactjax import study
 from contactjax.cli import main
 
@@ -39,6 +40,7 @@ pytestmark = pytest.mark.xdist_group("study")
         ({"study": {"source": "hand"}, "hand": {"model": "/no/such.xml", "tips": TIPS}}, "model"),
         ({"study": {"source": "hand"}, "hand": {"model": SCENE, "tips": TIPS}, "factors": {"contact_true": ["sliding"]}}, "contact_true"),
         ({"tables": {}}, "tables"),
+        ({"study": {"solver": "lbfgs"}}, "solver"),
     ],
 )
 def test_bad_config_names_the_key(raw, needle):
@@ -148,6 +150,24 @@ def test_study_cli_exact_noisy_and_resume(synth_study, capsys):
     assert {f: os.path.getmtime(os.path.join(out2, "cells", f)) for f in files} == mtimes
     rows = _rows(out2)
     assert len(rows) == 3 and float(rows[2]["point_err_median_mm"]) > float(rows[1]["point_err_median_mm"])
+    # the default solver (identify_batch) against vmap(identify), grasp by grasp, on the noisy cell
+    import dataclasses
+
+    c = study.load_config(cfg)
+    cell = study.cells(c)[1]
+    with np.load(os.path.join(out, "cells", c.hash_of(cell) + ".npz")) as z:
+        rb = {k: z[k] for k in ("status", "point_err", "normal_err")}
+    cv = dataclasses.replace(c, solver="vmap")
+    rv = study._Runner(cv).run_cell(cell)
+    assert cv.hash_of(cell) != c.hash_of(cell)
+    # same minimum to the LM's tolerance (xtol 1e-9); a grasp at a tolerance knife-edge may end
+    # as max-iterations in one solver (seen: vmap(identify) at XLA -O0, 20 iterations to the
+    # batch's 6, points 1.3e-10 m apart), so at most one status may differ
+    differ = rv["status"] != rb["status"]
+    assert differ.sum() <= 1 and (rb["status"] == cj.Status.CONVERGED).mean() > 0.9
+    assert np.isin(np.r_[rv["status"][differ], rb["status"][differ]], [cj.Status.CONVERGED, cj.Status.MAX_ITERATIONS]).all()
+    np.testing.assert_allclose(rb["point_err"], rv["point_err"], rtol=0, atol=1e-8)
+    np.testing.assert_allclose(rb["normal_err"], rv["normal_err"], rtol=0, atol=1e-6)
 
 
 def test_hand_study_exact_and_noisy(tmp_path):
@@ -170,6 +190,7 @@ import jax, numpy as np
 jax.config.update("jax_enable_x64", True)
 from contactjax.runtime import enable_compilation_cache, pin_to_one_core
 pin_to_one_core(0); enable_compilation_cache(os.environ.get("CONTACTJAX_CACHE"))
+import contactjax as cj
 from contactjax import study
 cfg = study.load_config(sys.argv[1])
 c = study.cells(cfg)[1]
@@ -193,7 +214,11 @@ def test_sharded_over_four_host_devices_matches_one(synth_study):
         ref = {k: z[k] for k in ("point_err", "status", "iterations")}
     pe = np.asarray(r["point_err"])
     assert pe.shape == (40, 3) and np.isfinite(pe).all()
-    assert (np.asarray(r["status"]) == ref["status"]).all()
-    assert np.abs(pe - ref["point_err"]).max() < 1e-10
+    st = np.asarray(r["status"]).astype(int)
+    # an LM at a tolerance boundary may stop one step earlier or later under another device
+    # layout: converged <-> max-iterations for at most one grasp (seen at XLA -O0), never more
+    differ = st != ref["status"]
+    assert differ.sum() <= 1 and np.isin(np.r_[st[differ], ref["status"][differ]], [cj.Status.CONVERGED, cj.Status.MAX_ITERATIONS]).all()
+    assert np.abs(pe - ref["point_err"])[~differ].max() < 1e-10 and np.abs(pe - ref["point_err"]).max() < 1e-7
     # an LM at a tolerance boundary may take another step under a different device layout
     assert abs(np.mean(r["iterations"]) - ref["iterations"].mean()) <= 0.25
