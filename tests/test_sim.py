@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from conftest import SCALE
 
 import contactjax as cj
 from contactjax.hands import Hand
@@ -104,3 +105,78 @@ def test_paper_motion_is_four_sine_segments():
         assert np.abs(Vs.mean(0)).max() < 1e-3 * np.abs(Vs).max()
     dirs = [np.linalg.svd(V[seg == s])[2][0] for s in range(4)]
     assert all(abs(dirs[a] @ dirs[b]) < 0.99 for a in range(4) for b in range(a))
+
+
+def _two_ellipsoids(rng):
+    """A random tip ellipsoid near a random object ellipsoid as a MuJoCo model (both free),
+    moved along the centre line so that MuJoCo's distance is a random gap in [-1, 2] mm."""
+    def quat():
+        q = rng.normal(size=4)
+        return q / np.linalg.norm(q)
+
+    at, ao = rng.uniform(0.008, 0.016, 3), rng.uniform(0.02, 0.05, 3)
+    qt, qo = quat(), quat()
+    d = rng.normal(size=3)
+    d /= np.linalg.norm(d)
+    ct = d * (ao.max() + at.max())
+    f = lambda v: " ".join(map(str, v))  # noqa: E731
+    m = mujoco.MjModel.from_xml_string(
+        f'<mujoco><worldbody><body pos="{f(ct)}" quat="{f(qt)}"><freejoint/><geom type="ellipsoid" size="{f(at)}"/></body>'
+        f'<body quat="{f(qo)}"><freejoint/><geom type="ellipsoid" size="{f(ao)}"/></body></worldbody></mujoco>')
+    data = mujoco.MjData(m)
+    mujoco.mj_forward(m, data)
+    dist = mujoco.mj_geomDistance(m, data, 0, 1, 1.0, None)
+    data.qpos[:3] -= d * (dist - rng.uniform(-1e-3, 2e-3))
+    mujoco.mj_forward(m, data)
+    return m, data, at, ao
+
+
+def test_ellipsoid_common_normal_against_mujoco_c():
+    """Ellipsoid tip on an ellipsoid object (kinematic engine): the separating-axis Newton gives
+    MuJoCo C's distance and nearest tip point where the bodies are apart (MuJoCo's own iterative
+    distance agrees to ~3e-8 m), and is exact by its own optimality condition everywhere: the
+    two support points differ only along the common normal."""
+    from contactjax.sim.kinematic import _common_normal, _support
+
+    rng = np.random.default_rng()  # fresh inputs every run
+    f = jax.jit(_common_normal)
+    for _ in range(12):
+        m, d, at, ao = _two_ellipsoids(rng)
+        ft = np.zeros(6)
+        dist = mujoco.mj_geomDistance(m, d, 0, 1, 1.0, ft)
+        Rt, Ro = (jnp.asarray(d.geom_xmat[i].reshape(3, 3)) for i in (0, 1))
+        ct, co = (jnp.asarray(d.geom_xpos[i]) for i in (0, 1))
+        n, gap = f(Rt, jnp.asarray(at), ct, Ro, jnp.asarray(ao), co)
+        xt, xo = _support(Rt, jnp.asarray(at), ct, n), _support(Ro, jnp.asarray(ao), co, -n)
+        dv = np.asarray(xo - xt)
+        assert np.linalg.norm(dv - (dv @ np.asarray(n)) * np.asarray(n)) < 1e-14  # optimality
+        assert abs(float(gap) - dv @ np.asarray(n)) < 1e-15
+        if dist > 0:
+            assert abs(float(gap) - dist) < 1e-7 and np.linalg.norm(np.asarray(xt) - ft[:3]) < 1e-6
+        else:  # penetration: MuJoCo's depth is its own estimate; ours is the minimum translation
+            assert float(gap) < 0 and abs(float(gap) - dist) < 5e-6
+
+
+def test_ellipsoid_tips_roll_on_an_ellipsoid_object():
+    """The kinematic engine with three ellipsoid tips on an ellipsoid object (allegro4): no slip
+    at MuJoCo C's Jacobians, contact gap within 1e-6 m, contacts moving over the tips."""
+    if SCALE < 2:  # CI-time budget (~100 s of compilation); the geometry is checked above in CI
+        pytest.skip("runs at CONTACTJAX_TEST_SCALE >= 2 (CI-time budget)")
+    hand = Hand.from_mjcf(os.path.join(ASSETS, "scenes/allegro4_ellipsoid.xml"), "index_tip,middle_tip,ring_tip")
+    scene = RollingScene.from_hand(hand)
+    out = jax.tree_util.tree_map(np.asarray, jax.jit(lambda q, mo: simulate(scene, q, mo, 1.0, substeps=5))(
+        hand.model.key_qpos[0], rich_motion(1.0, speed=0.01, omega=0.3, seed=1)))
+    assert np.abs(out["gap"]).max() < 1e-6
+    m, d = hand.model, mujoco.MjData(hand.model)
+    ob = m.geom_bodyid[scene.obj_geom]
+    for k in range(0, len(out["time"]), 5):
+        d.qpos[:], d.qvel[:] = out["qpos"][k], out["qvel"][k]
+        mujoco.mj_forward(m, d)
+        for i in range(hand.n):
+            c = out["true_point"][k, i]
+            vf = twist_jacobian(m, d, c, hand.tip_bodies[i]) @ d.qvel
+            vo = twist_jacobian(m, d, c, ob) @ d.qvel
+            assert np.linalg.norm((vf[:3] + np.cross(vf[3:], c)) - (vo[:3] + np.cross(vo[3:], c))) < 1e-10
+            assert abs(mujoco.mj_geomDistance(m, d, int(hand.tip_geoms[i]), scene.obj_geom, 1.0, None)) < 2e-6
+    moved = np.linalg.norm(out["true_point_local"][-1] - out["true_point_local"][0], axis=-1)
+    assert (moved > 5e-4).all()  # the contacts roll over the tips (1.2-4.2 mm in 1 s)

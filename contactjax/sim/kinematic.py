@@ -5,8 +5,9 @@ State of one grasp: the scene's qpos (hand joints; the object's free-joint slots
 logging) and the object frame (R_o, p_o) = the object geom's world pose.  At every instant:
 
 1. contact geometry by closest points (exact for convex tips and objects): a spherical tip
-   against any object with ``closest`` (sphere, ellipsoid, capsule), or any tip against a
-   spherical object;  gap g_i (positive = separated), tip outward normal n_i, contact point c_i;
+   against any object with ``closest`` (sphere, ellipsoid, capsule), any tip against a
+   spherical object, or an ellipsoid tip against an ellipsoid object (common normal by Newton on
+   the separating-axis gap, :func:`_common_normal`);  gap g_i (positive = separated), tip outward normal n_i, contact point c_i;
 2. finger velocities from the rolling-with-twist constraint (the material points of object and
    tip at c_i have equal velocity, eq. 3 with free angular components), plus a constraint
    stabilization toward zero gap:
@@ -35,7 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..geometry import Sphere
+from ..geometry import Ellipsoid, Sphere
 from ..linalg import spd_solve
 from ..spatial import cross, hat, matvec, pose
 
@@ -128,8 +129,10 @@ class RollingScene(NamedTuple):
             from ..hands import geom_surface
 
             obj_surface = geom_surface(m, g, "object_geom")
-        if not isinstance(obj_surface, Sphere) and not all(isinstance(t, Sphere) for t in hand.surfaces):
-            raise ValueError("obj_surface: a non-spherical object needs spherical fingertips (closest points are exact only then)")
+        if not isinstance(obj_surface, Sphere) and not all(isinstance(t, Sphere) or (isinstance(t, Ellipsoid) and isinstance(obj_surface, Ellipsoid))
+                                                            for t in hand.surfaces):
+            raise ValueError("obj_surface: a non-spherical object needs spherical fingertips, or ellipsoid tips on an ellipsoid "
+                             f"object (got {type(obj_surface).__name__} and {sorted({type(t).__name__ for t in hand.surfaces})})")
         b = int(m.geom_bodyid[g])
         jadr = int(m.body_jntadr[b])
         has_free = m.body_jntnum[b] == 1 and int(m.jnt_type[jadr]) == int(mujoco.mjtJoint.mjJNT_FREE)
@@ -178,6 +181,13 @@ def _contacts(scene, d, Ro, po, obj):
             n = -no
             c = t + tip.radius * n
             sl = matvec(Rf.T, c - xf)
+        elif not isinstance(obj, Sphere):  # ellipsoid tip on an ellipsoid object: the common normal
+            Rt, ct = Rf @ tip.rotation, xf + matvec(Rf, tip.center)
+            Rq, cq = Ro @ obj.rotation, po + matvec(Ro, obj.center)
+            n, gap = _common_normal(Rt, tip.radii, ct, Rq, obj.radii, cq)
+            c = _support(Rt, tip.radii, ct, n)
+            sl = matvec(Rf.T, c - xf)
+            y = matvec(Ro.T, _support(Rq, obj.radii, cq, -n) - po)
         else:  # spherical object, any tip
             o = po + matvec(Ro, obj.center)
             ol = matvec(Rf.T, o - xf)
@@ -189,6 +199,49 @@ def _contacts(scene, d, Ro, po, obj):
             y = matvec(Ro.T, (o - obj.radius * n) - po)
         out.append((c, n, gap, sl, y))
     return out
+
+
+def _support(R, a, c, n):
+    """The point of the ellipsoid {c + R diag(a) x : |x| = 1} whose outward normal is the unit
+    vector n (world): c + R A^2 m / |A m| with m = R^T n."""
+    am = a * matvec(R.T, n)
+    return c + matvec(R, a * am) / jnp.sqrt(jnp.sum(am * am))
+
+
+def _common_normal(Rt, at, ct, Ro, ao, co, iterations=12):
+    """Contact normal n (outward from the tip) and signed gap of two ellipsoids (tip: R, a, c;
+    object: R, a, c; world).  The gap along a unit direction n is the separation of the two
+    supporting planes, g(n) = n . (co - ct) - |A_t R_t^T n| - |A_o R_o^T n|, and its maximum over
+    n is the distance when the bodies are apart and minus the penetration depth when they overlap
+    (separating-axis theorem); at the maximizer n is the common normal.  Damped Newton on the
+    tangent plane of the current n (a fixed count, so it vmaps), from the centre line."""
+    from ..spatial import safe_normalize, tangent_basis
+
+    def g(n):
+        return jnp.dot(n, co - ct) - jnp.linalg.norm(at * matvec(Rt.T, n)) - jnp.linalg.norm(ao * matvec(Ro.T, n))
+
+    def step(n, _):
+        t1, t2 = tangent_basis(n)
+        T = jnp.stack([t1, t2], -1)  # (3, 2)
+
+        def h(z):  # g on the sphere, in tangent coordinates about n
+            return g(safe_normalize(n + T @ z))
+
+        z0 = jnp.zeros((2,), n.dtype)
+        gr = jax.grad(h)(z0)
+        H = jax.hessian(h)(z0)
+        # Newton where H is negative definite (near the maximum), else a gradient step
+        det = H[0, 0] * H[1, 1] - H[0, 1] * H[1, 0]
+        ok = (H[0, 0] < 0) & (det > 0)
+        Hs = jnp.where(ok, H, -jnp.eye(2, dtype=n.dtype) * (jnp.linalg.norm(H) + 1e-3))
+        dets = Hs[0, 0] * Hs[1, 1] - Hs[0, 1] * Hs[1, 0]  # > 0: 2x2 solve written out (no LAPACK under vmap)
+        dz = -jnp.stack([Hs[1, 1] * gr[0] - Hs[0, 1] * gr[1], Hs[0, 0] * gr[1] - Hs[1, 0] * gr[0]]) / dets
+        dz = dz * jnp.minimum(1.0, 0.5 / jnp.maximum(jnp.linalg.norm(dz), 1e-300))  # at most 0.5 rad a step
+        return safe_normalize(n + T @ dz), None
+
+    n0 = safe_normalize(co - ct)
+    n, _ = jax.lax.scan(step, n0, None, length=iterations)
+    return n, g(n)
 
 
 def _twist_jac(mjx, mx, d, c, body):
