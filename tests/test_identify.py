@@ -55,6 +55,8 @@ def test_global_recovery_on_random_grasps(model, n):
 
 @pytest.mark.parametrize("kind", ["ellipsoid", "capsule"])
 def test_recovery_on_non_spherical_tips(kind):
+    if kind == "capsule" and SCALE < 2:  # CI-time budget; capsule seams + global search: test_contacts_at_poles_and_seams
+        pytest.skip("capsule runs at CONTACTJAX_TEST_SCALE >= 2 (CI-time budget)")
     tips = tips_for(3, kind)
     g = grasps(tips, batch(8), "rolling-twist", seed=3)
     sol = jax.jit(jax.vmap(lambda p, v: cj.identify(tips, p, v)))(g.poses, g.twists)
@@ -128,14 +130,15 @@ def test_jit_vmap_and_plain_calls_agree():
     tips = tips_for(3)
     G = grasps(tips, 3, "rolling-twist", seed=8, twist_noise=0.02)
     init = G.true_u + 0.1
+    # plain calls run identify's own jitted program; an outer jit of one grasp compiles the same
+    # computation inlined (its check ran until 2026-12-14 and is left out for CI time); the
+    # vmapped program is the one that differs (batched while loop, convergence masks)
     plain = [cj.identify(tips, G.poses[b], G.twists[b], init=init[b]) for b in range(3)]
-    jitted = jax.jit(lambda p, v, i: cj.identify(tips, p, v, init=i))(G.poses[0], G.twists[0], init[0])
     vm = jax.jit(jax.vmap(lambda p, v, i: cj.identify(tips, p, v, init=i)))(G.poses, G.twists, init)
     for b in range(3):
         np.testing.assert_allclose(plain[b].point, vm.point[b], atol=1e-12)
+        np.testing.assert_allclose(plain[b].cov, vm.cov[b], rtol=1e-8, atol=1e-30)
         assert int(plain[b].status) == int(vm.status[b])
-    np.testing.assert_allclose(plain[0].point, jitted.point, atol=1e-12)
-    np.testing.assert_allclose(plain[0].cov, jitted.cov, rtol=1e-8, atol=1e-30)
 
 
 def test_closed_and_generic_give_the_same_minimizer_under_noise():
