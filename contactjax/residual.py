@@ -119,8 +119,9 @@ def _closed_one(p, V, ell, rcond_tol):
             return (x + pi * (jnp.sum(pi * x) / ell2)) / si
 
         # H = sum hat(d)^T M hat(d) = sum (|d|^2 I - d d^T + c c^T) / s with c = (p / ell) x d
-        # (M = (I + p p^T / ell^2) / s; hat(d)^T p = p x d): outer products, a fifth of the
-        # program of the column-by-column form, so XLA compiles identify faster
+        # (M = (I + p p^T / ell^2) / s; hat(d)^T p = p x d): outer products instead of six cross
+        # products per column (identify's StableHLO 15 024 -> 12 430 lines; compile time unchanged
+        # beyond noise)
         ci = cross(pi, di) / ell
         H = H + (jnp.sum(di * di) * eye - di[:, None] * di[None, :] + ci[:, None] * ci[None, :]) / si
         b = b + cross(M(gi), di)

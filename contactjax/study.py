@@ -72,7 +72,8 @@ FACTORS = {
 }
 TIP_SHAPES = ("sphere", "ellipsoid", "capsule")
 # "batch": cells that assume rolling with twist are solved by contactjax.identify_batch (the
-# structure-of-arrays solver, 15-28x the grasps/s of the vmapped one on the CPU); other contact
+# structure-of-arrays solver: identification 15-28x, the whole hand pipeline 3.7-5.9x the
+# grasps/s of the vmapped one on a CPU core, benchmarks/RESULTS.md); other contact
 # models, and every cell with "vmap", by jax.vmap(contactjax.identify).  Both find the same
 # minimum (tests/test_batch.py); covariances are not part of a study's results.
 SOLVERS = ("batch", "vmap")
@@ -547,12 +548,11 @@ class _Runner:
         key = _static_key(cell)
         if key not in self._progs:
             prog = _Program(self.cfg, cell, self.hand, self.setup, self.s0)
-            body = prog  # batched over the shard's grasp indices inside
             try:  # the solver's scan carries start replicated and become per-device: skip the check
-                sm = shard_map(body, mesh=self.mesh, in_specs=(PartitionSpec(), PartitionSpec("grasps")),
+                sm = shard_map(prog, mesh=self.mesh, in_specs=(PartitionSpec(), PartitionSpec("grasps")),
                                out_specs=PartitionSpec("grasps"), check_vma=False)
             except TypeError:  # older jax: check_rep
-                sm = shard_map(body, mesh=self.mesh, in_specs=(PartitionSpec(), PartitionSpec("grasps")),
+                sm = shard_map(prog, mesh=self.mesh, in_specs=(PartitionSpec(), PartitionSpec("grasps")),
                                out_specs=PartitionSpec("grasps"), check_rep=False)
             self._progs[key] = jax.jit(sm)
         return self._progs[key]

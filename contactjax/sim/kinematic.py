@@ -38,7 +38,7 @@ import numpy as np
 
 from ..geometry import Ellipsoid, Sphere
 from ..linalg import spd_solve
-from ..spatial import cross, hat, matvec, pose
+from ..spatial import cross, hat, matvec, pose, safe_normalize, tangent_basis
 
 __all__ = ["Motion", "paper_motion", "rich_motion", "RollingScene", "simulate"]
 
@@ -215,8 +215,6 @@ def _common_normal(Rt, at, ct, Ro, ao, co, iterations=12):
     n is the distance when the bodies are apart and minus the penetration depth when they overlap
     (separating-axis theorem); at the maximizer n is the common normal.  Damped Newton on the
     tangent plane of the current n (a fixed count, so it vmaps), from the centre line."""
-    from ..spatial import safe_normalize, tangent_basis
-
     def g(n):
         return jnp.dot(n, co - ct) - jnp.linalg.norm(at * matvec(Rt.T, n)) - jnp.linalg.norm(ao * matvec(Ro.T, n))
 
