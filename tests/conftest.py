@@ -5,6 +5,28 @@ import os
 # the numerics) as they are.  Set before jax is imported, so the CLI subprocesses inherit it.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
+
+def _fast_codegen_flag():
+    """XLA's CPU codegen without the (newer, MLIR) fusion emitters: identify compiles in 0.4x
+    the time at -O0 (12.4 s -> 5.2 s given a start, 26 s -> 9.4 s with the global search, one
+    core, 2026-12-14; DEVELOPMENT.md "Testing").  XLA aborts a process on a flag it does not
+    know, so a throw-away interpreter tries it first (once: the xdist workers and the CLI
+    subprocesses inherit the environment, and the marker)."""
+    if os.environ.get("CONTACTJAX_TEST_FLAGS_CHECKED"):
+        return
+    import subprocess
+    import sys
+
+    flag = "--xla_cpu_use_fusion_emitters=false"
+    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + flag).strip(), JAX_PLATFORMS="cpu")
+    probe = subprocess.run([sys.executable, "-c", "import jax; jax.numpy.zeros(1).block_until_ready()"], env=env, capture_output=True, timeout=120)
+    if probe.returncode == 0:
+        os.environ["XLA_FLAGS"] = env["XLA_FLAGS"]
+    os.environ["CONTACTJAX_TEST_FLAGS_CHECKED"] = "1"
+
+
+_fast_codegen_flag()
+
 import jax  # noqa: E402
 
 from contactjax.runtime import pin_to_one_core  # noqa: E402

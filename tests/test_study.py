@@ -185,7 +185,7 @@ def test_hand_study_exact_and_noisy(tmp_path):
 
 SHARD = r"""
 import json, os, sys
-os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
 import jax, numpy as np
 jax.config.update("jax_enable_x64", True)
 from contactjax.runtime import enable_compilation_cache, pin_to_one_core
