@@ -285,6 +285,7 @@ def _lm_batch(tips, data, floor, anchors, iters, xtol, ftol, rcond_tol):
     size = jnp.repeat(jnp.stack([t.size() for t in tips]).astype(dtype), 2)[:, None]  # (2n, 1)
 
     def step(s: _BatchState, _):
+        first = s.iters < 0  # (B,) the initial linearization (see solve._lm)
         D = [s.A[j, j] for j in range(k2)]
         Dmax = D[0]
         for x in D[1:]:
@@ -295,14 +296,18 @@ def _lm_batch(tips, data, floor, anchors, iters, xtol, ftol, rcond_tol):
         L, _ = cholesky(M, eps * _max_diag(M, k2))
         delta = jnp.stack(back_substitution(L, forward_substitution(L, [-s.g[j] for j in range(k2)])))  # (2n, B)
         delta = delta / jnp.maximum(1.0, jnp.max(jnp.abs(delta) / (0.5 * size), axis=0))
+        delta = jnp.where(first, 0.0, delta)
         trial = tuple(jax.vmap(tip.recenter)(a, delta[2 * i : 2 * i + 2].T) for i, (tip, a) in enumerate(zip(tips, s.anchors)))
+        trial = jax.tree_util.tree_map(lambda x, y: _where_first(first, x, y), s.anchors, trial)
         c_new, g_new, A_new, def_new, _ = _linearized(tips, trial, data, rcond_tol)
-        accept = (c_new < s.cost) & ~s.done
+        accept = ((c_new <= s.cost + _solve._noise(s.cost, eps)) & ~s.done) | first  # see solve._lm
         small_step = jnp.max(jnp.abs(delta) / size, axis=0) <= xtol
         stalled = (s.cost - c_new) <= ftol * s.cost
         settled = ~accept & small_step & (s.lam <= 1.0)  # see solve._lm
         done = s.done | (accept & (small_step | stalled)) | settled | (s.cost <= floor)
+        done = done & ~first
         lam = jnp.where(accept, jnp.maximum(s.lam / 3.0, 1e-12), jnp.minimum(s.lam * 4.0, 1e12))
+        lam = jnp.where(first, s.lam, lam)
         # anchors carry the batch first, the linearization's arrays (g, A, ...) last
         anchors = jax.tree_util.tree_map(lambda x, y: _where_first(accept, x, y), trial, s.anchors)
         rest = jax.tree_util.tree_map(lambda x, y: jnp.where(accept, x, y), (c_new, g_new, A_new, def_new), (s.cost, s.g, s.A, s.deficient))
@@ -311,14 +316,16 @@ def _lm_batch(tips, data, floor, anchors, iters, xtol, ftol, rcond_tol):
         return _BatchState(*new, lam, done, it), None
 
     B = data.ell.shape[0]
-    c0, g0, A0, d0, _ = _linearized(tips, anchors, data, rcond_tol)
-    s0 = _BatchState(anchors, c0, g0, A0, d0, jnp.full((B,), 1e-3, dtype), jnp.zeros((B,), bool), jnp.zeros((B,), jnp.int32))
+    # the start's linearization is the loop's first step (a zero step, always accepted, not
+    # counted), so the linearization is compiled once per loop (solve._lm)
+    s0 = _BatchState(anchors, jnp.full((B,), jnp.inf, dtype), jnp.zeros((k2, B), dtype), jnp.broadcast_to(jnp.eye(k2, dtype=dtype)[..., None], (k2, k2, B)),
+                     jnp.zeros((B,), bool), jnp.full((B,), 1e-3, dtype), jnp.zeros((B,), bool), jnp.full((B,), -1, jnp.int32))
     # Fixed budget, masked per grasp as in solve._lm, but the *batch* stops as soon as every
     # member is done (this loop is over the whole batch, not vmapped: no member waits for
     # another beyond the batch's slowest).  The per-grasp results equal those of the full count.
     def cond(carry):
         k, s = carry
-        return (k < iters) & ~jnp.all(s.done)
+        return (k < iters + 1) & ~jnp.all(s.done)
 
     def body(carry):
         k, s = carry

@@ -144,12 +144,20 @@ def _data_energy(meas):
     return jnp.sum(dv[..., :3] ** 2) / meas.ell**2 + jnp.sum(dv[..., 3:] ** 2)
 
 
+def _noise(cost, eps):
+    """Rounding level of a cost (a sum of squares of a few hundred terms)."""
+    return 16 * eps * cost
+
+
 def _lm(model, method, tips, meas, anchors, iters, xtol, ftol):
     """Fixed-count Levenberg-Marquardt with a convergence mask.  Returns the final state.
 
     Each iteration linearizes the residual once, at the trial point: if the trial is accepted
     its J^T J and J^T r are already those of the next iterate, and if it is rejected the stored
-    ones are reused, so no separate evaluation of the trial cost is needed.
+    ones are reused, so no separate evaluation of the trial cost is needed.  The linearization
+    at the start is the scan's first step (a zero step, always accepted, not counted): the
+    residual's linearization, most of the program, is then traced and compiled once per LM
+    instead of twice (compile time 0.6x, DEVELOPMENT.md "Testing").
     """
     n = len(tips)
     dtype = meas.d.dtype
@@ -159,14 +167,22 @@ def _lm(model, method, tips, meas, anchors, iters, xtol, ftol):
     floor = (10 * eps) ** 2 * _data_energy(meas)
 
     def step(s: _LMState, _):
+        first = s.iters < 0  # the initial linearization
         D = jnp.diagonal(s.A)
         Dm = jnp.maximum(D, jnp.max(D) * 1e-9 + jnp.finfo(dtype).tiny)
         delta, _ = spd_solve(s.A + s.lam * jnp.diag(Dm), -s.g, eps)
         # keep each step within a fraction of the tip size (charts are local)
         delta = delta / jnp.maximum(1.0, jnp.max(jnp.abs(delta) / (0.5 * size)))
+        delta = jnp.where(first, 0.0, delta)
         trial = tuple(tip.recenter(a, d) for tip, a, d in zip(tips, s.anchors, delta.reshape(-1, 2)))
+        trial = _select(first, s.anchors, trial)
         c_new, g_new, A_new, def_new = _linearized(model, method, tips, trial, meas, n, dtype)
-        accept = (c_new < s.cost) & ~s.done
+        # a trial whose cost is within rounding of the current one is accepted (and then ends
+        # the iteration as stalled): near the minimum the Gauss-Newton step is exact to first
+        # order while the cost comparison is noise, and rejecting it left the solution only
+        # ~sqrt(eps) accurate (finite differences of re-solved problems off by 2e-4) and the
+        # status max_iterations at the minimum
+        accept = ((c_new <= s.cost + _noise(s.cost, eps)) & ~s.done) | first
         small_step = jnp.max(jnp.abs(delta) / size) <= xtol
         stalled = (s.cost - c_new) <= ftol * s.cost
         # a rejected trial whose lightly damped step is already below xtol: the minimum is
@@ -174,14 +190,17 @@ def _lm(model, method, tips, meas, anchors, iters, xtol, ftol):
         # MJX logs: cost 2e-26, every tiny step rejected, status max_iterations at the truth)
         settled = ~accept & small_step & (s.lam <= 1.0)
         done = s.done | (accept & (small_step | stalled)) | settled | (s.cost <= floor)
+        done = jnp.where(first, False, done)
         lam = jnp.where(accept, jnp.maximum(s.lam / 3.0, 1e-12), jnp.minimum(s.lam * 4.0, 1e12))
+        lam = jnp.where(first, s.lam, lam)
         new = _select(accept, (trial, c_new, g_new, A_new, def_new), (s.anchors, s.cost, s.g, s.A, s.deficient))
         it = s.iters + jnp.where(s.done, 0, 1)
         return _LMState(*new, lam, done, it), None
 
-    c0, g0, A0, d0 = _linearized(model, method, tips, anchors, meas, n, dtype)
-    s0 = _LMState(anchors, c0, g0, A0, d0, jnp.asarray(1e-3, dtype), jnp.asarray(False), jnp.asarray(0, jnp.int32))
-    s, _ = jax.lax.scan(step, s0, None, length=iters)
+    z = jnp.zeros((2 * n,), dtype)
+    s0 = _LMState(anchors, jnp.asarray(jnp.inf, dtype), z, jnp.eye(2 * n, dtype=dtype), jnp.asarray(False),
+                  jnp.asarray(1e-3, dtype), jnp.asarray(False), jnp.asarray(-1, jnp.int32))
+    s, _ = jax.lax.scan(step, s0, None, length=iters + 1)
     return s
 
 
