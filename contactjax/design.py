@@ -115,13 +115,16 @@ def keyframe_motion(hand, setup, s0, x, joint_speed):
     ``object_twist`` (m, 6) world-origin twists, ``qvel`` (m, nv) rad/s, ``qpos`` (nq,),
     ``grasp_centre`` (3,) m and ``grasp_size`` () m (the l of x's [v_centre / l, w])."""
     dtype = jnp.result_type(float)
-    zero = jnp.zeros((), dtype)
-    g0 = hand_grasp(hand, setup, s0, jax.random.PRNGKey(0), zero, zero)  # no jitter: the keyframe
-    x = jnp.asarray(x, dtype)
-    qvel, scale = _budget_qvel(hand, setup, g0, x, joint_speed)
-    Vo = motion_twists(x, g0.centre, g0.ell) * scale  # qvel is linear in the object twist
-    return dict(object_twist=np.asarray(Vo), qvel=np.asarray(qvel), qpos=np.asarray(g0.q),
-                grasp_centre=np.asarray(g0.centre), grasp_size=np.asarray(g0.ell))
+
+    @jax.jit  # one program: op by op, the MJX kinematics dispatched ~700 tiny compilations (~20 s)
+    def at_keyframe(x):
+        zero = jnp.zeros((), dtype)
+        g0 = hand_grasp(hand, setup, s0, jax.random.PRNGKey(0), zero, zero)  # no jitter: the keyframe
+        qvel, scale = _budget_qvel(hand, setup, g0, x, joint_speed)
+        Vo = motion_twists(x, g0.centre, g0.ell) * scale  # qvel is linear in the object twist
+        return dict(object_twist=Vo, qvel=qvel, qpos=g0.q, grasp_centre=g0.centre, grasp_size=g0.ell)
+
+    return {k: np.asarray(v) for k, v in at_keyframe(jnp.asarray(x, dtype)).items()}
 
 
 _FUNCS: dict = {}

@@ -335,13 +335,21 @@ def simulate(scene: RollingScene, qpos0, motion: Motion, seconds: float, *, dt_l
         qvel, vc, w, _ = _velocity(scene, mx, s.qpos, s.Ro, s.po, t, motion, tau)
         return _State(_qpos_dot(scene, s.qpos, qvel), hat(w) @ s.Ro, vc)
 
+    tmap = jax.tree_util.tree_map
+    stages = (jnp.asarray([0.0, 0.5, 0.5, 1.0], qpos0.dtype), jnp.asarray([1.0, 2.0, 2.0, 1.0], qpos0.dtype))
+
     def rk4(s: _State, t):
-        k1 = deriv(s, t)
-        add = lambda s, k, h: jax.tree_util.tree_map(lambda x, y: x + h * y, s, k)  # noqa: E731
-        k2 = deriv(add(s, k1, dt / 2), t + dt / 2)
-        k3 = deriv(add(s, k2, dt / 2), t + dt / 2)
-        k4 = deriv(add(s, k3, dt), t + dt)
-        new = jax.tree_util.tree_map(lambda x, a, b, c, d: x + dt / 6 * (a + 2 * b + 2 * c + d), s, k1, k2, k3, k4)
+        # the four stages as a scan over (c_i, b_i): deriv (MJX kinematics, Jacobians and the
+        # constraint solve) is traced and compiled once instead of four times
+        def stage(carry, cb):
+            k, acc = carry
+            c, b = cb
+            ki = deriv(tmap(lambda x, y: x + (c * dt) * y, s, k), t + c * dt)
+            return (ki, tmap(lambda a, y: a + b * y, acc, ki)), None
+
+        zero = tmap(jnp.zeros_like, s)
+        (_, acc), _ = jax.lax.scan(stage, (zero, zero), stages)
+        new = tmap(lambda x, a: x + dt / 6 * a, s, acc)
         return new._replace(Ro=_orthonormalize(new.Ro))
 
     def record(s: _State, t):
@@ -377,9 +385,10 @@ def simulate(scene: RollingScene, qpos0, motion: Motion, seconds: float, *, dt_l
         return s, rec
 
     s0 = _State(qpos0, Ro0, po0)
-    sT, recs = jax.lax.scan(log_step, s0, jnp.arange(T - 1))
-    last = record(sT, jnp.asarray((T - 1) * dt_log, qpos0.dtype))
-    return jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]], 0), recs, last)
+    # T records from one scan (record traced once); the integration after the last record is
+    # discarded: 1/(T-1) more work, for a program that compiles record (a full _velocity) once
+    _, recs = jax.lax.scan(log_step, s0, jnp.arange(T))
+    return recs
 
 
 def _object_frame(scene: RollingScene, q):
