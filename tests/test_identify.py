@@ -158,10 +158,21 @@ def test_float32_with_init():
     tips = [cj.Sphere(jnp.float32(0.012), jnp.zeros(3, jnp.float32)) for _ in range(3)]
     G = grasps(tips, 32, "rolling-twist", seed=10)
     P, V, U = (x.astype(jnp.float32) for x in (G.poses, G.twists, G.true_u))
-    sol = jax.jit(jax.vmap(lambda p, v, i: cj.identify(tips, p, v, init=i)))(P, V, U + 0.15)
+    f = jax.jit(jax.vmap(lambda p, v, i: cj.identify(tips, p, v, init=i)))
+    sol = f(P, V, U + 0.15)
     assert sol.point.dtype == jnp.float32
     err = point_error(sol, G)
     assert np.median(err) < 2e-6 and (err < 2e-5).mean() >= 0.95
+    # noisy data, 8 x 32 grasps through the same program: every grasp converges.  Before trials
+    # within rounding of the cost were accepted, 16 of these 256 ended max-iterations at the
+    # minimum (mean 8.6 iterations, now 4.5; DEVELOPMENT.md, Known hazards)
+    for seed in range(11, 19):
+        G = grasps(tips, 32, "rolling-twist", seed=seed, twist_noise=0.02)
+        P, V, U = (x.astype(jnp.float32) for x in (G.poses, G.twists, G.true_u))
+        sol = f(P, V, U + 0.1)
+        st = np.asarray(sol.status)
+        assert (st == S.CONVERGED).all(), (seed, np.bincount(st))
+        assert np.isfinite(np.asarray(sol.point)).all()
 
 
 def test_unit_invariance():
