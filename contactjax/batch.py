@@ -300,7 +300,7 @@ def _lm_batch(tips, data, floor, anchors, iters, xtol, ftol, rcond_tol):
         trial = tuple(jax.vmap(tip.recenter)(a, delta[2 * i : 2 * i + 2].T) for i, (tip, a) in enumerate(zip(tips, s.anchors)))
         trial = jax.tree_util.tree_map(lambda x, y: _where_first(first, x, y), s.anchors, trial)
         c_new, g_new, A_new, def_new, _ = _linearized(tips, trial, data, rcond_tol)
-        accept = ((c_new <= s.cost + _solve._noise(s.cost, eps)) & ~s.done) | first  # see solve._lm
+        accept = ((c_new <= s.cost + _solve._noise(s.cost, eps)) & jnp.isfinite(c_new) & ~s.done) | first  # see solve._lm
         small_step = jnp.max(jnp.abs(delta) / size, axis=0) <= xtol
         stalled = (s.cost - c_new) <= ftol * s.cost
         settled = ~accept & small_step & (s.lam <= 1.0)  # see solve._lm

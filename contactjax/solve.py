@@ -181,8 +181,8 @@ def _lm(model, method, tips, meas, anchors, iters, xtol, ftol):
         # the iteration as stalled): near the minimum the Gauss-Newton step is exact to first
         # order while the cost comparison is noise, and rejecting it left the solution only
         # ~sqrt(eps) accurate (finite differences of re-solved problems off by 2e-4) and the
-        # status max_iterations at the minimum
-        accept = ((c_new <= s.cost + _noise(s.cost, eps)) & ~s.done) | first
+        # status max_iterations at the minimum.  An infinite trial is never accepted (inf <= inf)
+        accept = ((c_new <= s.cost + _noise(s.cost, eps)) & jnp.isfinite(c_new) & ~s.done) | first
         small_step = jnp.max(jnp.abs(delta) / size) <= xtol
         stalled = (s.cost - c_new) <= ftol * s.cost
         # a rejected trial whose lightly damped step is already below xtol: the minimum is
