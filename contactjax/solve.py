@@ -157,7 +157,7 @@ def _lm(model, method, tips, meas, anchors, iters, xtol, ftol):
     ones are reused, so no separate evaluation of the trial cost is needed.  The linearization
     at the start is the scan's first step (a zero step, always accepted, not counted): the
     residual's linearization, most of the program, is then traced and compiled once per LM
-    instead of twice (compile time 0.6x, DEVELOPMENT.md "Testing").
+    instead of twice (compile time 0.7x, DEVELOPMENT.md "Testing").
     """
     n = len(tips)
     dtype = meas.d.dtype
