@@ -296,18 +296,11 @@ def _lm_batch(tips, data, floor, anchors, iters, xtol, ftol, rcond_tol):
         L, _ = cholesky(M, eps * _max_diag(M, k2))
         delta = jnp.stack(back_substitution(L, forward_substitution(L, [-s.g[j] for j in range(k2)])))  # (2n, B)
         delta = delta / jnp.maximum(1.0, jnp.max(jnp.abs(delta) / (0.5 * size), axis=0))
-        delta = jnp.where(first, 0.0, delta)
         trial = tuple(jax.vmap(tip.recenter)(a, delta[2 * i : 2 * i + 2].T) for i, (tip, a) in enumerate(zip(tips, s.anchors)))
         trial = jax.tree_util.tree_map(lambda x, y: _where_first(first, x, y), s.anchors, trial)
         c_new, g_new, A_new, def_new, _ = _linearized(tips, trial, data, rcond_tol)
-        accept = ((c_new <= s.cost + _solve._noise(s.cost, eps)) & jnp.isfinite(c_new) & ~s.done) | first  # see solve._lm
-        small_step = jnp.max(jnp.abs(delta) / size, axis=0) <= xtol
-        stalled = (s.cost - c_new) <= ftol * s.cost
-        settled = ~accept & small_step & (s.lam <= 1.0)  # see solve._lm
-        done = s.done | (accept & (small_step | stalled)) | settled | (s.cost <= floor)
-        done = done & ~first
-        lam = jnp.where(accept, jnp.maximum(s.lam / 3.0, 1e-12), jnp.minimum(s.lam * 4.0, 1e12))
-        lam = jnp.where(first, s.lam, lam)
+        step_max = jnp.max(jnp.abs(delta) / size, axis=0)
+        accept, done, lam = _solve._lm_decision(first, s.done, s.cost, c_new, s.lam, step_max, floor, xtol, ftol, eps)
         # anchors carry the batch first, the linearization's arrays (g, A, ...) last
         anchors = jax.tree_util.tree_map(lambda x, y: _where_first(accept, x, y), trial, s.anchors)
         rest = jax.tree_util.tree_map(lambda x, y: jnp.where(accept, x, y), (c_new, g_new, A_new, def_new), (s.cost, s.g, s.A, s.deficient))

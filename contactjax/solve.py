@@ -149,6 +149,28 @@ def _noise(cost, eps):
     return 16 * eps * cost
 
 
+def _lm_decision(first, done, cost, c_new, lam, step_max, floor, xtol, ftol, eps):
+    """One LM iteration's bookkeeping, element-wise (a grasp's scalars, or (B,) arrays in
+    batch._lm_batch): (accept, done, lam) after a trial of cost ``c_new`` whose scaled step was
+    ``step_max``; ``first`` marks the start's linearization (always accepted, never done).
+
+    A trial whose cost is within rounding of the current one is accepted (and then ends the
+    run as stalled): near the minimum the Gauss-Newton step is exact to first order while the
+    cost comparison is noise, and rejecting it left the solution only ~sqrt(eps) accurate
+    (finite differences of re-solved problems off by 2e-4) and the status max_iterations at the
+    minimum.  An infinite trial is never accepted (inf <= inf).  A rejected trial whose lightly
+    damped step is already below xtol has settled: the minimum is reached to within xtol and the
+    rejection is rounding noise in the cost (seen on exact MJX logs: cost 2e-26, every tiny step
+    rejected, status max_iterations at the truth)."""
+    accept = ((c_new <= cost + _noise(cost, eps)) & jnp.isfinite(c_new) & ~done) | first
+    small_step = step_max <= xtol
+    stalled = (cost - c_new) <= ftol * cost
+    settled = ~accept & small_step & (lam <= 1.0)
+    done = (done | (accept & (small_step | stalled)) | settled | (cost <= floor)) & ~first
+    lam = jnp.where(first, lam, jnp.where(accept, jnp.maximum(lam / 3.0, 1e-12), jnp.minimum(lam * 4.0, 1e12)))
+    return accept, done, lam
+
+
 def _lm(model, method, tips, meas, anchors, iters, xtol, ftol):
     """Fixed-count Levenberg-Marquardt with a convergence mask.  Returns the final state.
 
@@ -173,31 +195,17 @@ def _lm(model, method, tips, meas, anchors, iters, xtol, ftol):
         delta, _ = spd_solve(s.A + s.lam * jnp.diag(Dm), -s.g, eps)
         # keep each step within a fraction of the tip size (charts are local)
         delta = delta / jnp.maximum(1.0, jnp.max(jnp.abs(delta) / (0.5 * size)))
-        delta = jnp.where(first, 0.0, delta)
         trial = tuple(tip.recenter(a, d) for tip, a, d in zip(tips, s.anchors, delta.reshape(-1, 2)))
         trial = _select(first, s.anchors, trial)
         c_new, g_new, A_new, def_new = _linearized(model, method, tips, trial, meas, n, dtype)
-        # a trial whose cost is within rounding of the current one is accepted (and then ends
-        # the iteration as stalled): near the minimum the Gauss-Newton step is exact to first
-        # order while the cost comparison is noise, and rejecting it left the solution only
-        # ~sqrt(eps) accurate (finite differences of re-solved problems off by 2e-4) and the
-        # status max_iterations at the minimum.  An infinite trial is never accepted (inf <= inf)
-        accept = ((c_new <= s.cost + _noise(s.cost, eps)) & jnp.isfinite(c_new) & ~s.done) | first
-        small_step = jnp.max(jnp.abs(delta) / size) <= xtol
-        stalled = (s.cost - c_new) <= ftol * s.cost
-        # a rejected trial whose lightly damped step is already below xtol: the minimum is
-        # reached to within xtol and the rejection is rounding noise in the cost (seen on exact
-        # MJX logs: cost 2e-26, every tiny step rejected, status max_iterations at the truth)
-        settled = ~accept & small_step & (s.lam <= 1.0)
-        done = s.done | (accept & (small_step | stalled)) | settled | (s.cost <= floor)
-        done = jnp.where(first, False, done)
-        lam = jnp.where(accept, jnp.maximum(s.lam / 3.0, 1e-12), jnp.minimum(s.lam * 4.0, 1e12))
-        lam = jnp.where(first, s.lam, lam)
+        step_max = jnp.max(jnp.abs(delta) / size)
+        accept, done, lam = _lm_decision(first, s.done, s.cost, c_new, s.lam, step_max, floor, xtol, ftol, eps)
         new = _select(accept, (trial, c_new, g_new, A_new, def_new), (s.anchors, s.cost, s.g, s.A, s.deficient))
         it = s.iters + jnp.where(s.done, 0, 1)
         return _LMState(*new, lam, done, it), None
 
     z = jnp.zeros((2 * n,), dtype)
+    # g = 0, A = I: the first step solves to delta = 0 exactly (its trial is the start anyway)
     s0 = _LMState(anchors, jnp.asarray(jnp.inf, dtype), z, jnp.eye(2 * n, dtype=dtype), jnp.asarray(False),
                   jnp.asarray(1e-3, dtype), jnp.asarray(False), jnp.asarray(-1, jnp.int32))
     s, _ = jax.lax.scan(step, s0, None, length=iters + 1)
