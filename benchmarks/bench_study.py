@@ -43,7 +43,7 @@ def main():
             first = next(iter(factors)) if factors else None
             cfg = dataclasses.replace(base, grasps=args.grasps, chunk=args.chunk or base.chunk, solver=solver,
                                       base={**base.base, "m": m}, factors={first: factors[first][:2]} if first else {})
-            runner = study._Runner(cfg)
+            runner = study.Runner(cfg)
             cells = study.cells(cfg)
             times, res = [], []
             for cell in cells[:2]:

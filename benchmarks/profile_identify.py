@@ -45,11 +45,11 @@ def main():
 
     def lin(p, v, u):
         meas, anc = setup(p, v, u)
-        return S._linearized(MODEL, "closed", tips, anc, meas, N, dt)[2]
+        return S._linearize(MODEL, "closed", tips, meas)(anc).A
 
     def lm(p, v, u):
         meas, anc = setup(p, v, u)
-        return S._lm(MODEL, "closed", tips, meas, anc, 10, 3e-6, 1e-7).cost
+        return S._lm(cj.lm.LMConfig(10, 3e-6, 1e-7), MODEL, "closed", tips, meas, anc).lin.cost
 
     bench("residual x1", jax.jit(jax.vmap(res)), P, V, U)
     bench("linearized x1", jax.jit(jax.vmap(lin)), P, V, U)

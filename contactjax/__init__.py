@@ -1,16 +1,17 @@
 """contactjax: contact point identification in multi-fingered grasps from joint data alone,
 after Haidacher & Hirzinger (ICRA 2002).  See README.md for the conventions."""
 
-from . import contact, geometry, residual, spatial, synth
+from . import contact, geometry, lm, residual, spatial, synth
 from .batch import identify_batch
 from .contact import MODELS, ContactModel, contact_jacobian, get_model, loop_closure, solvability, stacked_jacobian
 from .geometry import Capsule, Ellipsoid, FunctionSurface, Sphere, check_surface
-from .solve import Solution, Status, identify, min_samples
+from .solution import Solution, Status
+from .solve import identify, min_samples
 
 __version__ = "0.1.0"
 
 __all__ = [
     "Capsule", "ContactModel", "Ellipsoid", "FunctionSurface", "MODELS", "Solution", "Sphere", "Status",
-    "check_surface", "contact", "contact_jacobian", "geometry", "get_model", "identify", "identify_batch", "loop_closure",
+    "check_surface", "contact", "contact_jacobian", "geometry", "get_model", "identify", "identify_batch", "lm", "loop_closure",
     "min_samples", "residual", "solvability", "spatial", "stacked_jacobian", "synth",
 ]

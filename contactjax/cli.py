@@ -28,24 +28,70 @@ class CLIError(Exception):
     """A user error: printed as one line, exit status 2."""
 
 
-def _progress(i, total, label, t0):
-    width = 30
-    done = int(width * i / total)
-    sys.stdout.write(f"\r  {label} [{'#' * done}{'.' * (width - done)}] {i}/{total}  {time.time() - t0:5.1f} s")
-    sys.stdout.flush()
-    if i == total:
-        sys.stdout.write("\n")
+class _Progress:
+    """A progress bar (tqdm: rate and ETA; silent when stdout is not a terminal) fed by the
+    library's ``progress(done, total[, label])`` callbacks."""
+
+    def __init__(self, label):
+        self.label, self.bar = label, None
+
+    def __call__(self, done, total, label=None):
+        from tqdm import tqdm
+
+        if self.bar is None:
+            self.bar = tqdm(total=total, desc=f"  {self.label}", leave=True, disable=None, file=sys.stdout,
+                            dynamic_ncols=True)
+        if label is not None:
+            self.bar.set_description_str(f"  {label}", refresh=False)
+        self.bar.update(done - self.bar.n)
+        if done >= total:
+            self.close()
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
 
 
-def cmd_demo(args):
+def _start(x64: bool, pin: bool = True):
+    """The process preamble of every command: pin to one core (the known XLA-CPU stall hazard on
+    small machines, DEVELOPMENT.md) before XLA starts its thread pools, the persistent compilation
+    cache, and float64 where asked (never switched off here: a host program may need it)."""
     from .runtime import enable_compilation_cache, pin_to_one_core
 
-    pin_to_one_core(0)  # the known XLA-CPU stall hazard on 2-core machines (DEVELOPMENT.md)
+    if pin:
+        pin_to_one_core(0)
     import jax
 
     enable_compilation_cache()
-    jax.config.update("jax_enable_x64", True)
+    if x64:
+        jax.config.update("jax_enable_x64", True)
 
+
+def _dtype(args):
+    if args.dtype not in ("float32", "float64"):
+        raise CLIError(f"--dtype must be float32 or float64, got {args.dtype!r}")
+    return args.dtype
+
+
+def _out_file(path):
+    """--out: the folder must exist (checked before any computation)."""
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise CLIError(f"--out: folder does not exist: {folder}")
+
+
+def _library_error(e: ValueError, flags: dict):
+    """A library ValueError 'name: ...' as a CLI error naming the flag."""
+    msg = str(e)
+    head = msg.split(":", 1)[0].strip()
+    if head in flags:
+        return CLIError(f"{flags[head]}{msg[len(head):]}")
+    return CLIError(msg)
+
+
+def cmd_demo(args):
+    _start(x64=True)
     from . import reproduce
 
     if args.seeds < 1:
@@ -75,75 +121,46 @@ def cmd_demo(args):
 
 
 def cmd_track(args):
-    from .runtime import enable_compilation_cache, pin_to_one_core
-
-    pin_to_one_core(0)
-    import jax
-
-    enable_compilation_cache()
-    if args.dtype not in ("float32", "float64"):
-        raise CLIError(f"--dtype must be float32 or float64, got {args.dtype!r}")
-    if args.dtype == "float64":
-        jax.config.update("jax_enable_x64", True)
-    import jax.numpy as jnp
+    dtype = _dtype(args)
+    _start(x64=dtype == "float64")
     import numpy as np
 
     from .hands import Hand
     from .io import load_log, save_npz
-    from .observer import ObserverWeights, track
-    from .solve import Status, identify, min_samples
+    from .logs import status_names, track_log
+    from .observer import ObserverWeights
+    from .solution import Status
 
-    out_dir = os.path.dirname(os.path.abspath(args.out))
-    if not os.path.isdir(out_dir):
-        raise CLIError(f"--out: folder does not exist: {out_dir}")
+    _out_file(args.out)
     for name in ("meas_std", "init_std", "process_std", "curvature_std"):
         v = getattr(args, name)
         if v is not None and not (np.isfinite(v) and v >= 0):
             raise CLIError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
     if args.meas_std is not None and args.meas_std <= 0:
         raise CLIError("--meas-std must be > 0")
-    if args.iterations < 1:
-        raise CLIError("--iterations must be a positive integer")
-    if not (np.isfinite(args.dt) and args.dt > 0):
-        raise CLIError(f"--dt must be a positive number of seconds, got {args.dt}")
     hand = Hand.from_mjcf(args.model, args.tips)
     log = load_log(args.log, hand.nq, hand.nv, grasp=args.grasp)
     T, n = log["qpos"].shape[0], hand.n
-    dtype = jnp.dtype(args.dtype)
-    need = min_samples(n, "rolling-twist")
-    if args.init_window < need:
-        raise CLIError(f"--init-window must be at least {need} samples for {n} fingers")
-    if args.init_window > T:
-        raise CLIError(f"--init-window {args.init_window} is longer than the log ({T} samples)")
-    t0 = time.time()
-    print(f"contactjax track: {n} tips ({', '.join(hand.tip_names)}), {T} samples, {args.dtype}")
-    poses, twists = hand.log_kinematics(jnp.asarray(log["qpos"], dtype), jnp.asarray(log["qvel"], dtype))
-    print(f"  fingertip kinematics (MJX): {time.time() - t0:.1f} s")
+    init = None
     if args.init is not None:
         try:
-            u0 = np.asarray([float(x) for x in args.init.split(",")], float).reshape(n, 2)
+            init = np.asarray([float(x) for x in args.init.split(",")], float).reshape(n, 2)
         except ValueError:
             raise CLIError(f"--init: expected {2 * n} comma-separated numbers (u1,u2 per tip, radians), got {args.init!r}") from None
-        how = "--init"
-    else:
-        K = args.init_window
-        sol0 = identify(hand.surfaces, poses[:K], twists[:K])
-        u0 = np.asarray(sol0.u)
-        if not np.all(np.isfinite(u0)):
-            raise CLIError(f"the first {K} samples do not identify the contacts (status {Status(int(sol0.status)).name.lower()}); pass --init")
-        how = f"identify on the first {K} samples (status {Status(int(sol0.status)).name.lower()})"
-    print(f"  initial contacts: {how}")
     kw = {k: getattr(args, k) for k in ("meas_std", "init_std", "process_std", "curvature_std") if getattr(args, k) is not None}
     if args.object_curvature is not None:
         kw["object_curvature"] = args.object_curvature
-    weights = ObserverWeights(**kw)
-    t1 = time.time()
-    times = jnp.asarray(log["time"], dtype) if "time" in log else None
-    est = track(hand.surfaces, poses, twists, jnp.asarray(u0, dtype), times, dt=args.dt, weights=weights, iterations=args.iterations)
-    est = jax.tree_util.tree_map(np.asarray, est)
-    print(f"  observer: {time.time() - t1:.1f} s (compilation included)")
-    out = {k: v for k, v in est._asdict().items()}
-    out.update(tips=np.asarray(hand.tip_names), contact=np.asarray("rolling-twist"), status_names=np.asarray([s.name.lower() for s in Status]))
+    print(f"contactjax track: {n} tips ({', '.join(hand.tip_names)}), {T} samples, {dtype}")
+    t0 = time.time()
+    flags = {"init": "--init", "init_window": "--init-window", "iterations": "--iterations", "dt": "--dt"}
+    try:
+        est, _, how = track_log(hand, log["qpos"], log["qvel"], log.get("time"), init=init, init_window=args.init_window,
+                                dt=args.dt, weights=ObserverWeights(**kw), iterations=args.iterations, dtype=dtype)
+    except ValueError as e:
+        raise _library_error(e, flags) from None
+    print(f"  initial contacts: {'--init' if init is not None else how}")
+    print(f"  kinematics, initial identification and observer: {time.time() - t0:.1f} s (compilation included)")
+    out = dict(est._asdict(), tips=np.asarray(hand.tip_names), contact=np.asarray("rolling-twist"), status_names=status_names())
     if "time" in log:
         out["time"] = log["time"]
     save_npz(args.out, out)
@@ -152,7 +169,8 @@ def cmd_track(args):
     true = log.get("true_point_local")
     for i, name in enumerate(hand.tip_names):
         p = est.point_local[-1, i] * 1e3
-        line = f"    {name:<14} last point in tip frame [{p[0]:8.3f} {p[1]:8.3f} {p[2]:8.3f}] mm, object curvature {est.curvature[-1, i]:.1f} 1/m"
+        line = (f"    {name:<14} last point in tip frame [{p[0]:8.3f} {p[1]:8.3f} {p[2]:8.3f}] mm, "
+                f"object curvature {est.curvature[-1, i]:.1f} 1/m")
         if true is not None and np.shape(true) == (T, n, 3):
             line += f"  (error vs log's truth {np.linalg.norm(est.point_local[-1, i] - true[-1, i]) * 1e3:.3f} mm)"
         print(line)
@@ -161,26 +179,15 @@ def cmd_track(args):
 
 
 def cmd_identify(args):
-    from .runtime import pin_to_one_core
-
-    pin_to_one_core(0)  # the known XLA-CPU stall hazard on 2-core machines (DEVELOPMENT.md)
-    import jax
-
-    from .runtime import enable_compilation_cache
-
-    enable_compilation_cache()  # a second run of the same problem shape skips compilation
-    if args.dtype not in ("float32", "float64"):
-        raise CLIError(f"--dtype must be float32 or float64, got {args.dtype!r}")
-    if args.dtype == "float64":
-        jax.config.update("jax_enable_x64", True)  # (never switched off here: a host program may need it)
-    import jax.numpy as jnp
+    dtype = _dtype(args)
+    _start(x64=dtype == "float64")
     import numpy as np
 
     from .contact import get_model
     from .hands import Hand
     from .io import load_log, save_npz
-    from .runtime import chunked_vmap
-    from .solve import Status, identify, min_samples
+    from .logs import identify_log
+    from .solution import Status
 
     try:
         model = get_model(args.contact)
@@ -190,58 +197,30 @@ def cmd_identify(args):
         raise CLIError("--starts must be a positive integer")
     if args.window is not None and args.window < 1:
         raise CLIError("--window must be a positive integer")
-    out_dir = os.path.dirname(os.path.abspath(args.out))
-    if not os.path.isdir(out_dir):
-        raise CLIError(f"--out: folder does not exist: {out_dir}")
+    _out_file(args.out)
     hand = Hand.from_mjcf(args.model, args.tips)
     log = load_log(args.log, hand.nq, hand.nv, grasp=args.grasp)
     T, n = log["qpos"].shape[0], hand.n
     K = T if args.window is None else args.window
-    need = min_samples(n, model)
-    if K < need:
-        what = f"--window {K}" if args.window is not None else f"the log's {T} samples"
-        raise CLIError(f"{what}: too few samples for {n} fingers with {model.name!r} contacts (need at least {need})")
-    if K > T:
-        raise CLIError(f"--window {K} is longer than the log ({T} samples)")
-    W = T // K
-    dtype = jnp.dtype(args.dtype)
+    print(f"contactjax identify: {n} tips ({', '.join(hand.tip_names)}), {T} samples -> {max(T // K, 1)} window(s) of {K}, "
+          f"contact {model.name!r}, {dtype}")
     t0 = time.time()
-    print(f"contactjax identify: {n} tips ({', '.join(hand.tip_names)}), {T} samples -> {W} window(s) of {K}, contact {model.name!r}, {args.dtype}")
-    poses, twists = hand.log_kinematics(jnp.asarray(log["qpos"], dtype), jnp.asarray(log["qvel"], dtype))
-    print(f"  fingertip kinematics (MJX): {time.time() - t0:.1f} s")
-    poses = poses[: W * K].reshape(W, K, n, 4, 4)
-    twists = twists[: W * K].reshape(W, K, n, 6)
-    surfaces = hand.surfaces  # identify casts the surfaces to the data's dtype
-    t1 = time.time()
-    if model.name == "rolling-twist" and W > 1:
-        # many windows, rolling with twist: the structure-of-arrays batch solver (same results)
-        from .batch import identify_batch
+    try:
+        res = identify_log(hand, log["qpos"], log["qvel"], window=args.window, contact=model.free, dtype=dtype,
+                           n_starts=args.starts)
+    except ValueError as e:
+        raise _library_error(e, {"window": "--window", "n_starts": "--starts"}) from None
+    print(f"  kinematics and identification: {time.time() - t0:.1f} s (compilation included)")
+    save_npz(args.out, res.arrays(hand.tip_names, log.get("time")))
 
-        sol = identify_batch(surfaces, poses, twists, None, n_starts=args.starts)
-    else:
-        ident = chunked_vmap(lambda p, v: identify(surfaces, p, v, model.free, n_starts=args.starts), chunk=min(W, 256))
-        sol = ident(poses, twists)
-    sol = jax.tree_util.tree_map(np.asarray, sol)
-    print(f"  identification: {time.time() - t1:.1f} s (compilation included)")
-    starts = np.arange(W) * K
-    out = dict(
-        point=sol.point, point_local=sol.point_local, normal=sol.normal, normal_local=sol.normal_local, u=sol.u,
-        frame=sol.frame, cost=sol.cost, status=sol.status, iterations=sol.iterations, rcond=sol.rcond,
-        point_cov=sol.point_cov, u_cov=sol.u_cov, object_twist=sol.object_twist, window_start=starts,
-        tips=np.asarray(hand.tip_names), contact=np.asarray(model.name),
-        status_names=np.asarray([s.name.lower() for s in Status]),
-    )
-    if "time" in log:
-        out["window_time"] = log["time"][starts]
-    save_npz(args.out, out)
-
+    sol, starts, W = res.solution, res.window_start, len(res.window_start)
     counts = np.bincount(sol.status, minlength=len(Status))
     print("  status: " + ", ".join(f"{s.name.lower()} {counts[s]}" for s in Status if counts[s]))
     sd = np.sqrt(np.maximum(np.trace(sol.point_cov, axis1=-2, axis2=-1), 0.0)) * 1e3  # (W, n) mm
     true = log.get("true_point_local")
-    rows = range(W) if W <= 4 else ()
-    for w in rows:
-        print(f"  window {w} (samples {starts[w]}..{starts[w] + K - 1}), cost {sol.cost[w]:.2e}, status {Status(int(sol.status[w])).name.lower()}")
+    for w in range(W) if W <= 4 else ():
+        print(f"  window {w} (samples {starts[w]}..{starts[w] + K - 1}), cost {sol.cost[w]:.2e}, "
+              f"status {Status(int(sol.status[w])).name.lower()}")
         for i, name in enumerate(hand.tip_names):
             p = sol.point_local[w, i] * 1e3
             line = f"    {name:<14} point in tip frame [{p[0]:8.3f} {p[1]:8.3f} {p[2]:8.3f}] mm  +- {sd[w, i]:.2e} mm"
@@ -253,21 +232,16 @@ def cmd_identify(args):
     if W > 4:
         med = np.nanmedian(sd, axis=0)
         print("  median 1-sigma point uncertainty per tip [mm]: " + ", ".join(f"{nm} {v:.2e}" for nm, v in zip(hand.tip_names, med)))
-    if T > W * K:
-        print(f"  note: the last {T - W * K} samples do not fill a window and were not used")
+    if res.unused:
+        print(f"  note: the last {res.unused} samples do not fill a window and were not used")
     codes = "; ".join(f"{s.value} {s.name.lower()}" for s in Status)
     print(f"wrote {args.out} ({W} windows; status codes: {codes})")
     return 0
 
 
 def cmd_simulate(args):
-    from .runtime import enable_compilation_cache, pin_to_one_core
-
-    pin_to_one_core(0)
+    _start(x64=True)
     import jax
-
-    enable_compilation_cache()
-    jax.config.update("jax_enable_x64", True)
     import numpy as np
 
     from .hands import Hand
@@ -332,7 +306,7 @@ def cmd_simulate(args):
         out = simulate(scene, q, mo, args.seconds, substeps=args.substeps, obj=obj)
         return dict(out, initial_gap=g)
 
-    sim = chunked_vmap(one, chunk=min(args.grasps, 64), on_chunk=lambda done, total: _progress(done, total, "simulating", t0))
+    sim = chunked_vmap(one, chunk=min(args.grasps, 64), on_chunk=_Progress("simulating"))
     res = {k: np.asarray(v) for k, v in sim(batch, np.ones(args.grasps) if scales is None else scales).items()}
     el = time.time() - t0
     if scales is not None:
@@ -380,7 +354,7 @@ def _simulate_mjx(args, hand):
           f"random squeeze and object size)")
     t0 = time.time()
     sim = chunked_vmap(lambda d: rollout(scene, d, args.seconds), chunk=min(args.grasps, 32),
-                       on_chunk=lambda done, total: _progress(done, total, "simulating", t0))
+                       on_chunk=_Progress("simulating"))
     res = {k: np.asarray(v) for k, v in sim(dist).items()}
     el = time.time() - t0
     rng = np.random.default_rng(args.seed)
@@ -409,13 +383,9 @@ def _simulate_mjx(args, hand):
 
 
 def cmd_study(args):
-    from .runtime import enable_compilation_cache, pin_to_one_core
-
-    if not args.no_pin:
-        pin_to_one_core(0)  # the known XLA-CPU stall hazard on 2-core machines (DEVELOPMENT.md)
+    _start(x64=False, pin=not args.no_pin)
     import jax
 
-    enable_compilation_cache()
     from . import study
 
     cfg = study.load_config(args.config)
@@ -430,9 +400,8 @@ def cmd_study(args):
     swept = ", ".join(f"{k} ({len(v)})" for k, v in cfg.factors.items()) or "none"
     print(f"contactjax study {cfg.name!r}: {ncells} cell(s) x {cfg.grasps} grasps, source {cfg.source}, {cfg.dtype}; factors: {swept}")
     print(f"  grasp axis sharded over {len(devs)} {devs[0].platform} device(s), chunks of {cfg.chunk}; results in {out_dir}")
-    t0 = time.time()
     try:
-        rows = study.run_study(cfg, out_dir, progress=lambda d, b, label: _progress(d, b, f"{label:<22}", t0))
+        rows = study.run_study(cfg, out_dir, progress=_Progress("study"))
     except KeyboardInterrupt:
         sys.stdout.write("\n")
         raise CLIError(f"interrupted: finished cells are kept in {out_dir}/cells; re-run the same command to resume") from None
@@ -452,17 +421,12 @@ def cmd_study(args):
 
 
 def cmd_design(args):
-    from .runtime import enable_compilation_cache, pin_to_one_core
-
-    pin_to_one_core(0)  # the known XLA-CPU stall hazard on 2-core machines (DEVELOPMENT.md)
-    import jax
-
-    enable_compilation_cache()
-    jax.config.update("jax_enable_x64", True)
+    _start(x64=True)
     import numpy as np
 
-    from . import design, study
+    from . import design
     from .io import save_npz
+    from .sim.grasps import load_hand_grasp
 
     checks = [("--m", args.m, 2), ("--grasps", args.grasps, 1), ("--steps", args.steps, 1), ("--restarts", args.restarts, 1),
               ("--eval-grasps", args.eval_grasps, 0)]
@@ -483,7 +447,7 @@ def cmd_design(args):
     if args.max_joint_speed and args.max_joint_speed < args.joint_speed:
         raise CLIError("--max-joint-speed must be at least --joint-speed (the RMS budget)")
     try:
-        hand, setup, s0 = study.load_hand_grasp(args.scene, args.tips, args.keyframe, args.object)
+        hand, setup, s0 = load_hand_grasp(args.scene, args.tips, args.keyframe, args.object)
     except ValueError as e:
         raise CLIError(f"--{e}" if str(e).startswith("keyframe") else str(e)) from None
     spec = design.DesignSpec(m=args.m, joint_speed=args.joint_speed, max_joint_speed=args.max_joint_speed,
@@ -492,7 +456,7 @@ def cmd_design(args):
           f"{args.joint_speed:g} rad/s, criterion {'A-optimal' if args.criterion == 'a' else 'D-optimal'}, {args.grasps} design grasps")
     t0 = time.time()
     res = design.design(hand, setup, s0, spec, grasps=args.grasps, steps=args.steps, restarts=args.restarts, lr=args.lr, seed=args.seed,
-                        progress=lambda i, n: _progress(i, n, "optimising", t0))
+                        progress=_Progress("optimising"))
     h = res["history"]
     print(f"  criterion: random motions {np.array2string(res['criterion_random'], precision=2)} -> designed {h[res['best_restart'], -1]:.2f}"
           f" (restart {res['best_restart']}; {time.time() - t0:.0f} s)")

@@ -3,7 +3,7 @@
 Identification at one configuration (eq. 9) sees m test motions of the object.  We design them:
 
 * **Parameters.**  x (m, 6) = [v_centre / ell, w] per motion (dimensionless, rad/s): the grasp
-  centre moves with ell * x[:3] and the object turns with x[3:] (:func:`study.motion_twists`).
+  centre moves with ell * x[:3] and the object turns with x[3:] (:func:`contactjax.sim.grasps.motion_twists`).
   The joint velocities follow from the hand's Jacobians at each grasp (every contact rolling
   with twist, :func:`contactjax.sim.probing.traced_qvel`).
 * **Budget.**  Every motion set is scaled so that the RMS joint speed over its m samples and the
@@ -33,9 +33,9 @@ import numpy as np
 
 from .contact import get_model
 from .residual import prepare, residual
+from .sim.grasps import HandGrasp, contact_errors, hand_grasp, hand_measure, motion_twists, tilted_point
 from .sim.probing import tip_jacobians, traced_qvel
-from .solve import _spd_inverse
-from .study import HandGrasp, hand_grasp, hand_measure, motion_twists
+from .solution import information_inverse as _spd_inverse
 
 __all__ = ["DesignSpec", "information", "criterion", "criterion_functions", "design", "design_grasps", "evaluate", "keyframe_motion", "random_motions", "report_figure"]
 
@@ -164,7 +164,7 @@ def design(hand, setup, s0, spec: DesignSpec, *, grasps=32, steps=300, restarts=
     """Optimise probing motions for a hand at a keyframe grasp.
 
     Args:
-      hand, setup, s0: from :func:`contactjax.study.load_hand_grasp`.  spec: :class:`DesignSpec`.
+      hand, setup, s0: from :func:`contactjax.sim.grasps.load_hand_grasp`.  spec: :class:`DesignSpec`.
       grasps: design grasps drawn about the keyframe (the criterion's average).  steps: Adam steps
         per restart.  restarts: random initial motions; the best final criterion is kept.
     Returns:
@@ -223,7 +223,6 @@ def evaluate(hand, setup, s0, spec: DesignSpec, x, *, grasps=1024, qpos_noise=5e
     """
     from .runtime import chunked_vmap
     from .solve import identify
-    from .study import _errors, _tilt
 
     dtype = jnp.result_type(float)
     xd = jnp.asarray(x, dtype)
@@ -233,7 +232,7 @@ def evaluate(hand, setup, s0, spec: DesignSpec, x, *, grasps=1024, qpos_noise=5e
         g = hand_grasp(hand, setup, s0, ks[0], jnp.asarray(spec.qpos_jitter, dtype), jnp.asarray(spec.point_jitter_deg, dtype))
         ang = jnp.deg2rad(jnp.asarray(init_error_deg, dtype))
         kk = jax.random.split(ks[3], hand.n)
-        init = jnp.stack([t.to_u(_tilt(t, g.s_true[i], ang, kk[i])) for i, t in enumerate(g.tips)])
+        init = jnp.stack([t.to_u(tilted_point(t, g.s_true[i], ang, kk[i])) for i, t in enumerate(g.tips)])
         xr = random_motions(ks[1], spec.m, dtype)
         arms = jnp.stack([xd, xr, xr.at[:, 3:].set(0.0)])  # designed, random, random translations
 
@@ -241,7 +240,7 @@ def evaluate(hand, setup, s0, spec: DesignSpec, x, *, grasps=1024, qpos_noise=5e
             qvel, _ = _budget_qvel(hand, setup, g, xm, spec.joint_speed)
             poses, twists, _ = hand_measure(hand, setup, g, jnp.zeros((spec.m, 6), dtype), ks[2], qpos_noise, qvel_noise, qvel=qvel)
             sol = identify(g.tips, poses, twists, "rolling-twist", init, max_iter=max_iter)
-            pe, _ = _errors(g.tips, sol, g.s_true)
+            pe, _ = contact_errors(g.tips, sol, g.s_true)
             return pe, sol.status, jnp.max(jnp.abs(qvel))
 
         pe, st, mq = jax.vmap(arm)(arms)

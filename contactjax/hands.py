@@ -30,7 +30,7 @@ from .geometry import Capsule, Ellipsoid, Sphere
 from .runtime import chunked_vmap
 from .spatial import cross, pose
 
-__all__ = ["Hand", "Coupling", "geom_surface", "load_model"]
+__all__ = ["Hand", "Coupling", "geom_surface", "load_model", "mjx_module"]
 
 _GEOM_NAMES = {0: "plane", 1: "hfield", 2: "sphere", 3: "capsule", 4: "ellipsoid", 5: "cylinder", 6: "box", 7: "mesh", 8: "sdf"}
 
@@ -52,7 +52,7 @@ def geom_surface(model, geom: int, arg: str = "tips"):
     raise ValueError(f"{arg}: geom {name!r} is a {_GEOM_NAMES.get(kind, kind)}; it must be a sphere, ellipsoid or capsule geom")
 
 
-def _mjx():
+def mjx_module():
     """``mujoco.mjx``, imported with its stdout chatter silenced (it prints 'Failed to import
     warp' when the optional GPU backend is absent, which we never use: impl='jax')."""
     import contextlib
@@ -198,7 +198,7 @@ class Hand:
     # ----------------------------------------------------------------------------------------
     def mjx_model(self, dtype=None):
         """The MJX model (cached per dtype; float64 when ``jax_enable_x64`` is on)."""
-        mjx = _mjx()
+        mjx = mjx_module()
         dtype = jnp.dtype(dtype or jnp.result_type(float))
         key = str(dtype)
         if key not in self._mjx:
@@ -231,7 +231,7 @@ class Hand:
           twists (n, 6): spatial twist [v; w] of each tip (world origin convention), i.e.
             V_f,i = J_f,i(theta) theta_dot of eq. 3, in m/s and rad/s.
         """
-        mjx = _mjx()
+        mjx = mjx_module()
         qpos = jnp.asarray(qpos)
         dtype = jnp.result_type(qpos.dtype, jnp.asarray(qvel).dtype, float)
         mx = self.mjx_model(dtype)

@@ -52,13 +52,14 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from . import lm
 from .geometry import cast_surfaces
 from .linalg import small_spd_inverse, small_spd_solve
 from .residual import closed_residual_given_w
-from .solve import Solution, Status, local_covariances
+from .solution import Solution, Status, local_covariances
 from .spatial import cross, matvec, shift_twist
 
-__all__ = ["ObserverWeights", "ObserverState", "Estimate", "observer_init", "observer_step", "track"]
+__all__ = ["ObserverWeights", "ObserverState", "Estimate", "observer_init", "observer_step", "track", "rolling_displacement"]
 
 
 class ObserverWeights(NamedTuple):
@@ -111,6 +112,11 @@ class ObserverState(NamedTuple):
     lam: jax.Array
     ell: jax.Array
     s2: jax.Array
+
+
+# the correction's LM: one iteration per sample by default, damping carried between samples;
+# converged = the last step was accepted or moved the contacts by less than 1e-6 tip sizes
+_LM = lm.LMConfig(max_iter=1, xtol=1e-6, ftol=0.0, lam_min=1e-9, lam_max=1e9)
 
 
 def _spd_inv(A):
@@ -179,7 +185,7 @@ def _solve2(A, B):
     return inv @ B
 
 
-def _rolling_step(tip, anchor, omega_rel_local, kappa_o, dt):
+def rolling_displacement(tip, anchor, omega_rel_local, kappa_o, dt):
     """Chart displacement (2,) of the contact on one tip over dt under relative angular velocity
     omega_rel_local (3,) (object w.r.t. fingertip, tip coordinates): Montana's rolling kinematics."""
     dtype = omega_rel_local.dtype
@@ -289,27 +295,23 @@ def observer_step(tips, state: ObserverState, pose, twist, dt, weights: Observer
         y, dw = x[:N], x[N:] - state.w
         return inv_sm2 * jnp.sum(r * r) + y @ Lam @ y + inv_sw2 * jnp.sum(dw * dw)
 
-    # x = [delta (2n); curvature change times tip size (n); w (3)]
-    x = jnp.concatenate([jnp.zeros((N,), dtype), state.w])
-    lam = state.lam
-    accepted = small = jnp.asarray(False)
-    H = None
-    for _ in range(iterations):
+    def linearize(x):
         r, J = data(x), jax.jacfwd(data)(x)
-        chi = chi_of(x, r)
         H = inv_sm2 * (J.T @ J)
         H = H.at[:N, :N].add(Lam).at[N:, N:].add(inv_sw2 * jnp.eye(3, dtype=dtype))
         g = inv_sm2 * (J.T @ r) + jnp.concatenate([Lam @ x[:N], inv_sw2 * (x[N:] - state.w)])
-        Dg = jnp.diagonal(H)
-        step = -small_spd_solve(H + lam * jnp.diag(Dg), g, jnp.finfo(dtype).eps)[0]
-        # keep each chart step within half a tip size (charts are local)
-        step = step / jnp.maximum(1.0, jnp.max(jnp.abs(step[: 2 * n]) / (0.5 * size)))
-        trial = x + step
-        chi_t = chi_of(trial, data(trial))
-        accepted = jnp.isfinite(chi_t) & (chi_t < chi)
-        small = jnp.max(jnp.abs(step[: 2 * n]) / size) <= 1e-6
-        x = jnp.where(accepted, trial, x)
-        lam = jnp.where(accepted, jnp.maximum(lam / 3.0, 1e-9), jnp.minimum(lam * 4.0, 1e9))
+        return lm.Linearization(chi_of(x, r), g, H, None)
+
+    # x = [delta (2n); curvature change times tip size (n); w (3)]; only the chart coordinates
+    # are step-bounded and tested for convergence (scale inf elsewhere)
+    x0 = jnp.concatenate([jnp.zeros((N,), dtype), state.w])
+    scale = jnp.concatenate([size, jnp.full((n + 3,), jnp.inf, dtype)])
+    cfg = _LM._replace(max_iter=int(iterations))
+    res = lm.minimize(cfg, linearize, lambda x, step: x + step, x0, scale, lam0=state.lam,
+                      evaluate=lambda x: chi_of(x, data(x)),
+                      solve=lambda M, b: small_spd_solve(M, b, jnp.finfo(dtype).eps)[0])
+    x, lam, H = res.x, res.lam, res.lin.A
+    converged = res.accepted | (res.step <= cfg.xtol)
 
     delta, w = x[: 2 * n].reshape(n, 2), x[N:]
     # convex objects: curvature projected onto [0, 10 / tip size]
@@ -322,7 +324,7 @@ def observer_step(tips, state: ObserverState, pose, twist, dt, weights: Observer
 
     # --- estimate at t_k, at the new anchors --------------------------------------------------
     est, e, deficient, omega_o = _describe(tips, new_anchors, kappa, w, P_post, pose_c, twist_c, ell)
-    status = jnp.where(accepted | small, Status.CONVERGED, Status.MAX_ITERATIONS)
+    status = jnp.where(converged, Status.CONVERGED, Status.MAX_ITERATIONS)
     status = jnp.where(deficient, Status.DEGENERATE, status)
     status = jnp.where(finite, status, Status.NONFINITE_INPUT).astype(jnp.int32)
     est = est._replace(iterations=jnp.asarray(iterations, jnp.int32), status=status, rcond=rc)
@@ -331,7 +333,7 @@ def observer_step(tips, state: ObserverState, pose, twist, dt, weights: Observer
     disp, G = [], jnp.zeros((2 * n, n), dtype)
     for i, t in enumerate(tips):
         omega_rel = matvec(R[i].T, omega_o - twist_c[i, 3:])
-        step_i = lambda k, t=t, a=new_anchors[i], om=omega_rel: _rolling_step(t, a, om, k, dt_c)  # noqa: E731
+        step_i = lambda k, t=t, a=new_anchors[i], om=omega_rel: rolling_displacement(t, a, om, k, dt_c)  # noqa: E731
         di, gi = jax.jvp(step_i, (kappa[i],), (1.0 / tsize[i],))
         disp.append(di)
         G = G.at[2 * i : 2 * i + 2, i].set(gi)

@@ -34,11 +34,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from . import closed
 from .contact import ContactModel
-from .linalg import cholesky, mgs_basis, project_out, spd_solve
-from .spatial import cross, matvec, shift_twist
+from .linalg import mgs_basis, project_out, spd_solve
+from .spatial import cross, matvec, shift_twist, unstack3
 
-__all__ = ["Measurements", "prepare", "contact_geometry", "residual", "residual_dim", "objective", "object_twist", "closed_residual_given_w"]
+__all__ = ["Measurements", "prepare", "contact_geometry", "residual", "residual_dim", "objective", "object_twist", "closed_residual", "closed_residual_given_w"]
 
 
 class Measurements(NamedTuple):
@@ -100,65 +101,31 @@ def _tol(dtype):
     return 100.0 * jnp.finfo(dtype).eps
 
 
-def _closed_one(p, V, ell, rcond_tol):
-    """Closed-form residual for one sample: p (n, 3), V (n, 6) -> e (3(n-1),), deficient, w."""
-    ell2 = ell * ell
-    p1 = p[0]
-    v1, w1 = V[0, :3], V[0, 3:]
-    H = jnp.zeros((3, 3), p.dtype)
-    b = jnp.zeros((3,), p.dtype)
-    parts = []
-    eye = jnp.eye(3, dtype=p.dtype)
-    for i in range(1, p.shape[0]):
-        pi = p[i]
-        di = pi - p1
-        gi = V[i, :3] + cross(V[i, 3:], pi) - (v1 + cross(w1, pi))
-        si = 1.0 + jnp.sum(pi * pi) / ell2
+def closed_residual(p, V, ell, w=None):
+    """The closed-form rolling-with-twist residual (:mod:`contactjax.closed`) from arrays.
 
-        def M(x, pi=pi, si=si):
-            return (x + pi * (jnp.sum(pi * x) / ell2)) / si
-
-        # H = sum hat(d)^T M hat(d) = sum (|d|^2 I - d d^T + c c^T) / s with c = (p / ell) x d
-        # (M = (I + p p^T / ell^2) / s; hat(d)^T p = p x d): outer products instead of six cross
-        # products per column (identify's StableHLO 15 024 -> 12 430 lines; compile time unchanged
-        # beyond noise)
-        ci = cross(pi, di) / ell
-        H = H + (jnp.sum(di * di) * eye - di[:, None] * di[None, :] + ci[:, None] * ci[None, :]) / si
-        b = b + cross(M(gi), di)
-        parts.append((pi, di, gi, si))
-    w, rc = spd_solve(H, -b, rcond_tol)
-    es = [_whiten(pi, si, gi + cross(di, w), ell) for pi, di, gi, si in parts]
-    return jnp.concatenate(es), rc < rcond_tol, w
-
-
-def _whiten(pi, si, r, ell):
-    """M_i^{1/2} r / ell with M_i = (I + p p^T / ell^2) / s_i, s_i = 1 + |p|^2 / ell^2."""
-    a = jnp.sqrt(si)
-    return (r / a + pi * (jnp.sum(pi * r) / (ell * ell * a * (a + 1.0)))) / ell
+    Args:
+      p: (..., n, 3) centred world contact points.  V: (..., n, 6) centred fingertip twists.
+      ell: () length scale.  w: optional (..., 3) relative angular velocity (object w.r.t. finger
+        1) to use instead of the minimizing one.
+    Returns:
+      e (..., 3(n-1)) (sum of squares = L of eq. 8 when w is None), deficient (...) bool (the
+      contacts constrain w only partly: collinear contacts), w (..., 3).
+    """
+    n = p.shape[-2]
+    P = [unstack3(p[..., i, :]) for i in range(n)]
+    Vt = [(unstack3(V[..., i, :3]), unstack3(V[..., i, 3:])) for i in range(n)]
+    e, w, deficient = closed.residuals(P, Vt, ell, closed.default_rcond_tol(p.dtype), None if w is None else unstack3(w))
+    return jnp.stack([c for ei in e for c in ei], -1), deficient, jnp.stack(w, -1)
 
 
 def closed_residual_given_w(p, V, ell, w):
-    """The closed-form rolling-with-twist residual of one sample for a *given* relative angular
-    velocity w (3,) (object w.r.t. finger 1) instead of the minimizing one: e (3(n-1),) with
-    e_i = M_i^{1/2} (g_i + d_i x w) / ell (notation of the module docstring); its sum of squares
-    minimized over w is L of eq. 8.  p: (n, 3) centred contact points, V: (n, 6) centred twists.
-    Also returns ``deficient``: the contacts constrain w only partly (collinear contacts)."""
-    p1 = p[0]
-    v1, w1 = V[0, :3], V[0, 3:]
-    es, H = [], jnp.zeros((3, 3), p.dtype)
-    eye = jnp.eye(3, dtype=p.dtype)
-    for i in range(1, p.shape[0]):
-        pi = p[i]
-        di = pi - p1
-        gi = V[i, :3] + cross(V[i, 3:], pi) - (v1 + cross(w1, pi))
-        si = 1.0 + jnp.sum(pi * pi) / (ell * ell)
-        es.append(_whiten(pi, si, gi + cross(di, w), ell))
-        H = H + jnp.stack([cross(di, eye[j]) for j in range(3)], -1).T @ jnp.stack([cross(di, eye[j]) for j in range(3)], -1)
-    # rank of sum hat(d_i)^T hat(d_i) (unweighted; M_i is positive definite, so the same rank)
-    scale = jnp.max(jnp.diagonal(H))
-    _, min_piv = cholesky(H, jnp.finfo(p.dtype).tiny)
-    rc = min_piv / jnp.where(scale > 0, scale, 1.0)
-    return jnp.concatenate(es), ~(rc >= jnp.maximum(1e-10, _tol(p.dtype)))
+    """The closed-form residual of one sample for a *given* relative angular velocity w (3,)
+    instead of the minimizing one: e (3(n-1),) with e_i = M_i^{1/2} (g_i + d_i x w) / ell
+    (module docstring); its sum of squares minimized over w is L of eq. 8.  p: (n, 3) centred
+    contact points, V: (n, 6) centred twists.  Also returns ``deficient`` (collinear contacts)."""
+    e, deficient, _ = closed_residual(p, V, ell, w)
+    return e, deficient
 
 
 def _free_columns(model, p, Rc, ell):
@@ -210,7 +177,7 @@ def residual(model: ContactModel, method: str, tips, anchors, delta, meas: Measu
     p = _world(meas, s)
     tol = _tol(p.dtype)
     if method == "closed":
-        e, deficient, _ = jax.vmap(lambda pk, Vk: _closed_one(pk, Vk, meas.ell, tol))(p, meas.V)
+        e, deficient, _ = closed_residual(p, meas.V, meas.ell)
     elif method == "generic":
         Rc = jnp.einsum("mnij,njk->mnik", meas.R, F)
         e, deficient = jax.vmap(lambda pk, Rk, Vk: _generic_one(model, pk, Rk, Vk, meas.ell, jnp.sqrt(tol)))(p, Rc, meas.V)

@@ -23,6 +23,12 @@ __all__ = [
     "shift_twist",
     "safe_norm",
     "safe_normalize",
+    "cross3",
+    "dot3",
+    "add3",
+    "sub3",
+    "scale3",
+    "unstack3",
     "tangent_basis",
 ]
 
@@ -42,14 +48,40 @@ def hat(x):
 
 def cross(a, b):
     """Cross product of (..., 3) arrays, written out so it fuses under vmap."""
-    return jnp.stack(
-        [
-            a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
-            a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-            a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0],
-        ],
-        -1,
-    )
+    return jnp.stack(cross3([a[..., i] for i in range(3)], [b[..., i] for i in range(3)]), -1)
+
+
+# --- component-wise 3-vectors: sequences of 3 equally shaped arrays (structure of arrays) ------
+# One scalar of the math is one array (of any shape: (), (m,), (m, B)), so the same code serves a
+# sample, a grasp's samples and a whole batch (contactjax.closed).
+
+
+def cross3(a, b):
+    """a x b for component-wise 3-vectors (tuples of 3 arrays)."""
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def dot3(a, b):
+    """a . b for component-wise 3-vectors."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def add3(a, b):
+    return (a[0] + b[0], a[1] + b[1], a[2] + b[2])
+
+
+def sub3(a, b):
+    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
+
+
+def scale3(a, s):
+    """a * s for a component-wise 3-vector and a scalar array s."""
+    return (a[0] * s, a[1] * s, a[2] * s)
+
+
+def unstack3(x):
+    """(..., 3) array -> component-wise 3-vector (x[..., 0], x[..., 1], x[..., 2])."""
+    return (x[..., 0], x[..., 1], x[..., 2])
 
 
 def matvec(R, x):

@@ -1,9 +1,11 @@
-"""The structure-of-arrays batch solver (contactjax.batch) against the per-grasp engine.
+"""The structure-of-arrays batch kernel (contactjax.batch, chosen by identify for batches)
+against the per-grasp engine.
 
 Oracles: the analytic cost and gradient against the closed-form residual and its autodiff
 gradient (fresh random, noisy data); the variable-projection Gauss-Newton matrix against the
-exact J^T J where the residual vanishes; identify_batch against jax.vmap(identify), field by
-field, on a batch that mixes exact, noisy, non-finite and degenerate grasps.
+exact J^T J where the residual vanishes; the kernel against jax.vmap(identify), field by field,
+on a batch that mixes exact, noisy, non-finite and degenerate grasps; implicit-function gradients
+of the kernel's Solution against the per-grasp path's.
 """
 
 import jax
@@ -14,7 +16,6 @@ import pytest
 import contactjax as cj
 from contactjax import batch as B
 from contactjax import residual as R
-from contactjax import solve as S
 from contactjax.synth import random_grasp
 
 pytestmark = pytest.mark.xdist_group("batch")
@@ -40,16 +41,18 @@ def test_linearization_matches_autodiff():
     def lin_both(g, u):
         meas = jax.vmap(R.prepare)(g.poses.astype(dt), g.twists.astype(dt))
         anchors = tuple(jax.vmap(t.anchor_from_u)(u[:, i].astype(dt)) for i, t in enumerate(tips))
-        c, gg, A, d, _ = B._linearized(tips, anchors, B._soa(meas), 1e-5)
+        last = tuple(jnp.moveaxis(a, 0, -1) for a in anchors)  # the kernel's layout: batch last
+        lin = B.linearize(tips, B.soa(meas), 1e-5)(last)
 
         def ref(mz, anc):
             f = lambda df: R.objective(RT, "closed", tips, anc, df.reshape(-1, 2), mz)  # noqa: E731
+            e = lambda df: R.residual(RT, "closed", tips, anc, df.reshape(-1, 2), mz)[0].reshape(-1)  # noqa: E731
             z = jnp.zeros((6,), dt)
-            _, _, A_exact, _ = S._linearized(RT, "closed", tips, anc, mz, 3, dt)
-            return f(z), jax.grad(f)(z) / 2, A_exact
+            J = jax.jacfwd(e)(z)
+            return f(z), jax.grad(f)(z) / 2, J.T @ J
 
         c2, g2, A2 = jax.vmap(ref)(meas, anchors)
-        return c, gg.T, jnp.moveaxis(A, -1, 0), c2, g2, A2
+        return lin.cost, lin.g.T, jnp.moveaxis(lin.A, -1, 0), c2, g2, A2
 
     noisy = _grasps(tips64, 6, seed, twist_noise=0.02)
     c, g, A, c2, g2, A2 = jax.jit(lin_both)(noisy, noisy.true_u + 0.05)
@@ -140,3 +143,26 @@ def test_identify_batch_bad_input_names_the_argument(what, kw, msg):
     args.update(kw)
     with pytest.raises(ValueError, match=msg):
         cj.identify_batch(tips, args["poses"], args["twists"], args["init"], chunk=chunk)
+
+
+def test_batch_kernel_is_differentiable_like_the_per_grasp_path():
+    """Implicit-function gradients flow through the structure-of-arrays path too: d(sum of contact
+    points and object twists)/d(twists) equals the per-grasp path's, and a central difference of
+    re-solved problems."""
+    tips = [cj.Sphere.create(0.012) for _ in range(3)]
+    g = _grasps(tips, 3, int(np.random.default_rng().integers(1 << 30)), twist_noise=0.01)
+    init = g.true_u
+
+    def loss(tw, solver):
+        s = cj.identify(tips, g.poses, tw, init=init, solver=solver, max_iter=12)
+        return jnp.sum(s.point * jnp.arange(1.0, 4.0)) + 1e-3 * jnp.sum(s.object_twist) + jnp.sum(s.cost)
+
+    gb = jax.grad(lambda tw: loss(tw, "batch"))(g.twists)
+    gv = jax.grad(lambda tw: loss(tw, "vmap"))(g.twists)
+    scale = float(jnp.max(jnp.abs(gv)))
+    assert scale > 0
+    np.testing.assert_allclose(gb, gv, atol=1e-6 * scale)
+    d = jax.random.normal(jax.random.PRNGKey(1), g.twists.shape, g.twists.dtype)
+    h = 1e-6
+    fd = (loss(g.twists + h * d, "batch") - loss(g.twists - h * d, "batch")) / (2 * h)
+    np.testing.assert_allclose(float(jnp.sum(gb * d)), float(fd), rtol=1e-4)

@@ -8,8 +8,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from contactjax import design, study
+from contactjax import design
 from contactjax.cli import main
+from contactjax.sim.grasps import load_hand_grasp
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCENE = os.path.join(ROOT, "assets", "scenes", "dlr3_sphere.xml")
@@ -19,7 +20,7 @@ pytestmark = pytest.mark.xdist_group("design")
 
 @pytest.fixture(scope="module")
 def problem():
-    hand, setup, s0 = study.load_hand_grasp(SCENE, TIPS)
+    hand, setup, s0 = load_hand_grasp(SCENE, TIPS)
     spec = design.DesignSpec(m=6)
     G = design.design_grasps(hand, setup, s0, spec, jax.random.PRNGKey(0), 8)
     f, vg = design.criterion_functions(hand, setup, spec)

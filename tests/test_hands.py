@@ -66,9 +66,9 @@ def c_oracle(hand, q, qd):
 
 
 def test_every_asset_loads_in_mujoco_and_mjx_and_scenes_touch():
-    from contactjax.hands import _mjx
+    from contactjax.hands import mjx_module
 
-    mjx = _mjx()
+    mjx = mjx_module()
     files = sorted(glob.glob(os.path.join(ASSETS, "*", "*.xml")))
     assert len(files) >= 11
     for f in files:

@@ -11,7 +11,7 @@ import pytest
 
 from contactjax import reproduce
 from contactjax.cli import main
-from contactjax.observer import ObserverWeights, _rolling_step, observer_init, observer_step
+from contactjax.observer import ObserverWeights, observer_init, observer_step, rolling_displacement
 from contactjax.residual import closed_residual_given_w
 from contactjax.solve import Status
 from contactjax.spatial import matvec
@@ -75,7 +75,7 @@ def test_rolling_prediction_matches_the_simulator(res):
         for i, t in enumerate(hand.surfaces):
             a = jnp.asarray(sim["true_point_local"][k, i])
             om = matvec(jnp.asarray(P[k, i, :3, :3]).T, jnp.asarray(Vo[3:] - V[k, i, 3:]))
-            d = np.asarray(_rolling_step(t, a, om, 1 / 0.03, 0.025))
+            d = np.asarray(rolling_displacement(t, a, om, 1 / 0.03, 0.025))
             pred = np.asarray(t.chart(a, jnp.asarray(d)))
             true = sim["true_point_local"][k + 1, i]
             moved = np.linalg.norm(true - sim["true_point_local"][k, i])

@@ -136,10 +136,10 @@ def test_ellipsoid_common_normal_against_mujoco_c():
     MuJoCo C's distance and nearest tip point where the bodies are apart (MuJoCo's own iterative
     distance agrees to ~3e-8 m), and is exact by its own optimality condition everywhere: the
     two support points differ only along the common normal."""
-    from contactjax.sim.kinematic import _common_normal, _support
+    from contactjax.sim.kinematic import common_normal, support_point
 
     rng = np.random.default_rng()  # fresh inputs every run
-    f = jax.jit(_common_normal)
+    f = jax.jit(common_normal)
     for _ in range(12):
         m, d, at, ao = _two_ellipsoids(rng)
         ft = np.zeros(6)
@@ -147,7 +147,7 @@ def test_ellipsoid_common_normal_against_mujoco_c():
         Rt, Ro = (jnp.asarray(d.geom_xmat[i].reshape(3, 3)) for i in (0, 1))
         ct, co = (jnp.asarray(d.geom_xpos[i]) for i in (0, 1))
         n, gap = f(Rt, jnp.asarray(at), ct, Ro, jnp.asarray(ao), co)
-        xt, xo = _support(Rt, jnp.asarray(at), ct, n), _support(Ro, jnp.asarray(ao), co, -n)
+        xt, xo = support_point(Rt, jnp.asarray(at), ct, n), support_point(Ro, jnp.asarray(ao), co, -n)
         dv = np.asarray(xo - xt)
         assert np.linalg.norm(dv - (dv @ np.asarray(n)) * np.asarray(n)) < 1e-14  # optimality
         assert abs(float(gap) - dv @ np.asarray(n)) < 1e-15

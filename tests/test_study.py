@@ -14,6 +14,7 @@ import pytest
 import contactjax as cj
 from contactjax import study
 from contactjax.cli import main
+from contactjax.sim.grasps import load_hand_grasp
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCENE = os.path.join(ROOT, "assets", "scenes", "dlr3_sphere.xml")
@@ -73,7 +74,7 @@ def test_traced_probing_matches_mujoco_c():
     (sim.probing.probing_log solves the same constraints from mj_jac)."""
     from contactjax.sim.probing import grasp_contacts, probing_log, traced_qvel
 
-    hand, setup, s0 = study.load_hand_grasp(SCENE, TIPS)
+    hand, setup, s0 = load_hand_grasp(SCENE, TIPS)
     log = probing_log(hand, setup.q, s0, 5, seed=3)
     qv, _, err = jax.jit(lambda q, s, V: traced_qvel(hand, setup, q, s, V))(
         jnp.asarray(setup.q), jnp.asarray(log["true_point_local"]), jnp.asarray(log["object_twist"]))
@@ -158,7 +159,7 @@ def test_study_cli_exact_noisy_and_resume(synth_study, capsys):
     with np.load(os.path.join(out, "cells", c.hash_of(cell) + ".npz")) as z:
         rb = {k: z[k] for k in ("status", "point_err", "normal_err")}
     cv = dataclasses.replace(c, solver="vmap")
-    rv = study._Runner(cv).run_cell(cell)
+    rv = study.Runner(cv).run_cell(cell)
     assert cv.hash_of(cell) != c.hash_of(cell)
     # same minimum to the LM's tolerance (xtol 1e-9); a grasp at a tolerance knife-edge may end
     # as max-iterations in one solver (seen: vmap(identify) at XLA -O0, 20 iterations to the
@@ -194,7 +195,7 @@ import contactjax as cj
 from contactjax import study
 cfg = study.load_config(sys.argv[1])
 c = study.cells(cfg)[1]
-runner = study._Runner(cfg)
+runner = study.Runner(cfg)
 r = runner.run_cell(c)
 print(json.dumps(dict(devices=len(jax.devices()), chunk=runner.chunk, hash=cfg.hash_of(c),
                       **{k: np.asarray(v, float).tolist() for k, v in r.items()})))

@@ -7,7 +7,7 @@ logging) and the object frame (R_o, p_o) = the object geom's world pose.  At eve
 1. contact geometry by closest points (exact for convex tips and objects): a spherical tip
    against any object with ``closest`` (sphere, ellipsoid, capsule), any tip against a
    spherical object, or an ellipsoid tip against an ellipsoid object (common normal by Newton on
-   the separating-axis gap, :func:`_common_normal`);  gap g_i (positive = separated), tip outward normal n_i, contact point c_i;
+   the separating-axis gap, :func:`common_normal`);  gap g_i (positive = separated), tip outward normal n_i, contact point c_i;
 2. finger velocities from the rolling-with-twist constraint (the material points of object and
    tip at c_i have equal velocity, eq. 3 with free angular components), plus a constraint
    stabilization toward zero gap:
@@ -40,7 +40,7 @@ from ..geometry import Ellipsoid, Sphere
 from ..linalg import spd_solve
 from ..spatial import cross, hat, matvec, pose, safe_normalize, tangent_basis
 
-__all__ = ["Motion", "paper_motion", "rich_motion", "RollingScene", "simulate"]
+__all__ = ["Motion", "paper_motion", "rich_motion", "RollingScene", "simulate", "support_point", "common_normal"]
 
 
 class Motion(NamedTuple):
@@ -184,10 +184,10 @@ def _contacts(scene, d, Ro, po, obj):
         elif not isinstance(obj, Sphere):  # ellipsoid tip on an ellipsoid object: the common normal
             Rt, ct = Rf @ tip.rotation, xf + matvec(Rf, tip.center)
             Rq, cq = Ro @ obj.rotation, po + matvec(Ro, obj.center)
-            n, gap = _common_normal(Rt, tip.radii, ct, Rq, obj.radii, cq)
-            c = _support(Rt, tip.radii, ct, n)
+            n, gap = common_normal(Rt, tip.radii, ct, Rq, obj.radii, cq)
+            c = support_point(Rt, tip.radii, ct, n)
             sl = matvec(Rf.T, c - xf)
-            y = matvec(Ro.T, _support(Rq, obj.radii, cq, -n) - po)
+            y = matvec(Ro.T, support_point(Rq, obj.radii, cq, -n) - po)
         else:  # spherical object, any tip
             o = po + matvec(Ro, obj.center)
             ol = matvec(Rf.T, o - xf)
@@ -201,14 +201,14 @@ def _contacts(scene, d, Ro, po, obj):
     return out
 
 
-def _support(R, a, c, n):
+def support_point(R, a, c, n):
     """The point of the ellipsoid {c + R diag(a) x : |x| = 1} whose outward normal is the unit
     vector n (world): c + R A^2 m / |A m| with m = R^T n."""
     am = a * matvec(R.T, n)
     return c + matvec(R, a * am) / jnp.sqrt(jnp.sum(am * am))
 
 
-def _common_normal(Rt, at, ct, Ro, ao, co, iterations=12):
+def common_normal(Rt, at, ct, Ro, ao, co, iterations=12):
     """Contact normal n (outward from the tip) and signed gap of two ellipsoids (tip: R, a, c;
     object: R, a, c; world).  The gap along a unit direction n is the separation of the two
     supporting planes, g(n) = n . (co - ct) - |A_t R_t^T n| - |A_o R_o^T n|, and its maximum over
@@ -250,9 +250,9 @@ def _twist_jac(mjx, mx, d, c, body):
 def _velocity(scene, mx, qpos, Ro, po, t, motion, tau):
     """qvel (nv,), object twist pieces (v_c, w), contacts, at one state.  ``tau=None``: no
     stabilization term (the exact constraint velocity, as logged)."""
-    from ..hands import _mjx
+    from ..hands import mjx_module
 
-    mjx = _mjx()
+    mjx = mjx_module()
     d = mjx.make_data(mx).replace(qpos=qpos)
     d = mjx.kinematics(mx, d)
     d = mjx.com_pos(mx, d)
@@ -421,13 +421,13 @@ def resize_grasp(scene: RollingScene, qpos0, obj, iterations: int = 12):
     The object keeps its pose from ``qpos0`` (a free joint is needed).  Returns (qpos (nq,),
     gaps (n,) in m, ~1e-15 when every finger reached it).
     """
-    from ..hands import _mjx
+    from ..hands import mjx_module
     from .probing import coupled_qpos_traced
 
     if scene.obj_qpos < 0:
         raise ValueError("scene: resize_grasp needs an object on a free joint")
     hand, m = scene.hand, scene.hand.model
-    mjx = _mjx()
+    mjx = mjx_module()
     dtype = jnp.result_type(float)
     mx = hand.mjx_model(dtype)
     q0 = coupled_qpos_traced(hand, jnp.asarray(qpos0, dtype))

@@ -92,9 +92,9 @@ class PhysicsScene(NamedTuple):
 
         import mujoco
 
-        from ..hands import _mjx
+        from ..hands import mjx_module
 
-        mjx = _mjx()
+        mjx = mjx_module()
         m = hand.model
         g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, object_geom)
         if g < 0:
@@ -154,9 +154,9 @@ def rollout(scene: PhysicsScene, dist: Disturbance, seconds: float, *, dt_log: f
     ``dist`` (T, n), ``slip`` (T, n), ``object_pose`` (T, 4, 4); and per-grasp flags
     ``lost_contact``, ``dropped``, ``nonfinite``, ``valid``, ``max_slip`` (m/s).
     """
-    from ..hands import _mjx
+    from ..hands import mjx_module
 
-    mjx = _mjx()
+    mjx = mjx_module()
     hand = scene.hand
     m = scene.model
     mx = mjx.put_model(m)

@@ -1,0 +1,235 @@
+"""The one Levenberg-Marquardt driver of contactjax.
+
+Every estimator minimizes a sum of squares by Gauss-Newton steps with Marquardt damping: the
+per-grasp solver (:func:`contactjax.identify`), the structure-of-arrays batch kernel
+(:mod:`contactjax.batch`) and the observer's per-cycle correction (:mod:`contactjax.observer`).
+They differ only in how they linearize and how they move on their manifold, so this module owns
+everything else: the damped solve, the step bound, the accept/reject rule, the damping schedule
+and the termination tests, in one loop that runs as a ``lax.scan`` (fixed count, masked: safe
+under ``vmap``) or as a ``lax.while_loop`` that stops when every member of a batch is done.
+
+Layout rule: the batch, if any, is the *last* axis of every array (the structure-of-arrays form of
+:mod:`contactjax.batch`); per-grasp code has no batch axis.  ``jnp.where(mask, x, y)`` with a mask of
+the batch shape then selects per member for any leaf, and one loop serves both.
+
+The loop linearizes at the trial point: an accepted trial's linearization is the next iterate's,
+and a rejected one keeps the stored one, so there is no separate cost evaluation.  The start's
+linearization is the loop's first step (a zero step, always accepted, not counted), so that the
+linearization -- most of the program -- is traced and compiled once.  A caller whose trial is
+cheaper to evaluate than to linearize (the observer, one iteration per sample) passes
+``evaluate``: each step then linearizes at the current point and only evaluates the trial.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .linalg import back_substitution, cholesky, forward_substitution
+
+__all__ = ["LMConfig", "Linearization", "LMState", "decision", "damped_step", "minimize"]
+
+
+class LMConfig(NamedTuple):
+    """Static (hashable) numbers of the Levenberg-Marquardt loop.
+
+    max_iter: iterations (the start's linearization is not counted).
+    xtol: a step whose largest scaled component ``|delta_j| / scale_j`` is below xtol has converged.
+    ftol: an accepted step that lowers the cost by less than ``ftol * cost`` has converged.
+    lam0: initial damping (callers that carry the damping between problems pass their own).
+    lam_down, lam_up: damping divided by lam_down after an accepted step, multiplied by lam_up
+      after a rejected one (Nielsen-style, without the gain ratio: cheap and robust here).
+    lam_min, lam_max: clamps of the damping.
+    max_step: trust bound: each step is scaled so that ``|delta_j| <= max_step * scale_j`` (chart
+      coordinates are local: half a tip size keeps a step on the chart's regular part).
+    diag_floor: Marquardt scaling ``D_j = max(A_jj, diag_floor * max_j A_jj)``: directions with no
+      curvature are still damped (they would take unbounded steps otherwise).
+    noise_ulps: a trial within ``noise_ulps * eps * cost`` of the current cost is accepted (and
+      ends the run as stalled).  Near the minimum the Gauss-Newton step is exact to first order
+      while the cost comparison is rounding noise; rejecting such trials left solutions only
+      ~sqrt(eps) accurate and the status at max-iterations (DEVELOPMENT.md, hazards).
+    settle_lam: a rejected trial with damping <= settle_lam whose step is already below xtol has
+      settled: the minimum is reached to xtol and the rejection is rounding noise in the cost.
+    """
+
+    max_iter: int = 20
+    xtol: float = 1e-9
+    ftol: float = 1e-12
+    lam0: float = 1e-3
+    lam_down: float = 3.0
+    lam_up: float = 4.0
+    lam_min: float = 1e-12
+    lam_max: float = 1e12
+    max_step: float = 0.5
+    diag_floor: float = 1e-9
+    noise_ulps: float = 16.0
+    settle_lam: float = 1.0
+
+
+class Linearization(NamedTuple):
+    """A Gauss-Newton model of the cost at one point (batch axes last, ``k`` unknowns).
+
+    cost: (*batch) the sum of squares (``inf`` where it is not finite).
+    g: (k, *batch) half the gradient, J^T r.
+    A: (k, k, *batch) the Gauss-Newton matrix (J^T J, or a variable-projection form of it).
+    aux: any pytree of batch-last arrays the caller wants at the accepted point.
+    """
+
+    cost: jax.Array
+    g: jax.Array
+    A: jax.Array
+    aux: Any
+
+
+class LMState(NamedTuple):
+    """x: the accepted iterate (pytree, batch last).  lin: :class:`Linearization` at x (with
+    ``evaluate``: at the point the last step was taken from).  lam: (*batch) damping.
+    done: (*batch) bool.  iters: (*batch) int32 iterations used.  accepted: (*batch) bool, the
+    last trial was accepted.  step: (*batch) largest scaled component of the last step."""
+
+    x: Any
+    lin: Linearization
+    lam: jax.Array
+    done: jax.Array
+    iters: jax.Array
+    accepted: jax.Array
+    step: jax.Array
+
+
+def decision(cfg: LMConfig, first, done, cost, c_new, lam, step, floor, eps):
+    """One iteration's bookkeeping, element-wise: ``(accept, done, lam)`` after a trial of cost
+    ``c_new`` whose largest scaled step component was ``step``; ``first`` marks the start's
+    linearization (always accepted, never done).  An infinite trial is never accepted, and a
+    cost at or below ``floor`` (rounding level of the data) is done."""
+    accept = ((c_new <= cost + cfg.noise_ulps * eps * cost) & jnp.isfinite(c_new) & ~done) | first
+    small_step = step <= cfg.xtol
+    stalled = (cost - c_new) <= cfg.ftol * cost
+    settled = ~accept & small_step & (lam <= cfg.settle_lam)
+    done = (done | (accept & (small_step | stalled)) | settled | (cost <= floor)) & ~first
+    lam_next = jnp.where(accept, jnp.maximum(lam / cfg.lam_down, cfg.lam_min), jnp.minimum(lam * cfg.lam_up, cfg.lam_max))
+    return accept, done, jnp.where(first, lam, lam_next)
+
+
+def _unrolled_solve(M, b):
+    """(k, k, *batch) M, (k, *batch) b -> M^-1 b by the unrolled Cholesky (vectorizes across a
+    batch; pivots floored at eps times the largest diagonal entry)."""
+    k = b.shape[0]
+    rows = [[M[i, j] for j in range(k)] for i in range(k)]
+    big = rows[0][0]
+    for j in range(1, k):
+        big = jnp.maximum(big, rows[j][j])
+    big = jnp.where(big > 0, big, 1.0)
+    L, _ = cholesky(rows, jnp.finfo(b.dtype).eps * big)
+    return jnp.stack(back_substitution(L, forward_substitution(L, [b[j] for j in range(k)])))
+
+
+def damped_step(cfg: LMConfig, lin: Linearization, lam, scale, solve=None):
+    """The bounded Levenberg-Marquardt step ``(delta (k, *batch), step (*batch))``.
+
+    Solves ``(A + lam D) delta = -g`` with Marquardt's scaling D (see :class:`LMConfig`), then
+    shrinks delta so that no component exceeds ``max_step * scale_j``; ``step`` is the largest
+    ``|delta_j| / scale_j``.  scale: (k,) per-unknown step scale (``inf``: unbounded and not part
+    of the xtol test).  solve: ``(M, b) -> x`` for M (k, k, *batch); default: unrolled Cholesky.
+    """
+    A, g = lin.A, lin.g
+    k = g.shape[0]
+    extra = (1,) * (g.ndim - 1)
+    D = jnp.stack([A[j, j] for j in range(k)])  # (k, *batch)
+    Dm = jnp.maximum(D, jnp.max(D, axis=0) * cfg.diag_floor + jnp.finfo(g.dtype).tiny)
+    M = A + jnp.eye(k, dtype=g.dtype).reshape((k, k) + extra) * (lam * Dm)[None]
+    delta = (solve or _unrolled_solve)(M, -g)
+    sc = jnp.asarray(scale, g.dtype).reshape((k,) + extra)
+    delta = delta / jnp.maximum(1.0, jnp.max(jnp.abs(delta) / (cfg.max_step * sc), axis=0))
+    return delta, jnp.max(jnp.abs(delta) / sc, axis=0)
+
+
+def _where(c, x, y):
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(c, a, b), x, y)
+
+
+def minimize(
+    cfg: LMConfig,
+    linearize: Callable[[Any], Linearization],
+    retract: Callable[[Any, jax.Array], Any],
+    x0,
+    scale,
+    *,
+    batch_shape=(),
+    floor=0.0,
+    lam0=None,
+    evaluate: Callable[[Any], jax.Array] | None = None,
+    solve=None,
+    loop: str = "scan",
+) -> LMState:
+    """Minimize a sum of squares from ``x0`` by at most ``cfg.max_iter`` damped Gauss-Newton steps.
+
+    Args:
+      cfg: :class:`LMConfig` (static).
+      linearize: ``x -> Linearization`` at x (cost, J^T r, J^T J, aux), batch last.
+      retract: ``(x, delta) -> x'``: the point reached by the step delta (k, *batch) from x
+        (chart re-centring, or plain addition).
+      x0: the start (pytree).  scale: (k,) per-unknown step scale (see :func:`damped_step`).
+      batch_shape: shape of the batch (``()`` for one problem, ``(B,)`` structure-of-arrays).
+      floor: (*batch) cost at which the residual is rounding noise (done).
+      lam0: (*batch) initial damping, default ``cfg.lam0``.
+      evaluate: ``x -> cost``; if given, each step linearizes at the current point and only
+        evaluates the trial's cost (no start step; ``lin`` of the result is at the point the last
+        step was taken from).  Default: trial linearization (module docstring).
+      solve: the damped system's solver (see :func:`damped_step`).
+      loop: ``"scan"`` (fixed count with masks; use under vmap) or ``"while"`` (stops when every
+        member is done; per-member results equal the scan's).
+    Returns:
+      the final :class:`LMState`.
+    """
+    def lin_at(x):
+        out = linearize(x)
+        return out._replace(cost=jnp.where(jnp.isfinite(out.cost), out.cost, jnp.inf))
+
+    template = jax.eval_shape(lin_at, x0)
+    dtype = template.cost.dtype
+    eps = jnp.finfo(dtype).eps
+    lam0 = jnp.full(batch_shape, cfg.lam0 if lam0 is None else lam0, dtype)
+    no = jnp.zeros(batch_shape, bool)
+
+    if evaluate is None:
+        # the start state's g = 0, A = I solve to delta = 0: the first step's trial is x0
+        k = template.g.shape[0]
+        eye = jnp.broadcast_to(jnp.eye(k, dtype=dtype).reshape((k, k) + (1,) * len(batch_shape)), template.A.shape)
+        aux = jax.tree_util.tree_map(lambda t: jnp.zeros(t.shape, t.dtype), template.aux)
+        lin0 = Linearization(jnp.full(batch_shape, jnp.inf, dtype), jnp.zeros(template.g.shape, dtype), eye, aux)
+        s0 = LMState(x0, lin0, lam0, no, jnp.full(batch_shape, -1, jnp.int32), no, jnp.zeros(batch_shape, dtype))
+        length = cfg.max_iter + 1
+    else:
+        lin0 = jax.tree_util.tree_map(lambda t: jnp.zeros(t.shape, t.dtype), template)
+        s0 = LMState(x0, lin0, lam0, no, jnp.zeros(batch_shape, jnp.int32), no, jnp.zeros(batch_shape, dtype))
+        length = cfg.max_iter
+
+    def step(s: LMState) -> LMState:
+        first = s.iters < 0
+        lin = s.lin if evaluate is None else lin_at(s.x)
+        delta, size = damped_step(cfg, lin, s.lam, scale, solve)
+        trial = retract(s.x, delta)
+        if evaluate is None:
+            trial = _where(first, s.x, trial)
+            new = lin_at(trial)
+            c_new = new.cost
+        else:
+            c_new = evaluate(trial)
+        accept, done, lam = decision(cfg, first, s.done, lin.cost, c_new, s.lam, size, floor, eps)
+        x = _where(accept, trial, s.x)
+        lin = _where(accept, new, s.lin) if evaluate is None else lin
+        iters = s.iters + jnp.where(s.done, 0, 1).astype(jnp.int32)
+        return LMState(x, lin, lam, done, iters, jnp.where(s.done, s.accepted, accept), jnp.where(s.done, s.step, size))
+
+    if loop == "scan":
+        s, _ = jax.lax.scan(lambda s, _: (step(s), None), s0, None, length=length)
+        return s
+    if loop == "while":
+        def cond(c):
+            return (c[0] < length) & ~jnp.all(c[1].done)
+
+        return jax.lax.while_loop(cond, lambda c: (c[0] + 1, step(c[1])), (jnp.asarray(0, jnp.int32), s0))[1]
+    raise ValueError(f"loop: expected 'scan' or 'while', got {loop!r}")

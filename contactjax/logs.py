@@ -1,0 +1,134 @@
+"""Whole joint logs: identification by windows and online tracking, with their output arrays.
+
+The library side of ``contactjax identify`` and ``contactjax track`` (the CLI only parses, calls
+these and writes the result).  Data flow: joint log (qpos, qvel) -> fingertip poses and twists
+(:meth:`contactjax.hands.Hand.log_kinematics`, MJX) -> :func:`contactjax.identify` per window or
+:func:`contactjax.observer.track` -> a dict of NumPy arrays ready for :func:`contactjax.io.save_npz`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .contact import get_model
+from .solution import Solution, Status
+from .solve import identify, min_samples
+
+__all__ = ["LogIdentification", "identify_log", "track_log", "status_names"]
+
+
+def status_names() -> np.ndarray:
+    """The :class:`Status` names by code, for output files."""
+    return np.asarray([s.name.lower() for s in Status])
+
+
+class LogIdentification(NamedTuple):
+    """solution: :class:`Solution` with a leading window axis W.  window: samples per window K.
+    window_start: (W,) first sample of each window.  unused: samples at the end of the log that do
+    not fill a window (not used).  contact: the contact model's name."""
+
+    solution: Solution
+    window: int
+    window_start: np.ndarray
+    unused: int
+    contact: str
+
+    def arrays(self, tip_names, time=None) -> dict:
+        """The result as a dict of NumPy arrays (the ``contactjax identify`` output file)."""
+        s = self.solution
+        out = {k: np.asarray(getattr(s, k)) for k in ("point", "point_local", "normal", "normal_local", "u", "frame",
+                                                        "cost", "status", "iterations", "rcond", "point_cov", "u_cov",
+                                                        "object_twist")}
+        out.update(window_start=self.window_start, tips=np.asarray(tip_names), contact=np.asarray(self.contact),
+                   status_names=status_names())
+        if time is not None:
+            out["window_time"] = np.asarray(time)[self.window_start]
+        return out
+
+
+def identify_log(hand, qpos, qvel, *, window: int | None = None, contact="rolling-twist", dtype="float64",
+                 n_starts: int = 32) -> LogIdentification:
+    """Identify the contacts of a joint log, the whole log or every run of ``window`` samples.
+
+    Args:
+      hand: :class:`contactjax.hands.Hand` (its tips are the surfaces).  qpos: (T, nq), qvel (T, nv).
+      window: samples per window (None: the whole log is one window).  contact: contact model.
+      dtype: ``"float64"`` (needs ``jax_enable_x64``) or ``"float32"``.  n_starts: multi-start count
+        of the global search (every window is searched globally).
+    Returns:
+      :class:`LogIdentification`.  Raises ValueError naming ``window``/``contact``/``n_starts``.
+    """
+    model = get_model(contact)
+    if int(n_starts) < 1:
+        raise ValueError(f"n_starts: expected a positive integer, got {n_starts}")
+    T, n = int(np.shape(qpos)[0]), hand.n
+    if window is not None and int(window) < 1:
+        raise ValueError(f"window: expected a positive number of samples, got {window}")
+    K = T if window is None else int(window)
+    need = min_samples(n, model)
+    if K < need:
+        what = f"window {K}" if window is not None else f"the log's {T} samples"
+        raise ValueError(f"{what}: too few samples for {n} fingers with {model.name!r} contacts (need at least {need})")
+    if K > T:
+        raise ValueError(f"window: {K} samples is longer than the log ({T} samples)")
+    W = T // K
+    dt = jnp.dtype(dtype)
+    poses, twists = hand.log_kinematics(jnp.asarray(qpos, dt), jnp.asarray(qvel, dt))
+    poses = poses[: W * K].reshape(W, K, n, 4, 4)
+    twists = twists[: W * K].reshape(W, K, n, 6)
+    if W == 1:  # one grasp: the per-grasp program (it compiles faster than the batch kernel)
+        sol = jax.tree_util.tree_map(lambda x: x[None], identify(hand.surfaces, poses[0], twists[0], model.free,
+                                                                 n_starts=n_starts))
+    else:  # many windows: a batch (identify picks the structure-of-arrays kernel where it applies)
+        sol = identify(hand.surfaces, poses, twists, model.free, n_starts=n_starts)
+    sol = jax.tree_util.tree_map(np.asarray, sol)
+    return LogIdentification(sol, K, np.arange(W) * K, T - W * K, model.name)
+
+
+def track_log(hand, qpos, qvel, time=None, *, init=None, init_window: int = 40, dt: float = 0.025, weights=None,
+              iterations: int = 1, dtype="float64"):
+    """Run the online observer over a joint log.
+
+    Args:
+      hand: :class:`contactjax.hands.Hand`.  qpos (T, nq), qvel (T, nv), time: optional (T,) (s).
+      init: optional (n, 2) initial u (radians); default: :func:`contactjax.identify` on the first
+        ``init_window`` samples.  dt: sample interval without ``time``.
+      weights, iterations: see :func:`contactjax.observer.observer_step`.
+    Returns:
+      (estimate, u0, how): the :class:`contactjax.observer.Estimate` (NumPy, leading axis T), the
+      initial u and a sentence saying where it came from.  Raises ValueError naming the argument.
+    """
+    from .observer import ObserverWeights, track
+
+    T, n = int(np.shape(qpos)[0]), hand.n
+    dt_ = jnp.dtype(dtype)
+    if int(iterations) < 1:
+        raise ValueError(f"iterations: expected a positive integer, got {iterations}")
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt: expected a positive number of seconds, got {dt}")
+    poses, twists = hand.log_kinematics(jnp.asarray(qpos, dt_), jnp.asarray(qvel, dt_))
+    if init is not None:
+        u0 = np.asarray(init, float)
+        if u0.shape != (n, 2) or not np.all(np.isfinite(u0)):
+            raise ValueError(f"init: expected {2 * n} finite numbers (u1, u2 per tip, radians), got {np.ravel(init).tolist()}")
+        how = "given"
+    else:
+        need = min_samples(n, "rolling-twist")
+        if init_window < need:
+            raise ValueError(f"init_window: must be at least {need} samples for {n} fingers")
+        if init_window > T:
+            raise ValueError(f"init_window: {init_window} is longer than the log ({T} samples)")
+        sol0 = identify(hand.surfaces, poses[:init_window], twists[:init_window])
+        u0 = np.asarray(sol0.u)
+        st = Status(int(sol0.status)).name.lower()
+        if not np.all(np.isfinite(u0)):
+            raise ValueError(f"init: the first {init_window} samples do not identify the contacts (status {st}); pass init")
+        how = f"identify on the first {init_window} samples (status {st})"
+    times = None if time is None else jnp.asarray(time, dt_)
+    est = track(hand.surfaces, poses, twists, jnp.asarray(u0, dt_), times, dt=dt,
+                weights=ObserverWeights() if weights is None else weights, iterations=iterations)
+    return jax.tree_util.tree_map(np.asarray, est), u0, how

@@ -1,0 +1,158 @@
+"""Random grasps of a hand about a keyframe, their measurements and their errors against the truth.
+
+Shared by the Monte-Carlo studies (:mod:`contactjax.study`) and probing-motion design
+(:mod:`contactjax.design`): a grasp is drawn about a keyframe (joint and contact-point jitter), the
+object is moved with given twists, the joint velocities that keep every contact rolling with twist
+are solved (:func:`contactjax.sim.probing.traced_qvel`), encoder noise is added and the noisy joint
+log is mapped to the tips through MJX - the path of a real joint log.  All traced and vmap-able.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import numpy as np
+
+from ..geometry import cast_surfaces
+
+__all__ = ["HandGrasp", "hand_grasp", "hand_measure", "load_hand_grasp", "motion_twists", "random_object_twists",
+           "tilted_point", "contact_errors"]
+
+
+def tilted_point(tip, s, angle, key):
+    """The tip point whose direction from the tip's centre is that of s tilted by ``angle``
+    (rad) in a random tangent direction (an initial guess ``angle`` away from s)."""
+    import jax
+    import jax.numpy as jnp
+
+    from ..spatial import safe_normalize, tangent_basis
+    from ..synth import _center
+
+    c = _center(tip)
+    d = safe_normalize(s - c)
+    t1, t2 = tangent_basis(d)
+    phi = jax.random.uniform(key, (), s.dtype, -jnp.pi, jnp.pi)
+    t = jnp.cos(phi) * t1 + jnp.sin(phi) * t2
+    return tip.project(c + 10.0 * tip.size() * (jnp.cos(angle) * d + jnp.sin(angle) * t))
+
+
+def contact_errors(tips, sol, s_true):
+    """Per-finger point error (m) and normal error (rad) in the tip frames."""
+    import jax.numpy as jnp
+
+    from ..synth import tip_normal
+
+    pe = jnp.sqrt(jnp.sum((sol.point_local - s_true) ** 2, -1))
+    nt = jnp.stack([tip_normal(t, s_true[i]) for i, t in enumerate(tips)])
+    cosang = jnp.clip(jnp.sum(sol.normal_local * nt, -1), -1.0, 1.0)
+    return pe, jnp.arccos(cosang)
+
+
+
+class HandGrasp(NamedTuple):
+    """One random grasp of a hand about its keyframe.  q (nq,) configuration; s_true (n, 3)
+    contact points in the tip geom frames; poses (n, 4, 4) tip poses at q; centre (3,) centroid
+    of the world contact points; ell () RMS distance of the contacts from it (m); tips: the
+    hand's surfaces in the working dtype."""
+
+    q: jax.Array
+    s_true: jax.Array
+    poses: jax.Array
+    centre: jax.Array
+    ell: jax.Array
+    tips: tuple
+
+
+def hand_grasp(hand, setup, s0, key, qpos_jitter, point_jitter_deg) -> HandGrasp:
+    """Jitter the independent chain joints of the keyframe by ``qpos_jitter`` (rad, Gaussian)
+    and each contact point by up to ``point_jitter_deg`` over its tip (uniform on the cap)."""
+    import jax
+    import jax.numpy as jnp
+
+    from .probing import coupled_qpos_traced
+
+    dtype = jnp.asarray(qpos_jitter).dtype
+    n = hand.n
+    ks = jax.random.split(key, 3)
+    tips = cast_surfaces(hand.surfaces, dtype)
+    q = jnp.asarray(setup.q, dtype)
+    q = q.at[setup.free_qpos].add(qpos_jitter * jax.random.normal(ks[0], (len(setup.free_qpos),), dtype))
+    q = coupled_qpos_traced(hand, q)
+    s0 = jnp.asarray(s0, dtype)
+    tilt = jnp.deg2rad(point_jitter_deg) * jnp.sqrt(jax.random.uniform(ks[1], (n,), dtype))
+    kk = jax.random.split(ks[2], n)
+    s_true = jnp.stack([tilted_point(t, s0[i], tilt[i], kk[i]) for i, t in enumerate(tips)])
+    poses, _ = hand.tip_kinematics(q, jnp.zeros((hand.nv,), dtype))
+    pw = jnp.einsum("nij,nj->ni", poses[:, :3, :3], s_true) + poses[:, :3, 3]
+    centre = jnp.mean(pw, 0)
+    ell = jnp.sqrt(jnp.mean(jnp.sum((pw - centre) ** 2, -1)))
+    return HandGrasp(q, s_true, poses, centre, ell, tips)
+
+
+def motion_twists(x, centre, ell):
+    """Object twists (m, 6), world-origin convention, from dimensionless motion parameters
+    x (m, 6) = [v_centre / ell, w] (rad/s): the grasp centre moves with ell * x[:3], the object
+    turns with x[3:]."""
+    import jax.numpy as jnp
+
+    w = x[:, 3:]
+    return jnp.concatenate([ell * x[:, :3] - jnp.cross(centre, w), w], -1)
+
+
+def random_object_twists(key, m, centre, omega, speed):
+    """m random object twists: angular velocity ~ N(0, omega^2 I), velocity of the grasp centre
+    ~ N(0, speed^2 I)."""
+    import jax
+    import jax.numpy as jnp
+
+    dtype = jnp.asarray(omega).dtype
+    k1, k2 = jax.random.split(key)
+    w = omega * jax.random.normal(k1, (m, 3), dtype)
+    vc = speed * jax.random.normal(k2, (m, 3), dtype)
+    return jnp.concatenate([vc - jnp.cross(centre, w), w], -1)
+
+
+def hand_measure(hand, setup, g: HandGrasp, Vo, key, qpos_noise, qvel_noise, qvel=None):
+    """The noisy measurements of object twists ``Vo`` (m, 6) at grasp ``g``: joint velocities that
+    keep every contact rolling with twist, encoder noise on the chain joints (qpos, qvel), then
+    the tips' poses and twists through MJX, as from a real joint log.  Returns poses (m, n, 4, 4),
+    twists (m, n, 6) and the constraint mismatch (m,) (m/s).  ``qvel`` (m, nv): use these joint
+    velocities (already solved) instead."""
+    import jax
+    import jax.numpy as jnp
+
+    from .probing import traced_qvel
+
+    m = Vo.shape[0]
+    dtype = Vo.dtype
+    if qvel is None:
+        qvel, _, err = traced_qvel(hand, setup, g.q, g.s_true, Vo)
+    else:
+        err = jnp.zeros((m,), dtype)
+    k1, k2 = jax.random.split(key)
+    qpos_log = jnp.broadcast_to(g.q, (m, hand.nq)).at[:, setup.chain_qpos].add(
+        qpos_noise * jax.random.normal(k1, (m, len(setup.chain_qpos)), dtype))
+    qvel_log = qvel + qvel_noise * jax.random.normal(k2, (m, hand.nv), dtype)
+    poses, twists = jax.vmap(hand.tip_kinematics)(qpos_log, qvel_log)
+    return poses, twists, err
+
+
+def load_hand_grasp(model, tips, keyframe="grasp", object_geom="object"):
+    """(hand, ProbeSetup, s0): a hand at a keyframe grasp, with the keyframe's contact points s0
+    (n, 3) in the tip frames.  ValueError naming the argument when the keyframe is missing or a
+    tip does not touch the object."""
+    import mujoco
+
+    from ..hands import Hand
+    from .probing import ProbeSetup, grasp_contacts
+
+    hand = Hand.from_mjcf(model, tips)
+    k = mujoco.mj_name2id(hand.model, mujoco.mjtObj.mjOBJ_KEY, keyframe)
+    if k < 0:
+        raise ValueError(f"keyframe: no keyframe named {keyframe!r} in {model}")
+    q0 = np.asarray(hand.model.key_qpos[k])
+    s0, dist = grasp_contacts(hand, q0, object_geom)
+    if np.abs(dist).max() > 1e-4:
+        raise ValueError(f"keyframe: in {keyframe!r} not every tip touches {object_geom!r} (distances {np.round(dist, 5).tolist()} m)")
+    return hand, ProbeSetup(hand, q0), s0

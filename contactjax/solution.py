@@ -1,0 +1,151 @@
+"""What an identification returns: :class:`Status`, :class:`Solution`, and :func:`finish`, which
+builds a Solution from the solver's final state (points, frames, covariances, status).
+
+Shared by every path of :func:`contactjax.identify` (per grasp and structure-of-arrays) and, for
+its covariance helpers, by the observer.
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from .linalg import spd_inverse
+from .residual import contact_geometry
+from .spatial import matvec
+
+__all__ = ["Status", "Solution", "finish", "local_covariances", "information_inverse"]
+
+
+class Status(enum.IntEnum):
+    """Per-grasp outcome codes (``Solution.status``)."""
+
+    CONVERGED = 0  #: step or cost tolerance reached
+    MAX_ITERATIONS = 1  #: iteration budget used up before the tolerances were met
+    DEGENERATE = 2  #: J~_c,h rank deficient (e.g. collinear contacts) or too few independent motions
+    UNDERDETERMINED = 3  #: Table 1 case 3 for this n and contact model: u cannot be identified
+    NONFINITE_INPUT = 4  #: NaN/inf in poses or twists; outputs are NaN
+
+
+class Solution(NamedTuple):
+    """Result of :func:`contactjax.identify` for one grasp (leading batch axes for a batch).
+
+    u: (n, 2) global surface parameters (see each surface class).
+    point_local: (n, 3) contact points in each fingertip frame S_f.
+    normal_local: (n, 3) outward fingertip normals at the contact, in S_f.
+    point: (n, 3) contact points r_c in world coordinates at sample 0 (eq. 10).
+    normal: (n, 3) fingertip normals n_c in world coordinates at sample 0 (eq. 10); the object's
+      surface normal is -normal.
+    frame: (n, 3, 3) contact frames [x y z] in world coordinates at sample 0.
+    object_twist: (m, 6) object twist v_o per sample (eq. 10), world convention.
+    contact_velocity: (m, n, 6) twist of the object relative to each fingertip, V_o - V_f,i, in
+      world coordinates (the contact velocity v_c,i of eq. 3 mapped by J_c,i).
+    cost: () L of eq. 9 at the solution (weighted units, rad^2/s^2).
+    iterations: () Levenberg-Marquardt iterations used (of the final refinement).
+    status: () int32 :class:`Status` code.
+    rcond: () reciprocal condition estimate of the Gauss-Newton information J^T J.
+    cov: (2n, 2n) Gauss-Newton covariance of the chart coordinates, sigma^2 (J^T J)^{-1},
+      sigma^2 = cost / degrees of freedom.
+    point_cov: (n, 3, 3) covariance of each contact point, world coordinates at sample 0 (m^2).
+    u_cov: (n, 2, 2) covariance of u; +inf where the global parameterization is singular.
+    """
+
+    u: jax.Array
+    point_local: jax.Array
+    normal_local: jax.Array
+    point: jax.Array
+    normal: jax.Array
+    frame: jax.Array
+    object_twist: jax.Array
+    contact_velocity: jax.Array
+    cost: jax.Array
+    iterations: jax.Array
+    status: jax.Array
+    rcond: jax.Array
+    cov: jax.Array
+    point_cov: jax.Array
+    u_cov: jax.Array
+
+
+def information_inverse(A, ref):
+    """(A^{-1}, rcond) for a small symmetric positive semidefinite A: one unrolled Cholesky
+    factorization, k solves (no LAPACK under vmap).  rcond = min pivot / max(max diagonal, ref)."""
+    return spd_inverse(A, float(jnp.finfo(A.dtype).eps), ref)
+
+
+def local_covariances(tip, anchor, u, C, R, reg_tol):
+    """(point covariance (3, 3) in world coordinates, u covariance (2, 2)) of one finger from
+    the covariance C (2, 2) of its chart coordinates about ``anchor``; R (3, 3) the fingertip
+    rotation, u (2,) its global parameters.  u_cov is +inf where the global parameterization is
+    singular (det of its metric below ``reg_tol`` times trace^2: the poles of a sphere)."""
+    dtype = C.dtype
+    Ti = jax.jacfwd(lambda d: tip.chart(anchor, d))(jnp.zeros((2,), dtype))  # (3, 2) ds/d delta
+    point_cov = R @ (Ti @ C @ Ti.T) @ R.T
+    Fu = jax.jacfwd(tip.point)(jax.lax.stop_gradient(u))  # (3, 2)
+    G = Fu.T @ Fu
+    det = G[0, 0] * G[1, 1] - G[0, 1] * G[1, 0]
+    regular = det > reg_tol * (jnp.trace(G) ** 2 + jnp.finfo(dtype).tiny)
+    Ginv = jnp.array([[G[1, 1], -G[0, 1]], [-G[1, 0], G[0, 0]]]) / jnp.where(regular, det, 1.0)
+    Du = Ginv @ Fu.T @ Ti
+    return point_cov, jnp.where(regular, Du @ C @ Du.T, jnp.inf)
+
+
+def finish(tips, anchors, delta, poses, twists, finite, A, deficient, converged, iterations, cost, object_twist, *,
+           dof: int, info_scale, rcond_tol: float, underdetermined: bool) -> Solution:
+    """One grasp's :class:`Solution` from the solver's final state.
+
+    Args:
+      tips: n surfaces.  anchors: their final chart anchors.  delta: (n, 2) chart coordinates of the
+        solution about the anchors: zeros whose derivatives carry the implicit-function theorem
+        (``solve._ift_delta``), so the Solution is differentiable in the data.
+      poses, twists: (m, n, 4, 4), (m, n, 6) the grasp's data (stand-ins where not ``finite``).
+      A: (2n, 2n) Gauss-Newton information at the solution.  deficient: () bool, some sample's J~
+        is rank deficient.  converged: () bool.  iterations: () int.  cost: () L of eq. 9.
+      object_twist: (m, 6) world convention.
+      dof: residual degrees of freedom (rank * m - 2n, at least 1): sigma^2 = cost / dof.
+      info_scale: () the information that a perfectly informative motion would give (data energy
+        over the squared tip size): an information matrix that vanishes reads as singular.
+      rcond_tol: below it the grasp is DEGENERATE.  underdetermined: Table 1 case 3 (static).
+    """
+    dtype = poses.dtype
+    eps = float(jnp.finfo(dtype).eps)
+    s, F = contact_geometry(tips, anchors, delta, True)  # (n, 3), (n, 3, 3)
+    Ainv, rcond = information_inverse(A, info_scale)
+    cov = jax.lax.stop_gradient(cost) / dof * Ainv
+
+    R0, d0 = poses[0, :, :3, :3], poses[0, :, :3, 3]
+    frame = jnp.einsum("nij,njk->nik", R0, F)
+    u = jnp.stack([t.to_u(s[i]) for i, t in enumerate(tips)])
+    nd_tips, nd_anchors = jax.lax.stop_gradient((tips, anchors))
+    covs = [local_covariances(t, a, u[i], cov[2 * i : 2 * i + 2, 2 * i : 2 * i + 2], R0[i], 1e3 * eps)
+            for i, (t, a) in enumerate(zip(nd_tips, nd_anchors))]
+
+    status = jnp.where(converged, Status.CONVERGED, Status.MAX_ITERATIONS)
+    status = jnp.where(jnp.any(deficient) | (rcond < rcond_tol), Status.DEGENERATE, status)
+    if underdetermined:
+        status = jnp.full_like(status, Status.UNDERDETERMINED)
+    status = jnp.where(finite, status, Status.NONFINITE_INPUT).astype(jnp.int32)
+
+    sol = Solution(
+        u=u,
+        point_local=s,
+        normal_local=F[:, :, 2],
+        point=matvec(R0, s) + d0,
+        normal=frame[:, :, 2],
+        frame=frame,
+        object_twist=object_twist,
+        contact_velocity=object_twist[:, None, :] - twists,
+        cost=cost,
+        iterations=iterations,
+        status=status,
+        rcond=rcond,
+        cov=cov,
+        point_cov=jnp.stack([c[0] for c in covs]),
+        u_cov=jnp.stack([c[1] for c in covs]),
+    )
+    # never a silent number: every float of a grasp with non-finite input is NaN
+    floats = {k: jnp.where(finite, v, jnp.nan) for k, v in sol._asdict().items() if k not in ("iterations", "status")}
+    return sol._replace(**floats)

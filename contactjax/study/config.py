@@ -1,0 +1,202 @@
+"""Study configuration: the factors, the TOML schema (every error names its key) and the cells."""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+import os
+import tomllib
+from dataclasses import dataclass, field
+
+__all__ = ["FACTORS", "TIP_SHAPES", "SOLVERS", "CONTACTS", "METRICS", "StudyConfig", "load_config", "parse_config", "cells",
+           "config_error"]
+
+# name: (default, kind, sources).  kind: "int" static, "str" static, "float" traced,
+# "init" (float traced, or the string "global": multi-start global search, static).
+FACTORS = {
+    "m": (10, "int", ("synth", "hand")),
+    "init_error_deg": (10.0, "init", ("synth", "hand")),
+    "contact_assumed": ("rolling-twist", "str", ("synth", "hand")),
+    "contact_true": ("rolling-twist", "str", ("synth", "hand")),
+    "omega": (0.5, "float", ("synth", "hand")),  # rad/s: object angular velocity scale
+    "speed": (0.02, "float", ("synth", "hand")),  # m/s: velocity of the grasp centre
+    # synth only
+    "fingers": (3, "int", ("synth",)),
+    "tip_shape": ("sphere", "str", ("synth",)),
+    "tip_radius": (0.012, "float", ("synth",)),  # m
+    "object_radius": (0.03, "float", ("synth",)),  # m
+    "twist_noise": (0.0, "float", ("synth",)),  # rad/s (linear parts scaled by speed / omega)
+    "pose_noise_rad": (0.0, "float", ("synth",)),
+    "pose_noise_m": (0.0, "float", ("synth",)),
+    # hand only
+    "qpos_noise": (0.0, "float", ("hand",)),  # rad: encoder noise on every chain joint
+    "qvel_noise": (0.0, "float", ("hand",)),  # rad/s
+    "qpos_jitter": (0.05, "float", ("hand",)),  # rad: random grasp configurations about the keyframe
+    "point_jitter_deg": (15.0, "float", ("hand",)),  # random contact points about the keyframe's
+}
+TIP_SHAPES = ("sphere", "ellipsoid", "capsule")
+# "batch": contactjax.identify picks its structure-of-arrays kernel for cells that assume rolling
+# with twist (much faster on the CPU, benchmarks/RESULTS.md "bench_study"); other contact
+# models, and every cell with "vmap", use the vmapped per-grasp path.  Both find the same
+# minimum (tests/test_batch.py); covariances are not part of a study's results.
+SOLVERS = ("batch", "vmap")
+CONTACTS = ("rolling-twist", "rolling", "sliding")
+METRICS = (
+    "point_err_median_mm", "point_err_p90_mm", "normal_err_median_deg", "normal_err_p90_deg",
+    "success_rate", "converged_rate", "mean_iterations", "infeasible",
+)
+
+
+@dataclass(frozen=True)
+class StudyConfig:
+    """A parsed, validated study (see ``assets/studies/*.toml`` and the README)."""
+
+    name: str
+    source: str
+    grasps: int
+    chunk: int
+    seed: int
+    dtype: str
+    max_iter: int
+    n_starts: int
+    success_mm: float
+    base: dict
+    factors: dict  # name -> list of levels (sweep order)
+    hand_model: str | None = None
+    hand_tips: tuple = ()
+    hand_keyframe: str = "grasp"
+    hand_object: str = "object"
+    solver: str = "batch"
+    path: str = field(default="", compare=False)
+
+    def hash_of(self, cell: dict) -> str:
+        """Identity of one cell's results: everything that changes them (not chunk or path)."""
+        key = dict(v=1, solver=self.solver, source=self.source, grasps=self.grasps, seed=self.seed, dtype=self.dtype, max_iter=self.max_iter,
+                   n_starts=self.n_starts, hand=[self.hand_model and os.path.abspath(self.hand_model), list(self.hand_tips),
+                                                 self.hand_keyframe], cell={k: cell[k] for k in sorted(cell)})
+        return hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def config_error(msg):
+    return ValueError(f"CONFIG: {msg}")
+
+
+def _check_level(name, v):
+    kind = FACTORS[name][1]
+    if kind == "int":
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise config_error(f"{name} = {v!r}: must be a positive integer")
+    elif kind == "float":
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+            raise config_error(f"{name} = {v!r}: must be a non-negative number")
+        v = float(v)
+    elif kind == "init":
+        if v == "global":
+            return v
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not 0 <= v < 90:
+            raise config_error(f"{name} = {v!r}: must be an angle in [0, 90) degrees or \"global\"")
+        v = float(v)
+    elif kind == "str":
+        allowed = TIP_SHAPES if name == "tip_shape" else CONTACTS
+        if v not in allowed:
+            raise config_error(f"{name} = {v!r}: must be one of {', '.join(allowed)}")
+    if name == "fingers" and v < 2:
+        raise config_error("fingers must be >= 2")
+    return v
+
+
+def load_config(path: str) -> StudyConfig:
+    """Read and validate a study TOML file; every error names the key (ValueError)."""
+    try:
+        with open(path, "rb") as f:
+            raw = tomllib.load(f)
+    except FileNotFoundError:
+        raise ValueError(f"CONFIG: no such file: {path}") from None
+    except tomllib.TOMLDecodeError as e:
+        raise ValueError(f"CONFIG: {path} is not valid TOML: {e}") from None
+    return parse_config(raw, path)
+
+
+def parse_config(raw: dict, path: str = "") -> StudyConfig:
+    unknown = set(raw) - {"study", "hand", "base", "factors"}
+    if unknown:
+        raise config_error(f"unknown table(s) {sorted(unknown)}; expected [study], [hand], [base], [factors]")
+    st = dict(raw.get("study", {}))
+    known = {"name", "source", "grasps", "chunk", "seed", "dtype", "max_iter", "n_starts", "success_mm", "solver"}
+    if set(st) - known:
+        raise config_error(f"[study] unknown key(s) {sorted(set(st) - known)}")
+    source = st.get("source", "synth")
+    if source not in ("synth", "hand"):
+        raise config_error(f"[study] source = {source!r}: must be \"synth\" or \"hand\"")
+
+    def pos_int(k, d):
+        v = st.get(k, d)
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise config_error(f"[study] {k} = {v!r}: must be a positive integer")
+        return v
+
+    dtype = st.get("dtype", "float64")
+    if dtype not in ("float32", "float64"):
+        raise config_error(f"[study] dtype = {dtype!r}: must be float32 or float64")
+    solver = st.get("solver", "batch")
+    if solver not in SOLVERS:
+        raise config_error(f"[study] solver = {solver!r}: must be one of {', '.join(map(repr, SOLVERS))}")
+    success = st.get("success_mm", 1.0)
+    if isinstance(success, bool) or not isinstance(success, (int, float)) or not success > 0:
+        raise config_error(f"[study] success_mm = {success!r}: must be a positive number")
+    base = {k: v[0] for k, v in FACTORS.items() if source in v[2]}
+    for tbl in ("base", "factors"):
+        for k in raw.get(tbl, {}):
+            if k not in FACTORS:
+                raise config_error(f"[{tbl}] unknown factor {k!r}; known: {', '.join(FACTORS)}")
+            if source not in FACTORS[k][2]:
+                raise config_error(f"[{tbl}] factor {k!r} applies to source {FACTORS[k][2][0]!r} only (this study: {source!r})")
+    for k, v in raw.get("base", {}).items():
+        base[k] = _check_level(k, v)
+    factors = {}
+    for k, levels in raw.get("factors", {}).items():
+        if not isinstance(levels, list) or not levels:
+            raise config_error(f"[factors] {k} must be a non-empty list of levels")
+        factors[k] = [_check_level(k, v) for v in levels]
+        if len(set(map(str, factors[k]))) != len(factors[k]):
+            raise config_error(f"[factors] {k} has repeated levels")
+    hand_model, tips, keyframe, obj = None, (), "grasp", "object"
+    if source == "hand":
+        h = dict(raw.get("hand", {}))
+        if set(h) - {"model", "tips", "keyframe", "object"}:
+            raise config_error(f"[hand] unknown key(s) {sorted(set(h) - {'model', 'tips', 'keyframe', 'object'})}")
+        if "model" not in h or "tips" not in h:
+            raise config_error("[hand] needs model (MJCF path, relative to the config file) and tips (geom names)")
+        hand_model = h["model"]
+        if path and not os.path.isabs(hand_model):
+            hand_model = os.path.join(os.path.dirname(os.path.abspath(path)), hand_model)
+        if not os.path.isfile(hand_model):
+            raise config_error(f"[hand] model: no such file: {hand_model}")
+        tips = tuple(h["tips"].split(",") if isinstance(h["tips"], str) else h["tips"])
+        keyframe = h.get("keyframe", "grasp")
+        obj = h.get("object", "object")
+        for k in ("contact_true",):
+            levels = factors.get(k, [base[k]])
+            if any(v != "rolling-twist" for v in levels):
+                raise config_error(f"{k}: the hand source generates rolling-with-twist motions only")
+    elif raw.get("hand"):
+        raise config_error("[hand] is only used with source = \"hand\"")
+    return StudyConfig(
+        name=str(st.get("name", os.path.splitext(os.path.basename(path))[0] or "study")), source=source,
+        grasps=pos_int("grasps", 1024), chunk=pos_int("chunk", 1024), seed=int(st.get("seed", 0)), dtype=dtype,
+        max_iter=pos_int("max_iter", 20), n_starts=pos_int("n_starts", 32), success_mm=float(success), base=base,
+        factors=factors, hand_model=hand_model, hand_tips=tips, hand_keyframe=keyframe, hand_object=obj, solver=solver, path=path,
+    )
+
+
+def cells(cfg: StudyConfig) -> list[dict]:
+    """Every cell of the full-factorial sweep: base values overridden by one level per factor."""
+    names = list(cfg.factors)
+    out = []
+    for levels in itertools.product(*(cfg.factors[k] for k in names)):
+        c = dict(cfg.base)
+        c.update(zip(names, levels))
+        out.append(c)
+    return out

@@ -1,0 +1,111 @@
+"""The traced chunk program of one static study configuration (numeric factors traced)."""
+
+from __future__ import annotations
+
+from ..geometry import cast_surfaces
+from ..sim.grasps import contact_errors, hand_grasp, hand_measure, random_object_twists, tilted_point
+from .config import FACTORS, StudyConfig
+
+__all__ = ["Program", "static_key", "traced"]
+
+
+def static_key(cell):
+    return tuple((k, cell[k]) for k in sorted(cell) if FACTORS[k][1] in ("int", "str")) + (
+        ("global", cell["init_error_deg"] == "global"),
+    )
+
+
+def traced(cell, dtype):
+    import jax.numpy as jnp
+
+    return {k: jnp.asarray(0.0 if v == "global" else v, dtype) for k, v in cell.items() if FACTORS[k][1] in ("float", "init")}
+
+
+def _tip_set(shape, n, r):
+    from ..geometry import Capsule, Ellipsoid, Sphere
+
+    if shape == "sphere":
+        return tuple(Sphere.create(r) for _ in range(n))
+    if shape == "ellipsoid":
+        return tuple(Ellipsoid.create((r, 0.85 * r, 1.25 * r)) for _ in range(n))
+    return tuple(Capsule.create(r, 0.7 * r) for _ in range(n))
+
+
+class Program:
+    """The program of one static configuration: f(params, indices (b,)) -> dict of (b, ...)
+    per-grasp arrays.  Data flow: per grasp (vmapped) draw the grasp and make its measurements;
+    the whole batch identified at once (:func:`contactjax.identify`); per grasp (vmapped) the errors against the truth."""
+
+    def __init__(self, cfg: StudyConfig, cell: dict, hand=None, setup=None, s0=None):
+        self.cfg, self.cell, self.hand, self.setup, self.s0 = cfg, cell, hand, setup, s0
+
+    def __call__(self, prm, idx):
+        import jax
+
+        meas = jax.vmap(self._measure, in_axes=(None, 0))(prm, idx)
+        tips = self._tips(prm)
+        sol = self._identify(tips, meas["poses"], meas["twists"], meas.get("init"))
+        pe, ne = jax.vmap(lambda sl, st: contact_errors(tips, sl, st))(sol, meas["s_true"])
+        return dict(point_err=pe, normal_err=ne, status=sol.status, iterations=sol.iterations, infeasible=meas["infeasible"])
+
+    def _tips(self, prm):
+        if self.cfg.source == "synth":
+            return _tip_set(self.cell["tip_shape"], self.cell["fingers"], prm["tip_radius"])
+        return cast_surfaces(self.hand.surfaces, prm["omega"].dtype)
+
+    def _identify(self, tips, poses, twists, init):
+        """poses (b, m, n, 4, 4), twists (b, m, n, 6), init (b, n, 2) or None (global search)."""
+        from ..contact import get_model
+        from ..solve import identify
+
+        contact = get_model(self.cell["contact_assumed"]).free
+        # the runner chunks already; the kernel keeps its cache-sized blocks
+        solver, chunk = ("auto", -1) if self.cfg.solver == "batch" else ("vmap", None)
+        return identify(tips, poses, twists, contact, init, max_iter=self.cfg.max_iter, n_starts=self.cfg.n_starts,
+                        solver=solver, chunk=chunk)
+
+    def _measure(self, prm, idx):
+        import jax
+
+        key = jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed), idx)
+        return self._synth(prm, key) if self.cfg.source == "synth" else self._hand(prm, key)
+
+    def _init(self, tips, s_true, prm, key):
+        import jax
+        import jax.numpy as jnp
+
+        ang = jnp.deg2rad(prm["init_error_deg"])
+        keys = jax.random.split(key, len(tips))
+        return jnp.stack([t.to_u(tilted_point(t, s_true[i], ang, keys[i])) for i, t in enumerate(tips)])
+
+    def _out(self, tips, poses, twists, s_true, prm, key, infeasible):
+        out = dict(poses=poses, twists=twists, s_true=s_true, infeasible=infeasible)
+        if self.cell["init_error_deg"] != "global":
+            out["init"] = self._init(tips, s_true, prm, key)
+        return out
+
+    def _synth(self, prm, key):
+        import jax
+
+        from ..synth import random_grasp
+
+        c = self.cell
+        dtype = prm["omega"].dtype
+        tips = self._tips(prm)
+        k1, k2 = jax.random.split(key)
+        g = random_grasp(k1, tips, c["m"], c["contact_true"], object_radius=prm["object_radius"],
+                         omega_scale=prm["omega"], v_scale=prm["speed"], twist_noise=prm["twist_noise"],
+                         pose_noise=(prm["pose_noise_rad"], prm["pose_noise_m"]), dtype=dtype)
+        return self._out(tips, g.poses, g.twists, g.true_point_local, prm, k2, jax.numpy.zeros((), bool))
+
+    def _hand(self, prm, key):
+        import jax
+
+        c, hand, st = self.cell, self.hand, self.setup
+        ks = jax.random.split(key, 4)
+        g = hand_grasp(hand, st, self.s0, ks[0], prm["qpos_jitter"], prm["point_jitter_deg"])
+        Vo = random_object_twists(ks[1], c["m"], g.centre, prm["omega"], prm["speed"])
+        poses, twists, err = hand_measure(hand, st, g, Vo, ks[2], prm["qpos_noise"], prm["qvel_noise"])
+        scale = prm["omega"] * 0.05 + prm["speed"]  # m/s: the motion's speed at a 5 cm lever
+        infeasible = jax.numpy.max(err) > 1e-6 * jax.numpy.maximum(scale, 1e-12)
+        return self._out(g.tips, poses, twists, g.s_true, prm, ks[3], infeasible)

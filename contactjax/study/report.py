@@ -1,0 +1,101 @@
+"""Study outputs: per-cell metrics, the tidy CSV and the figures."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .config import METRICS, StudyConfig
+
+__all__ = ["summarize", "write_csv", "plots"]
+
+
+def summarize(res: dict, success_mm: float) -> dict:
+    """One cell's metrics from its per-grasp arrays (NaN-safe: a non-finite error counts as a
+    failure and is left out of the percentiles, never silently dropped from the success rate)."""
+    from ..solution import Status
+
+    pe = np.asarray(res["point_err"], float) * 1e3  # (B, n) mm
+    ne = np.rad2deg(np.asarray(res["normal_err"], float))
+    st = np.asarray(res["status"])
+    ok = np.isfinite(pe).all(1) & (st == Status.CONVERGED) & (pe.max(1) < success_mm) & ~np.asarray(res["infeasible"])
+    fin = pe[np.isfinite(pe)]
+    nfin = ne[np.isfinite(ne)]
+
+    def pct(x, q):
+        return float(np.percentile(x, q)) if x.size else float("nan")
+
+    return dict(
+        point_err_median_mm=pct(fin, 50), point_err_p90_mm=pct(fin, 90), normal_err_median_deg=pct(nfin, 50),
+        normal_err_p90_deg=pct(nfin, 90), success_rate=float(ok.mean()), converged_rate=float((st == Status.CONVERGED).mean()),
+        mean_iterations=float(np.mean(res["iterations"])), infeasible=int(np.sum(res["infeasible"])),
+    )
+
+
+def write_csv(rows, path, cfg: StudyConfig):
+    """Tidy CSV: one row per cell (atomic rewrite, so an interrupted study leaves a valid file)."""
+    import csv
+
+    cols = ["cell", *cfg.factors, "grasps", *METRICS, "seconds"]
+    tmp = path + ".tmp"
+    with open(tmp, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+    os.replace(tmp, path)
+
+
+def plots(rows, cfg: StudyConfig, out_dir: str) -> list[str]:
+    """PNG per swept factor: median (line) and p90 (dashed) contact-point error against the factor,
+    one line per level of the next swept factor (others pooled by their median); and the success
+    rate against every noise factor."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [k for k in cfg.factors if len(cfg.factors[k]) > 1]
+    written = []
+
+    def xs_of(f):
+        lv = cfg.factors[f]
+        num = all(isinstance(v, (int, float)) for v in lv)
+        return lv, num
+
+    for f in names:
+        others = [g for g in names if g != f]
+        g = others[0] if others else None
+        lv, num = xs_of(f)
+        fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+        for glevel in (cfg.factors[g] if g else [None]):
+            sel = [r for r in rows if g is None or r[g] == glevel]
+            med = [np.median([r["point_err_median_mm"] for r in sel if r[f] == v]) for v in lv]
+            p90 = [np.median([r["point_err_p90_mm"] for r in sel if r[f] == v]) for v in lv]
+            succ = [np.median([r["success_rate"] for r in sel if r[f] == v]) for v in lv]
+            x = lv if num else np.arange(len(lv))
+            lab = f"{g} = {glevel}" if g else "median"
+            (line,) = axes[0].plot(x, med, "o-", label=lab)
+            axes[0].plot(x, p90, "--", color=line.get_color(), alpha=0.6)
+            axes[1].plot(x, succ, "o-", color=line.get_color(), label=lab)
+        for ax in axes:
+            if not num:
+                ax.set_xticks(np.arange(len(lv)), [str(v) for v in lv])
+            elif min(lv) > 0 and max(lv) / min(lv) > 20:
+                ax.set_xscale("log")
+            ax.set_xlabel(f)
+            ax.grid(alpha=0.3)
+        if all(r["point_err_median_mm"] > 0 for r in rows):
+            axes[0].set_yscale("log")
+        axes[0].set_ylabel("contact-point error [mm] (median: line, p90: dashed)")
+        axes[1].set_ylabel(f"success rate (converged, error < {cfg.success_mm:g} mm)")
+        axes[1].set_ylim(-0.02, 1.02)
+        axes[0].legend(fontsize=8)
+        fig.suptitle(f"{cfg.name}: {cfg.grasps} grasps per cell, source {cfg.source}")
+        fig.tight_layout()
+        p = os.path.join(out_dir, f"error_vs_{f}.png")
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        written.append(p)
+    return written

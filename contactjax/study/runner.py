@@ -1,0 +1,146 @@
+"""The study runner: cells one after another, each chunked and sharded over a device mesh; resumable."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+
+import numpy as np
+
+from ..sim.grasps import load_hand_grasp
+from .config import StudyConfig, cells, config_error
+from .program import Program, static_key, traced
+from .report import summarize, write_csv
+
+__all__ = ["mesh", "Runner", "run_study"]
+
+
+def mesh(devices=None):
+    """A 1-D device mesh with axis ``"grasps"`` over ``devices`` (default: all devices; with
+    ``jax.distributed`` initialised, every process's devices)."""
+    import jax
+    from jax.sharding import Mesh
+
+    return Mesh(np.asarray(devices if devices is not None else jax.devices()), ("grasps",))
+
+
+def _gather(x):
+    import jax
+
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)
+
+
+class Runner:
+    """Compiled per-chunk programs, one per static configuration, sharded over a mesh."""
+
+    def __init__(self, cfg: StudyConfig, devices=None):
+        import jax.numpy as jnp
+
+        self.cfg = cfg
+        self.mesh = mesh(devices)
+        nd = self.mesh.size
+        # ``chunk`` grasps per device per step (memory per device is bounded by it).  Per-grasp
+        # results on 1 and k devices agree to rounding (DEVELOPMENT.md: statuses equal, points to
+        # ~1e-14 m; an LM at a tolerance boundary may take another iteration or two).
+        self.chunk = nd * min(cfg.chunk, int(math.ceil(cfg.grasps / nd)))
+        self.dtype = jnp.dtype(cfg.dtype)
+        self._progs = {}
+        self.hand = self.setup = self.s0 = None
+        if cfg.source == "hand":
+            try:
+                self.hand, self.setup, self.s0 = load_hand_grasp(cfg.hand_model, cfg.hand_tips, cfg.hand_keyframe, cfg.hand_object)
+            except ValueError as e:
+                raise config_error(f"[hand] {e}") from None
+
+    def program(self, cell):
+        """The chunk program of this cell's static configuration: ``shard_map`` of the batch
+        program (:class:`.program.Program`) over the mesh (each device runs it on its own shard of grasp
+        indices; no communication), compiled once for all devices."""
+        import jax
+        from jax.sharding import PartitionSpec
+
+        try:
+            from jax import shard_map
+        except ImportError:  # older jax
+            from jax.experimental.shard_map import shard_map
+
+        key = static_key(cell)
+        if key not in self._progs:
+            prog = Program(self.cfg, cell, self.hand, self.setup, self.s0)
+            try:  # the solver's scan carries start replicated and become per-device: skip the check
+                sm = shard_map(prog, mesh=self.mesh, in_specs=(PartitionSpec(), PartitionSpec("grasps")),
+                               out_specs=PartitionSpec("grasps"), check_vma=False)
+            except TypeError:  # older jax: check_rep
+                sm = shard_map(prog, mesh=self.mesh, in_specs=(PartitionSpec(), PartitionSpec("grasps")),
+                               out_specs=PartitionSpec("grasps"), check_rep=False)
+            self._progs[key] = jax.jit(sm)
+        return self._progs[key]
+
+    def run_cell(self, cell, on_chunk=None) -> dict:
+        """Per-grasp results of one cell (NumPy arrays with leading axis ``grasps``).
+
+        Each chunk's grasp indices are a global array sharded over the mesh (``NamedSharding``,
+        built with ``make_array_from_callback`` so that it also works across processes).
+        """
+        import jax
+        from jax.sharding import NamedSharding, PartitionSpec
+
+        f = self.program(cell)
+        sh = NamedSharding(self.mesh, PartitionSpec("grasps"))
+        prm = traced(cell, self.dtype)
+        B, C = self.cfg.grasps, self.chunk
+        outs = []
+        for start in range(0, B, C):
+            idx = np.arange(start, start + C, dtype=np.int32)  # past B: computed, then dropped
+            arr = jax.make_array_from_callback((C,), sh, lambda sl, idx=idx: idx[sl])
+            out = f(prm, arr)
+            outs.append({k: _gather(v)[: min(C, B - start)] for k, v in out.items()})
+            if on_chunk is not None:
+                on_chunk(min(start + C, B), B)
+        return {k: np.concatenate([o[k] for o in outs], 0) for k in outs[0]}
+
+
+def run_study(cfg: StudyConfig, out_dir: str, devices=None, progress=None, log=print) -> list[dict]:
+    """Run (or resume) every cell; returns one row per cell (factors + metrics + seconds).
+
+    ``progress(done_grasps, total_grasps, label)`` is called after every chunk.  Cells whose
+    result file exists under ``out_dir/cells`` are loaded, not recomputed.
+    """
+    from ..io import save_npz
+
+    os.makedirs(os.path.join(out_dir, "cells"), exist_ok=True)
+    all_cells = cells(cfg)
+    runner = None
+    rows = []
+    total = len(all_cells) * cfg.grasps
+    for ci, cell in enumerate(all_cells):
+        h = cfg.hash_of(cell)
+        path = os.path.join(out_dir, "cells", f"{h}.npz")
+        label = f"cell {ci + 1}/{len(all_cells)}"
+        if os.path.isfile(path):
+            with np.load(path) as z:
+                res = {k: z[k] for k in ("point_err", "normal_err", "status", "iterations", "infeasible")}
+                secs = float(z["seconds"])
+            resumed = True
+        else:
+            if runner is None:
+                runner = Runner(cfg, devices)
+            t0 = time.time()
+            res = runner.run_cell(cell, on_chunk=None if progress is None else
+                                  (lambda d, b, ci=ci, label=label: progress(ci * cfg.grasps + d, total, label)))
+            secs = time.time() - t0
+            save_npz(path, dict(res, seconds=np.asarray(secs), cell=np.asarray(json.dumps(cell, default=str))), name="OUT")
+            resumed = False
+        if resumed and progress is not None:
+            progress((ci + 1) * cfg.grasps, total, label + " (resumed)")
+        row = {"cell": h, **{k: cell[k] for k in cfg.factors}, "grasps": cfg.grasps, **summarize(res, cfg.success_mm),
+               "seconds": secs}
+        rows.append(row)
+        write_csv(rows, os.path.join(out_dir, "results.csv"), cfg)
+    return rows
