@@ -84,9 +84,9 @@ def _out_file(path):
 def _library_error(e: ValueError, flags: dict):
     """A library ValueError 'name: ...' as a CLI error naming the flag."""
     msg = str(e)
-    head = msg.split(":", 1)[0].strip()
-    if head in flags:
-        return CLIError(f"{flags[head]}{msg[len(head):]}")
+    for name, flag in flags.items():
+        if msg.startswith(name) and msg[len(name): len(name) + 1] in (":", " "):
+            return CLIError(flag + msg[len(name):])
     return CLIError(msg)
 
 
@@ -206,7 +206,7 @@ def cmd_identify(args):
           f"contact {model.name!r}, {dtype}")
     t0 = time.time()
     try:
-        res = identify_log(hand, log["qpos"], log["qvel"], window=args.window, contact=model.free, dtype=dtype,
+        res = identify_log(hand, log["qpos"], log["qvel"], window=args.window, contact=args.contact, dtype=dtype,
                            n_starts=args.starts)
     except ValueError as e:
         raise _library_error(e, {"window": "--window", "n_starts": "--starts"}) from None

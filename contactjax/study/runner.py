@@ -110,7 +110,7 @@ def run_study(cfg: StudyConfig, out_dir: str, devices=None, progress=None, log=p
     """Run (or resume) every cell; returns one row per cell (factors + metrics + seconds).
 
     ``progress(done_grasps, total_grasps, label)`` is called after every chunk.  Cells whose
-    result file exists under ``out_dir/cells`` are loaded, not recomputed.
+    result file exists under ``out_dir/cells`` are loaded, not recomputed, and ``log(line)`` says so.
     """
     from ..io import save_npz
 
@@ -137,8 +137,10 @@ def run_study(cfg: StudyConfig, out_dir: str, devices=None, progress=None, log=p
             secs = time.time() - t0
             save_npz(path, dict(res, seconds=np.asarray(secs), cell=np.asarray(json.dumps(cell, default=str))), name="OUT")
             resumed = False
-        if resumed and progress is not None:
-            progress((ci + 1) * cfg.grasps, total, label + " (resumed)")
+        if resumed:
+            log(f"  {label}: loaded from {os.path.relpath(path, out_dir)} (resumed)")
+            if progress is not None:
+                progress((ci + 1) * cfg.grasps, total, label + " (resumed)")
         row = {"cell": h, **{k: cell[k] for k in cfg.factors}, "grasps": cfg.grasps, **summarize(res, cfg.success_mm),
                "seconds": secs}
         rows.append(row)
