@@ -12,7 +12,11 @@ def parser(**defaults) -> argparse.ArgumentParser:
     """An ArgumentParser with --json, --markdown and --no-pin (and the caller's own options)."""
     ap = argparse.ArgumentParser()
     ap.add_argument("--json", default=None, help="save raw numbers to this file")
-    ap.add_argument("--markdown", default=None, help="append the table (with command, machine, date) to this file, e.g. benchmarks/RESULTS.md")
+    ap.add_argument(
+        "--markdown",
+        default=None,
+        help="append the table (with command, machine, date) to this file, e.g. benchmarks/RESULTS.md",
+    )
     ap.add_argument("--no-pin", action="store_true", help="do not pin to one core (GPU runs, or to compare)")
     return ap
 
@@ -28,8 +32,10 @@ def start(args, name: str, extra: str = ""):
 
     jax.config.update("jax_enable_x64", True)
     dev = jax.devices()[0]
-    print(f"# contactjax {name}  jax {jax.__version__}{extra}  device {dev.platform}:{dev.device_kind}  "
-          f"python {platform.python_version()}  {time.strftime('%Y-%m-%d %H:%M')}")
+    print(
+        f"# contactjax {name}  jax {jax.__version__}{extra}  device {dev.platform}:{dev.device_kind}  "
+        f"python {platform.python_version()}  {time.strftime('%Y-%m-%d %H:%M')}"
+    )
     return jax, dev
 
 
@@ -61,9 +67,16 @@ def save(args, dev, title: str, note: str, columns: list, cells: list, payload: 
     import jax
 
     if args.markdown:
-        lines = ["", f"### {title} run {time.strftime('%Y-%m-%d %H:%M')} on {dev.platform}:{dev.device_kind}, jax {jax.__version__}", "",
-                 f"Command: `python {' '.join(sys.argv)}`{'; ' + note if note else ''}", "",
-                 "| " + " | ".join(columns) + " |", "|" + "|".join("---" if i == 0 else "---:" for i in range(len(columns))) + "|"]
+        lines = [
+            "",
+            f"### {title} run {time.strftime('%Y-%m-%d %H:%M')} on {dev.platform}:{dev.device_kind}, jax "
+            f"{jax.__version__}",
+            "",
+            f"Command: `python {' '.join(sys.argv)}`{'; ' + note if note else ''}",
+            "",
+            "| " + " | ".join(columns) + " |",
+            "|" + "|".join("---" if i == 0 else "---:" for i in range(len(columns))) + "|",
+        ]
         lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in cells]
         with open(args.markdown, "a") as fh:
             fh.write("\n".join(lines) + "\n")

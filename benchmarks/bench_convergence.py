@@ -38,10 +38,18 @@ def main():
     dt = jnp.dtype(a.dtype)
     P, V, U = (x.astype(dt) for x in (g.poses, g.twists, g.true_u + 0.1))
     tips_d = [cj.Sphere(jnp.asarray(t.radius, dt), jnp.zeros(3, dt)) for t in tips]
-    solvers = [("vmap(identify)", jax.jit(jax.vmap(lambda p, v, i: cj.identify(tips_d, p, v, init=i)))),
-               ("identify_batch", jax.jit(lambda p, v, i: identify_batch(tips_d, p, v, init=i)))]
-    print(f"# bench_convergence {a.label}  jax {jax.__version__}  {a.dtype}  batch {a.batch}  twist noise {a.noise}  start +0.1 rad")
-    print(f"{'solver':16s} {'median mm':>9s} {'p90 mm':>7s} {'compile cpu-s':>13s} {'grasps/cpu-s':>12s} {'iters':>6s} {'converged':>10s}")
+    solvers = [
+        ("vmap(identify)", jax.jit(jax.vmap(lambda p, v, i: cj.identify(tips_d, p, v, init=i)))),
+        ("identify_batch", jax.jit(lambda p, v, i: identify_batch(tips_d, p, v, init=i))),
+    ]
+    print(
+        f"# bench_convergence {a.label}  jax {jax.__version__}  {a.dtype}  batch {a.batch}  twist noise {a.noise}  "
+        f"start +0.1 rad"
+    )
+    print(
+        f"{'solver':16s} {'median mm':>9s} {'p90 mm':>7s} {'compile cpu-s':>13s} {'grasps/cpu-s':>12s} {'iters':>6s} "
+        f"{'converged':>10s}"
+    )
     for name, f in solvers:
         t = time.process_time()
         c = f.lower(P, V, U).compile()
@@ -53,8 +61,10 @@ def main():
         rate = a.batch * a.reps / (time.process_time() - t)
         err = np.abs(np.asarray(out.point_local) - np.asarray(g.true_point_local)).max((-1, -2)) * 1e3
         conv = int((np.asarray(out.status) == cj.Status.CONVERGED).sum())
-        print(f"{name:16s} {np.median(err):9.3f} {np.quantile(err, 0.9):7.3f} {tc:13.1f} {rate:12.0f} "
-              f"{float(np.mean(out.iterations)):6.1f} {conv:5d}/{a.batch}")
+        print(
+            f"{name:16s} {np.median(err):9.3f} {np.quantile(err, 0.9):7.3f} {tc:13.1f} {rate:12.0f} "
+            f"{float(np.mean(out.iterations)):6.1f} {conv:5d}/{a.batch}"
+        )
 
 
 if __name__ == "__main__":

@@ -54,8 +54,27 @@ def worker(core: int, batch: int, dtype: str, reps: int, sync: str) -> None:
 
 def run(cores, batch, dtype, reps):
     sync = tempfile.mkdtemp(prefix="bench_cores-") if len(cores) > 1 else ""
-    procs = [subprocess.Popen([sys.executable, __file__, "--worker", str(c), "--batch", str(batch), "--dtype", dtype,
-                               "--reps", str(reps), "--sync", sync], stdout=subprocess.PIPE, text=True) for c in cores]
+    procs = [
+        subprocess.Popen(
+            [
+                sys.executable,
+                __file__,
+                "--worker",
+                str(c),
+                "--batch",
+                str(batch),
+                "--dtype",
+                dtype,
+                "--reps",
+                str(reps),
+                "--sync",
+                sync,
+            ],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        for c in cores
+    ]
     if sync:
         while sum(os.path.exists(f"{sync}/ready.{c}") for c in cores) < len(cores):
             if any(p.poll() not in (None, 0) for p in procs):
@@ -84,12 +103,22 @@ def main(argv=None):
     if a.worker is not None:
         return worker(a.worker, a.batch, a.dtype, a.reps, a.sync)
     cores = sorted(os.sched_getaffinity(0))
-    print(f"# contactjax bench_cores  {len(cores)} cores {cores}  batch {a.batch} per worker  {a.dtype}  {time.strftime('%Y-%m-%d %H:%M')}")
+    print(
+        f"# contactjax bench_cores  {len(cores)} cores {cores}  batch {a.batch} per worker  {a.dtype}  "
+        f"{time.strftime('%Y-%m-%d %H:%M')}"
+    )
     one = run(cores[:1], a.batch, a.dtype, a.reps)
     allc = run(cores, a.batch, a.dtype, a.reps)
     r1, rall = one[0]["rate"], sum(w["rate"] for w in allc)
-    rows = [["1 (alone)", f"{r1:,.0f}", "1.00", f"{one[0]['max_err']:.1e}"],
-            [f"{len(cores)} (one process each)", f"{rall:,.0f}", f"{rall / r1:.2f}", f"{max(w['max_err'] for w in allc):.1e}"]]
+    rows = [
+        ["1 (alone)", f"{r1:,.0f}", "1.00", f"{one[0]['max_err']:.1e}"],
+        [
+            f"{len(cores)} (one process each)",
+            f"{rall:,.0f}",
+            f"{rall / r1:.2f}",
+            f"{max(w['max_err'] for w in allc):.1e}",
+        ],
+    ]
     print(f"{'cores':<24}{'identifications/s':>20}{'x one core':>12}{'max err m':>11}")
     for r in rows:
         print(f"{r[0]:<24}{r[1]:>20}{r[2]:>12}{r[3]:>11}")
@@ -98,8 +127,15 @@ def main(argv=None):
 
     from _common import save
 
-    save(a, SimpleNamespace(platform="cpu", device_kind=f"{len(cores)} cores"), "bench_cores", f"identify_batch, n = 3, m = 10, +0.1 rad starts, {a.dtype}, {a.batch} grasps per worker",
-         ["cores", "identifications/s", "x one core", "max err m"], rows, dict(one=one, all=allc))
+    save(
+        a,
+        SimpleNamespace(platform="cpu", device_kind=f"{len(cores)} cores"),
+        "bench_cores",
+        f"identify_batch, n = 3, m = 10, +0.1 rad starts, {a.dtype}, {a.batch} grasps per worker",
+        ["cores", "identifications/s", "x one core", "max err m"],
+        rows,
+        dict(one=one, all=allc),
+    )
 
 
 if __name__ == "__main__":

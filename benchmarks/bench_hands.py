@@ -21,7 +21,10 @@ import time
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-SCENES = {"dlr3": ("scenes/dlr3_sphere.xml", "f1_tip,f2_tip,f3_tip"), "allegro4": ("scenes/allegro4_ellipsoid.xml", "index_tip,middle_tip,ring_tip,thumb_tip")}
+SCENES = {
+    "dlr3": ("scenes/dlr3_sphere.xml", "f1_tip,f2_tip,f3_tip"),
+    "allegro4": ("scenes/allegro4_ellipsoid.xml", "index_tip,middle_tip,ring_tip,thumb_tip"),
+}
 
 
 def main():
@@ -84,8 +87,22 @@ def main():
                     jax.block_until_ready(f(q, qd))
                     ts.append(time.perf_counter() - t0)
                 rate = B / float(np.median(ts))
-                rows.append(dict(hand=name, dtype=dt, batch=B, per_s=rate, compile_s=compile_s, c_per_s=c_rate, ratio=rate / c_rate))
-                print(f"{name:<9}{dt:<9}{B:>7}  MJX {rate:>12,.0f}/s  compile {compile_s:5.1f} s  C loop {c_rate:>9,.0f}/s  ratio {rate / c_rate:7.2f}", flush=True)
+                rows.append(
+                    dict(
+                        hand=name,
+                        dtype=dt,
+                        batch=B,
+                        per_s=rate,
+                        compile_s=compile_s,
+                        c_per_s=c_rate,
+                        ratio=rate / c_rate,
+                    )
+                )
+                print(
+                    f"{name:<9}{dt:<9}{B:>7}  MJX {rate:>12,.0f}/s  compile {compile_s:5.1f} s  C loop "
+                    f"{c_rate:>9,.0f}/s  ratio {rate / c_rate:7.2f}",
+                    flush=True,
+                )
         if name != "dlr3":
             continue
         scene = RollingScene.from_hand(hand)
@@ -105,22 +122,48 @@ def main():
             rate = steps / float(np.median(ts))
             gap = float(jnp.abs(out["gap"]).max())
             sim_rows.append(dict(batch=B, grasp_steps_per_s=rate, compile_s=compile_s, max_gap=gap))
-            print(f"simulate dlr3 batch {B:>5}: {rate:>10,.0f} grasp-steps/s (25 ms, 5 RK4 sub-steps)  compile {compile_s:5.1f} s  max gap {gap:.1e} m", flush=True)
-    meta = dict(device=device, machine=platform.machine(), cpus=os.cpu_count(), pinned=not args.no_pin, jax=jax.__version__, mujoco=mujoco.__version__,
-                date=time.strftime("%Y-%m-%d"), command="python benchmarks/bench_hands.py " + " ".join(sys.argv[1:]))
+            print(
+                f"simulate dlr3 batch {B:>5}: {rate:>10,.0f} grasp-steps/s (25 ms, 5 RK4 sub-steps)  compile "
+                f"{compile_s:5.1f} s  max gap {gap:.1e} m",
+                flush=True,
+            )
+    meta = dict(
+        device=device,
+        machine=platform.machine(),
+        cpus=os.cpu_count(),
+        pinned=not args.no_pin,
+        jax=jax.__version__,
+        mujoco=mujoco.__version__,
+        date=time.strftime("%Y-%m-%d"),
+        command="python benchmarks/bench_hands.py " + " ".join(sys.argv[1:]),
+    )
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(dict(meta=meta, kinematics=rows, simulate=sim_rows), fh, indent=1)
     if args.markdown:
         with open(args.markdown, "a") as fh:
             fh.write(f"\n### Hand kinematics (MJX) and the kinematic simulator: {device}, {meta['date']}\n\n")
-            fh.write(f"Command: `{meta['command']}` (jax {meta['jax']}, mujoco {meta['mujoco']}, {meta['cpus']} CPUs, pinned to one core: {meta['pinned']}).\n\n")
-            fh.write("| hand | dtype | batch | MJX configurations/s (all tips) | compile s | MuJoCo C from a Python loop /s (same run) | ratio |\n|---|---|---:|---:|---:|---:|---:|\n")
+            fh.write(
+                f"Command: `{meta['command']}` (jax {meta['jax']}, mujoco {meta['mujoco']}, {meta['cpus']} CPUs, "
+                f"pinned to one core: {meta['pinned']}).\n\n"
+            )
+            fh.write(
+                "| hand | dtype | batch | MJX configurations/s (all tips) | compile s | MuJoCo C from a Python loop "
+                "/s (same run) | ratio |\n|---|---|---:|---:|---:|---:|---:|\n"
+            )
             for r in rows:
-                fh.write(f"| {r['hand']} | {r['dtype']} | {r['batch']} | {r['per_s']:,.0f} | {r['compile_s']:.1f} | {r['c_per_s']:,.0f} | {r['ratio']:.2f} |\n")
-            fh.write("\n| simulate (dlr3, paper motion) batch | grasp-steps/s | compile s | max gap m |\n|---:|---:|---:|---:|\n")
+                fh.write(
+                    f"| {r['hand']} | {r['dtype']} | {r['batch']} | {r['per_s']:,.0f} | {r['compile_s']:.1f} | "
+                    f"{r['c_per_s']:,.0f} | {r['ratio']:.2f} |\n"
+                )
+            fh.write(
+                "\n| simulate (dlr3, paper motion) batch | grasp-steps/s | compile s | max gap m "
+                "|\n|---:|---:|---:|---:|\n"
+            )
             for r in sim_rows:
-                fh.write(f"| {r['batch']} | {r['grasp_steps_per_s']:,.0f} | {r['compile_s']:.1f} | {r['max_gap']:.1e} |\n")
+                fh.write(
+                    f"| {r['batch']} | {r['grasp_steps_per_s']:,.0f} | {r['compile_s']:.1f} | {r['max_gap']:.1e} |\n"
+                )
 
 
 if __name__ == "__main__":

@@ -3,12 +3,14 @@
 Problem: n = 3 spherical tips, m = 10 samples, rolling with twist, given init (true u + 0.1 rad),
 at most 10 Levenberg-Marquardt iterations.  Methods: ``batch`` = ``identify_batch`` (structure of
 arrays; the batch stops once every grasp has converged), ``closed``/``generic`` =
-``jax.vmap(identify)`` with that residual (a fixed 10 iterations, masked).  For each batch size, dtype and residual method:
+``jax.vmap(identify)`` with that residual (a fixed 10 iterations, masked).  For each batch size, dtype and
+residual method:
 compile time (first call) and warm throughput (best of a few calls).  The baseline is a
 straightforward NumPy residual (eq. 7 with an explicit stacked J~ and lstsq per sample) solved
 per grasp by scipy.optimize.least_squares, timed on a few grasps in the same run.
 
-    python benchmarks/bench_identify.py [--batches 1,256,4096] [--json out.json] [--markdown benchmarks/RESULTS.md] [--no-pin]
+    python benchmarks/bench_identify.py [--batches 1,256,4096] [--json out.json] \
+        [--markdown benchmarks/RESULTS.md] [--no-pin]
 """
 
 from __future__ import annotations
@@ -68,7 +70,9 @@ def main(argv=None):
     ap.add_argument("--max-batch", type=int, default=65536)
     ap.add_argument("--min-batch", type=int, default=1)
     ap.add_argument("--scipy-grasps", type=int, default=20)
-    ap.add_argument("--methods", default="batch,closed,generic", help="batch (identify_batch), closed, generic (vmap(identify))")
+    ap.add_argument(
+        "--methods", default="batch,closed,generic", help="batch (identify_batch), closed, generic (vmap(identify))"
+    )
     ap.add_argument("--dtypes", default="float32,float64")
     ap.add_argument("--batches", default="1,16,256,1024,4096,16384,65536", help="comma-separated batch sizes")
     a = ap.parse_args(argv)
@@ -113,14 +117,40 @@ def main(argv=None):
                     best = min(best, time.perf_counter() - t0)
                 rate = B / best
                 err = float(jnp.max(jnp.abs(sol.point_local - tile(g.true_point_local, B).astype(dt))))
-                rows.append(dict(method=method, dtype=dtype, batch=B, compile_s=tc, rate=rate, vs_scipy=rate / rate_scipy, max_err=err))
+                rows.append(
+                    dict(
+                        method=method,
+                        dtype=dtype,
+                        batch=B,
+                        compile_s=tc,
+                        rate=rate,
+                        vs_scipy=rate / rate_scipy,
+                        max_err=err,
+                    )
+                )
                 print(f"{method:<8}{dtype:<9}{B:>7}{tc:>11.2f}{rate:>13.0f}{rate / rate_scipy:>10.0f}{err:>11.1e}")
                 sys.stdout.flush()
-    save(a, dev, "bench_identify", f"scipy baseline in the same run: {rate_scipy:.1f} /s",
-         ["method", "dtype", "batch", "compile s", "identifications/s", "x scipy", "max err m"],
-         [[r["method"], r["dtype"], r["batch"], f"{r['compile_s']:.1f}", f"{r['rate']:.0f}", f"{r['vs_scipy']:.0f}", f"{r['max_err']:.1e}"]
-          for r in rows],
-         dict(scipy_rate=rate_scipy, rows=rows))
+    save(
+        a,
+        dev,
+        "bench_identify",
+        f"scipy baseline in the same run: {rate_scipy:.1f} /s",
+        ["method", "dtype", "batch", "compile s", "identifications/s", "x scipy", "max err m"],
+        [
+            [
+                r["method"],
+                r["dtype"],
+                r["batch"],
+                f"{r['compile_s']:.1f}",
+                f"{r['rate']:.0f}",
+                f"{r['vs_scipy']:.0f}",
+                f"{r['max_err']:.1e}",
+            ]
+            for r in rows
+        ],
+        dict(scipy_rate=rate_scipy, rows=rows),
+    )
+
 
 if __name__ == "__main__":
     main()

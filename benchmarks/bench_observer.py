@@ -41,9 +41,12 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--markdown", default=None)
     ap.add_argument("--no-pin", action="store_true")
-    ap.add_argument("--unrolled", action="store_true",
-                    help="before/after: force the observer's small SPD algebra onto the unrolled path even for one grasp "
-                         "(the code before the LAPACK fast path); run it beside a default run")
+    ap.add_argument(
+        "--unrolled",
+        action="store_true",
+        help="before/after: force the observer's small SPD algebra onto the unrolled path even for one grasp "
+        "(the code before the LAPACK fast path); run it beside a default run",
+    )
     args = ap.parse_args()
     from contactjax.runtime import pin_to_one_core
 
@@ -76,7 +79,10 @@ def main():
     P0, V0 = hand.log_kinematics(sim["qpos"][:T], sim["qvel"][:T])
     u_true = np.asarray(sim["true_u"][0])
     dev = jax.devices()[0]
-    print(f"device: {dev.platform} ({dev.device_kind}); {platform.processor() or platform.machine()}; jax {jax.__version__}; steps {T}")
+    print(
+        f"device: {dev.platform} ({dev.device_kind}); {platform.processor() or platform.machine()}; jax "
+        f"{jax.__version__}; steps {T}"
+    )
     rows = []
     for dname in args.dtypes.split(","):
         dt_ = jnp.dtype(dname)
@@ -104,15 +110,29 @@ def main():
             ti = _median_time(lambda: jax.block_until_ready(idf(Pw, Vw, ub)), args.repeats)
             oc, ic = B * T / to, B / ti
             rows.append((dname, B, oc, 1e6 / oc, ic, 1e6 / ic, oc / ic, comp))
-            print(f"  {dname} B={B:5d}: observer {oc:10.3g} grasp-cycles/s ({1e6 / oc:8.2f} us), sliding-window identify {ic:10.3g}/s, ratio {oc / ic:6.1f}, compile {comp:.1f} s", flush=True)
-    head = "| dtype | batch | observer grasp-cycles/s | us/cycle | sliding-window identify/s | us/update | ratio | observer compile s |\n|---|---|---|---|---|---|---|---|"
-    body = "\n".join(f"| {d} | {b} | {oc:.3g} | {uo:.2f} | {ic:.3g} | {ui:.1f} | {r:.1f} | {c:.1f} |" for d, b, oc, uo, ic, ui, r, c in rows)
+            print(
+                f"  {dname} B={B:5d}: observer {oc:10.3g} grasp-cycles/s ({1e6 / oc:8.2f} us), sliding-window "
+                f"identify {ic:10.3g}/s, ratio {oc / ic:6.1f}, compile {comp:.1f} s",
+                flush=True,
+            )
+    head = (
+        "| dtype | batch | observer grasp-cycles/s | us/cycle | sliding-window identify/s | us/update | ratio | "
+        "observer compile s |\n|---|---|---|---|---|---|---|---|"
+    )
+    body = "\n".join(
+        f"| {d} | {b} | {oc:.3g} | {uo:.2f} | {ic:.3g} | {ui:.1f} | {r:.1f} | {c:.1f} |"
+        for d, b, oc, uo, ic, ui, r, c in rows
+    )
     table = f"{head}\n{body}"
     print("\n" + table)
     if args.markdown:
         cmd = "python benchmarks/bench_observer.py " + " ".join(sys.argv[1:])
         with open(args.markdown, "a") as f:
-            f.write(f"\n### Observer ({dev.platform}: {dev.device_kind}; {time.strftime('%Y-%m-%d')}){' [unrolled small algebra]' if args.unrolled else ''}\n\n`{cmd}`\n\n{table}\n")
+            f.write(
+                f"\n### Observer ({dev.platform}: {dev.device_kind}; "
+                f"{time.strftime('%Y-%m-%d')}){' [unrolled small algebra]' if args.unrolled else ''}"
+                f"\n\n`{cmd}`\n\n{table}\n"
+            )
 
 
 if __name__ == "__main__":

@@ -16,7 +16,8 @@ twist, started at the true u + 0.1 rad.  Solvers:
 Ratios are taken in the same run.  Accuracy (max contact-point error) is printed beside each rate,
 so that a fast but unconverged solver is visible.
 
-    python benchmarks/bench_peers.py [--batches 1,256,4096] [--dtypes float32,float64] [--json F] [--markdown F] [--no-pin]
+    python benchmarks/bench_peers.py [--batches 1,256,4096] [--dtypes float32,float64] [--json F] [--markdown F] \
+        [--no-pin]
 """
 
 from __future__ import annotations
@@ -67,7 +68,10 @@ def main(argv=None):
     print(f"scipy.optimize.least_squares (NumPy residual, per grasp): {rate_scipy:.1f} identifications/s")
     model = get_model("rolling-twist")
     rows = []
-    print(f"{'solver':<12}{'dtype':<9}{'batch':>7}{'compile s':>11}{'ident/s':>12}{'x scipy':>10}{'x optx':>9}{'max err m':>11}{'steps':>7}")
+    print(
+        f"{'solver':<12}{'dtype':<9}{'batch':>7}{'compile s':>11}{'ident/s':>12}"
+        f"{'x scipy':>10}{'x optx':>9}{'max err m':>11}{'steps':>7}"
+    )
     # float64 first; float32 then runs with x64 off, as a float32 user would (optimistix's LM
     # otherwise mixes in float64 damping terms and lineax refuses the mixed structure)
     for dtype in sorted(a.dtypes.split(","), key=lambda d: d != "float64"):
@@ -85,10 +89,16 @@ def main(argv=None):
             return e.reshape(-1)
 
         def optx_one(p, v, u0, fn=fn, tol=tol):
-            sol = optx.least_squares(fn, optx.LevenbergMarquardt(rtol=tol, atol=tol), u0, args=(p, v), max_steps=50, throw=False)
+            sol = optx.least_squares(
+                fn, optx.LevenbergMarquardt(rtol=tol, atol=tol), u0, args=(p, v), max_steps=50, throw=False
+            )
             return sol.value, sol.stats["num_steps"]
 
-        f_cj = jax.jit(jax.vmap(lambda p, v, i, tips=tips: cj.identify(tips, p, v, init=i, method="closed", max_iter=10).point_local))
+        f_cj = jax.jit(
+            jax.vmap(
+                lambda p, v, i, tips=tips: cj.identify(tips, p, v, init=i, method="closed", max_iter=10).point_local
+            )
+        )
         f_ox = jax.jit(jax.vmap(optx_one))
 
         def f_cb(p, v, i, tips=tips):
@@ -107,17 +117,52 @@ def main(argv=None):
             pts = jnp.stack([jax.vmap(tips[i].point)(uy[:, i]) for i in range(n)], 1)
             err_ox = float(jnp.max(jnp.abs(pts - S)))
             r_cj, r_ox, r_cb = B / t_cj, B / t_ox, B / t_cb
-            for name, tc, r, err, st in (("contactjax", tc_cj, r_cj, err_cj, 10), ("cj-batch", tc_cb, r_cb, err_cb, float(jnp.max(its))),
-                                         ("optimistix", tc_ox, r_ox, err_ox, float(jnp.max(steps)))):
-                rows.append(dict(solver=name, dtype=dtype, batch=B, compile_s=tc, rate=r, vs_scipy=r / rate_scipy,
-                                 cj_over_optx=r / r_ox, max_err=err, steps=st))
-                print(f"{name:<12}{dtype:<9}{B:>7}{tc:>11.2f}{r:>12.0f}{r / rate_scipy:>10.0f}{r / r_ox:>9.2f}{err:>11.1e}{st:>7.0f}")
+            for name, tc, r, err, st in (
+                ("contactjax", tc_cj, r_cj, err_cj, 10),
+                ("cj-batch", tc_cb, r_cb, err_cb, float(jnp.max(its))),
+                ("optimistix", tc_ox, r_ox, err_ox, float(jnp.max(steps))),
+            ):
+                rows.append(
+                    dict(
+                        solver=name,
+                        dtype=dtype,
+                        batch=B,
+                        compile_s=tc,
+                        rate=r,
+                        vs_scipy=r / rate_scipy,
+                        cj_over_optx=r / r_ox,
+                        max_err=err,
+                        steps=st,
+                    )
+                )
+                print(
+                    f"{name:<12}{dtype:<9}{B:>7}{tc:>11.2f}{r:>12.0f}{r / rate_scipy:>10.0f}"
+                    f"{r / r_ox:>9.2f}{err:>11.1e}{st:>7.0f}"
+                )
                 sys.stdout.flush()
-    save(a, dev, "bench_peers", f"optimistix {optx.__version__}; scipy in the same run: {rate_scipy:.1f} /s",
-         ["solver", "dtype", "batch", "compile s", "identifications/s", "x scipy", "x optimistix", "max err m", "steps"],
-         [[r["solver"], r["dtype"], r["batch"], f"{r['compile_s']:.1f}", f"{r['rate']:,.0f}", f"{r['vs_scipy']:,.0f}",
-           f"{r['cj_over_optx']:.2f}", f"{r['max_err']:.1e}", f"{r['steps']:.0f}"] for r in rows],
-         dict(scipy_rate=rate_scipy, rows=rows))
+    save(
+        a,
+        dev,
+        "bench_peers",
+        f"optimistix {optx.__version__}; scipy in the same run: {rate_scipy:.1f} /s",
+        ["solver", "dtype", "batch", "compile s", "identifications/s", "x scipy", "x optimistix", "max err m", "steps"],
+        [
+            [
+                r["solver"],
+                r["dtype"],
+                r["batch"],
+                f"{r['compile_s']:.1f}",
+                f"{r['rate']:,.0f}",
+                f"{r['vs_scipy']:,.0f}",
+                f"{r['cj_over_optx']:.2f}",
+                f"{r['max_err']:.1e}",
+                f"{r['steps']:.0f}",
+            ]
+            for r in rows
+        ],
+        dict(scipy_rate=rate_scipy, rows=rows),
+    )
+
 
 if __name__ == "__main__":
     main()

@@ -41,8 +41,14 @@ def main():
         for solver in args.solvers.split(","):
             factors = {k: v for k, v in base.factors.items() if k != "m"}
             first = next(iter(factors)) if factors else None
-            cfg = dataclasses.replace(base, grasps=args.grasps, chunk=args.chunk or base.chunk, solver=solver,
-                                      base={**base.base, "m": m}, factors={first: factors[first][:2]} if first else {})
+            cfg = dataclasses.replace(
+                base,
+                grasps=args.grasps,
+                chunk=args.chunk or base.chunk,
+                solver=solver,
+                base={**base.base, "m": m},
+                factors={first: factors[first][:2]} if first else {},
+            )
             runner = study.Runner(cfg)
             cells = study.cells(cfg)
             times, res = [], []
@@ -54,20 +60,50 @@ def main():
             steady = times[-1]
             rate[solver] = args.grasps / steady
             med = res[-1]["point_err_median_mm"]
-            raw.append(dict(m=m, solver=solver, first_s=times[0], cell_s=steady, grasps_per_s=rate[solver],
-                            median_mm=med, converged=res[-1]["converged_rate"]))
-            rows.append([solver, m, f"{times[0]:.1f}", f"{steady:.2f}", f"{rate[solver]:,.0f}", None, f"{med:.4f}",
-                         f"{res[-1]['converged_rate']:.3f}"])
-            print(f"m={m:3d} {solver:6s} first cell {times[0]:7.1f} s  cell {steady:7.2f} s  {rate[solver]:9,.0f} grasps/s  "
-                  f"median {med:.4f} mm  converged {res[-1]['converged_rate']:.3f}", flush=True)
-        for row in rows[-len(rate):]:
+            raw.append(
+                dict(
+                    m=m,
+                    solver=solver,
+                    first_s=times[0],
+                    cell_s=steady,
+                    grasps_per_s=rate[solver],
+                    median_mm=med,
+                    converged=res[-1]["converged_rate"],
+                )
+            )
+            rows.append(
+                [
+                    solver,
+                    m,
+                    f"{times[0]:.1f}",
+                    f"{steady:.2f}",
+                    f"{rate[solver]:,.0f}",
+                    None,
+                    f"{med:.4f}",
+                    f"{res[-1]['converged_rate']:.3f}",
+                ]
+            )
+            print(
+                f"m={m:3d} {solver:6s} first cell {times[0]:7.1f} s  cell {steady:7.2f} s  {rate[solver]:9,.0f} "
+                f"grasps/s  "
+                f"median {med:.4f} mm  converged {res[-1]['converged_rate']:.3f}",
+                flush=True,
+            )
+        for row in rows[-len(rate) :]:
             row[5] = f"{rate[row[0]] / rate['vmap']:.2f}" if "vmap" in rate else "-"
     cols = ["solver", "m", "first cell s (compile)", "cell s", "grasps/s", "x vmap", "median mm", "converged"]
     print("| " + " | ".join(cols) + " |")
     for row in rows:
         print("| " + " | ".join(str(c) for c in row) + " |")
-    _common.save(args, dev, "bench_study: study cells by solver", f"config {os.path.relpath(args.config, ROOT)}, {args.grasps} grasps per cell",
-                 cols, rows, dict(rows=raw))
+    _common.save(
+        args,
+        dev,
+        "bench_study: study cells by solver",
+        f"config {os.path.relpath(args.config, ROOT)}, {args.grasps} grasps per cell",
+        cols,
+        rows,
+        dict(rows=raw),
+    )
 
 
 if __name__ == "__main__":

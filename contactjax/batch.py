@@ -74,8 +74,11 @@ def linearize(tips, data: SoAData, rcond_tol):
             T = _vmap_last(lambda a_, tip=tip: jax.jacfwd(lambda x: tip.chart(a_, x))(z))(a)  # (3, 2, B)
             R = data.R[i]
             p.append(_world_points(data, i, s))
-            G.append(tuple(tuple(R[r, 0] * T[0, c] + R[r, 1] * T[1, c] + R[r, 2] * T[2, c] for r in range(3))
-                           for c in range(2)))
+            G.append(
+                tuple(
+                    tuple(R[r, 0] * T[0, c] + R[r, 1] * T[1, c] + R[r, 2] * T[2, c] for r in range(3)) for c in range(2)
+                )
+            )
             V.append(_twists(data, i))
         cost, g, A, deficient, _, _ = closed.system(p, G, V, data.ell, rcond_tol)
         return lm.Linearization(cost, jnp.stack(g), jnp.stack([jnp.stack(row) for row in A]), deficient)
@@ -85,8 +88,9 @@ def linearize(tips, data: SoAData, rcond_tol):
 
 def retract(tips):
     """``(anchors, delta (2n, B)) -> anchors`` re-centred on every finger's chart."""
-    return lambda anchors, delta: tuple(_vmap_last(t.recenter)(a, delta[2 * i : 2 * i + 2])
-                                        for i, (t, a) in enumerate(zip(tips, anchors)))
+    return lambda anchors, delta: tuple(
+        _vmap_last(t.recenter)(a, delta[2 * i : 2 * i + 2]) for i, (t, a) in enumerate(zip(tips, anchors))
+    )
 
 
 def minimize(cfg: lm.LMConfig, tips, data: SoAData, floor, anchors, rcond_tol) -> lm.LMState:
@@ -94,8 +98,16 @@ def minimize(cfg: lm.LMConfig, tips, data: SoAData, floor, anchors, rcond_tol) -
     which a grasp's residual is rounding noise.  Stops once every grasp is done."""
     dtype = data.d.dtype
     scale = jnp.repeat(jnp.stack([t.size() for t in tips]).astype(dtype), 2)
-    return lm.minimize(cfg, linearize(tips, data, rcond_tol), retract(tips), anchors, scale,
-                       batch_shape=data.ell.shape, floor=floor, loop="while")
+    return lm.minimize(
+        cfg,
+        linearize(tips, data, rcond_tol),
+        retract(tips),
+        anchors,
+        scale,
+        batch_shape=data.ell.shape,
+        floor=floor,
+        loop="while",
+    )
 
 
 def closed_outputs(tips, anchors, delta, data: SoAData, center, rcond_tol):
@@ -118,8 +130,19 @@ def closed_outputs(tips, anchors, delta, data: SoAData, center, rcond_tol):
     return cost, jnp.moveaxis(jnp.concatenate([v, om], 1), 1, 2)
 
 
-def identify_batch(tips, poses, twists, init=None, *, max_iter: int = 20, n_starts: int = 32, start_iter: int = 12,
-                   xtol=None, ftol=None, chunk: int | None = -1):
+def identify_batch(
+    tips,
+    poses,
+    twists,
+    init=None,
+    *,
+    max_iter: int = 20,
+    n_starts: int = 32,
+    start_iter: int = 12,
+    xtol=None,
+    ftol=None,
+    chunk: int | None = -1,
+):
     """Alias of ``contactjax.identify(tips, poses, twists, "rolling-twist", init, solver="batch")``
     for a batch with one leading axis: poses (B, m, n, 4, 4), twists (B, m, n, 6), init (B, n, 2)
     or None.  Kept for existing callers; :func:`contactjax.identify` chooses this kernel by itself."""
@@ -128,5 +151,18 @@ def identify_batch(tips, poses, twists, init=None, *, max_iter: int = 20, n_star
     poses, twists = jnp.asarray(poses), jnp.asarray(twists)
     if poses.ndim != 5 or poses.shape[-2:] != (4, 4):
         raise ValueError(f"poses: expected shape (B, m, n, 4, 4), got {poses.shape}")
-    return identify(tips, poses, twists, "rolling-twist", init, method="closed", solver="batch", max_iter=max_iter,
-                    n_starts=n_starts, start_iter=start_iter, xtol=xtol, ftol=ftol, chunk=chunk)
+    return identify(
+        tips,
+        poses,
+        twists,
+        "rolling-twist",
+        init,
+        method="closed",
+        solver="batch",
+        max_iter=max_iter,
+        n_starts=n_starts,
+        start_iter=start_iter,
+        xtol=xtol,
+        ftol=ftol,
+        chunk=chunk,
+    )

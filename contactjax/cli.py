@@ -39,8 +39,9 @@ class _Progress:
         from tqdm import tqdm
 
         if self.bar is None:
-            self.bar = tqdm(total=total, desc=f"  {self.label}", leave=True, disable=None, file=sys.stdout,
-                            dynamic_ncols=True)
+            self.bar = tqdm(
+                total=total, desc=f"  {self.label}", leave=True, disable=None, file=sys.stdout, dynamic_ncols=True
+            )
         if label is not None:
             self.bar.set_description_str(f"  {label}", refresh=False)
         self.bar.update(done - self.bar.n)
@@ -85,8 +86,8 @@ def _library_error(e: ValueError, flags: dict):
     """A library ValueError 'name: ...' as a CLI error naming the flag."""
     msg = str(e)
     for name, flag in flags.items():
-        if msg.startswith(name) and msg[len(name): len(name) + 1] in (":", " "):
-            return CLIError(flag + msg[len(name):])
+        if msg.startswith(name) and msg[len(name) : len(name) + 1] in (":", " "):
+            return CLIError(flag + msg[len(name) :])
     return CLIError(msg)
 
 
@@ -146,21 +147,39 @@ def cmd_track(args):
         try:
             init = np.asarray([float(x) for x in args.init.split(",")], float).reshape(n, 2)
         except ValueError:
-            raise CLIError(f"--init: expected {2 * n} comma-separated numbers (u1,u2 per tip, radians), got {args.init!r}") from None
-    kw = {k: getattr(args, k) for k in ("meas_std", "init_std", "process_std", "curvature_std") if getattr(args, k) is not None}
+            raise CLIError(
+                f"--init: expected {2 * n} comma-separated numbers (u1,u2 per tip, radians), got {args.init!r}"
+            ) from None
+    kw = {
+        k: getattr(args, k)
+        for k in ("meas_std", "init_std", "process_std", "curvature_std")
+        if getattr(args, k) is not None
+    }
     if args.object_curvature is not None:
         kw["object_curvature"] = args.object_curvature
     print(f"contactjax track: {n} tips ({', '.join(hand.tip_names)}), {T} samples, {dtype}")
     t0 = time.time()
     flags = {"init": "--init", "init_window": "--init-window", "iterations": "--iterations", "dt": "--dt"}
     try:
-        est, _, how = track_log(hand, log["qpos"], log["qvel"], log.get("time"), init=init, init_window=args.init_window,
-                                dt=args.dt, weights=ObserverWeights(**kw), iterations=args.iterations, dtype=dtype)
+        est, _, how = track_log(
+            hand,
+            log["qpos"],
+            log["qvel"],
+            log.get("time"),
+            init=init,
+            init_window=args.init_window,
+            dt=args.dt,
+            weights=ObserverWeights(**kw),
+            iterations=args.iterations,
+            dtype=dtype,
+        )
     except ValueError as e:
         raise _library_error(e, flags) from None
     print(f"  initial contacts: {'--init' if init is not None else how}")
     print(f"  kinematics, initial identification and observer: {time.time() - t0:.1f} s (compilation included)")
-    out = dict(est._asdict(), tips=np.asarray(hand.tip_names), contact=np.asarray("rolling-twist"), status_names=status_names())
+    out = dict(
+        est._asdict(), tips=np.asarray(hand.tip_names), contact=np.asarray("rolling-twist"), status_names=status_names()
+    )
     if "time" in log:
         out["time"] = log["time"]
     save_npz(args.out, out)
@@ -169,8 +188,10 @@ def cmd_track(args):
     true = log.get("true_point_local")
     for i, name in enumerate(hand.tip_names):
         p = est.point_local[-1, i] * 1e3
-        line = (f"    {name:<14} last point in tip frame [{p[0]:8.3f} {p[1]:8.3f} {p[2]:8.3f}] mm, "
-                f"object curvature {est.curvature[-1, i]:.1f} 1/m")
+        line = (
+            f"    {name:<14} last point in tip frame [{p[0]:8.3f} {p[1]:8.3f} {p[2]:8.3f}] mm, "
+            f"object curvature {est.curvature[-1, i]:.1f} 1/m"
+        )
         if true is not None and np.shape(true) == (T, n, 3):
             line += f"  (error vs log's truth {np.linalg.norm(est.point_local[-1, i] - true[-1, i]) * 1e3:.3f} mm)"
         print(line)
@@ -202,12 +223,16 @@ def cmd_identify(args):
     log = load_log(args.log, hand.nq, hand.nv, grasp=args.grasp)
     T, n = log["qpos"].shape[0], hand.n
     K = T if args.window is None else args.window
-    print(f"contactjax identify: {n} tips ({', '.join(hand.tip_names)}), {T} samples -> {max(T // K, 1)} window(s) of {K}, "
-          f"contact {model.name!r}, {dtype}")
+    print(
+        f"contactjax identify: {n} tips ({', '.join(hand.tip_names)}), {T} samples -> {max(T // K, 1)} window(s) of "
+        f"{K}, "
+        f"contact {model.name!r}, {dtype}"
+    )
     t0 = time.time()
     try:
-        res = identify_log(hand, log["qpos"], log["qvel"], window=args.window, contact=args.contact, dtype=dtype,
-                           n_starts=args.starts)
+        res = identify_log(
+            hand, log["qpos"], log["qvel"], window=args.window, contact=args.contact, dtype=dtype, n_starts=args.starts
+        )
     except ValueError as e:
         raise _library_error(e, {"window": "--window", "n_starts": "--starts"}) from None
     print(f"  kinematics and identification: {time.time() - t0:.1f} s (compilation included)")
@@ -219,8 +244,10 @@ def cmd_identify(args):
     sd = np.sqrt(np.maximum(np.trace(sol.point_cov, axis1=-2, axis2=-1), 0.0)) * 1e3  # (W, n) mm
     true = log.get("true_point_local")
     for w in range(W) if W <= 4 else ():
-        print(f"  window {w} (samples {starts[w]}..{starts[w] + K - 1}), cost {sol.cost[w]:.2e}, "
-              f"status {Status(int(sol.status[w])).name.lower()}")
+        print(
+            f"  window {w} (samples {starts[w]}..{starts[w] + K - 1}), cost {sol.cost[w]:.2e}, "
+            f"status {Status(int(sol.status[w])).name.lower()}"
+        )
         for i, name in enumerate(hand.tip_names):
             p = sol.point_local[w, i] * 1e3
             line = f"    {name:<14} point in tip frame [{p[0]:8.3f} {p[1]:8.3f} {p[2]:8.3f}] mm  +- {sd[w, i]:.2e} mm"
@@ -231,7 +258,10 @@ def cmd_identify(args):
             print(line)
     if W > 4:
         med = np.nanmedian(sd, axis=0)
-        print("  median 1-sigma point uncertainty per tip [mm]: " + ", ".join(f"{nm} {v:.2e}" for nm, v in zip(hand.tip_names, med)))
+        print(
+            "  median 1-sigma point uncertainty per tip [mm]: "
+            + ", ".join(f"{nm} {v:.2e}" for nm, v in zip(hand.tip_names, med))
+        )
     if res.unused:
         print(f"  note: the last {res.unused} samples do not fill a window and were not used")
     codes = "; ".join(f"{s.value} {s.name.lower()}" for s in Status)
@@ -262,7 +292,9 @@ def cmd_simulate(args):
         raise CLIError(f"--out: folder does not exist: {out_dir}")
     hand = Hand.from_mjcf(args.scene, args.tips)
     if hand.model.nkey < 1:
-        raise CLIError(f"--scene: {args.scene} has no keyframe (key 0 must be a grasp with every tip touching the object)")
+        raise CLIError(
+            f"--scene: {args.scene} has no keyframe (key 0 must be a grasp with every tip touching the object)"
+        )
     if args.engine == "mjx":
         return _simulate_mjx(args, hand)
     scene = RollingScene.from_hand(hand, args.object)
@@ -271,7 +303,9 @@ def cmd_simulate(args):
 
     _, dist = grasp_contacts(hand, q0, args.object)
     if np.abs(dist).max() > 1e-6:
-        raise CLIError(f"--scene: in keyframe 0 not every tip touches {args.object!r} (distances {np.round(dist, 6).tolist()} m)")
+        raise CLIError(
+            f"--scene: in keyframe 0 not every tip touches {args.object!r} (distances {np.round(dist, 6).tolist()} m)"
+        )
 
     def motion(k):
         if args.motion == "paper":
@@ -295,7 +329,10 @@ def cmd_simulate(args):
             raise CLIError(f"--object-scale: {e}") from None
         scales = rng.uniform(lo, hi, size=args.grasps)
     sized = "" if scales is None else f", object scaled by {args.object_scale.replace(',', '..')}"
-    print(f"contactjax simulate: {args.grasps} grasp(s), {args.seconds:g} s of {args.motion!r} motion, {hand.n} rolling contacts, kinematic engine{sized}")
+    print(
+        f"contactjax simulate: {args.grasps} grasp(s), {args.seconds:g} s of {args.motion!r} motion, {hand.n} rolling "
+        f"contacts, kinematic engine{sized}"
+    )
     t0 = time.time()
 
     def one(mo, k):
@@ -328,7 +365,9 @@ def cmd_simulate(args):
     save_npz(args.out, res)
     T = res["time"].shape[0]
     steps = args.grasps * (T - 1)
-    print(f"  {steps} grasp-steps in {el:.1f} s ({steps / el:,.0f}/s including compilation); max |gap| {gap.max():.1e} m")
+    print(
+        f"  {steps} grasp-steps in {el:.1f} s ({steps / el:,.0f}/s including compilation); max |gap| {gap.max():.1e} m"
+    )
     print(f"  valid grasps (finite, every contact kept to 1e-6 m): {int(valid.sum())}/{args.grasps}")
     shape = "(T, ...)" if args.grasps == 1 else "(N, T, ...): pick one grasp with contactjax identify --grasp K"
     print(f"wrote {args.out}: qpos, qvel, time, true_point, true_normal, true_point_local, true_u, ... {shape}")
@@ -350,11 +389,15 @@ def _simulate_mjx(args, hand):
     scene = PhysicsScene.from_hand(hand, args.object)
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.grasps)
     dist = jax.vmap(lambda k: random_disturbance(k, force=args.force, torque=args.torque))(keys)
-    print(f"contactjax simulate: {args.grasps} grasp(s), {args.seconds:g} s, MJX physics (random wrench up to {args.force:g} N / {args.torque:g} N m, "
-          f"random squeeze and object size)")
+    print(
+        f"contactjax simulate: {args.grasps} grasp(s), {args.seconds:g} s, MJX physics (random wrench up to "
+        f"{args.force:g} N / {args.torque:g} N m, "
+        f"random squeeze and object size)"
+    )
     t0 = time.time()
-    sim = chunked_vmap(lambda d: rollout(scene, d, args.seconds), chunk=min(args.grasps, 32),
-                       on_chunk=_Progress("simulating"))
+    sim = chunked_vmap(
+        lambda d: rollout(scene, d, args.seconds), chunk=min(args.grasps, 32), on_chunk=_Progress("simulating")
+    )
     res = {k: np.asarray(v) for k, v in sim(dist).items()}
     el = time.time() - t0
     rng = np.random.default_rng(args.seed)
@@ -374,11 +417,20 @@ def _simulate_mjx(args, hand):
     save_npz(args.out, res)
     print(f"  {steps} grasp-steps in {el:.1f} s ({steps / el:,.0f}/s including compilation)")
     slip = np.asarray(res["slip"]).reshape(-1)
-    print(f"  slip at the contacts: median {np.median(slip) * 1e3:.2f} mm/s, max {slip.max() * 1e3:.2f} mm/s (tangential, tip vs object)")
-    print(f"  valid grasps: {int(np.sum(valid))}/{args.grasps} (flagged: lost contact {int(np.sum(res['lost_contact']))}, "
-          f"dropped {int(np.sum(res['dropped']))}, non-finite {int(np.sum(res['nonfinite']))})")
+    print(
+        f"  slip at the contacts: median {np.median(slip) * 1e3:.2f} mm/s, max {slip.max() * 1e3:.2f} mm/s "
+        f"(tangential, tip vs object)"
+    )
+    print(
+        f"  valid grasps: {int(np.sum(valid))}/{args.grasps} (flagged: lost contact "
+        f"{int(np.sum(res['lost_contact']))}, "
+        f"dropped {int(np.sum(res['dropped']))}, non-finite {int(np.sum(res['nonfinite']))})"
+    )
     shape = "(T, ...)" if args.grasps == 1 else "(N, T, ...): pick one grasp with --grasp K"
-    print(f"wrote {args.out}: qpos, qvel, time, true_point, true_normal, true_point_local, true_u, slip, dist, valid, ... {shape}")
+    print(
+        f"wrote {args.out}: qpos, qvel, time, true_point, true_normal, true_point_local, true_u, slip, dist, valid, "
+        f"... {shape}"
+    )
     return 0
 
 
@@ -398,25 +450,41 @@ def cmd_study(args):
     ncells = len(study.cells(cfg))
     devs = jax.devices()
     swept = ", ".join(f"{k} ({len(v)})" for k, v in cfg.factors.items()) or "none"
-    print(f"contactjax study {cfg.name!r}: {ncells} cell(s) x {cfg.grasps} grasps, source {cfg.source}, {cfg.dtype}; factors: {swept}")
-    print(f"  grasp axis sharded over {len(devs)} {devs[0].platform} device(s), chunks of {cfg.chunk}; results in {out_dir}")
+    print(
+        f"contactjax study {cfg.name!r}: {ncells} cell(s) x {cfg.grasps} grasps, source {cfg.source}, {cfg.dtype}; "
+        f"factors: {swept}"
+    )
+    print(
+        f"  grasp axis sharded over {len(devs)} {devs[0].platform} device(s), chunks of {cfg.chunk}; results in "
+        f"{out_dir}"
+    )
     try:
         rows = study.run_study(cfg, out_dir, progress=_Progress("study"))
     except KeyboardInterrupt:
         sys.stdout.write("\n")
-        raise CLIError(f"interrupted: finished cells are kept in {out_dir}/cells; re-run the same command to resume") from None
+        raise CLIError(
+            f"interrupted: finished cells are kept in {out_dir}/cells; re-run the same command to resume"
+        ) from None
     names = list(cfg.factors)
     head = [*names, "median mm", "p90 mm", "normal deg", "success", "iters"]
     print("  " + "  ".join(f"{h:>12}" for h in head))
     for r in rows:
-        vals = [str(r[k]) for k in names] + [f"{r['point_err_median_mm']:.3g}", f"{r['point_err_p90_mm']:.3g}",
-                                             f"{r['normal_err_median_deg']:.3g}", f"{r['success_rate']:.3f}", f"{r['mean_iterations']:.1f}"]
+        vals = [str(r[k]) for k in names] + [
+            f"{r['point_err_median_mm']:.3g}",
+            f"{r['point_err_p90_mm']:.3g}",
+            f"{r['normal_err_median_deg']:.3g}",
+            f"{r['success_rate']:.3f}",
+            f"{r['mean_iterations']:.1f}",
+        ]
         print("  " + "  ".join(f"{v:>12}" for v in vals))
     bad = sum(r["infeasible"] for r in rows)
     if bad:
         print(f"  note: {bad} grasp(s) could not follow their motion (counted as failures)")
     figs = study.plots(rows, cfg, out_dir)
-    print(f"wrote {os.path.join(out_dir, 'results.csv')}" + (f" and {len(figs)} figure(s): " + ", ".join(os.path.basename(f) for f in figs) if figs else ""))
+    print(
+        f"wrote {os.path.join(out_dir, 'results.csv')}"
+        + (f" and {len(figs)} figure(s): " + ", ".join(os.path.basename(f) for f in figs) if figs else "")
+    )
     return 0
 
 
@@ -428,19 +496,30 @@ def cmd_design(args):
     from .io import save_npz
     from .sim.grasps import load_hand_grasp
 
-    checks = [("--m", args.m, 2), ("--grasps", args.grasps, 1), ("--steps", args.steps, 1), ("--restarts", args.restarts, 1),
-              ("--eval-grasps", args.eval_grasps, 0)]
+    checks = [
+        ("--m", args.m, 2),
+        ("--grasps", args.grasps, 1),
+        ("--steps", args.steps, 1),
+        ("--restarts", args.restarts, 1),
+        ("--eval-grasps", args.eval_grasps, 0),
+    ]
     for name, v, lo in checks:
         if v < lo:
             raise CLIError(f"{name} must be an integer >= {lo}, got {v}")
     for name, v in (("--joint-speed", args.joint_speed), ("--lr", args.lr)):
         if not v > 0:
             raise CLIError(f"{name} must be positive, got {v}")
-    for name, v in (("--max-joint-speed", args.max_joint_speed), ("--qpos-noise", args.qpos_noise), ("--qvel-noise", args.qvel_noise)):
+    for name, v in (
+        ("--max-joint-speed", args.max_joint_speed),
+        ("--qpos-noise", args.qpos_noise),
+        ("--qvel-noise", args.qvel_noise),
+    ):
         if not v >= 0:
             raise CLIError(f"{name} must be >= 0, got {v}")
     if args.criterion not in ("a", "d"):
-        raise CLIError(f"--criterion must be a (A-optimal: expected squared error) or d (log-det), got {args.criterion!r}")
+        raise CLIError(
+            f"--criterion must be a (A-optimal: expected squared error) or d (log-det), got {args.criterion!r}"
+        )
     out_dir = os.path.dirname(os.path.abspath(args.out))
     if not os.path.isdir(out_dir):
         raise CLIError(f"--out: folder does not exist: {out_dir}")
@@ -450,24 +529,65 @@ def cmd_design(args):
         hand, setup, s0 = load_hand_grasp(args.scene, args.tips, args.keyframe, args.object)
     except ValueError as e:
         raise CLIError(f"--{e}" if str(e).startswith("keyframe") else str(e)) from None
-    spec = design.DesignSpec(m=args.m, joint_speed=args.joint_speed, max_joint_speed=args.max_joint_speed,
-                             qpos_jitter=args.qpos_jitter, point_jitter_deg=args.point_jitter_deg, criterion=args.criterion)
-    print(f"contactjax design: {args.m} probing motions for {hand.n} tips ({', '.join(hand.tip_names)}), RMS joint speed "
-          f"{args.joint_speed:g} rad/s, criterion {'A-optimal' if args.criterion == 'a' else 'D-optimal'}, {args.grasps} design grasps")
+    spec = design.DesignSpec(
+        m=args.m,
+        joint_speed=args.joint_speed,
+        max_joint_speed=args.max_joint_speed,
+        qpos_jitter=args.qpos_jitter,
+        point_jitter_deg=args.point_jitter_deg,
+        criterion=args.criterion,
+    )
+    print(
+        f"contactjax design: {args.m} probing motions for {hand.n} tips ({', '.join(hand.tip_names)}), RMS joint speed "
+        f"{args.joint_speed:g} rad/s, criterion {'A-optimal' if args.criterion == 'a' else 'D-optimal'}, "
+        f"{args.grasps} design grasps"
+    )
     t0 = time.time()
-    res = design.design(hand, setup, s0, spec, grasps=args.grasps, steps=args.steps, restarts=args.restarts, lr=args.lr, seed=args.seed,
-                        progress=_Progress("optimising"))
+    res = design.design(
+        hand,
+        setup,
+        s0,
+        spec,
+        grasps=args.grasps,
+        steps=args.steps,
+        restarts=args.restarts,
+        lr=args.lr,
+        seed=args.seed,
+        progress=_Progress("optimising"),
+    )
     h = res["history"]
-    print(f"  criterion: random motions {np.array2string(res['criterion_random'], precision=2)} -> designed {h[res['best_restart'], -1]:.2f}"
-          f" (restart {res['best_restart']}; {time.time() - t0:.0f} s)")
-    out = dict(motion=res["x"], history=h, criterion_random=res["criterion_random"], tips=np.asarray(hand.tip_names),
-               joint_speed=np.asarray(args.joint_speed), **design.keyframe_motion(hand, setup, s0, res["x"], args.joint_speed))
+    print(
+        f"  criterion: random motions {np.array2string(res['criterion_random'], precision=2)} -> designed "
+        f"{h[res['best_restart'], -1]:.2f}"
+        f" (restart {res['best_restart']}; {time.time() - t0:.0f} s)"
+    )
+    out = dict(
+        motion=res["x"],
+        history=h,
+        criterion_random=res["criterion_random"],
+        tips=np.asarray(hand.tip_names),
+        joint_speed=np.asarray(args.joint_speed),
+        **design.keyframe_motion(hand, setup, s0, res["x"], args.joint_speed),
+    )
     if args.eval_grasps:
         t1 = time.time()
-        print(f"  Monte-Carlo check: {args.eval_grasps} held-out grasps, qpos noise {args.qpos_noise:g} rad, qvel noise {args.qvel_noise:g} rad/s, "
-              f"identify started {args.init_error_deg:g} deg off")
-        ev = design.evaluate(hand, setup, s0, spec, res["x"], grasps=args.eval_grasps, qpos_noise=args.qpos_noise,
-                             qvel_noise=args.qvel_noise, init_error_deg=args.init_error_deg, seed=args.seed + 1)
+        print(
+            f"  Monte-Carlo check: {args.eval_grasps} held-out grasps, qpos noise {args.qpos_noise:g} rad, qvel noise "
+            f"{args.qvel_noise:g} rad/s, "
+            f"identify started {args.init_error_deg:g} deg off"
+        )
+        ev = design.evaluate(
+            hand,
+            setup,
+            s0,
+            spec,
+            res["x"],
+            grasps=args.eval_grasps,
+            qpos_noise=args.qpos_noise,
+            qvel_noise=args.qvel_noise,
+            init_error_deg=args.init_error_deg,
+            seed=args.seed + 1,
+        )
         rows = []
         for name in design.ARMS:
             e = ev[f"err_{name}"] * 1e3
@@ -478,13 +598,17 @@ def cmd_design(args):
         print(f"  {'motions':<19} {'median mm':>10} {'p90 mm':>10} {'converged':>10} {'max |qdot|':>11}")
         for r in rows:
             print(f"  {r[0]:<19} {r[1]:>10.3f} {r[2]:>10.3f} {r[3]:>10.3f} {r[4]:>11.3f}")
-        print(f"  median error ratio random / designed: {rows[1][1] / rows[0][1]:.2f}x; random translations / designed: "
-              f"{rows[2][1] / rows[0][1]:.2f}x ({time.time() - t1:.0f} s)")
+        print(
+            f"  median error ratio random / designed: {rows[1][1] / rows[0][1]:.2f}x; random translations / designed: "
+            f"{rows[2][1] / rows[0][1]:.2f}x ({time.time() - t1:.0f} s)"
+        )
         out["ratio"] = np.asarray(rows[1][1] / rows[0][1])
         out["ratio_translation"] = np.asarray(rows[2][1] / rows[0][1])
     save_npz(args.out, out)
     fig = os.path.splitext(args.out)[0] + "_report.png"
-    design.report_figure(out, fig, title=f"{hand.n}-finger hand, m = {args.m}, RMS joint speed {args.joint_speed:g} rad/s")
+    design.report_figure(
+        out, fig, title=f"{hand.n}-finger hand, m = {args.m}, RMS joint speed {args.joint_speed:g} rad/s"
+    )
     print(f"wrote {args.out} (motion, object_twist, qvel at the keyframe, history, eval_*) and {fig}")
     return 0
 
@@ -503,17 +627,27 @@ def build_parser():
     tr.add_argument("log", metavar="LOG.npz", help="joint log: qpos (T, nq), qvel (T, nv), optional time (T,)")
     tr.add_argument("--tips", required=True, help="comma-separated fingertip geom names")
     tr.add_argument("--out", required=True, metavar="OUT.npz")
-    tr.add_argument("--init", default=None, help="initial u (radians), u1,u2 per tip, as --init=...; default: identify on the first samples")
+    tr.add_argument(
+        "--init",
+        default=None,
+        help="initial u (radians), u1,u2 per tip, as --init=...; default: identify on the first samples",
+    )
     tr.add_argument("--init-window", type=int, default=40, help="samples for the initial identification (default: 40)")
-    tr.add_argument("--dt", type=float, default=0.025, help="sample interval when the log has no time (default: 0.025 s)")
+    tr.add_argument(
+        "--dt", type=float, default=0.025, help="sample interval when the log has no time (default: 0.025 s)"
+    )
     tr.add_argument("--iterations", type=int, default=1, help="Levenberg-Marquardt iterations per cycle (default: 1)")
     tr.add_argument("--meas-std", type=float, default=None, help="data-term std (rad/s, weighted twist; default 3e-4)")
     tr.add_argument("--init-std", type=float, default=None, help="initial contact std along the tip (m; default 5e-3)")
     tr.add_argument("--process-std", type=float, default=None, help="contact random walk (m/sqrt(s); default 2e-4)")
-    tr.add_argument("--object-curvature", type=float, default=None, help="prior object curvature at the contacts (1/m; default 0)")
+    tr.add_argument(
+        "--object-curvature", type=float, default=None, help="prior object curvature at the contacts (1/m; default 0)"
+    )
     tr.add_argument("--curvature-std", type=float, default=None, help="its prior std (1/m; 0 = known; default 50)")
     tr.add_argument("--dtype", default="float64")
-    tr.add_argument("--grasp", type=int, default=None, help="grasp index of a batched log (from contactjax simulate --grasps)")
+    tr.add_argument(
+        "--grasp", type=int, default=None, help="grasp index of a batched log (from contactjax simulate --grasps)"
+    )
     tr.set_defaults(func=cmd_track)
 
     i = sub.add_parser("identify", help="contact points of a hand's fingertips from a joint log (qpos, qvel)")
@@ -525,25 +659,47 @@ def build_parser():
     i.add_argument("--window", type=int, default=None, metavar="K", help="identify each run of K samples separately")
     i.add_argument("--dtype", default="float64", help="float64 (default) or float32")
     i.add_argument("--starts", type=int, default=32, help="multi-start count of the global search (default 32)")
-    i.add_argument("--grasp", type=int, default=None, metavar="K", help="for a log of several grasps (qpos (N, T, nq)): the grasp to use")
+    i.add_argument(
+        "--grasp",
+        type=int,
+        default=None,
+        metavar="K",
+        help="for a log of several grasps (qpos (N, T, nq)): the grasp to use",
+    )
     i.set_defaults(func=cmd_identify)
 
     sm = sub.add_parser("simulate", help="ground-truth logs: fingers rolling on a moved object")
-    sm.add_argument("--engine", default="kinematic", help="kinematic (exact rolling with twist) or mjx (physics: squeeze + random wrench)")
-    sm.add_argument("--scene", required=True, metavar="SCENE.xml", help="MJCF with the hand, a free object and keyframe 0 = a grasp")
+    sm.add_argument(
+        "--engine",
+        default="kinematic",
+        help="kinematic (exact rolling with twist) or mjx (physics: squeeze + random wrench)",
+    )
+    sm.add_argument(
+        "--scene", required=True, metavar="SCENE.xml", help="MJCF with the hand, a free object and keyframe 0 = a grasp"
+    )
     sm.add_argument("--tips", required=True, help="comma-separated fingertip geom names")
     sm.add_argument("--object", default="object", help="object geom name (default: object)")
-    sm.add_argument("--motion", default="paper", help="paper (section 5: four 7.5 s sine segments) or rich (every twist component its own frequency)")
+    sm.add_argument(
+        "--motion",
+        default="paper",
+        help="paper (section 5: four 7.5 s sine segments) or rich (every twist component its own frequency)",
+    )
     sm.add_argument("--seconds", type=float, default=30.0)
     sm.add_argument("--grasps", type=int, default=1, help="number of grasps (random motions, seeds --seed + k)")
     sm.add_argument("--seed", type=int, default=0)
     sm.add_argument("--substeps", type=int, default=5, help="RK4 steps per 25 ms log interval")
-    sm.add_argument("--object-scale", default=None, metavar="LO,HI",
-                    help="kinematic: scale the object by a random factor in [LO, HI] per grasp; the fingers close onto it")
+    sm.add_argument(
+        "--object-scale",
+        default=None,
+        metavar="LO,HI",
+        help="kinematic: scale the object by a random factor in [LO, HI] per grasp; the fingers close onto it",
+    )
     sm.add_argument("--qpos-noise", type=float, default=0.0, help="std of Gaussian noise on the logged qpos (rad)")
     sm.add_argument("--qvel-noise", type=float, default=0.0, help="std of Gaussian noise on the logged qvel (rad/s)")
     sm.add_argument("--force", type=float, default=0.5, help="mjx: max wrench force per component (N, default 0.5)")
-    sm.add_argument("--torque", type=float, default=0.04, help="mjx: max wrench torque per component (N m, default 0.04)")
+    sm.add_argument(
+        "--torque", type=float, default=0.04, help="mjx: max wrench torque per component (N m, default 0.04)"
+    )
     sm.add_argument("--out", required=True, metavar="OUT.npz")
     sm.set_defaults(func=cmd_simulate)
 
@@ -553,18 +709,31 @@ def build_parser():
     st.add_argument("--no-pin", action="store_true", help="do not pin to one CPU core (GPUs, or many host devices)")
     st.set_defaults(func=cmd_study)
 
-    de = sub.add_parser("design", help="optimal probing motions (optax) for a hand at a grasp keyframe, checked by Monte-Carlo")
-    de.add_argument("--scene", required=True, metavar="SCENE.xml", help="MJCF with the hand, an object and a grasp keyframe")
+    de = sub.add_parser(
+        "design", help="optimal probing motions (optax) for a hand at a grasp keyframe, checked by Monte-Carlo"
+    )
+    de.add_argument(
+        "--scene", required=True, metavar="SCENE.xml", help="MJCF with the hand, an object and a grasp keyframe"
+    )
     de.add_argument("--tips", required=True, help="comma-separated fingertip geom names")
     de.add_argument("--keyframe", default="grasp")
     de.add_argument("--object", default="object", help="object geom name (default: object)")
     de.add_argument("--m", type=int, default=6, help="number of test motions (default 6)")
-    de.add_argument("--joint-speed", type=float, default=0.2, help="budget: RMS joint speed over the motions (rad/s, default 0.2)")
+    de.add_argument(
+        "--joint-speed", type=float, default=0.2, help="budget: RMS joint speed over the motions (rad/s, default 0.2)"
+    )
     de.add_argument("--max-joint-speed", type=float, default=0.0, help="per-joint speed bound (rad/s; 0 = none)")
     de.add_argument("--criterion", default="a", help="a (A-optimal, default) or d (D-optimal)")
     de.add_argument("--grasps", type=int, default=32, help="design grasps about the keyframe (default 32)")
-    de.add_argument("--qpos-jitter", type=float, default=0.05, help="grasp distribution: joint jitter (rad, default 0.05)")
-    de.add_argument("--point-jitter-deg", type=float, default=15.0, help="grasp distribution: contact-point jitter (deg, default 15)")
+    de.add_argument(
+        "--qpos-jitter", type=float, default=0.05, help="grasp distribution: joint jitter (rad, default 0.05)"
+    )
+    de.add_argument(
+        "--point-jitter-deg",
+        type=float,
+        default=15.0,
+        help="grasp distribution: contact-point jitter (deg, default 15)",
+    )
     de.add_argument("--steps", type=int, default=200, help="Adam steps per restart (default 200)")
     de.add_argument("--restarts", type=int, default=2)
     de.add_argument("--lr", type=float, default=0.05)

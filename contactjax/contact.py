@@ -61,7 +61,10 @@ def get_model(contact) -> ContactModel:
         return contact
     if isinstance(contact, str):
         if contact not in MODELS:
-            raise ValueError(f"contact: unknown contact model {contact!r}; choose one of {sorted(MODELS)} or a tuple of free components")
+            raise ValueError(
+                f"contact: unknown contact model {contact!r}; choose one of {sorted(MODELS)} or a tuple of free "
+                f"components"
+            )
         return MODELS[contact]
     try:
         idx = tuple(sorted({_NAMES.index(c) if isinstance(c, str) else int(c) for c in contact}))

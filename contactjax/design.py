@@ -37,7 +37,18 @@ from .sim.grasps import HandGrasp, contact_errors, hand_grasp, hand_measure, mot
 from .sim.probing import tip_jacobians, traced_qvel
 from .solution import information_inverse as _spd_inverse
 
-__all__ = ["DesignSpec", "information", "criterion", "criterion_functions", "design", "design_grasps", "evaluate", "keyframe_motion", "random_motions", "report_figure"]
+__all__ = [
+    "DesignSpec",
+    "information",
+    "criterion",
+    "criterion_functions",
+    "design",
+    "design_grasps",
+    "evaluate",
+    "keyframe_motion",
+    "random_motions",
+    "report_figure",
+]
 
 
 class DesignSpec(NamedTuple):
@@ -136,6 +147,7 @@ def criterion_functions(hand, setup, spec: DesignSpec):
     persistent compilation cache can reuse it across processes)."""
     key = (id(hand), id(setup), spec)
     if key not in _FUNCS:
+
         def fn(x, G):
             return criterion(hand, setup, G, x, spec)
 
@@ -147,7 +159,9 @@ def design_grasps(hand, setup, s0, spec: DesignSpec, key, grasps: int) -> HandGr
     """``grasps`` random grasps about the keyframe (a batched :class:`HandGrasp`)."""
     dtype = jnp.result_type(float)
     draw = jax.jit(jax.vmap(lambda k, a, b: hand_grasp(hand, setup, s0, k, a, b), in_axes=(0, None, None)))
-    return draw(jax.random.split(key, grasps), jnp.asarray(spec.qpos_jitter, dtype), jnp.asarray(spec.point_jitter_deg, dtype))
+    return draw(
+        jax.random.split(key, grasps), jnp.asarray(spec.qpos_jitter, dtype), jnp.asarray(spec.point_jitter_deg, dtype)
+    )
 
 
 def random_motions(key, m, dtype=None):
@@ -202,14 +216,33 @@ def design(hand, setup, s0, spec: DesignSpec, *, grasps=32, steps=300, restarts=
         hist.append(h)
         if best is None or h[-1] < best[1]:
             best = (np.asarray(x), h[-1], r)
-    return dict(x=best[0], history=np.asarray(hist), x0=starts[best[2]], criterion_random=np.asarray(crand), best_restart=best[2])
+    return dict(
+        x=best[0],
+        history=np.asarray(hist),
+        x0=starts[best[2]],
+        criterion_random=np.asarray(crand),
+        best_restart=best[2],
+    )
 
 
 ARMS = ("designed", "random", "random_translation")
 
 
-def evaluate(hand, setup, s0, spec: DesignSpec, x, *, grasps=1024, qpos_noise=5e-5, qvel_noise=3e-3, init_error_deg=10.0,
-             seed=1, chunk=512, max_iter=20):
+def evaluate(
+    hand,
+    setup,
+    s0,
+    spec: DesignSpec,
+    x,
+    *,
+    grasps=1024,
+    qpos_noise=5e-5,
+    qvel_noise=3e-3,
+    init_error_deg=10.0,
+    seed=1,
+    chunk=512,
+    max_iter=20,
+):
     """Monte-Carlo check of a designed motion against random motions of the same budget.
 
     For each held-out grasp (seed ``seed``, drawn like the design grasps) and the same encoder
@@ -229,7 +262,9 @@ def evaluate(hand, setup, s0, spec: DesignSpec, x, *, grasps=1024, qpos_noise=5e
 
     def trial(key):
         ks = jax.random.split(key, 5)
-        g = hand_grasp(hand, setup, s0, ks[0], jnp.asarray(spec.qpos_jitter, dtype), jnp.asarray(spec.point_jitter_deg, dtype))
+        g = hand_grasp(
+            hand, setup, s0, ks[0], jnp.asarray(spec.qpos_jitter, dtype), jnp.asarray(spec.point_jitter_deg, dtype)
+        )
         ang = jnp.deg2rad(jnp.asarray(init_error_deg, dtype))
         kk = jax.random.split(ks[3], hand.n)
         init = jnp.stack([t.to_u(tilted_point(t, g.s_true[i], ang, kk[i])) for i, t in enumerate(g.tips)])
@@ -238,7 +273,9 @@ def evaluate(hand, setup, s0, spec: DesignSpec, x, *, grasps=1024, qpos_noise=5e
 
         def arm(xm):  # the same grasp and noise draws for every arm
             qvel, _ = _budget_qvel(hand, setup, g, xm, spec.joint_speed)
-            poses, twists, _ = hand_measure(hand, setup, g, jnp.zeros((spec.m, 6), dtype), ks[2], qpos_noise, qvel_noise, qvel=qvel)
+            poses, twists, _ = hand_measure(
+                hand, setup, g, jnp.zeros((spec.m, 6), dtype), ks[2], qpos_noise, qvel_noise, qvel=qvel
+            )
             sol = identify(g.tips, poses, twists, "rolling-twist", init, max_iter=max_iter)
             pe, _ = contact_errors(g.tips, sol, g.s_true)
             return pe, sol.status, jnp.max(jnp.abs(qvel))

@@ -275,9 +275,7 @@ class Capsule(_ConvexSurface):
     @staticmethod
     def create(radius, half_length, center=(0.0, 0.0, 0.0), rotation=None):
         R = jnp.eye(3) if rotation is None else jnp.asarray(rotation, float)
-        return Capsule(
-            jnp.asarray(radius, float), jnp.asarray(half_length, float), jnp.asarray(center, float), R
-        )
+        return Capsule(jnp.asarray(radius, float), jnp.asarray(half_length, float), jnp.asarray(center, float), R)
 
     def _local(self, x):
         return matvec(self.rotation.T, x - self.center)
@@ -304,7 +302,9 @@ class Capsule(_ConvexSurface):
         return jnp.stack([phi, s])
 
     def _axis_point(self, y):
-        return jnp.stack([jnp.zeros_like(y[0]), jnp.zeros_like(y[0]), jnp.clip(y[2], -self.half_length, self.half_length)])
+        return jnp.stack(
+            [jnp.zeros_like(y[0]), jnp.zeros_like(y[0]), jnp.clip(y[2], -self.half_length, self.half_length)]
+        )
 
     def project(self, x):
         y = self._local(x)

@@ -32,7 +32,17 @@ from .spatial import cross, pose
 
 __all__ = ["Hand", "Coupling", "geom_surface", "load_model", "mjx_module"]
 
-_GEOM_NAMES = {0: "plane", 1: "hfield", 2: "sphere", 3: "capsule", 4: "ellipsoid", 5: "cylinder", 6: "box", 7: "mesh", 8: "sdf"}
+_GEOM_NAMES = {
+    0: "plane",
+    1: "hfield",
+    2: "sphere",
+    3: "capsule",
+    4: "ellipsoid",
+    5: "cylinder",
+    6: "box",
+    7: "mesh",
+    8: "sdf",
+}
 
 
 def geom_surface(model, geom: int, arg: str = "tips"):
@@ -49,7 +59,9 @@ def geom_surface(model, geom: int, arg: str = "tips"):
     import mujoco
 
     name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, geom)
-    raise ValueError(f"{arg}: geom {name!r} is a {_GEOM_NAMES.get(kind, kind)}; it must be a sphere, ellipsoid or capsule geom")
+    raise ValueError(
+        f"{arg}: geom {name!r} is a {_GEOM_NAMES.get(kind, kind)}; it must be a sphere, ellipsoid or capsule geom"
+    )
 
 
 def mjx_module():
@@ -170,7 +182,10 @@ class Hand:
                     chain = list(range(m.jnt_dofadr[j], m.jnt_dofadr[j] + width)) + chain
                 bb = int(m.body_parentid[bb])
             if not chain:
-                raise ValueError(f"tips: geom {t!r} is on body {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b)!r}, which no joint moves")
+                raise ValueError(
+                    f"tips: geom {t!r} is on body {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b)!r}, which no "
+                    f"joint moves"
+                )
             geoms.append(g)
             bodies.append(b)
             surfaces.append(surf)
@@ -217,7 +232,12 @@ class Hand:
             except NotImplementedError as e:  # e.g. an explicit <pair> of an unsupported kind
                 raise ValueError(f"MODEL: MJX cannot load this model for kinematics: {_first_line(e)}") from None
             with jax.ensure_compile_time_eval():
-                mx = jax.tree_util.tree_map(lambda x: x.astype(dtype) if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating) else x, mx)
+                mx = jax.tree_util.tree_map(
+                    lambda x: (
+                        x.astype(dtype) if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating) else x
+                    ),
+                    mx,
+                )
             self._mjx[key] = mx
         return self._mjx[key]
 

@@ -36,7 +36,10 @@ def load_log(path, nq: int, nv: int, name: str = "LOG", grasp: int | None = None
             raise ValueError(f"{name}: {path} holds {N} grasps (qpos {qpos.shape}); pick one with --grasp K")
         if not 0 <= grasp < N:
             raise ValueError(f"--grasp {grasp}: the log holds grasps 0..{N - 1}")
-        data = {k: (v[grasp] if v.ndim >= 1 and v.shape[0] == N and k not in ("time", "tips") else v) for k, v in data.items()}
+        data = {
+            k: (v[grasp] if v.ndim >= 1 and v.shape[0] == N and k not in ("time", "tips") else v)
+            for k, v in data.items()
+        }
         qpos, qvel = data["qpos"], data["qvel"]
     elif grasp not in (None, 0):
         raise ValueError(f"--grasp {grasp}: the log holds one grasp")

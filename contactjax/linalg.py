@@ -11,7 +11,18 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["cholesky", "forward_substitution", "back_substitution", "cho_solve", "spd_solve", "spd_inverse", "small_spd_inverse", "small_spd_solve", "mgs_basis", "project_out"]
+__all__ = [
+    "cholesky",
+    "forward_substitution",
+    "back_substitution",
+    "cho_solve",
+    "spd_solve",
+    "spd_inverse",
+    "small_spd_inverse",
+    "small_spd_solve",
+    "mgs_basis",
+    "project_out",
+]
 
 
 def cholesky(A, floor):
@@ -147,7 +158,9 @@ def _lapack_solve(A, b, rel_floor):
     piv = jnp.where(finite, jnp.min(jnp.where(finite, jnp.diagonal(L), 1.0)) ** 2, 0.0)  # not PD: 0, as unrolled
     # not numerically PD: factor with the floor on the diagonal (the unrolled code clamps pivots);
     # a real branch here, since this path never runs under vmap
-    L = jax.lax.cond(finite & (piv > floor), lambda: L, lambda: jnp.linalg.cholesky(A + floor * jnp.eye(A.shape[-1], dtype=A.dtype)))
+    L = jax.lax.cond(
+        finite & (piv > floor), lambda: L, lambda: jnp.linalg.cholesky(A + floor * jnp.eye(A.shape[-1], dtype=A.dtype))
+    )
     return lapack_cho_solve((L, True), b), piv / scale
 
 

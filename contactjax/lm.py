@@ -109,7 +109,9 @@ def decision(cfg: LMConfig, first, done, cost, c_new, lam, step, floor, eps):
     stalled = (cost - c_new) <= cfg.ftol * cost
     settled = ~accept & small_step & (lam <= cfg.settle_lam)
     done = (done | (accept & (small_step | stalled)) | settled | (cost <= floor)) & ~first
-    lam_next = jnp.where(accept, jnp.maximum(lam / cfg.lam_down, cfg.lam_min), jnp.minimum(lam * cfg.lam_up, cfg.lam_max))
+    lam_next = jnp.where(
+        accept, jnp.maximum(lam / cfg.lam_down, cfg.lam_min), jnp.minimum(lam * cfg.lam_up, cfg.lam_max)
+    )
     return accept, done, jnp.where(first, lam, lam_next)
 
 
@@ -184,6 +186,7 @@ def minimize(
     Returns:
       the final :class:`LMState`.
     """
+
     def lin_at(x):
         out = linearize(x)
         return out._replace(cost=jnp.where(jnp.isfinite(out.cost), out.cost, jnp.inf))
@@ -228,6 +231,7 @@ def minimize(
         s, _ = jax.lax.scan(lambda s, _: (step(s), None), s0, None, length=length)
         return s
     if loop == "while":
+
         def cond(c):
             return (c[0] < length) & ~jnp.all(c[1].done)
 

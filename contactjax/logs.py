@@ -40,18 +40,38 @@ class LogIdentification(NamedTuple):
     def arrays(self, tip_names, time=None) -> dict:
         """The result as a dict of NumPy arrays (the ``contactjax identify`` output file)."""
         s = self.solution
-        out = {k: np.asarray(getattr(s, k)) for k in ("point", "point_local", "normal", "normal_local", "u", "frame",
-                                                        "cost", "status", "iterations", "rcond", "point_cov", "u_cov",
-                                                        "object_twist")}
-        out.update(window_start=self.window_start, tips=np.asarray(tip_names), contact=np.asarray(self.contact),
-                   status_names=status_names())
+        out = {
+            k: np.asarray(getattr(s, k))
+            for k in (
+                "point",
+                "point_local",
+                "normal",
+                "normal_local",
+                "u",
+                "frame",
+                "cost",
+                "status",
+                "iterations",
+                "rcond",
+                "point_cov",
+                "u_cov",
+                "object_twist",
+            )
+        }
+        out.update(
+            window_start=self.window_start,
+            tips=np.asarray(tip_names),
+            contact=np.asarray(self.contact),
+            status_names=status_names(),
+        )
         if time is not None:
             out["window_time"] = np.asarray(time)[self.window_start]
         return out
 
 
-def identify_log(hand, qpos, qvel, *, window: int | None = None, contact="rolling-twist", dtype="float64",
-                 n_starts: int = 32) -> LogIdentification:
+def identify_log(
+    hand, qpos, qvel, *, window: int | None = None, contact="rolling-twist", dtype="float64", n_starts: int = 32
+) -> LogIdentification:
     """Identify the contacts of a joint log, the whole log or every run of ``window`` samples.
 
     Args:
@@ -81,16 +101,28 @@ def identify_log(hand, qpos, qvel, *, window: int | None = None, contact="rollin
     poses = poses[: W * K].reshape(W, K, n, 4, 4)
     twists = twists[: W * K].reshape(W, K, n, 6)
     if W == 1:  # one grasp: the per-grasp program (it compiles faster than the batch kernel)
-        sol = jax.tree_util.tree_map(lambda x: x[None], identify(hand.surfaces, poses[0], twists[0], model.free,
-                                                                 n_starts=n_starts))
+        sol = jax.tree_util.tree_map(
+            lambda x: x[None], identify(hand.surfaces, poses[0], twists[0], model.free, n_starts=n_starts)
+        )
     else:  # many windows: a batch (identify picks the structure-of-arrays kernel where it applies)
         sol = identify(hand.surfaces, poses, twists, model.free, n_starts=n_starts)
     sol = jax.tree_util.tree_map(np.asarray, sol)
     return LogIdentification(sol, K, np.arange(W) * K, T - W * K, model.name)
 
 
-def track_log(hand, qpos, qvel, time=None, *, init=None, init_window: int = 40, dt: float = 0.025, weights=None,
-              iterations: int = 1, dtype="float64"):
+def track_log(
+    hand,
+    qpos,
+    qvel,
+    time=None,
+    *,
+    init=None,
+    init_window: int = 40,
+    dt: float = 0.025,
+    weights=None,
+    iterations: int = 1,
+    dtype="float64",
+):
     """Run the online observer over a joint log.
 
     Args:
@@ -114,7 +146,9 @@ def track_log(hand, qpos, qvel, time=None, *, init=None, init_window: int = 40, 
     if init is not None:
         u0 = np.asarray(init, float)
         if u0.shape != (n, 2) or not np.all(np.isfinite(u0)):
-            raise ValueError(f"init: expected {2 * n} finite numbers (u1, u2 per tip, radians), got {np.ravel(init).tolist()}")
+            raise ValueError(
+                f"init: expected {2 * n} finite numbers (u1, u2 per tip, radians), got {np.ravel(init).tolist()}"
+            )
         how = "given"
     else:
         need = min_samples(n, "rolling-twist")
@@ -126,9 +160,19 @@ def track_log(hand, qpos, qvel, time=None, *, init=None, init_window: int = 40, 
         u0 = np.asarray(sol0.u)
         st = Status(int(sol0.status)).name.lower()
         if not np.all(np.isfinite(u0)):
-            raise ValueError(f"init: the first {init_window} samples do not identify the contacts (status {st}); pass init")
+            raise ValueError(
+                f"init: the first {init_window} samples do not identify the contacts (status {st}); pass init"
+            )
         how = f"identify on the first {init_window} samples (status {st})"
     times = None if time is None else jnp.asarray(time, dt_)
-    est = track(hand.surfaces, poses, twists, jnp.asarray(u0, dt_), times, dt=dt,
-                weights=ObserverWeights() if weights is None else weights, iterations=iterations)
+    est = track(
+        hand.surfaces,
+        poses,
+        twists,
+        jnp.asarray(u0, dt_),
+        times,
+        dt=dt,
+        weights=ObserverWeights() if weights is None else weights,
+        iterations=iterations,
+    )
     return jax.tree_util.tree_map(np.asarray, est), u0, how

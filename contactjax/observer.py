@@ -59,7 +59,15 @@ from .residual import closed_residual_given_w
 from .solution import Solution, Status, local_covariances
 from .spatial import cross, matvec, shift_twist
 
-__all__ = ["ObserverWeights", "ObserverState", "Estimate", "observer_init", "observer_step", "track", "rolling_displacement"]
+__all__ = [
+    "ObserverWeights",
+    "ObserverState",
+    "Estimate",
+    "observer_init",
+    "observer_step",
+    "track",
+    "rolling_displacement",
+]
 
 
 class ObserverWeights(NamedTuple):
@@ -234,19 +242,36 @@ def _describe(tips, anchors, kappa, w, P, pose, twist, ell):
     v_o = twist[0, :3] + cross(twist[0, 3:], point[0]) - cross(omega_o, point[0])
     Vo = jnp.concatenate([v_o, omega_o])
     u = jnp.stack([t.to_u(s[i]) for i, t in enumerate(tips)])
-    covs = [local_covariances(t, anchors[i], u[i], P[2 * i : 2 * i + 2, 2 * i : 2 * i + 2], Rw[i], 1e-9) for i, t in enumerate(tips)]
+    covs = [
+        local_covariances(t, anchors[i], u[i], P[2 * i : 2 * i + 2, 2 * i : 2 * i + 2], Rw[i], 1e-9)
+        for i, t in enumerate(tips)
+    ]
     point_cov, u_cov = [c[0] for c in covs], [c[1] for c in covs]
     zero = jnp.zeros((), dtype)
     est = Estimate(
-        u=u, point_local=s, normal_local=F[:, :, 2], point=point, normal=frame[:, :, 2], frame=frame,
-        object_twist=Vo, contact_velocity=Vo[None, :] - twist, cost=jnp.sum(e * e),
-        iterations=jnp.zeros((), jnp.int32), status=jnp.zeros((), jnp.int32), rcond=zero, cov=P,
-        point_cov=jnp.stack(point_cov), u_cov=jnp.stack(u_cov), curvature=kappa,
+        u=u,
+        point_local=s,
+        normal_local=F[:, :, 2],
+        point=point,
+        normal=frame[:, :, 2],
+        frame=frame,
+        object_twist=Vo,
+        contact_velocity=Vo[None, :] - twist,
+        cost=jnp.sum(e * e),
+        iterations=jnp.zeros((), jnp.int32),
+        status=jnp.zeros((), jnp.int32),
+        rcond=zero,
+        cov=P,
+        point_cov=jnp.stack(point_cov),
+        u_cov=jnp.stack(u_cov),
+        curvature=kappa,
     )
     return est, e, deficient, omega_o
 
 
-def observer_step(tips, state: ObserverState, pose, twist, dt, weights: ObserverWeights | None = None, iterations: int = 1):
+def observer_step(
+    tips, state: ObserverState, pose, twist, dt, weights: ObserverWeights | None = None, iterations: int = 1
+):
     """One observer cycle: correct with the sample (pose, twist) at t_k, then predict to t_k + dt.
 
     Args:
@@ -307,9 +332,16 @@ def observer_step(tips, state: ObserverState, pose, twist, dt, weights: Observer
     x0 = jnp.concatenate([jnp.zeros((N,), dtype), state.w])
     scale = jnp.concatenate([size, jnp.full((n + 3,), jnp.inf, dtype)])
     cfg = _LM._replace(max_iter=int(iterations))
-    res = lm.minimize(cfg, linearize, lambda x, step: x + step, x0, scale, lam0=state.lam,
-                      evaluate=lambda x: chi_of(x, data(x)),
-                      solve=lambda M, b: small_spd_solve(M, b, jnp.finfo(dtype).eps)[0])
+    res = lm.minimize(
+        cfg,
+        linearize,
+        lambda x, step: x + step,
+        x0,
+        scale,
+        lam0=state.lam,
+        evaluate=lambda x: chi_of(x, data(x)),
+        solve=lambda M, b: small_spd_solve(M, b, jnp.finfo(dtype).eps)[0],
+    )
     x, lam, H = res.x, res.lam, res.lin.A
     converged = res.accepted | (res.step <= cfg.xtol)
 
@@ -357,7 +389,18 @@ def observer_step(tips, state: ObserverState, pose, twist, dt, weights: Observer
     return new_state, est
 
 
-def track(tips, poses, twists, u0, times=None, *, dt=0.025, weights: ObserverWeights | None = None, iterations: int = 1, w0=None) -> Estimate:
+def track(
+    tips,
+    poses,
+    twists,
+    u0,
+    times=None,
+    *,
+    dt=0.025,
+    weights: ObserverWeights | None = None,
+    iterations: int = 1,
+    w0=None,
+) -> Estimate:
     """Run the observer over a whole log (``lax.scan``); vmap it over grasps.
 
     Args:
@@ -385,7 +428,9 @@ def track(tips, poses, twists, u0, times=None, *, dt=0.025, weights: ObserverWei
     # the first finite sample sets the length scale
     ok = jnp.all(jnp.isfinite(poses), axis=(1, 2, 3))
     first = jnp.argmax(ok)
-    state = observer_init(tips, jnp.asarray(u0, dtype), jnp.where(ok[first], poses[first], jnp.eye(4, dtype=dtype)), weights, w0)
+    state = observer_init(
+        tips, jnp.asarray(u0, dtype), jnp.where(ok[first], poses[first], jnp.eye(4, dtype=dtype)), weights, w0
+    )
 
     def body(carry, inp):
         st, last = carry

@@ -37,7 +37,9 @@ def _wrap_deg(x):
     return np.degrees(np.angle(np.exp(1j * x)))
 
 
-def run(seconds: float = 30.0, start_lat_deg: float = 33.0, noise_seeds: int = 8, rich: bool = False, progress=None) -> dict:
+def run(
+    seconds: float = 30.0, start_lat_deg: float = 33.0, noise_seeds: int = 8, rich: bool = False, progress=None
+) -> dict:
     """Simulate, observe and measure.  Returns a dict of numpy arrays and timings.
 
     progress: optional callable(label) called as each stage starts.
@@ -160,9 +162,24 @@ def _landscapes(tips, poses, twists, sim, finger=1, n_lon=121, n_lat=81):
         lons.append(lon)
         truth.append(tu[k, finger])
         U = jnp.stack(jnp.meshgrid(jnp.asarray(lon), jnp.asarray(lat), indexing="xy"), -1)
-        grids.append(np.asarray(grid(U, jnp.asarray(poses[k : k + 1]), jnp.asarray(twists[k : k + 1]), jnp.asarray(sim["true_point_local"][k]))))
-    return dict(lon=np.stack(lons), lat=lat, L=np.stack(grids), samples=np.asarray(ks), truth=np.stack(truth),
-                twist=sim["object_twist"][ks])
+        grids.append(
+            np.asarray(
+                grid(
+                    U,
+                    jnp.asarray(poses[k : k + 1]),
+                    jnp.asarray(twists[k : k + 1]),
+                    jnp.asarray(sim["true_point_local"][k]),
+                )
+            )
+        )
+    return dict(
+        lon=np.stack(lons),
+        lat=lat,
+        L=np.stack(grids),
+        samples=np.asarray(ks),
+        truth=np.stack(truth),
+        twist=sim["object_twist"][ks],
+    )
 
 
 def _final(err, t, last=5.0):
@@ -192,19 +209,33 @@ def table(res) -> str:
         "                              paper (sec. 5)     contactjax",
         f"{'':<30}{'':<19}" + "".join(f"{n + ' motion':>16}" for n, *_ in rows),
     ]
-    lines.append(f"{'latitude error at 30 s':<30}{PAPER['lat_err_deg'] + ' deg':<19}" + "".join(f"{x[1]:>12.3f} deg" for x in rows))
-    lines.append(f"{'longitude error at 30 s':<30}{PAPER['lon_err_deg'] + ' deg':<19}" + "".join(f"{x[2]:>12.3f} deg" for x in rows))
+    lines.append(
+        f"{'latitude error at 30 s':<30}{PAPER['lat_err_deg'] + ' deg':<19}"
+        + "".join(f"{x[1]:>12.3f} deg" for x in rows)
+    )
+    lines.append(
+        f"{'longitude error at 30 s':<30}{PAPER['lon_err_deg'] + ' deg':<19}"
+        + "".join(f"{x[2]:>12.3f} deg" for x in rows)
+    )
     lines.append(f"{'  mean |lat err|, last 5 s':<30}{'':<19}" + "".join(f"{x[3]:>12.3f} deg" for x in rows))
     lines.append(f"{'  mean |lon err|, last 5 s':<30}{'':<19}" + "".join(f"{x[4]:>12.3f} deg" for x in rows))
-    lines.append(f"{'error area on the tip':<30}{PAPER['area_mm2'] + ' mm^2':<19}" + "".join(f"{x[5]:>11.2e} mm2" for x in rows))
+    lines.append(
+        f"{'error area on the tip':<30}{PAPER['area_mm2'] + ' mm^2':<19}" + "".join(f"{x[5]:>11.2e} mm2" for x in rows)
+    )
     lines.append(f"{'contact point error at 30 s':<30}{'':<19}" + "".join(f"{x[6]:>13.3f} mm" for x in rows))
     tm = res["timings"]
-    lines.append(f"{'observer cost per grasp-cycle':<30}{PAPER['cycle_ms'] + ' ms':<19}{1e6 / tm['batched_cycles_per_s']:>13.1f} us"
-                 f"   (batched: {tm['batched_cycles_per_s']:.3g} grasp-cycles/s; one-grasp latency: benchmarks/RESULTS.md)")
+    lines.append(
+        f"{'observer cost per grasp-cycle':<30}{PAPER['cycle_ms'] + ' ms':<19}"
+        f"{1e6 / tm['batched_cycles_per_s']:>13.1f} us"
+        f"   (batched: {tm['batched_cycles_per_s']:.3g} grasp-cycles/s; one-grasp latency: benchmarks/RESULTS.md)"
+    )
     lines.append("(worst of the three fingers; finger 2's latitude started at 33 deg, the truth is 16.7 deg)")
     lines.append("")
     lines.append("joint noise (std qpos rad / qvel rad/s), paper motion, median over seeds of the worst finger:")
-    lines.append(f"{'level':<10}{'qpos':>9}{'qvel':>9}{'lat @30s':>12}{'lon @30s':>12}{'mean lat 5s':>13}{'mean lon 5s':>13}{'point @30s':>13}")
+    lines.append(
+        f"{'level':<10}{'qpos':>9}{'qvel':>9}{'lat @30s':>12}{'lon @30s':>12}"
+        f"{'mean lat 5s':>13}{'mean lon 5s':>13}{'point @30s':>13}"
+    )
     nz = res["noise"]
     for li, (lab, sq, sv) in enumerate(NOISE_LEVELS):
         err = nz["err"][li]  # (S, T, n, 2)
@@ -212,8 +243,12 @@ def table(res) -> str:
         sel = t >= t[-1] - 5.0 + 1e-9
         mean5 = np.mean(np.abs(err[:, sel]), axis=1)  # (S, n, 2)
         pe = nz["point_err"][li][:, -1].max(-1) * 1e3
-        lines.append(f"{lab:<10}{sq:>9.0e}{sv:>9.0e}{np.median(end[..., 1].max(-1)):>8.2f} deg{np.median(end[..., 0].max(-1)):>8.2f} deg"
-                     f"{np.median(mean5[..., 1].max(-1)):>9.2f} deg{np.median(mean5[..., 0].max(-1)):>9.2f} deg{np.median(pe):>10.3f} mm")
+        lines.append(
+            f"{lab:<10}{sq:>9.0e}{sv:>9.0e}{np.median(end[..., 1].max(-1)):>8.2f} "
+            f"deg{np.median(end[..., 0].max(-1)):>8.2f} deg"
+            f"{np.median(mean5[..., 1].max(-1)):>9.2f} deg{np.median(mean5[..., 0].max(-1)):>9.2f} "
+            f"deg{np.median(pe):>10.3f} mm"
+        )
     return "\n".join(lines)
 
 
@@ -236,15 +271,28 @@ def figures(res, outdir) -> list[str]:
     fig, axs = plt.subplots(1, 4, figsize=(15, 3.9), sharey=True)
     for j, ax in enumerate(axs):
         Lg = ls["L"][j]
-        im = ax.pcolormesh(np.degrees(ls["lon"][j]), np.degrees(ls["lat"]), np.log10(Lg + 1e-30 + Lg.max() * 1e-12), shading="auto", cmap="viridis")
+        im = ax.pcolormesh(
+            np.degrees(ls["lon"][j]),
+            np.degrees(ls["lat"]),
+            np.log10(Lg + 1e-30 + Lg.max() * 1e-12),
+            shading="auto",
+            cmap="viridis",
+        )
         ax.plot(np.degrees(ls["truth"][j, 0]), np.degrees(ls["truth"][j, 1]), "r+", ms=12, mew=2, label="true contact")
         v, w = ls["twist"][j, :3], ls["twist"][j, 3:]
-        ax.set_title(f"segment {j + 1}: |v_o|={np.linalg.norm(v) * 1e3:.1f} mm/s, |w_o|={np.linalg.norm(w):.3f} rad/s", fontsize=8)
+        ax.set_title(
+            f"segment {j + 1}: |v_o|={np.linalg.norm(v) * 1e3:.1f} mm/s, |w_o|={np.linalg.norm(w):.3f} rad/s",
+            fontsize=8,
+        )
         ax.set_xlabel("longitude u1 [deg]")
         fig.colorbar(im, ax=ax, shrink=0.85, label="log10 L")
     axs[0].set_ylabel("latitude u2 [deg]")
     axs[0].legend(loc="lower left", fontsize=8)
-    fig.suptitle("fig. 7: error landscape L(u) of finger 2 (one sample at each segment's peak velocity, other contacts at the truth)", fontsize=10)
+    fig.suptitle(
+        "fig. 7: error landscape L(u) of finger 2 (one sample at each segment's peak velocity, other contacts at the "
+        "truth)",
+        fontsize=10,
+    )
     fig.tight_layout()
     p = os.path.join(outdir, "fig7_landscape.png")
     fig.savefig(p, dpi=90)
@@ -262,7 +310,10 @@ def figures(res, outdir) -> list[str]:
         ax.axvline(s, color="0.75", lw=0.8)
     ax.set_xlabel("time [s]")
     ax.set_ylabel("latitude u2 [deg]")
-    ax.set_title("fig. 8: true (thick) and estimated (dashed) latitudinal contact parameter; finger 2 started at 33 deg", fontsize=9)
+    ax.set_title(
+        "fig. 8: true (thick) and estimated (dashed) latitudinal contact parameter; finger 2 started at 33 deg",
+        fontsize=9,
+    )
     ax.legend(fontsize=7, ncol=3, loc="upper right")
     fig.tight_layout()
     p = os.path.join(outdir, "fig8_latitude.png")
@@ -289,12 +340,21 @@ def figures(res, outdir) -> list[str]:
             nz = res["noise"]
             for lab, ls_ in (("fine", "--"), ("typical", ":")):
                 li = [x[0] for x in NOISE_LEVELS].index(lab)
-                axs[2].semilogy(t, np.median(nz["point_err"][li].max(-1), axis=0) * 1e3, color="k", lw=0.8, ls=ls_,
-                                label=f"{lab} joint noise (median of seeds, worst finger)")
+                axs[2].semilogy(
+                    t,
+                    np.median(nz["point_err"][li].max(-1), axis=0) * 1e3,
+                    color="k",
+                    lw=0.8,
+                    ls=ls_,
+                    label=f"{lab} joint noise (median of seeds, worst finger)",
+                )
             for a in axs:
                 for s in seg:
                     a.axvline(s, color="0.75", lw=0.8)
-        axs[0].set_title(f"fig. 9: estimation error, {name} motion (error axes clipped at +-8 deg; finger 2 starts 16 deg off)", fontsize=9)
+        axs[0].set_title(
+            f"fig. 9: estimation error, {name} motion (error axes clipped at +-8 deg; finger 2 starts 16 deg off)",
+            fontsize=9,
+        )
         axs[0].legend(fontsize=8)
         axs[2].legend(fontsize=7)
         fig.tight_layout()

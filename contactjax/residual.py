@@ -39,7 +39,17 @@ from .contact import ContactModel
 from .linalg import mgs_basis, project_out, spd_solve
 from .spatial import cross, matvec, shift_twist, unstack3
 
-__all__ = ["Measurements", "prepare", "contact_geometry", "residual", "residual_dim", "objective", "object_twist", "closed_residual", "closed_residual_given_w"]
+__all__ = [
+    "Measurements",
+    "prepare",
+    "contact_geometry",
+    "residual",
+    "residual_dim",
+    "objective",
+    "object_twist",
+    "closed_residual",
+    "closed_residual_given_w",
+]
 
 
 class Measurements(NamedTuple):
@@ -115,7 +125,9 @@ def closed_residual(p, V, ell, w=None):
     n = p.shape[-2]
     P = [unstack3(p[..., i, :]) for i in range(n)]
     Vt = [(unstack3(V[..., i, :3]), unstack3(V[..., i, 3:])) for i in range(n)]
-    e, w, deficient = closed.residuals(P, Vt, ell, closed.default_rcond_tol(p.dtype), None if w is None else unstack3(w))
+    e, w, deficient = closed.residuals(
+        P, Vt, ell, closed.default_rcond_tol(p.dtype), None if w is None else unstack3(w)
+    )
     return jnp.stack([c for ei in e for c in ei], -1), deficient, jnp.stack(w, -1)
 
 
@@ -180,7 +192,9 @@ def residual(model: ContactModel, method: str, tips, anchors, delta, meas: Measu
         e, deficient, _ = closed_residual(p, meas.V, meas.ell)
     elif method == "generic":
         Rc = jnp.einsum("mnij,njk->mnik", meas.R, F)
-        e, deficient = jax.vmap(lambda pk, Rk, Vk: _generic_one(model, pk, Rk, Vk, meas.ell, jnp.sqrt(tol)))(p, Rc, meas.V)
+        e, deficient = jax.vmap(lambda pk, Rk, Vk: _generic_one(model, pk, Rk, Vk, meas.ell, jnp.sqrt(tol)))(
+            p, Rc, meas.V
+        )
     else:
         raise ValueError(f"method: unknown residual method {method!r}")
     return e, deficient
@@ -219,5 +233,3 @@ def object_twist(model: ContactModel, tips, anchors, delta, meas: Measurements):
     Vo = jax.vmap(one)(p, Rc, meas.V)
     # back from "about the centroid" to "about the world origin": v = v_c - w x c
     return jnp.concatenate([Vo[:, :3] - cross(Vo[:, 3:], meas.center), Vo[:, 3:]], -1)
-
-

@@ -42,7 +42,11 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     """
     if os.environ.get("CONTACTJAX_NO_CACHE"):
         return None
-    path = path or os.environ.get("CONTACTJAX_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "contactjax", "xla")
+    path = (
+        path
+        or os.environ.get("CONTACTJAX_CACHE")
+        or os.path.join(os.path.expanduser("~"), ".cache", "contactjax", "xla")
+    )
     try:
         os.makedirs(path, exist_ok=True)
     except OSError:

@@ -93,8 +93,25 @@ def local_covariances(tip, anchor, u, C, R, reg_tol):
     return point_cov, jnp.where(regular, Du @ C @ Du.T, jnp.inf)
 
 
-def finish(tips, anchors, delta, poses, twists, finite, A, deficient, converged, iterations, cost, object_twist, *,
-           dof: int, info_scale, rcond_tol: float, underdetermined: bool) -> Solution:
+def finish(
+    tips,
+    anchors,
+    delta,
+    poses,
+    twists,
+    finite,
+    A,
+    deficient,
+    converged,
+    iterations,
+    cost,
+    object_twist,
+    *,
+    dof: int,
+    info_scale,
+    rcond_tol: float,
+    underdetermined: bool,
+) -> Solution:
     """One grasp's :class:`Solution` from the solver's final state.
 
     Args:
@@ -120,8 +137,10 @@ def finish(tips, anchors, delta, poses, twists, finite, A, deficient, converged,
     frame = jnp.einsum("nij,njk->nik", R0, F)
     u = jnp.stack([t.to_u(s[i]) for i, t in enumerate(tips)])
     nd_tips, nd_anchors = jax.lax.stop_gradient((tips, anchors))
-    covs = [local_covariances(t, a, u[i], cov[2 * i : 2 * i + 2, 2 * i : 2 * i + 2], R0[i], 1e3 * eps)
-            for i, (t, a) in enumerate(zip(nd_tips, nd_anchors))]
+    covs = [
+        local_covariances(t, a, u[i], cov[2 * i : 2 * i + 2, 2 * i : 2 * i + 2], R0[i], 1e3 * eps)
+        for i, (t, a) in enumerate(zip(nd_tips, nd_anchors))
+    ]
 
     status = jnp.where(converged, Status.CONVERGED, Status.MAX_ITERATIONS)
     status = jnp.where(jnp.any(deficient) | (rcond < rcond_tol), Status.DEGENERATE, status)

@@ -81,7 +81,9 @@ def _linearize(model, method, tips, meas):
 
 
 def _retract(tips):
-    return lambda anchors, delta: tuple(t.recenter(a, delta[2 * i : 2 * i + 2]) for i, (t, a) in enumerate(zip(tips, anchors)))
+    return lambda anchors, delta: tuple(
+        t.recenter(a, delta[2 * i : 2 * i + 2]) for i, (t, a) in enumerate(zip(tips, anchors))
+    )
 
 
 def _step_scale(tips, dtype):
@@ -102,10 +104,14 @@ def _floor(meas):
 
 def _lm(cfg: lm.LMConfig, model, method, tips, meas, anchors) -> lm.LMState:
     """One grasp's Levenberg-Marquardt run (fixed count, masked: vmap-safe)."""
-    return lm.minimize(cfg, _linearize(model, method, tips, meas), _retract(tips), anchors,
-                       _step_scale(tips, meas.d.dtype), floor=_floor(meas))
-
-
+    return lm.minimize(
+        cfg,
+        _linearize(model, method, tips, meas),
+        _retract(tips),
+        anchors,
+        _step_scale(tips, meas.d.dtype),
+        floor=_floor(meas),
+    )
 
 
 class _Config(NamedTuple):
@@ -135,8 +141,9 @@ def _configure(tips, poses, twists, contact, method, init, max_iter, n_starts, s
             raise ValueError(f"{name}: expected a positive integer, got {v}")
     xtol = (1e-9 if dtype == jnp.float64 else 3e-6) if xtol is None else float(xtol)
     ftol = (1e-12 if dtype == jnp.float64 else 1e-7) if ftol is None else float(ftol)
-    cfg = _Config(model, method, lm.LMConfig(int(max_iter), xtol, ftol), int(n_starts), int(start_iter),
-                  default_rcond_tol(dtype))
+    cfg = _Config(
+        model, method, lm.LMConfig(int(max_iter), xtol, ftol), int(n_starts), int(start_iter), default_rcond_tol(dtype)
+    )
     return cfg, cast_surfaces(tips, dtype), dtype
 
 
@@ -183,9 +190,24 @@ def _finish(cfg: _Config, tips, poses_c, twists_c, finite, meas, state: lm.LMSta
     nd_tips, nd_meas = jax.lax.stop_gradient((tips, meas))
     info_scale = _data_energy(nd_meas) / jnp.min(jnp.stack([t.size() for t in nd_tips])) ** 2
     cost, Vo = per_sample
-    return finish(tips, jax.lax.stop_gradient(state.x), delta, poses_c, twists_c, finite, state.lin.A, state.lin.aux,
-                  state.done, state.iters, cost, Vo, dof=max(m * rank - 2 * n, 1), info_scale=info_scale,
-                  rcond_tol=cfg.rcond_tol, underdetermined=solvability(n, cfg.model, refined=True) == 3)
+    return finish(
+        tips,
+        jax.lax.stop_gradient(state.x),
+        delta,
+        poses_c,
+        twists_c,
+        finite,
+        state.lin.A,
+        state.lin.aux,
+        state.done,
+        state.iters,
+        cost,
+        Vo,
+        dof=max(m * rank - 2 * n, 1),
+        info_scale=info_scale,
+        rcond_tol=cfg.rcond_tol,
+        underdetermined=solvability(n, cfg.model, refined=True) == 3,
+    )
 
 
 def _sliding_side(cfg: _Config, tips, meas, poses0, state: lm.LMState) -> lm.LMState:
@@ -215,7 +237,9 @@ def _solve_one(cfg: _Config, tips, poses, twists, init, length_scale) -> Solutio
     state = _lm(cfg.lm, cfg.model, cfg.method, nd_tips, nd_meas, anchors)
     state = _sliding_side(cfg, nd_tips, nd_meas, jax.lax.stop_gradient(poses_c[0]), state)
     delta = _ift_delta(cfg.model, cfg.method, tips, meas, state.x)
-    return _finish(cfg, tips, poses_c, twists_c, finite, meas, state, delta, _per_sample(cfg, tips, state.x, delta, meas))
+    return _finish(
+        cfg, tips, poses_c, twists_c, finite, meas, state, delta, _per_sample(cfg, tips, state.x, delta, meas)
+    )
 
 
 def _solve_soa(cfg: _Config, tips, poses, twists, init, length_scale) -> Solution:
@@ -231,8 +255,9 @@ def _solve_soa(cfg: _Config, tips, poses, twists, init, length_scale) -> Solutio
         starts = jax.vmap(lambda p0: _start_anchors(nd_tips, S, p0))(jax.lax.stop_gradient(poses_c[:, 0]))
         flat = tuple(jnp.moveaxis(a.reshape((B * S,) + a.shape[2:]), 0, -1) for a in starts)
         rep = jax.tree_util.tree_map(lambda x: jnp.repeat(x, S, axis=-1), data)  # grasp b -> columns b*S..b*S+S-1
-        runs = soa.minimize(cfg.lm._replace(max_iter=cfg.start_iter), nd_tips, rep, jnp.repeat(floor, S), flat,
-                            cfg.rcond_tol)
+        runs = soa.minimize(
+            cfg.lm._replace(max_iter=cfg.start_iter), nd_tips, rep, jnp.repeat(floor, S), flat, cfg.rcond_tol
+        )
         best = jnp.argmin(runs.lin.cost.reshape(B, S), axis=1)
         anchors = tuple(a.reshape(a.shape[:-1] + (B, S))[..., jnp.arange(B), best] for a in runs.x)
     else:
@@ -257,8 +282,9 @@ def _identify_jit(cfg: _Config, path: str, tips, poses, twists, init, chunk, len
     if path == "soa":
         block = lambda p, v, i: _solve_soa(cfg, tips, p, v, i, length_scale)  # noqa: E731
     else:
-        block = jax.vmap(lambda p, v, i: _solve_one(cfg, tips, p, v, i, length_scale),
-                         in_axes=(0, 0, None if init is None else 0))
+        block = jax.vmap(
+            lambda p, v, i: _solve_one(cfg, tips, p, v, i, length_scale), in_axes=(0, 0, None if init is None else 0)
+        )
     return _blocked(block, chunk, poses, twists, init)
 
 
@@ -349,8 +375,19 @@ def identify(
         init = jnp.asarray(init)
         if init.shape[: len(batch)] != batch:
             raise ValueError(f"init: expected shape {batch + (poses.shape[-3], 2)}, got {init.shape}")
-    cfg, tips, dtype = _configure(tips, poses[one], twists[one], contact, method, None if init is None else init[one],
-                                  max_iter, n_starts, start_iter, xtol, ftol)
+    cfg, tips, dtype = _configure(
+        tips,
+        poses[one],
+        twists[one],
+        contact,
+        method,
+        None if init is None else init[one],
+        max_iter,
+        n_starts,
+        start_iter,
+        xtol,
+        ftol,
+    )
     init = None if init is None else init.astype(dtype)
     ls = None if length_scale is None else jnp.asarray(length_scale, dtype)
     poses, twists = poses.astype(dtype), twists.astype(dtype)
@@ -361,8 +398,10 @@ def identify(
         raise ValueError(f"solver: expected one of {SOLVERS}, got {solver!r}")
     kernel = cfg.model.free == (3, 4, 5) and cfg.method == "closed"
     if solver == "batch" and not kernel:
-        raise ValueError(f"solver: 'batch' needs contact='rolling-twist' with method 'closed'/'auto', "
-                         f"not {cfg.model.name!r} with {cfg.method!r}")
+        raise ValueError(
+            f"solver: 'batch' needs contact='rolling-twist' with method 'closed'/'auto', "
+            f"not {cfg.model.name!r} with {cfg.method!r}"
+        )
     path = "soa" if (solver == "batch" or (solver == "auto" and kernel)) else "vmap"
     if chunk == -1:
         if jax.default_backend() != "cpu":
@@ -374,8 +413,10 @@ def identify(
     elif chunk is not None and int(chunk) < 1:
         raise ValueError(f"chunk: expected a positive number of grasps or None, got {chunk}")
     B = int(np.prod(batch))
-    flat = lambda x: None if x is None else x.reshape((B,) + x.shape[len(batch):])  # noqa: E731
-    sol = _identify_jit(cfg, path, tips, flat(poses), flat(twists), flat(init), None if chunk is None else int(chunk), ls)
+    flat = lambda x: None if x is None else x.reshape((B,) + x.shape[len(batch) :])  # noqa: E731
+    sol = _identify_jit(
+        cfg, path, tips, flat(poses), flat(twists), flat(init), None if chunk is None else int(chunk), ls
+    )
     return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), sol)
 
 
@@ -416,7 +457,6 @@ def _ift_delta_jvp(model, method, primals, tangents):
     return 0.0 * meas.d[0, :, :2], ddelta.reshape(n, 2)
 
 
-
 def _facing(tips, anchors, poses0):
     """Resolve the exact ambiguity of models without free rotations (sliding): their residual
     depends on the tangent planes only, which are the same at p and at its antipode (the point
@@ -440,7 +480,6 @@ def _facing(tips, anchors, poses0):
     return tuple(out)
 
 
-
 def _start_anchors(tips, n_starts, poses0=None):
     """(n_starts) joint starts: per finger a spread of seeds, combined across fingers by fixed
     pseudo-random permutations (a Latin-hypercube-like design).
@@ -460,7 +499,9 @@ def _start_anchors(tips, n_starts, poses0=None):
         if poses0 is not None and hasattr(tip, "normal_at"):
             cand = tip.seeds(2 * n_starts)
             inward = matvec(R[i].T, c - d[i])  # centroid in tip coordinates
-            score = jax.vmap(lambda x, tip=tip, inward=inward: jnp.sum(tip.normal_at(x) * safe_normalize(inward - x)))(cand)
+            score = jax.vmap(lambda x, tip=tip, inward=inward: jnp.sum(tip.normal_at(x) * safe_normalize(inward - x)))(
+                cand
+            )
             keep = jnp.argsort(-score)[:n_starts]
             seeds = cand[keep]
         else:
@@ -468,7 +509,6 @@ def _start_anchors(tips, n_starts, poses0=None):
         perm = np.arange(n_starts) if i == 0 else rng.permutation(n_starts)
         out.append(seeds[perm])
     return tuple(out)
-
 
 
 def _validate(tips, poses, twists, model, init):

@@ -131,7 +131,9 @@ def random_grasp(
     keys = jax.random.split(key, 8)
     if true_u is None:
         dirs = safe_normalize(jax.random.normal(keys[0], (n, 3), dtype))
-        s_true = jnp.stack([tip.anchor_point(tip.anchor_from_point(tip.project(_far(tip, dirs[i])))) for i, tip in enumerate(tips)])
+        s_true = jnp.stack(
+            [tip.anchor_point(tip.anchor_from_point(tip.project(_far(tip, dirs[i])))) for i, tip in enumerate(tips)]
+        )
     else:
         s_true = jnp.stack([tip.point(jnp.asarray(true_u[i], dtype)) for i, tip in enumerate(tips)])
     u_true = jnp.stack([tip.to_u(s_true[i]) for i, tip in enumerate(tips)])
@@ -146,7 +148,8 @@ def random_grasp(
 
     # object twist: random angular velocity, random velocity of the object centre (origin)
     Vo = jnp.concatenate(
-        [v_scale * jax.random.normal(keys[4], (m, 3), dtype), omega_scale * jax.random.normal(keys[5], (m, 3), dtype)], -1
+        [v_scale * jax.random.normal(keys[4], (m, 3), dtype), omega_scale * jax.random.normal(keys[5], (m, 3), dtype)],
+        -1,
     )
     vc = jax.random.normal(keys[6], (m, n, model.k), dtype)
     vc = vc * jnp.asarray([v_scale if j < 3 else omega_scale for j in model.free], dtype)
@@ -174,7 +177,12 @@ def random_grasp(
     pr, pt = pose_noise
     k8, k9 = jax.random.split(keys[7])
     nR = jax.vmap(jax.vmap(rotation_exp))(pr * jax.random.normal(k8, (m, n, 3), dtype))
-    noisy_poses = poses.at[..., :3, :3].set(jnp.einsum("mnij,mnjk->mnik", nR, R)).at[..., :3, 3].add(pt * jax.random.normal(k9, (m, n, 3), dtype))
+    noisy_poses = (
+        poses.at[..., :3, :3]
+        .set(jnp.einsum("mnij,mnjk->mnik", nR, R))
+        .at[..., :3, 3]
+        .add(pt * jax.random.normal(k9, (m, n, 3), dtype))
+    )
     return Grasp(noisy_poses, noisy_twists, u_true, s_true, true_point, true_normal, Vo)
 
 
@@ -189,5 +197,3 @@ def _center(tip):
     if c is not None:
         return c
     return jnp.mean(jax.vmap(tip.point)(tip.seeds(16)), 0)
-
-

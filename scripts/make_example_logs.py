@@ -33,4 +33,6 @@ for name, (scene, tips, m) in LOGS.items():
     log = probing_log(hand, q, pts, m, seed=0)
     path = os.path.join(ROOT, "logs", f"{name}.npz")
     np.savez(path, **{k: v for k, v in log.items() if k != "max_constraint_error"}, tips=np.asarray(tips.split(",")))
-    print(f"{path}: T = {m}, constraint error {log['max_constraint_error']:.1e}, tip distances {np.abs(dist).max():.1e} m")
+    print(
+        f"{path}: T = {m}, constraint error {log['max_constraint_error']:.1e}, tip distances {np.abs(dist).max():.1e} m"
+    )

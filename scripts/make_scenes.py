@@ -35,40 +35,94 @@ OBJECTS = {
 # scene name: (hand file, tips, object, object pos, object euler (deg), closing direction per tip:
 # {joint: closed angle (deg)}; joints not named stay at 0)
 SCENES = {
-    "dlr3_sphere": ("dlr3.xml", ["f1_tip", "f2_tip", "f3_tip"], "sphere", (0, 0, 0.07), (0, 0, 0),
-                    [{"f1_mcp": 20, "f1_pip": 90}, {"f2_mcp": 20, "f2_pip": 90}, {"f3_mcp": 20, "f3_pip": 90}]),
-    "dlr3_ellipsoid": ("dlr3.xml", ["f1_tip", "f2_tip", "f3_tip"], "ellipsoid", (0, 0.004, 0.07), (10, 0, 20),
-                       [{"f1_mcp": 20, "f1_pip": 90, "f1_abd": 8}, {"f2_mcp": 20, "f2_pip": 90}, {"f3_mcp": 20, "f3_pip": 90, "f3_abd": -5}]),
-    "allegro4_cylinder": ("allegro4.xml", ["index_tip", "middle_tip", "ring_tip", "thumb_tip"], "cylinder", (0.05, 0, 0.16), (90, 0, 0),
-                          [{"index_mcp": 60, "index_pip": 50, "index_dip": 40}, {"middle_mcp": 60, "middle_pip": 50, "middle_dip": 40},
-                           {"ring_mcp": 60, "ring_pip": 50, "ring_dip": 40}, {"thumb_pip": 60, "thumb_dip": 50}]),
-    "allegro4_ellipsoid": ("allegro4.xml", ["index_tip", "middle_tip", "ring_tip", "thumb_tip"], "ellipsoid_long", (0.05, 0, 0.16), (0, 0, 0),
-                           [{"index_mcp": 60, "index_pip": 50, "index_dip": 40, "index_abd": 5}, {"middle_mcp": 60, "middle_pip": 50, "middle_dip": 40},
-                            {"ring_mcp": 60, "ring_pip": 50, "ring_dip": 40, "ring_abd": -5}, {"thumb_pip": 60, "thumb_dip": 50, "thumb_rot": 10}]),
+    "dlr3_sphere": (
+        "dlr3.xml",
+        ["f1_tip", "f2_tip", "f3_tip"],
+        "sphere",
+        (0, 0, 0.07),
+        (0, 0, 0),
+        [{"f1_mcp": 20, "f1_pip": 90}, {"f2_mcp": 20, "f2_pip": 90}, {"f3_mcp": 20, "f3_pip": 90}],
+    ),
+    "dlr3_ellipsoid": (
+        "dlr3.xml",
+        ["f1_tip", "f2_tip", "f3_tip"],
+        "ellipsoid",
+        (0, 0.004, 0.07),
+        (10, 0, 20),
+        [
+            {"f1_mcp": 20, "f1_pip": 90, "f1_abd": 8},
+            {"f2_mcp": 20, "f2_pip": 90},
+            {"f3_mcp": 20, "f3_pip": 90, "f3_abd": -5},
+        ],
+    ),
+    "allegro4_cylinder": (
+        "allegro4.xml",
+        ["index_tip", "middle_tip", "ring_tip", "thumb_tip"],
+        "cylinder",
+        (0.05, 0, 0.16),
+        (90, 0, 0),
+        [
+            {"index_mcp": 60, "index_pip": 50, "index_dip": 40},
+            {"middle_mcp": 60, "middle_pip": 50, "middle_dip": 40},
+            {"ring_mcp": 60, "ring_pip": 50, "ring_dip": 40},
+            {"thumb_pip": 60, "thumb_dip": 50},
+        ],
+    ),
+    "allegro4_ellipsoid": (
+        "allegro4.xml",
+        ["index_tip", "middle_tip", "ring_tip", "thumb_tip"],
+        "ellipsoid_long",
+        (0.05, 0, 0.16),
+        (0, 0, 0),
+        [
+            {"index_mcp": 60, "index_pip": 50, "index_dip": 40, "index_abd": 5},
+            {"middle_mcp": 60, "middle_pip": 50, "middle_dip": 40},
+            {"ring_mcp": 60, "ring_pip": 50, "ring_dip": 40, "ring_abd": -5},
+            {"thumb_pip": 60, "thumb_dip": 50, "thumb_rot": 10},
+        ],
+    ),
     # for physics rollouts (contactjax.sim.physics): the object sits higher, so that the contacts
     # lie near its equator and a squeeze holds it by friction (in "dlr3_sphere" the tips touch
     # 44 deg above the equator, at the edge of the friction cone: squeezing expels the object)
-    "dlr3_sphere_hold": ("dlr3.xml", ["f1_tip", "f2_tip", "f3_tip"], "sphere", (0, 0, 0.098), (0, 0, 0),
-                         [{"f1_mcp": 20, "f1_pip": 90}, {"f2_mcp": 20, "f2_pip": 90}, {"f3_mcp": 20, "f3_pip": 90}]),
-    "dlr3_box": ("dlr3.xml", ["f1_tip", "f2_tip", "f3_tip"], "box", (0, 0, 0.07), (0, 0, 15),
-                 [{"f1_mcp": 20, "f1_pip": 90}, {"f2_mcp": 20, "f2_pip": 90}, {"f3_mcp": 20, "f3_pip": 90}]),
+    "dlr3_sphere_hold": (
+        "dlr3.xml",
+        ["f1_tip", "f2_tip", "f3_tip"],
+        "sphere",
+        (0, 0, 0.098),
+        (0, 0, 0),
+        [{"f1_mcp": 20, "f1_pip": 90}, {"f2_mcp": 20, "f2_pip": 90}, {"f3_mcp": 20, "f3_pip": 90}],
+    ),
+    "dlr3_box": (
+        "dlr3.xml",
+        ["f1_tip", "f2_tip", "f3_tip"],
+        "box",
+        (0, 0, 0.07),
+        (0, 0, 15),
+        [{"f1_mcp": 20, "f1_pip": 90}, {"f2_mcp": 20, "f2_pip": 90}, {"f3_mcp": 20, "f3_pip": 90}],
+    ),
 }
 
 
 def object_xml(name, pos=(0, 0, 0), euler=(0, 0, 0)):
     attrs, mass = OBJECTS[name]
-    return (f'    <body name="object" pos="{pos[0]:g} {pos[1]:g} {pos[2]:g}" euler="{euler[0]:g} {euler[1]:g} {euler[2]:g}">\n'
-            f'      <freejoint name="object_free"/>\n'
-            f'      <geom name="object" {attrs} mass="{mass}" condim="3" friction="1 0.005 0.0001" rgba="0.3 0.6 0.9 1"/>\n'
-            f'    </body>\n')
+    return (
+        f'    <body name="object" pos="{pos[0]:g} {pos[1]:g} {pos[2]:g}" euler="{euler[0]:g} {euler[1]:g} '
+        f'{euler[2]:g}">\n'
+        f'      <freejoint name="object_free"/>\n'
+        f'      <geom name="object" {attrs} mass="{mass}" condim="3" friction="1 0.005 0.0001" rgba="0.3 0.6 0.9 1"/>\n'
+        f"    </body>\n"
+    )
 
 
 def write_objects():
     for name in OBJECTS:
         path = os.path.join(ROOT, "objects", f"{name}.xml")
         with open(path, "w") as f:
-            f.write(f'<!-- Object "{name}": one free body, geom "object" (written by scripts/make_scenes.py). -->\n'
-                    f'<mujoco model="{name}">\n  <compiler angle="degree"/>\n  <worldbody>\n{object_xml(name)}  </worldbody>\n</mujoco>\n')
+            f.write(
+                f'<!-- Object "{name}": one free body, geom "object" (written by scripts/make_scenes.py). -->\n'
+                f'<mujoco model="{name}">\n  <compiler angle="degree"/>\n  <worldbody>\n{object_xml(name)}  '
+                f"</worldbody>\n</mujoco>\n"
+            )
 
 
 def close_fingers(m, hand, tips, directions):
@@ -77,7 +131,9 @@ def close_fingers(m, hand, tips, directions):
     q = m.qpos0.copy()
     for tip, closed in zip(tips, directions):
         g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, tip)
-        adr = {m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)]: np.radians(a) for j, a in closed.items()}
+        adr = {
+            m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)]: np.radians(a) for j, a in closed.items()
+        }
 
         def dist(t):
             qq = q.copy()
@@ -106,9 +162,14 @@ def main():
     write_objects()
     for scene, (hand_file, tips, obj, pos, euler, directions) in SCENES.items():
         body = object_xml(obj, pos, euler)
-        head = (f'<!-- Grasp scene "{scene}" (written by scripts/make_scenes.py): hand {hand_file}, object "{obj}",\n'
-                f'     keyframe "grasp" with the tips {", ".join(tips)} touching the object. -->\n')
-        xml = f'{head}<mujoco model="{scene}">\n  <include file="../hands/{hand_file}"/>\n  <worldbody>\n{body}  </worldbody>\n</mujoco>\n'
+        head = (
+            f'<!-- Grasp scene "{scene}" (written by scripts/make_scenes.py): hand {hand_file}, object "{obj}",\n'
+            f'     keyframe "grasp" with the tips {", ".join(tips)} touching the object. -->\n'
+        )
+        xml = (
+            f'{head}<mujoco model="{scene}">\n  <include file="../hands/{hand_file}"/>\n  <worldbody>\n{body}  '
+            f"</worldbody>\n</mujoco>\n"
+        )
         path = os.path.join(ROOT, "scenes", f"{scene}.xml")
         with open(path, "w") as f:
             f.write(xml)
@@ -116,7 +177,9 @@ def main():
         hand = Hand.from_mjcf(m, tips)
         q = close_fingers(m, hand, tips, directions)
         key = " ".join(f"{x:.12g}" for x in q)
-        xml = xml.replace("</mujoco>\n", f'  <keyframe>\n    <key name="grasp" qpos="{key}"/>\n  </keyframe>\n</mujoco>\n')
+        xml = xml.replace(
+            "</mujoco>\n", f'  <keyframe>\n    <key name="grasp" qpos="{key}"/>\n  </keyframe>\n</mujoco>\n'
+        )
         with open(path, "w") as f:
             f.write(xml)
         m = mujoco.MjModel.from_xml_path(path)

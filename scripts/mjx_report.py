@@ -53,14 +53,23 @@ def main():
     out = jax.tree_util.tree_map(np.asarray, f(dist))
     el = time.time() - t
     T = out["time"].shape[1]
-    print(f"MJX rollouts: {B} grasps x {args.seconds:g} s: {B * (T - 1) / el:,.0f} grasp-steps/s "
-          f"({B * (T - 1) * 10 / el:,.0f} physics steps/s), first call {first:.1f} s (compile + run), run {el:.1f} s")
+    print(
+        f"MJX rollouts: {B} grasps x {args.seconds:g} s: {B * (T - 1) / el:,.0f} grasp-steps/s "
+        f"({B * (T - 1) * 10 / el:,.0f} physics steps/s), first call {first:.1f} s (compile + run), run {el:.1f} s"
+    )
     v = out["valid"]
-    print(f"flags: valid {int(v.sum())}/{B}, lost contact {int(out['lost_contact'].sum())}, dropped {int(out['dropped'].sum())}, non-finite {int(out['nonfinite'].sum())}")
+    print(
+        f"flags: valid {int(v.sum())}/{B}, lost contact {int(out['lost_contact'].sum())}, dropped "
+        f"{int(out['dropped'].sum())}, non-finite {int(out['nonfinite'].sum())}"
+    )
     sl = out["slip"][v]
     sp = np.linalg.norm(np.diff(out["true_point_local"][v], axis=1), axis=-1) / 0.025
-    print(f"slip (valid grasps): median {np.median(sl) * 1e3:.2f} mm/s, 95th pct {np.percentile(sl, 95) * 1e3:.2f}, max {sl.max() * 1e3:.2f}; "
-          f"contact speed on the tips: median {np.median(sp) * 1e3:.2f} mm/s; penetration median {-np.median(out['dist'][v]) * 1e3:.3f} mm")
+    print(
+        f"slip (valid grasps): median {np.median(sl) * 1e3:.2f} mm/s, 95th pct {np.percentile(sl, 95) * 1e3:.2f}, max "
+        f"{sl.max() * 1e3:.2f}; "
+        f"contact speed on the tips: median {np.median(sp) * 1e3:.2f} mm/s; penetration median "
+        f"{-np.median(out['dist'][v]) * 1e3:.3f} mm"
+    )
     eo, ei = [], []
     for b in np.flatnonzero(v)[: args.observe]:
         P, V = hand.log_kinematics(jnp.asarray(out["qpos"][b]), jnp.asarray(out["qvel"][b]))
@@ -68,11 +77,17 @@ def main():
         u0[1, 1] += np.radians(10.0)
         est = track(hand.surfaces, P, V, u0)
         pe = np.linalg.norm(np.asarray(est.point_local) - out["true_point_local"][b], axis=-1)
-        eo.append(np.median(pe[-int(2.0 / 0.025):], axis=0).max())
+        eo.append(np.median(pe[-int(2.0 / 0.025) :], axis=0).max())
         sol = identify(hand.surfaces, P[:40], V[:40])
         ei.append(np.linalg.norm(np.asarray(sol.point_local) - out["true_point_local"][b, 0], axis=-1).max())
-    print(f"observer (last 2 s, worst finger, median over time), {len(eo)} grasps: median {np.median(eo) * 1e3:.2f} mm, max {np.max(eo) * 1e3:.2f} mm")
-    print(f"identify on the first 1 s (init=None, worst finger), {len(ei)} grasps: median {np.median(ei) * 1e3:.2f} mm, max {np.max(ei) * 1e3:.2f} mm")
+    print(
+        f"observer (last 2 s, worst finger, median over time), {len(eo)} grasps: median {np.median(eo) * 1e3:.2f} mm, "
+        f"max {np.max(eo) * 1e3:.2f} mm"
+    )
+    print(
+        f"identify on the first 1 s (init=None, worst finger), {len(ei)} grasps: median {np.median(ei) * 1e3:.2f} mm, "
+        f"max {np.max(ei) * 1e3:.2f} mm"
+    )
 
 
 if __name__ == "__main__":

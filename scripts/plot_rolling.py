@@ -54,7 +54,9 @@ def main():
     ax[1].set_ylabel("longitude change u1 - u1(0) [deg]")
     ax[2].set_ylabel("|gap| [m]")
     ax[2].set_xlabel("time [s]")
-    ax[0].set_title(f"true contacts on the tips: {args.motion} motion, DLR-like hand on a sphere (kinematic engine)", fontsize=10)
+    ax[0].set_title(
+        f"true contacts on the tips: {args.motion} motion, DLR-like hand on a sphere (kinematic engine)", fontsize=10
+    )
     if args.motion == "paper":
         for a in ax:
             for s in (7.5, 15.0, 22.5):
@@ -63,8 +65,11 @@ def main():
     fig.tight_layout()
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     fig.savefig(args.out, dpi=100)
-    print(f"wrote {args.out}; max |gap| {np.abs(out['gap']).max():.1e} m; latitude ranges [deg]:",
-          np.round(np.degrees(out["true_u"][:, :, 1].min(0)), 1), np.round(np.degrees(out["true_u"][:, :, 1].max(0)), 1))
+    print(
+        f"wrote {args.out}; max |gap| {np.abs(out['gap']).max():.1e} m; latitude ranges [deg]:",
+        np.round(np.degrees(out["true_u"][:, :, 1].min(0)), 1),
+        np.round(np.degrees(out["true_u"][:, :, 1].max(0)), 1),
+    )
 
 
 if __name__ == "__main__":

@@ -52,11 +52,24 @@ def main():
             t0 = time.time()
             env = dict(os.environ, CONTACTJAX_NO_PIN="1")
             try:
-                r = subprocess.run([sys.executable, "-c", CHILD, pin, case, str(a.batch)], capture_output=True, text=True, timeout=a.timeout, env=env)
-                res = "ok" if r.returncode == 0 and "ok" in r.stdout else f"error rc={r.returncode} {r.stderr.strip().splitlines()[-1:]}"
+                r = subprocess.run(
+                    [sys.executable, "-c", CHILD, pin, case, str(a.batch)],
+                    capture_output=True,
+                    text=True,
+                    timeout=a.timeout,
+                    env=env,
+                )
+                res = (
+                    "ok"
+                    if r.returncode == 0 and "ok" in r.stdout
+                    else f"error rc={r.returncode} {r.stderr.strip().splitlines()[-1:]}"
+                )
             except subprocess.TimeoutExpired:
                 res = f"STALLED or slower than {a.timeout:.0f} s (killed)"
-            line = f"{time.strftime('%Y-%m-%d %H:%M')} batch={a.batch} case={case} {pin}: {res} after {time.time() - t0:.1f} s"
+            line = (
+                f"{time.strftime('%Y-%m-%d %H:%M')} batch={a.batch} case={case} {pin}: {res} after "
+                f"{time.time() - t0:.1f} s"
+            )
             print(line, flush=True)
             lines.append(line)
     if a.log:

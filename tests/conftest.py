@@ -19,7 +19,12 @@ def _fast_codegen_flag():
 
     flag = "--xla_cpu_use_fusion_emitters=false"
     env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + flag).strip(), JAX_PLATFORMS="cpu")
-    probe = subprocess.run([sys.executable, "-c", "import jax; jax.numpy.zeros(1).block_until_ready()"], env=env, capture_output=True, timeout=120)
+    probe = subprocess.run(
+        [sys.executable, "-c", "import jax; jax.numpy.zeros(1).block_until_ready()"],
+        env=env,
+        capture_output=True,
+        timeout=120,
+    )
     if probe.returncode == 0:
         os.environ["XLA_FLAGS"] = env["XLA_FLAGS"]
     os.environ["CONTACTJAX_TEST_FLAGS_CHECKED"] = "1"

@@ -82,7 +82,9 @@ def mixed_batch():
     twists = cat.twists.at[10, 3, 1, 4].set(jnp.nan)  # grasp 10: non-finite input
     init = cat.true_u + 0.1
     sb = cj.identify_batch(tips, cat.poses, twists, init, max_iter=12, chunk=5)  # 3 blocks, padded
-    sv = jax.jit(jax.vmap(lambda p, v, u: cj.identify(tips, p, v, init=u, method="closed", max_iter=12)))(cat.poses, twists, init)
+    sv = jax.jit(jax.vmap(lambda p, v, u: cj.identify(tips, p, v, init=u, method="closed", max_iter=12)))(
+        cat.poses, twists, init
+    )
     return cat, sb, sv
 
 
@@ -96,8 +98,13 @@ def test_identify_batch_matches_vmapped_identify(mixed_batch):
     ok = np.r_[0:10]
     # exact grasps: both at the truth; noisy ones: the same minimum
     np.testing.assert_allclose(sb.point_local[:8], g.true_point_local[:8], atol=1e-12)
-    for name, atol in [("point", 1e-9), ("normal", 1e-7), ("point_local", 1e-9), ("object_twist", 1e-7),
-                       ("contact_velocity", 1e-7)]:
+    for name, atol in [
+        ("point", 1e-9),
+        ("normal", 1e-7),
+        ("point_local", 1e-9),
+        ("object_twist", 1e-7),
+        ("contact_velocity", 1e-7),
+    ]:
         np.testing.assert_allclose(getattr(sb, name)[ok], getattr(sv, name)[ok], atol=atol, err_msg=name)
     np.testing.assert_allclose(sb.cost[ok], sv.cost[ok], rtol=1e-6, atol=1e-24)
     # covariances sigma^2 (J^T J)^-1, sigma^2 = cost / dof: the information matrices agree where
@@ -138,7 +145,9 @@ def test_identify_batch_float32():
 )
 def test_identify_batch_bad_input_names_the_argument(what, kw, msg):
     tips = [cj.Sphere.create(0.012) for _ in range(3)]
-    args = dict(poses=np.broadcast_to(np.eye(4), (4, 8, 3, 4, 4)), twists=np.zeros((4, 8, 3, 6)), init=np.zeros((4, 3, 2)))
+    args = dict(
+        poses=np.broadcast_to(np.eye(4), (4, 8, 3, 4, 4)), twists=np.zeros((4, 8, 3, 6)), init=np.zeros((4, 3, 2))
+    )
     chunk = kw.pop("chunk", -1)
     args.update(kw)
     with pytest.raises(ValueError, match=msg):

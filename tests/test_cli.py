@@ -146,8 +146,22 @@ def test_cli_exit_code_as_a_process(tmp_path):
     import sys
 
     r = subprocess.run(
-        [sys.executable, "-m", "contactjax.cli", "identify", str(tmp_path / "m.xml"), "x.npz", "--tips", "a,b", "--out", str(tmp_path / "o.npz")],
-        capture_output=True, text=True, timeout=120, env={**os.environ, "CONTACTJAX_NO_PIN": "1"},
+        [
+            sys.executable,
+            "-m",
+            "contactjax.cli",
+            "identify",
+            str(tmp_path / "m.xml"),
+            "x.npz",
+            "--tips",
+            "a,b",
+            "--out",
+            str(tmp_path / "o.npz"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={**os.environ, "CONTACTJAX_NO_PIN": "1"},
     )
     assert r.returncode == 2
     assert "Traceback" not in r.stderr and "MODEL: no such file" in r.stderr
@@ -159,8 +173,23 @@ def test_simulate_then_identify_the_log(tmp_path, capsys):
     --object-scale every grasp holds a resized object: the fingers close onto it (resize_grasp)
     and the contacts lie on the resized sphere."""
     out = tmp_path / "sim.npz"
-    args = ["simulate", "--scene", DLR, "--tips", DLR_TIPS, "--seconds", "0.25", "--grasps", "2", "--motion", "rich",
-            "--object-scale", "0.8,1.2", "--out", str(out)]
+    args = [
+        "simulate",
+        "--scene",
+        DLR,
+        "--tips",
+        DLR_TIPS,
+        "--seconds",
+        "0.25",
+        "--grasps",
+        "2",
+        "--motion",
+        "rich",
+        "--object-scale",
+        "0.8,1.2",
+        "--out",
+        str(out),
+    ]
     assert main(args) == 0
     text = capsys.readouterr().out
     assert "valid grasps (finite, every contact kept to 1e-6 m): 2/2" in text
@@ -173,7 +202,9 @@ def test_simulate_then_identify_the_log(tmp_path, capsys):
     r = np.linalg.norm(z["true_point"] - z["object_pose"][:, :, None, :3, 3], axis=-1)  # (2, T, n)
     assert np.abs(r - 0.03 * k[:, None, None]).max() < 1e-9  # on the resized 30 mm sphere
     assert np.abs(z["initial_gap"]).max() < 1e-12
-    rc = main(["simulate", "--scene", DLR, "--tips", DLR_TIPS, "--object-scale", "1.2", "--out", str(tmp_path / "y.npz")])
+    rc = main(
+        ["simulate", "--scene", DLR, "--tips", DLR_TIPS, "--object-scale", "1.2", "--out", str(tmp_path / "y.npz")]
+    )
     assert rc == 2 and "--object-scale must be LO,HI" in capsys.readouterr().err
     # a multi-grasp log needs --grasp; with it, the log loads (bad-input path, no solve)
     rc = main(["identify", DLR, str(out), "--tips", DLR_TIPS, "--out", str(tmp_path / "id.npz")])

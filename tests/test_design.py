@@ -52,8 +52,23 @@ def test_criterion_is_budget_invariant_and_prefers_information(problem):
 
 def test_design_cli_beats_random_motions(tmp_path, capsys):
     out = str(tmp_path / "d.npz")
-    args = ["design", "--scene", SCENE, "--tips", TIPS, "--grasps", "8", "--steps", "60", "--restarts", "1",
-            "--eval-grasps", "64", "--out", out]
+    args = [
+        "design",
+        "--scene",
+        SCENE,
+        "--tips",
+        TIPS,
+        "--grasps",
+        "8",
+        "--steps",
+        "60",
+        "--restarts",
+        "1",
+        "--eval-grasps",
+        "64",
+        "--out",
+        out,
+    ]
     assert main(args) == 0
     text = capsys.readouterr().out
     with np.load(out) as z:
@@ -70,8 +85,13 @@ def test_design_cli_beats_random_motions(tmp_path, capsys):
 
 @pytest.mark.parametrize(
     "extra, needle",
-    [(["--m", "1"], "--m"), (["--joint-speed", "0"], "--joint-speed"), (["--criterion", "e"], "--criterion"),
-     (["--keyframe", "nope"], "keyframe"), (["--max-joint-speed", "0.1"], "--max-joint-speed")],
+    [
+        (["--m", "1"], "--m"),
+        (["--joint-speed", "0"], "--joint-speed"),
+        (["--criterion", "e"], "--criterion"),
+        (["--keyframe", "nope"], "keyframe"),
+        (["--max-joint-speed", "0.1"], "--max-joint-speed"),
+    ],
 )
 def test_design_cli_bad_arguments(tmp_path, capsys, extra, needle):
     assert main(["design", "--scene", SCENE, "--tips", TIPS, "--out", str(tmp_path / "d.npz"), *extra]) == 2

@@ -13,7 +13,7 @@ def _rot(seed):
 
 def user_sphere():
     def f(params, u):
-        r, = params
+        (r,) = params
         return r * jnp.stack([jnp.cos(u[1]) * jnp.cos(u[0]), jnp.cos(u[1]) * jnp.sin(u[0]), jnp.sin(u[1])])
 
     return cj.FunctionSurface(f, (jnp.asarray(0.011),), (-np.pi, -1.2), (np.pi, 1.2))

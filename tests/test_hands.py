@@ -120,8 +120,10 @@ def test_coupling_velocity_map_matches_finite_differences():
     xml = """<mujoco><worldbody>
       <body name="a"><joint name="j0" axis="0 1 0" ref="0.1"/><geom size="0.01" fromto="0 0 0 0 0 0.05" type="capsule"/>
         <body pos="0 0 0.05"><joint name="j1" axis="0 1 0"/><geom size="0.01" fromto="0 0 0 0 0 0.03" type="capsule"/>
-          <body pos="0 0 0.03"><joint name="j2" axis="0 1 0"/><geom name="t1" type="sphere" size="0.01" pos="0 0 0.02"/></body></body></body>
-      <body name="b" pos="0.1 0 0"><joint name="k0" axis="0 1 0"/><geom name="t2" type="sphere" size="0.01" pos="0 0 0.05"/></body>
+          <body pos="0 0 0.03"><joint name="j2" axis="0 1 0"/>
+            <geom name="t1" type="sphere" size="0.01" pos="0 0 0.02"/></body></body></body>
+      <body name="b" pos="0.1 0 0"><joint name="k0" axis="0 1 0"/>
+        <geom name="t2" type="sphere" size="0.01" pos="0 0 0.05"/></body>
     </worldbody><equality>
       <joint joint1="j1" joint2="j0" polycoef="0.05 0.8 0.3 -0.2 0"/>
       <joint joint1="j2" joint2="j1" polycoef="0 1.2 0 0 0"/>
@@ -196,6 +198,9 @@ def test_from_mjcf_bad_models(tmp_path):
     bad.write_text("<mujoco><worldbody><geom type='sphere'></worldbody></mujoco>")
     with pytest.raises(ValueError, match="does not load"):
         Hand.from_mjcf(str(bad), DLR_TIPS)
-    xml = "<mujoco><worldbody><geom name='a' type='sphere' size='0.01'/><body><joint/><geom name='b' type='sphere' size='0.01'/></body></worldbody></mujoco>"
+    xml = (
+        "<mujoco><worldbody><geom name='a' type='sphere' size='0.01'/><body><joint/><geom name='b' type='sphere' "
+        "size='0.01'/></body></worldbody></mujoco>"
+    )
     with pytest.raises(ValueError, match="which no joint moves"):
         Hand.from_mjcf(xml, ["a", "b"])

@@ -55,7 +55,9 @@ def test_global_recovery_on_random_grasps(model, n):
 
 @pytest.mark.parametrize("kind", ["ellipsoid", "capsule"])
 def test_recovery_on_non_spherical_tips(kind):
-    if kind == "capsule" and SCALE < 2:  # CI-time budget; capsule seams + global search: test_contacts_at_poles_and_seams
+    if (
+        kind == "capsule" and SCALE < 2
+    ):  # CI-time budget; capsule seams + global search: test_contacts_at_poles_and_seams
         pytest.skip("capsule runs at CONTACTJAX_TEST_SCALE >= 2 (CI-time budget)")
     tips = tips_for(3, kind)
     g = grasps(tips, batch(8), "rolling-twist", seed=3)
@@ -146,7 +148,10 @@ def test_closed_and_generic_give_the_same_minimizer_under_noise():
         pytest.skip("runs at CONTACTJAX_TEST_SCALE >= 2 (CI-time budget)")
     tips = tips_for(3)
     G = grasps(tips, 4, "rolling-twist", seed=9, twist_noise=0.05)
-    f = lambda meth: jax.jit(jax.vmap(lambda p, v, i: cj.identify(tips, p, v, init=i, method=meth, max_iter=40)))  # noqa: E731
+
+    def f(meth):
+        return jax.jit(jax.vmap(lambda p, v, i: cj.identify(tips, p, v, init=i, method=meth, max_iter=40)))
+
     a = f("closed")(G.poses, G.twists, G.true_u)
     b = f("generic")(G.poses, G.twists, G.true_u)
     np.testing.assert_allclose(a.point, b.point, atol=1e-9)

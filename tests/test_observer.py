@@ -129,9 +129,13 @@ def test_track_cli(res, tmp_path, capsys):
         assert r[k].shape[0] == T, k
     assert np.max(np.linalg.norm(r["point_local"][-1] - sim["true_point_local"][-1], axis=-1)) < 2e-4
     assert "error vs log's truth" in capsys.readouterr().out
-    for extra, match in [(["--init", "1,2,3"], "--init"), (["--iterations", "0"], "--iterations"),
-                         (["--dt", "-1"], "--dt"), (["--meas-std", "0"], "--meas-std"),
-                         (["--init-window", "100000"], "--init-window")]:
+    for extra, match in [
+        (["--init", "1,2,3"], "--init"),
+        (["--iterations", "0"], "--iterations"),
+        (["--dt", "-1"], "--dt"),
+        (["--meas-std", "0"], "--meas-std"),
+        (["--init-window", "100000"], "--init-window"),
+    ]:
         capsys.readouterr()
         rc = main(["track", DLR, str(log), "--tips", TIPS, "--out", str(tmp_path / "x.npz"), *extra])
         err = capsys.readouterr().err

@@ -33,7 +33,11 @@ def run():
 def test_flags_and_shapes(run):
     hand, _, out, _ = run
     T = int(round(SECONDS / 0.025)) + 1
-    assert out["qpos"].shape == (2, T, hand.nq) and out["true_point"].shape == (2, T, 3, 3) and out["slip"].shape == (2, T, 3)
+    assert (
+        out["qpos"].shape == (2, T, hand.nq)
+        and out["true_point"].shape == (2, T, 3, 3)
+        and out["slip"].shape == (2, T, 3)
+    )
     assert bool(out["valid"][0]) and not bool(out["valid"][1])
     assert bool(out["lost_contact"][1] | out["dropped"][1])
     assert np.all(out["dist"][0] < 0) and np.all(out["dist"][0] > -1e-3)  # touching, soft penetration < 1 mm
@@ -55,7 +59,11 @@ def test_ground_truth_against_mujoco_c(run):
         d.qvel[:] = out["qvel"][0, k]
         mujoco.mj_forward(m, d)
         for i, g in enumerate(hand.tip_geoms):
-            c = [d.contact[j] for j in range(d.ncon) if {int(d.contact[j].geom1), int(d.contact[j].geom2)} == {int(g), scene.obj_geom}]
+            c = [
+                d.contact[j]
+                for j in range(d.ncon)
+                if {int(d.contact[j].geom1), int(d.contact[j].geom2)} == {int(g), scene.obj_geom}
+            ]
             assert len(c) == 1
             np.testing.assert_allclose(out["true_point"][0, k, i], c[0].pos, atol=1e-6)  # MJX vs C: ~2e-7 m
             sgn = 1.0 if int(c[0].geom1) == int(g) else -1.0
@@ -70,12 +78,53 @@ def test_ground_truth_against_mujoco_c(run):
 
 def test_simulate_mjx_cli(tmp_path, capsys, run):
     out = tmp_path / "mjx.npz"
-    rc = main(["simulate", "--engine", "mjx", "--scene", HOLD, "--tips", TIPS, "--seconds", str(SECONDS), "--grasps", "2", "--out", str(out)])
+    rc = main(
+        [
+            "simulate",
+            "--engine",
+            "mjx",
+            "--scene",
+            HOLD,
+            "--tips",
+            TIPS,
+            "--seconds",
+            str(SECONDS),
+            "--grasps",
+            "2",
+            "--out",
+            str(out),
+        ]
+    )
     assert rc == 0
     text = capsys.readouterr().out
     assert "slip at the contacts" in text and "valid grasps:" in text
     z = np.load(out)
-    for k in ("qpos", "qvel", "time", "true_point", "true_normal", "true_u", "slip", "valid", "lost_contact", "dropped"):
+    for k in (
+        "qpos",
+        "qvel",
+        "time",
+        "true_point",
+        "true_normal",
+        "true_u",
+        "slip",
+        "valid",
+        "lost_contact",
+        "dropped",
+    ):
         assert k in z, k
-    rc = main(["simulate", "--engine", "mjx", "--scene", HOLD, "--tips", TIPS, "--force", "-1", "--out", str(tmp_path / "x.npz")])
+    rc = main(
+        [
+            "simulate",
+            "--engine",
+            "mjx",
+            "--scene",
+            HOLD,
+            "--tips",
+            TIPS,
+            "--force",
+            "-1",
+            "--out",
+            str(tmp_path / "x.npz"),
+        ]
+    )
     assert rc == 2 and "--force" in capsys.readouterr().err

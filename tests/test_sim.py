@@ -67,7 +67,9 @@ def test_contact_drift_and_motion(run):
     assert np.linalg.norm(out["true_point_object"][-1] - out["true_point_object"][0], axis=-1).min() > 5e-4
     # u is the tip's own parameter of the logged local point
     tip = cj.Sphere.create(0.012)
-    np.testing.assert_allclose(jax.vmap(tip.point)(jnp.asarray(out["true_u"][-1])), out["true_point_local"][-1], atol=1e-12)
+    np.testing.assert_allclose(
+        jax.vmap(tip.point)(jnp.asarray(out["true_u"][-1])), out["true_point_local"][-1], atol=1e-12
+    )
 
 
 def test_engine_residual_vanishes_on_each_sample(run):
@@ -110,6 +112,7 @@ def test_paper_motion_is_four_sine_segments():
 def _two_ellipsoids(rng):
     """A random tip ellipsoid near a random object ellipsoid as a MuJoCo model (both free),
     moved along the centre line so that MuJoCo's distance is a random gap in [-1, 2] mm."""
+
     def quat():
         q = rng.normal(size=4)
         return q / np.linalg.norm(q)
@@ -121,8 +124,10 @@ def _two_ellipsoids(rng):
     ct = d * (ao.max() + at.max())
     f = lambda v: " ".join(map(str, v))  # noqa: E731
     m = mujoco.MjModel.from_xml_string(
-        f'<mujoco><worldbody><body pos="{f(ct)}" quat="{f(qt)}"><freejoint/><geom type="ellipsoid" size="{f(at)}"/></body>'
-        f'<body quat="{f(qo)}"><freejoint/><geom type="ellipsoid" size="{f(ao)}"/></body></worldbody></mujoco>')
+        f'<mujoco><worldbody><body pos="{f(ct)}" quat="{f(qt)}"><freejoint/><geom type="ellipsoid" '
+        f'size="{f(at)}"/></body>'
+        f'<body quat="{f(qo)}"><freejoint/><geom type="ellipsoid" size="{f(ao)}"/></body></worldbody></mujoco>'
+    )
     data = mujoco.MjData(m)
     mujoco.mj_forward(m, data)
     dist = mujoco.mj_geomDistance(m, data, 0, 1, 1.0, None)
@@ -164,8 +169,12 @@ def test_ellipsoid_tips_roll_on_an_ellipsoid_object():
         pytest.skip("runs at CONTACTJAX_TEST_SCALE >= 2 (CI-time budget)")
     hand = Hand.from_mjcf(os.path.join(ASSETS, "scenes/allegro4_ellipsoid.xml"), "index_tip,middle_tip,ring_tip")
     scene = RollingScene.from_hand(hand)
-    out = jax.tree_util.tree_map(np.asarray, jax.jit(lambda q, mo: simulate(scene, q, mo, 1.0, substeps=5))(
-        hand.model.key_qpos[0], rich_motion(1.0, speed=0.01, omega=0.3, seed=1)))
+    out = jax.tree_util.tree_map(
+        np.asarray,
+        jax.jit(lambda q, mo: simulate(scene, q, mo, 1.0, substeps=5))(
+            hand.model.key_qpos[0], rich_motion(1.0, speed=0.01, omega=0.3, seed=1)
+        ),
+    )
     assert np.abs(out["gap"]).max() < 1e-6
     m, d = hand.model, mujoco.MjData(hand.model)
     ob = m.geom_bodyid[scene.obj_geom]

@@ -39,7 +39,14 @@ pytestmark = pytest.mark.xdist_group("study")
         ({"factors": {"qvel_noise": [0.1]}}, "qvel_noise"),  # a hand factor in a synth study
         ({"study": {"source": "hand"}}, "[hand]"),
         ({"study": {"source": "hand"}, "hand": {"model": "/no/such.xml", "tips": TIPS}}, "model"),
-        ({"study": {"source": "hand"}, "hand": {"model": SCENE, "tips": TIPS}, "factors": {"contact_true": ["sliding"]}}, "contact_true"),
+        (
+            {
+                "study": {"source": "hand"},
+                "hand": {"model": SCENE, "tips": TIPS},
+                "factors": {"contact_true": ["sliding"]},
+            },
+            "contact_true",
+        ),
         ({"tables": {}}, "tables"),
         ({"study": {"solver": "lbfgs"}}, "solver"),
     ],
@@ -77,7 +84,8 @@ def test_traced_probing_matches_mujoco_c():
     hand, setup, s0 = load_hand_grasp(SCENE, TIPS)
     log = probing_log(hand, setup.q, s0, 5, seed=3)
     qv, _, err = jax.jit(lambda q, s, V: traced_qvel(hand, setup, q, s, V))(
-        jnp.asarray(setup.q), jnp.asarray(log["true_point_local"]), jnp.asarray(log["object_twist"]))
+        jnp.asarray(setup.q), jnp.asarray(log["true_point_local"]), jnp.asarray(log["object_twist"])
+    )
     assert np.abs(np.asarray(qv) - log["qvel"]).max() < 1e-12 * max(1.0, np.abs(log["qvel"]).max())
     assert float(jnp.max(err)) < 1e-14
     assert np.allclose(grasp_contacts(hand, setup.q)[0], s0)
@@ -166,7 +174,9 @@ def test_study_cli_exact_noisy_and_resume(synth_study, capsys):
     # batch's 6, points 1.3e-10 m apart), so at most one status may differ
     differ = rv["status"] != rb["status"]
     assert differ.sum() <= 1 and (rb["status"] == cj.Status.CONVERGED).mean() > 0.9
-    assert np.isin(np.r_[rv["status"][differ], rb["status"][differ]], [cj.Status.CONVERGED, cj.Status.MAX_ITERATIONS]).all()
+    assert np.isin(
+        np.r_[rv["status"][differ], rb["status"][differ]], [cj.Status.CONVERGED, cj.Status.MAX_ITERATIONS]
+    ).all()
     np.testing.assert_allclose(rb["point_err"], rv["point_err"], rtol=0, atol=1e-8)
     np.testing.assert_allclose(rb["normal_err"], rv["normal_err"], rtol=0, atol=1e-6)
 
@@ -174,10 +184,15 @@ def test_study_cli_exact_noisy_and_resume(synth_study, capsys):
 def test_hand_study_exact_and_noisy(tmp_path):
     """The hand source (jittered grasps, MJX kinematics of the joint log): exact logs give the
     truth; encoder noise gives errors, never NaN."""
-    cfg = study.parse_config({
-        "study": {"source": "hand", "grasps": 16, "chunk": 16},
-        "hand": {"model": SCENE, "tips": TIPS}, "base": {"m": 8},
-        "factors": {"qvel_noise": [0.0, 3e-3]}}, "x.toml")
+    cfg = study.parse_config(
+        {
+            "study": {"source": "hand", "grasps": 16, "chunk": 16},
+            "hand": {"model": SCENE, "tips": TIPS},
+            "base": {"m": 8},
+            "factors": {"qvel_noise": [0.0, 3e-3]},
+        },
+        "x.toml",
+    )
     rows = study.run_study(cfg, str(tmp_path / "o"))
     exact, noisy = rows
     assert exact["point_err_p90_mm"] < 1e-6 and exact["success_rate"] == 1.0 and exact["infeasible"] == 0
@@ -219,7 +234,10 @@ def test_sharded_over_four_host_devices_matches_one(synth_study):
     # an LM at a tolerance boundary may stop one step earlier or later under another device
     # layout: converged <-> max-iterations for at most one grasp (seen at XLA -O0), never more
     differ = st != ref["status"]
-    assert differ.sum() <= 1 and np.isin(np.r_[st[differ], ref["status"][differ]], [cj.Status.CONVERGED, cj.Status.MAX_ITERATIONS]).all()
+    assert (
+        differ.sum() <= 1
+        and np.isin(np.r_[st[differ], ref["status"][differ]], [cj.Status.CONVERGED, cj.Status.MAX_ITERATIONS]).all()
+    )
     assert np.abs(pe - ref["point_err"])[~differ].max() < 1e-10 and np.abs(pe - ref["point_err"]).max() < 1e-7
     # an LM at a tolerance boundary may take another step under a different device layout
     assert abs(np.mean(r["iterations"]) - ref["iterations"].mean()) <= 0.25

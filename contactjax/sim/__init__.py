@@ -7,4 +7,13 @@
 from .kinematic import Motion, RollingScene, paper_motion, rich_motion, simulate
 from .probing import grasp_contacts, probing_log, twist_jacobian
 
-__all__ = ["Motion", "RollingScene", "grasp_contacts", "paper_motion", "probing_log", "rich_motion", "simulate", "twist_jacobian"]
+__all__ = [
+    "Motion",
+    "RollingScene",
+    "grasp_contacts",
+    "paper_motion",
+    "probing_log",
+    "rich_motion",
+    "simulate",
+    "twist_jacobian",
+]

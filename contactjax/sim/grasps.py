@@ -16,8 +16,16 @@ import numpy as np
 
 from ..geometry import cast_surfaces
 
-__all__ = ["HandGrasp", "hand_grasp", "hand_measure", "load_hand_grasp", "motion_twists", "random_object_twists",
-           "tilted_point", "contact_errors"]
+__all__ = [
+    "HandGrasp",
+    "hand_grasp",
+    "hand_measure",
+    "load_hand_grasp",
+    "motion_twists",
+    "random_object_twists",
+    "tilted_point",
+    "contact_errors",
+]
 
 
 def tilted_point(tip, s, angle, key):
@@ -47,7 +55,6 @@ def contact_errors(tips, sol, s_true):
     nt = jnp.stack([tip_normal(t, s_true[i]) for i, t in enumerate(tips)])
     cosang = jnp.clip(jnp.sum(sol.normal_local * nt, -1), -1.0, 1.0)
     return pe, jnp.arccos(cosang)
-
 
 
 class HandGrasp(NamedTuple):
@@ -131,8 +138,11 @@ def hand_measure(hand, setup, g: HandGrasp, Vo, key, qpos_noise, qvel_noise, qve
     else:
         err = jnp.zeros((m,), dtype)
     k1, k2 = jax.random.split(key)
-    qpos_log = jnp.broadcast_to(g.q, (m, hand.nq)).at[:, setup.chain_qpos].add(
-        qpos_noise * jax.random.normal(k1, (m, len(setup.chain_qpos)), dtype))
+    qpos_log = (
+        jnp.broadcast_to(g.q, (m, hand.nq))
+        .at[:, setup.chain_qpos]
+        .add(qpos_noise * jax.random.normal(k1, (m, len(setup.chain_qpos)), dtype))
+    )
     qvel_log = qvel + qvel_noise * jax.random.normal(k2, (m, hand.nv), dtype)
     poses, twists = jax.vmap(hand.tip_kinematics)(qpos_log, qvel_log)
     return poses, twists, err
@@ -154,5 +164,8 @@ def load_hand_grasp(model, tips, keyframe="grasp", object_geom="object"):
     q0 = np.asarray(hand.model.key_qpos[k])
     s0, dist = grasp_contacts(hand, q0, object_geom)
     if np.abs(dist).max() > 1e-4:
-        raise ValueError(f"keyframe: in {keyframe!r} not every tip touches {object_geom!r} (distances {np.round(dist, 5).tolist()} m)")
+        raise ValueError(
+            f"keyframe: in {keyframe!r} not every tip touches {object_geom!r} (distances {np.round(dist, 5).tolist()} "
+            f"m)"
+        )
     return hand, ProbeSetup(hand, q0), s0

@@ -7,7 +7,8 @@ logging) and the object frame (R_o, p_o) = the object geom's world pose.  At eve
 1. contact geometry by closest points (exact for convex tips and objects): a spherical tip
    against any object with ``closest`` (sphere, ellipsoid, capsule), any tip against a
    spherical object, or an ellipsoid tip against an ellipsoid object (common normal by Newton on
-   the separating-axis gap, :func:`common_normal`);  gap g_i (positive = separated), tip outward normal n_i, contact point c_i;
+   the separating-axis gap, :func:`common_normal`);  gap g_i (positive = separated), tip outward normal n_i,
+   contact point c_i;
 2. finger velocities from the rolling-with-twist constraint (the material points of object and
    tip at c_i have equal velocity, eq. 3 with free angular components), plus a constraint
    stabilization toward zero gap:
@@ -68,7 +69,11 @@ class Motion(NamedTuple):
 
     def reversed(self, duration):
         """The motion played backwards over [0, duration]: V'(t) = -V(duration - t)."""
-        return self._replace(gain=-self.gain * jnp.ones(()), scale=-self.scale * jnp.ones(()), offset=self.offset + self.scale * duration * jnp.ones(()))
+        return self._replace(
+            gain=-self.gain * jnp.ones(()),
+            scale=-self.scale * jnp.ones(()),
+            offset=self.offset + self.scale * duration * jnp.ones(()),
+        )
 
     def canonical(self):
         """All fields as arrays (one pytree structure for jit caches)."""
@@ -91,7 +96,9 @@ def paper_motion(directions=None, amplitudes=(0.002, 0.003, 0.004, 0.0025), segm
         d = np.asarray(directions, float)
     amp = np.asarray(amplitudes, float)[:, None] * d
     t0 = np.arange(S) * segment
-    return Motion(jnp.asarray(amp), jnp.full((S,), 1.0 / segment), jnp.zeros((S, 6)), jnp.asarray(t0), jnp.asarray(t0 + segment)).canonical()
+    return Motion(
+        jnp.asarray(amp), jnp.full((S,), 1.0 / segment), jnp.zeros((S, 6)), jnp.asarray(t0), jnp.asarray(t0 + segment)
+    ).canonical()
 
 
 def rich_motion(seconds, speed=0.01, omega=0.1, seed=0):
@@ -101,7 +108,13 @@ def rich_motion(seconds, speed=0.01, omega=0.1, seed=0):
     freq = rng.uniform(0.2, 1.0, size=6)
     amp = np.diag(np.concatenate([np.full(3, speed), np.full(3, omega)]))
     phase = np.tile(rng.uniform(0, 2 * np.pi, size=(6, 1)), (1, 6))
-    return Motion(jnp.asarray(amp), jnp.asarray(freq), jnp.asarray(phase), jnp.full((6,), -1.0), jnp.full((6,), float(seconds) + 1.0)).canonical()
+    return Motion(
+        jnp.asarray(amp),
+        jnp.asarray(freq),
+        jnp.asarray(phase),
+        jnp.full((6,), -1.0),
+        jnp.full((6,), float(seconds) + 1.0),
+    ).canonical()
 
 
 class RollingScene(NamedTuple):
@@ -129,10 +142,14 @@ class RollingScene(NamedTuple):
             from ..hands import geom_surface
 
             obj_surface = geom_surface(m, g, "object_geom")
-        if not isinstance(obj_surface, Sphere) and not all(isinstance(t, Sphere) or (isinstance(t, Ellipsoid) and isinstance(obj_surface, Ellipsoid))
-                                                            for t in hand.surfaces):
-            raise ValueError("obj_surface: a non-spherical object needs spherical fingertips, or ellipsoid tips on an ellipsoid "
-                             f"object (got {type(obj_surface).__name__} and {sorted({type(t).__name__ for t in hand.surfaces})})")
+        if not isinstance(obj_surface, Sphere) and not all(
+            isinstance(t, Sphere) or (isinstance(t, Ellipsoid) and isinstance(obj_surface, Ellipsoid))
+            for t in hand.surfaces
+        ):
+            raise ValueError(
+                "obj_surface: a non-spherical object needs spherical fingertips, or ellipsoid tips on an ellipsoid "
+                f"object (got {type(obj_surface).__name__} and {sorted({type(t).__name__ for t in hand.surfaces})})"
+            )
         b = int(m.geom_bodyid[g])
         jadr = int(m.body_jntadr[b])
         has_free = m.body_jntnum[b] == 1 and int(m.jnt_type[jadr]) == int(mujoco.mjtJoint.mjJNT_FREE)
@@ -144,8 +161,17 @@ class RollingScene(NamedTuple):
         from .probing import finger_dofs
 
         E, free, own = finger_dofs(hand, m.qpos0, what="hand")
-        return RollingScene(hand, obj_surface, g, int(m.jnt_qposadr[jadr]) if has_free else -1,
-                            int(m.jnt_dofadr[jadr]) if has_free else -1, Tbg, own, E, free)
+        return RollingScene(
+            hand,
+            obj_surface,
+            g,
+            int(m.jnt_qposadr[jadr]) if has_free else -1,
+            int(m.jnt_dofadr[jadr]) if has_free else -1,
+            Tbg,
+            own,
+            E,
+            free,
+        )
 
 
 def _mat_to_quat(R):
@@ -215,6 +241,7 @@ def common_normal(Rt, at, ct, Ro, ao, co, iterations=12):
     n is the distance when the bodies are apart and minus the penetration depth when they overlap
     (separating-axis theorem); at the maximizer n is the common normal.  Damped Newton on the
     tangent plane of the current n (a fixed count, so it vmaps), from the centre line."""
+
     def g(n):
         return jnp.dot(n, co - ct) - jnp.linalg.norm(at * matvec(Rt.T, n)) - jnp.linalg.norm(ao * matvec(Ro.T, n))
 
@@ -292,7 +319,9 @@ class _State(NamedTuple):
     po: jax.Array  # (3,)
 
 
-def simulate(scene: RollingScene, qpos0, motion: Motion, seconds: float, *, dt_log=0.025, substeps=10, tau=None, obj=None):
+def simulate(
+    scene: RollingScene, qpos0, motion: Motion, seconds: float, *, dt_log=0.025, substeps=10, tau=None, obj=None
+):
     """Integrate one grasp; jit/vmap-able over (qpos0, motion, obj).
 
     Args:
@@ -359,9 +388,19 @@ def simulate(scene: RollingScene, qpos0, motion: Motion, seconds: float, *, dt_l
             Tbg = jnp.asarray(scene.body_from_geom, q.dtype)
             Rb = s.Ro @ Tbg[:3, :3].T
             pb = s.po - matvec(Rb, Tbg[:3, 3])
-            q = q.at[scene.obj_qpos : scene.obj_qpos + 3].set(pb).at[scene.obj_qpos + 3 : scene.obj_qpos + 7].set(_mat_to_quat(Rb))
+            q = (
+                q.at[scene.obj_qpos : scene.obj_qpos + 3]
+                .set(pb)
+                .at[scene.obj_qpos + 3 : scene.obj_qpos + 7]
+                .set(_mat_to_quat(Rb))
+            )
             vb = vc + cross(w, pb - s.po)  # velocity of the body origin
-            qvel = qvel.at[scene.obj_dof : scene.obj_dof + 3].set(vb).at[scene.obj_dof + 3 : scene.obj_dof + 6].set(matvec(Rb.T, w))
+            qvel = (
+                qvel.at[scene.obj_dof : scene.obj_dof + 3]
+                .set(vb)
+                .at[scene.obj_dof + 3 : scene.obj_dof + 6]
+                .set(matvec(Rb.T, w))
+            )
         c = jnp.stack([x[0] for x in cons])
         n = jnp.stack([x[1] for x in cons])
         gap = jnp.stack([x[2] for x in cons])
@@ -371,8 +410,20 @@ def simulate(scene: RollingScene, qpos0, motion: Motion, seconds: float, *, dt_l
         uo = jax.vmap(obj.to_u)(yo)
         Tobj = pose(s.Ro, s.po)
         Vo = jnp.concatenate([vc - cross(w, s.po), w])
-        return dict(qpos=q, qvel=qvel, time=t, true_point=c, true_normal=n, true_point_local=sl, true_u=u,
-                    true_point_object=yo, true_u_object=uo, gap=gap, object_pose=Tobj, object_twist=Vo)
+        return dict(
+            qpos=q,
+            qvel=qvel,
+            time=t,
+            true_point=c,
+            true_normal=n,
+            true_point_local=sl,
+            true_u=u,
+            true_point_object=yo,
+            true_u_object=uo,
+            gap=gap,
+            object_pose=Tobj,
+            object_twist=Vo,
+        )
 
     def log_step(s, k):
         t0 = k * dt_log

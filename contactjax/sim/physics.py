@@ -118,7 +118,10 @@ class PhysicsScene(NamedTuple):
         for tg in hand.tip_geoms:
             hit = [k for k in range(geom.shape[0]) if set(geom[k].tolist()) == {int(tg), g}]
             if not hit:
-                raise ValueError(f"tips: MJX has no contact pair between tip geom {int(tg)} and {object_geom!r} (check contype/conaffinity)")
+                raise ValueError(
+                    f"tips: MJX has no contact pair between tip geom {int(tg)} and {object_geom!r} (check "
+                    f"contype/conaffinity)"
+                )
             idx.append(hit[0])
             first.append(bool(geom[hit[0], 0] == int(tg)))
         # closing direction of each actuated joint: the one that moves its tip toward the object
@@ -142,8 +145,19 @@ class PhysicsScene(NamedTuple):
                     s = float(col @ to_obj / (np.linalg.norm(col) * np.linalg.norm(to_obj)))
             sign.append(s)
         mass = float(m.body_subtreemass[b])
-        return PhysicsScene(hand, g, b, tuple(idx), tuple(first), np.asarray(act_q), np.asarray(sign),
-                            int(m.jnt_qposadr[jadr]), mass, float(timestep), m2)
+        return PhysicsScene(
+            hand,
+            g,
+            b,
+            tuple(idx),
+            tuple(first),
+            np.asarray(act_q),
+            np.asarray(sign),
+            int(m.jnt_qposadr[jadr]),
+            mass,
+            float(timestep),
+            m2,
+        )
 
 
 def rollout(scene: PhysicsScene, dist: Disturbance, seconds: float, *, dt_log: float = 0.025, settle: float = 0.5):
@@ -218,9 +232,18 @@ def rollout(scene: PhysicsScene, dist: Disturbance, seconds: float, *, dt_log: f
             dists.append(c.dist[k])
             slips.append(jnp.sqrt(jnp.sum(tang * tang) + 1e-30))
         Tobj = jnp.eye(4, dtype=dtype).at[:3, :3].set(d.xmat[scene.obj_body]).at[:3, 3].set(d.xpos[scene.obj_body])
-        return dict(qpos=d.qpos, qvel=d.qvel, time=t, true_point=jnp.stack(pts), true_normal=jnp.stack(nrm),
-                    true_point_local=jnp.stack(loc), true_u=jnp.stack(us), dist=jnp.stack(dists),
-                    slip=jnp.stack(slips), object_pose=Tobj)
+        return dict(
+            qpos=d.qpos,
+            qvel=d.qvel,
+            time=t,
+            true_point=jnp.stack(pts),
+            true_normal=jnp.stack(nrm),
+            true_point_local=jnp.stack(loc),
+            true_u=jnp.stack(us),
+            dist=jnp.stack(dists),
+            slip=jnp.stack(slips),
+            object_pose=Tobj,
+        )
 
     def log_step(d, k):
         t0 = k * dt_log
@@ -239,6 +262,12 @@ def rollout(scene: PhysicsScene, dist: Disturbance, seconds: float, *, dt_log: f
     nonfinite = ~(jnp.all(jnp.isfinite(out["qpos"])) & jnp.all(jnp.isfinite(out["qvel"])))
     lost = jnp.any(out["dist"] > 5e-4)
     dropped = moved > 0.03
-    out.update(lost_contact=lost, dropped=dropped, nonfinite=nonfinite, valid=~(lost | dropped | nonfinite),
-               max_slip=jnp.max(out["slip"]), object_travel=moved)
+    out.update(
+        lost_contact=lost,
+        dropped=dropped,
+        nonfinite=nonfinite,
+        valid=~(lost | dropped | nonfinite),
+        max_slip=jnp.max(out["slip"]),
+        object_travel=moved,
+    )
     return out

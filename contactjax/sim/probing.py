@@ -24,7 +24,17 @@ import numpy as np
 from ..contact import get_model
 from ..spatial import adjoint, hat, safe_norm
 
-__all__ = ["ProbeSetup", "coupled_qpos_traced", "finger_dofs", "grasp_contacts", "probing_log", "tip_contact_frames", "tip_jacobians", "traced_qvel", "twist_jacobian"]
+__all__ = [
+    "ProbeSetup",
+    "coupled_qpos_traced",
+    "finger_dofs",
+    "grasp_contacts",
+    "probing_log",
+    "tip_contact_frames",
+    "tip_jacobians",
+    "traced_qvel",
+    "twist_jacobian",
+]
 
 
 def twist_jacobian(model, data, point, body):
@@ -175,7 +185,9 @@ def probing_log(
         qpos_log = qpos_log + qpos_noise * rng.normal(size=qpos_log.shape)
     if qvel_noise:
         qvel = qvel + qvel_noise * rng.normal(size=qvel.shape)
-    s_local = np.stack([np.asarray(surf.project(jnp.asarray(points_local[i], float))) for i, surf in enumerate(hand.surfaces)])
+    s_local = np.stack(
+        [np.asarray(surf.project(jnp.asarray(points_local[i], float))) for i, surf in enumerate(hand.surfaces)]
+    )
     u = np.stack([np.asarray(surf.to_u(jnp.asarray(s_local[i]))) for i, surf in enumerate(hand.surfaces)])
     return dict(
         qpos=qpos_log,
@@ -251,7 +263,10 @@ class ProbeSetup:
         E, free, own = finger_dofs(hand, q)
         for i, cols in enumerate(own):
             if len(cols) < 3:
-                raise ValueError(f"tips: finger {hand.tip_names[i]!r} has {len(cols)} own dofs; following an object twist with rolling contact needs >= 3")
+                raise ValueError(
+                    f"tips: finger {hand.tip_names[i]!r} has {len(cols)} own dofs; following an object twist with "
+                    f"rolling contact needs >= 3"
+                )
         dof_qpos = np.asarray([mj.jnt_qposadr[mj.dof_jntid[d]] for d in range(mj.nv)])
         chain = sorted({int(d) for dofs in hand.tip_dofs for d in dofs if int(mj.jnt_type[mj.dof_jntid[d]]) in (2, 3)})
         self.q = q

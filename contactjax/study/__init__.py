@@ -32,12 +32,26 @@ static configuration), :mod:`.runner` (sharding, chunking, resume), :mod:`.repor
 figures); grasp generation lives in :mod:`contactjax.sim.grasps`.
 """
 
-
 from __future__ import annotations
 
 from .config import CONTACTS, FACTORS, METRICS, SOLVERS, TIP_SHAPES, StudyConfig, cells, load_config, parse_config
 from .report import plots, summarize, write_csv
 from .runner import Runner, mesh, run_study
 
-__all__ = ["StudyConfig", "load_config", "parse_config", "cells", "run_study", "Runner", "mesh", "summarize", "write_csv",
-           "plots", "FACTORS", "CONTACTS", "METRICS", "SOLVERS", "TIP_SHAPES"]
+__all__ = [
+    "StudyConfig",
+    "load_config",
+    "parse_config",
+    "cells",
+    "run_study",
+    "Runner",
+    "mesh",
+    "summarize",
+    "write_csv",
+    "plots",
+    "FACTORS",
+    "CONTACTS",
+    "METRICS",
+    "SOLVERS",
+    "TIP_SHAPES",
+]

@@ -10,8 +10,18 @@ import os
 import tomllib
 from dataclasses import dataclass, field
 
-__all__ = ["FACTORS", "TIP_SHAPES", "SOLVERS", "CONTACTS", "METRICS", "StudyConfig", "load_config", "parse_config", "cells",
-           "config_error"]
+__all__ = [
+    "FACTORS",
+    "TIP_SHAPES",
+    "SOLVERS",
+    "CONTACTS",
+    "METRICS",
+    "StudyConfig",
+    "load_config",
+    "parse_config",
+    "cells",
+    "config_error",
+]
 
 # name: (default, kind, sources).  kind: "int" static, "str" static, "float" traced,
 # "init" (float traced, or the string "global": multi-start global search, static).
@@ -44,8 +54,14 @@ TIP_SHAPES = ("sphere", "ellipsoid", "capsule")
 SOLVERS = ("batch", "vmap")
 CONTACTS = ("rolling-twist", "rolling", "sliding")
 METRICS = (
-    "point_err_median_mm", "point_err_p90_mm", "normal_err_median_deg", "normal_err_p90_deg",
-    "success_rate", "converged_rate", "mean_iterations", "infeasible",
+    "point_err_median_mm",
+    "point_err_p90_mm",
+    "normal_err_median_deg",
+    "normal_err_p90_deg",
+    "success_rate",
+    "converged_rate",
+    "mean_iterations",
+    "infeasible",
 )
 
 
@@ -73,9 +89,18 @@ class StudyConfig:
 
     def hash_of(self, cell: dict) -> str:
         """Identity of one cell's results: everything that changes them (not chunk or path)."""
-        key = dict(v=1, solver=self.solver, source=self.source, grasps=self.grasps, seed=self.seed, dtype=self.dtype, max_iter=self.max_iter,
-                   n_starts=self.n_starts, hand=[self.hand_model and os.path.abspath(self.hand_model), list(self.hand_tips),
-                                                 self.hand_keyframe], cell={k: cell[k] for k in sorted(cell)})
+        key = dict(
+            v=1,
+            solver=self.solver,
+            source=self.source,
+            grasps=self.grasps,
+            seed=self.seed,
+            dtype=self.dtype,
+            max_iter=self.max_iter,
+            n_starts=self.n_starts,
+            hand=[self.hand_model and os.path.abspath(self.hand_model), list(self.hand_tips), self.hand_keyframe],
+            cell={k: cell[k] for k in sorted(cell)},
+        )
         return hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -96,7 +121,7 @@ def _check_level(name, v):
         if v == "global":
             return v
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not 0 <= v < 90:
-            raise config_error(f"{name} = {v!r}: must be an angle in [0, 90) degrees or \"global\"")
+            raise config_error(f'{name} = {v!r}: must be an angle in [0, 90) degrees or "global"')
         v = float(v)
     elif kind == "str":
         allowed = TIP_SHAPES if name == "tip_shape" else CONTACTS
@@ -129,7 +154,7 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
         raise config_error(f"[study] unknown key(s) {sorted(set(st) - known)}")
     source = st.get("source", "synth")
     if source not in ("synth", "hand"):
-        raise config_error(f"[study] source = {source!r}: must be \"synth\" or \"hand\"")
+        raise config_error(f'[study] source = {source!r}: must be "synth" or "hand"')
 
     def pos_int(k, d):
         v = st.get(k, d)
@@ -152,7 +177,9 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
             if k not in FACTORS:
                 raise config_error(f"[{tbl}] unknown factor {k!r}; known: {', '.join(FACTORS)}")
             if source not in FACTORS[k][2]:
-                raise config_error(f"[{tbl}] factor {k!r} applies to source {FACTORS[k][2][0]!r} only (this study: {source!r})")
+                raise config_error(
+                    f"[{tbl}] factor {k!r} applies to source {FACTORS[k][2][0]!r} only (this study: {source!r})"
+                )
     for k, v in raw.get("base", {}).items():
         base[k] = _check_level(k, v)
     factors = {}
@@ -182,12 +209,25 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
             if any(v != "rolling-twist" for v in levels):
                 raise config_error(f"{k}: the hand source generates rolling-with-twist motions only")
     elif raw.get("hand"):
-        raise config_error("[hand] is only used with source = \"hand\"")
+        raise config_error('[hand] is only used with source = "hand"')
     return StudyConfig(
-        name=str(st.get("name", os.path.splitext(os.path.basename(path))[0] or "study")), source=source,
-        grasps=pos_int("grasps", 1024), chunk=pos_int("chunk", 1024), seed=int(st.get("seed", 0)), dtype=dtype,
-        max_iter=pos_int("max_iter", 20), n_starts=pos_int("n_starts", 32), success_mm=float(success), base=base,
-        factors=factors, hand_model=hand_model, hand_tips=tips, hand_keyframe=keyframe, hand_object=obj, solver=solver, path=path,
+        name=str(st.get("name", os.path.splitext(os.path.basename(path))[0] or "study")),
+        source=source,
+        grasps=pos_int("grasps", 1024),
+        chunk=pos_int("chunk", 1024),
+        seed=int(st.get("seed", 0)),
+        dtype=dtype,
+        max_iter=pos_int("max_iter", 20),
+        n_starts=pos_int("n_starts", 32),
+        success_mm=float(success),
+        base=base,
+        factors=factors,
+        hand_model=hand_model,
+        hand_tips=tips,
+        hand_keyframe=keyframe,
+        hand_object=obj,
+        solver=solver,
+        path=path,
     )
 
 

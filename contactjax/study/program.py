@@ -18,7 +18,11 @@ def static_key(cell):
 def traced(cell, dtype):
     import jax.numpy as jnp
 
-    return {k: jnp.asarray(0.0 if v == "global" else v, dtype) for k, v in cell.items() if FACTORS[k][1] in ("float", "init")}
+    return {
+        k: jnp.asarray(0.0 if v == "global" else v, dtype)
+        for k, v in cell.items()
+        if FACTORS[k][1] in ("float", "init")
+    }
 
 
 def _tip_set(shape, n, r):
@@ -34,7 +38,8 @@ def _tip_set(shape, n, r):
 class Program:
     """The program of one static configuration: f(params, indices (b,)) -> dict of (b, ...)
     per-grasp arrays.  Data flow: per grasp (vmapped) draw the grasp and make its measurements;
-    the whole batch identified at once (:func:`contactjax.identify`); per grasp (vmapped) the errors against the truth."""
+    the whole batch identified at once (:func:`contactjax.identify`); per grasp (vmapped) the errors against the
+    truth."""
 
     def __init__(self, cfg: StudyConfig, cell: dict, hand=None, setup=None, s0=None):
         self.cfg, self.cell, self.hand, self.setup, self.s0 = cfg, cell, hand, setup, s0
@@ -46,7 +51,9 @@ class Program:
         tips = self._tips(prm)
         sol = self._identify(tips, meas["poses"], meas["twists"], meas.get("init"))
         pe, ne = jax.vmap(lambda sl, st: contact_errors(tips, sl, st))(sol, meas["s_true"])
-        return dict(point_err=pe, normal_err=ne, status=sol.status, iterations=sol.iterations, infeasible=meas["infeasible"])
+        return dict(
+            point_err=pe, normal_err=ne, status=sol.status, iterations=sol.iterations, infeasible=meas["infeasible"]
+        )
 
     def _tips(self, prm):
         if self.cfg.source == "synth":
@@ -61,8 +68,17 @@ class Program:
         contact = get_model(self.cell["contact_assumed"]).free
         # the runner chunks already; the kernel keeps its cache-sized blocks
         solver, chunk = ("auto", -1) if self.cfg.solver == "batch" else ("vmap", None)
-        return identify(tips, poses, twists, contact, init, max_iter=self.cfg.max_iter, n_starts=self.cfg.n_starts,
-                        solver=solver, chunk=chunk)
+        return identify(
+            tips,
+            poses,
+            twists,
+            contact,
+            init,
+            max_iter=self.cfg.max_iter,
+            n_starts=self.cfg.n_starts,
+            solver=solver,
+            chunk=chunk,
+        )
 
     def _measure(self, prm, idx):
         import jax
@@ -93,9 +109,18 @@ class Program:
         dtype = prm["omega"].dtype
         tips = self._tips(prm)
         k1, k2 = jax.random.split(key)
-        g = random_grasp(k1, tips, c["m"], c["contact_true"], object_radius=prm["object_radius"],
-                         omega_scale=prm["omega"], v_scale=prm["speed"], twist_noise=prm["twist_noise"],
-                         pose_noise=(prm["pose_noise_rad"], prm["pose_noise_m"]), dtype=dtype)
+        g = random_grasp(
+            k1,
+            tips,
+            c["m"],
+            c["contact_true"],
+            object_radius=prm["object_radius"],
+            omega_scale=prm["omega"],
+            v_scale=prm["speed"],
+            twist_noise=prm["twist_noise"],
+            pose_noise=(prm["pose_noise_rad"], prm["pose_noise_m"]),
+            dtype=dtype,
+        )
         return self._out(tips, g.poses, g.twists, g.true_point_local, prm, k2, jax.numpy.zeros((), bool))
 
     def _hand(self, prm, key):

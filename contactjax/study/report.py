@@ -27,9 +27,14 @@ def summarize(res: dict, success_mm: float) -> dict:
         return float(np.percentile(x, q)) if x.size else float("nan")
 
     return dict(
-        point_err_median_mm=pct(fin, 50), point_err_p90_mm=pct(fin, 90), normal_err_median_deg=pct(nfin, 50),
-        normal_err_p90_deg=pct(nfin, 90), success_rate=float(ok.mean()), converged_rate=float((st == Status.CONVERGED).mean()),
-        mean_iterations=float(np.mean(res["iterations"])), infeasible=int(np.sum(res["infeasible"])),
+        point_err_median_mm=pct(fin, 50),
+        point_err_p90_mm=pct(fin, 90),
+        normal_err_median_deg=pct(nfin, 50),
+        normal_err_p90_deg=pct(nfin, 90),
+        success_rate=float(ok.mean()),
+        converged_rate=float((st == Status.CONVERGED).mean()),
+        mean_iterations=float(np.mean(res["iterations"])),
+        infeasible=int(np.sum(res["infeasible"])),
     )
 
 
@@ -69,7 +74,7 @@ def plots(rows, cfg: StudyConfig, out_dir: str) -> list[str]:
         g = others[0] if others else None
         lv, num = xs_of(f)
         fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-        for glevel in (cfg.factors[g] if g else [None]):
+        for glevel in cfg.factors[g] if g else [None]:
             sel = [r for r in rows if g is None or r[g] == glevel]
             med = [np.median([r["point_err_median_mm"] for r in sel if r[f] == v]) for v in lv]
             p90 = [np.median([r["point_err_p90_mm"] for r in sel if r[f] == v]) for v in lv]

@@ -54,7 +54,9 @@ class Runner:
         self.hand = self.setup = self.s0 = None
         if cfg.source == "hand":
             try:
-                self.hand, self.setup, self.s0 = load_hand_grasp(cfg.hand_model, cfg.hand_tips, cfg.hand_keyframe, cfg.hand_object)
+                self.hand, self.setup, self.s0 = load_hand_grasp(
+                    cfg.hand_model, cfg.hand_tips, cfg.hand_keyframe, cfg.hand_object
+                )
             except ValueError as e:
                 raise config_error(f"[hand] {e}") from None
 
@@ -74,11 +76,21 @@ class Runner:
         if key not in self._progs:
             prog = Program(self.cfg, cell, self.hand, self.setup, self.s0)
             try:  # the solver's scan carries start replicated and become per-device: skip the check
-                sm = shard_map(prog, mesh=self.mesh, in_specs=(PartitionSpec(), PartitionSpec("grasps")),
-                               out_specs=PartitionSpec("grasps"), check_vma=False)
+                sm = shard_map(
+                    prog,
+                    mesh=self.mesh,
+                    in_specs=(PartitionSpec(), PartitionSpec("grasps")),
+                    out_specs=PartitionSpec("grasps"),
+                    check_vma=False,
+                )
             except TypeError:  # older jax: check_rep
-                sm = shard_map(prog, mesh=self.mesh, in_specs=(PartitionSpec(), PartitionSpec("grasps")),
-                               out_specs=PartitionSpec("grasps"), check_rep=False)
+                sm = shard_map(
+                    prog,
+                    mesh=self.mesh,
+                    in_specs=(PartitionSpec(), PartitionSpec("grasps")),
+                    out_specs=PartitionSpec("grasps"),
+                    check_rep=False,
+                )
             self._progs[key] = jax.jit(sm)
         return self._progs[key]
 
@@ -132,17 +144,28 @@ def run_study(cfg: StudyConfig, out_dir: str, devices=None, progress=None, log=p
             if runner is None:
                 runner = Runner(cfg, devices)
             t0 = time.time()
-            res = runner.run_cell(cell, on_chunk=None if progress is None else
-                                  (lambda d, b, ci=ci, label=label: progress(ci * cfg.grasps + d, total, label)))
+            res = runner.run_cell(
+                cell,
+                on_chunk=None
+                if progress is None
+                else (lambda d, b, ci=ci, label=label: progress(ci * cfg.grasps + d, total, label)),
+            )
             secs = time.time() - t0
-            save_npz(path, dict(res, seconds=np.asarray(secs), cell=np.asarray(json.dumps(cell, default=str))), name="OUT")
+            save_npz(
+                path, dict(res, seconds=np.asarray(secs), cell=np.asarray(json.dumps(cell, default=str))), name="OUT"
+            )
             resumed = False
         if resumed:
             log(f"  {label}: loaded from {os.path.relpath(path, out_dir)} (resumed)")
             if progress is not None:
                 progress((ci + 1) * cfg.grasps, total, label + " (resumed)")
-        row = {"cell": h, **{k: cell[k] for k in cfg.factors}, "grasps": cfg.grasps, **summarize(res, cfg.success_mm),
-               "seconds": secs}
+        row = {
+            "cell": h,
+            **{k: cell[k] for k in cfg.factors},
+            "grasps": cfg.grasps,
+            **summarize(res, cfg.success_mm),
+            "seconds": secs,
+        }
         rows.append(row)
         write_csv(rows, os.path.join(out_dir, "results.csv"), cfg)
     return rows
