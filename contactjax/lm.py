@@ -30,7 +30,7 @@ import jax.numpy as jnp
 
 from .linalg import back_substitution, cholesky, forward_substitution
 
-__all__ = ["LMConfig", "Linearization", "LMState", "decision", "damped_step", "minimize"]
+__all__ = ["LMConfig", "Linearization", "LMState", "decision", "damped_step", "marquardt_diagonal", "minimize"]
 
 
 class LMConfig(NamedTuple):
@@ -128,24 +128,33 @@ def _unrolled_solve(M, b):
     return jnp.stack(back_substitution(L, forward_substitution(L, [b[j] for j in range(k)])))
 
 
-def damped_step(cfg: LMConfig, lin: Linearization, lam, scale, solve=None):
+def damped_step(cfg: LMConfig, lin: Linearization, lam, scale, solve=None, damped_solve=None):
     """The bounded Levenberg-Marquardt step ``(delta (k, *batch), step (*batch))``.
 
     Solves ``(A + lam D) delta = -g`` with Marquardt's scaling D (see :class:`LMConfig`), then
     shrinks delta so that no component exceeds ``max_step * scale_j``; ``step`` is the largest
     ``|delta_j| / scale_j``.  scale: (k,) per-unknown step scale (``inf``: unbounded and not part
     of the xtol test).  solve: ``(M, b) -> x`` for M (k, k, *batch); default: unrolled Cholesky.
+    damped_solve: ``(A, g, lam) -> delta`` for a structured A (any pytree, e.g. the block-tridiagonal
+    system of :mod:`contactjax.smooth`); it applies the damping itself (``marquardt_diagonal``).
     """
     A, g = lin.A, lin.g
     k = g.shape[0]
     extra = (1,) * (g.ndim - 1)
-    D = jnp.stack([A[j, j] for j in range(k)])  # (k, *batch)
-    Dm = jnp.maximum(D, jnp.max(D, axis=0) * cfg.diag_floor + jnp.finfo(g.dtype).tiny)
-    M = A + jnp.eye(k, dtype=g.dtype).reshape((k, k) + extra) * (lam * Dm)[None]
-    delta = (solve or _unrolled_solve)(M, -g)
+    if damped_solve is not None:
+        delta = damped_solve(A, g, lam)
+    else:
+        D = jnp.stack([A[j, j] for j in range(k)])  # (k, *batch)
+        M = A + jnp.eye(k, dtype=g.dtype).reshape((k, k) + extra) * (lam * marquardt_diagonal(cfg, D))[None]
+        delta = (solve or _unrolled_solve)(M, -g)
     sc = jnp.asarray(scale, g.dtype).reshape((k,) + extra)
     delta = delta / jnp.maximum(1.0, jnp.max(jnp.abs(delta) / (cfg.max_step * sc), axis=0))
     return delta, jnp.max(jnp.abs(delta) / sc, axis=0)
+
+
+def marquardt_diagonal(cfg: LMConfig, D, axis=0):
+    """Marquardt's scaling D_j = max(A_jj, diag_floor * max_j A_jj + tiny) of the diagonal D."""
+    return jnp.maximum(D, jnp.max(D, axis=axis, keepdims=True) * cfg.diag_floor + jnp.finfo(D.dtype).tiny)
 
 
 def _where(c, x, y):
@@ -164,6 +173,7 @@ def minimize(
     lam0=None,
     evaluate: Callable[[Any], jax.Array] | None = None,
     solve=None,
+    damped_solve=None,
     loop: str = "scan",
 ) -> LMState:
     """Minimize a sum of squares from ``x0`` by at most ``cfg.max_iter`` damped Gauss-Newton steps.
@@ -180,7 +190,8 @@ def minimize(
       evaluate: ``x -> cost``; if given, each step linearizes at the current point and only
         evaluates the trial's cost (no start step; ``lin`` of the result is at the point the last
         step was taken from).  Default: trial linearization (module docstring).
-      solve: the damped system's solver (see :func:`damped_step`).
+      solve, damped_solve: the damped system's solver (see :func:`damped_step`); a structured A
+        (``damped_solve``) needs ``evaluate``.
       loop: ``"scan"`` (fixed count with masks; use under vmap) or ``"while"`` (stops when every
         member is done; per-member results equal the scan's).
     Returns:
@@ -191,6 +202,8 @@ def minimize(
         out = linearize(x)
         return out._replace(cost=jnp.where(jnp.isfinite(out.cost), out.cost, jnp.inf))
 
+    if damped_solve is not None and evaluate is None:
+        raise ValueError("damped_solve: a structured Gauss-Newton matrix needs evaluate= (classic mode)")
     template = jax.eval_shape(lin_at, x0)
     dtype = template.cost.dtype
     eps = jnp.finfo(dtype).eps
@@ -213,7 +226,7 @@ def minimize(
     def step(s: LMState) -> LMState:
         first = s.iters < 0
         lin = s.lin if evaluate is None else lin_at(s.x)
-        delta, size = damped_step(cfg, lin, s.lam, scale, solve)
+        delta, size = damped_step(cfg, lin, s.lam, scale, solve, damped_solve)
         trial = retract(s.x, delta)
         if evaluate is None:
             trial = _where(first, s.x, trial)

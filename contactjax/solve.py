@@ -7,12 +7,16 @@ whole surfaces (L has local minima, fig. 7).
 
 Two computational paths, one problem and one result:
 
-* one grasp (``poses`` (m, n, 4, 4)), or a batch under the caller's ``jax.vmap``: residual
-  Jacobians by forward-mode autodiff (2n unknowns), a fixed number of iterations with a convergence
-  mask (a vmapped while loop would run as long as its slowest member);
+* one grasp (``poses`` (m, n, 4, 4)), or a batch under the caller's ``jax.vmap``: a fixed number
+  of iterations with a convergence mask (a vmapped while loop would run as long as its slowest
+  member);
 * a batch given with leading axes (``poses`` (..., m, n, 4, 4)): for rolling with twist the
-  structure-of-arrays kernel of :mod:`contactjax.batch` (analytic Jacobian, batch last), else a
-  vmap of the per-grasp path; cache-sized blocks one after another.
+  structure-of-arrays kernel of :mod:`contactjax.batch` (batch last, a while loop that stops when
+  every grasp is done), else a vmap of the per-grasp path; cache-sized blocks one after another.
+
+Both linearize the closed form (rolling with twist) by the same analytic variable-projection
+system (:func:`contactjax.closed.system`; exact gradient, Kaufman's Gauss-Newton matrix, which
+equals J^T J where the residual vanishes) and the generic projection by forward-mode autodiff.
 
 Derivatives of the Solution with respect to poses, twists and surface parameters come from the
 implicit function theorem at the solution (:func:`_ift_delta`), not from the iterations, on both
@@ -64,9 +68,25 @@ def _resolve_method(model, method):
 
 
 def _linearize(model, method, tips, meas):
-    """``anchors -> lm.Linearization`` at delta = 0 by forward-mode autodiff (aux: deficient)."""
+    """``anchors -> lm.Linearization`` at delta = 0 (aux: deficient).
+
+    The closed form (rolling with twist) is linearized analytically by the structure-of-arrays
+    kernel with a batch of one (:func:`contactjax.batch.linearize`: exact gradient, Kaufman's
+    variable-projection Gauss-Newton matrix), the same code the batch path runs; forward-mode
+    autodiff of the closed residual measured 2x slower (benchmarks/RESULTS.md).  The generic
+    projection is linearized by forward-mode autodiff (2n directions).
+    """
     n = len(tips)
     dtype = meas.d.dtype
+    if method == "closed":
+        data = soa.soa(jax.tree_util.tree_map(lambda x: x[None], meas))  # batch of one, last axis
+        one = soa.linearize(tips, data, default_rcond_tol(dtype))
+
+        def lin(anchors):
+            out = one(tuple(a[..., None] for a in anchors))
+            return jax.tree_util.tree_map(lambda x: x[..., 0], out)
+
+        return lin
 
     def lin(anchors):
         def f(dflat):
@@ -219,7 +239,7 @@ def _sliding_side(cfg: _Config, tips, meas, poses0, state: lm.LMState) -> lm.LMS
 
 
 def _solve_one(cfg: _Config, tips, poses, twists, init, length_scale) -> Solution:
-    """One grasp, per-grasp code (autodiff linearization)."""
+    """One grasp, per-grasp code (vmap-able)."""
     n = poses.shape[1]
     finite, poses_c, twists_c, meas = _prepare(tips, poses, twists, length_scale)
     nd_tips, nd_meas = jax.lax.stop_gradient((tips, meas))
@@ -352,10 +372,9 @@ def identify(
         tolerance.  Defaults depend on the dtype.
       solver: for a batch: ``"auto"`` (the structure-of-arrays kernel where it applies: rolling with
         twist and the closed form; else ``"vmap"``), ``"batch"`` (that kernel, or a ValueError) or
-        ``"vmap"`` (a vmap of the per-grasp code).  The results agree to rounding at a
-        well-determined minimum; the kernel's covariance uses Kaufman's variable-projection
-        Gauss-Newton matrix, equal to J^T J where the residual vanishes, O(residual) apart
-        elsewhere.  Ignored for one grasp.
+        ``"vmap"`` (a vmap of the per-grasp code).  Both run the same linearization and LM rules
+        and agree to rounding (an LM at a tolerance knife-edge may take another iteration).
+        Ignored for one grasp.
       chunk: grasps per block for a batch (blocks run one after another); ``None``: one block;
         default: on the CPU 4096 for the kernel (4096 // n_starts with init=None), 256 for vmap;
         one block on accelerators.

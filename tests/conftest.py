@@ -33,6 +33,7 @@ def _fast_codegen_flag():
 _fast_codegen_flag()
 
 import jax  # noqa: E402
+import pytest  # noqa: E402
 
 from contactjax.runtime import pin_to_one_core  # noqa: E402
 
@@ -74,3 +75,13 @@ def pytest_configure(config):
         pin_to_one_core(0)  # a plain (non-xdist) run
     # else: the xdist controller runs no tests; pinning it would pin the workers it spawns
     _compilation_cache(config)
+
+
+@pytest.fixture(scope="session")
+def demo():
+    """The paper's section-5 run (simulator + batched observer, one noise seed): shared by the
+    tests marked ``xdist_group("observer")`` (test_reproduce, test_observer, the track CLI test),
+    which one worker runs, so it is computed and compiled once."""
+    from contactjax import reproduce
+
+    return reproduce.run(noise_seeds=1)

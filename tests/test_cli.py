@@ -1,4 +1,6 @@
-"""`contactjax identify` end to end on exact logs made through MuJoCo C, and its bad-input errors."""
+"""The command line: `contactjax identify` end to end on exact logs made through MuJoCo C and its bad-input
+errors; `track` on a simulated log; one-line errors of `study` and `design`.  (The studies and designs
+themselves run through the CLI in test_study.py / test_design.py.)"""
 
 import os
 
@@ -213,3 +215,63 @@ def test_simulate_then_identify_the_log(tmp_path, capsys):
     assert rc == 2 and "--grasp 5" in capsys.readouterr().err
     rc = main(["simulate", "--engine", "bullet", "--scene", DLR, "--tips", DLR_TIPS, "--out", str(tmp_path / "x.npz")])
     assert rc == 2 and "--engine must be kinematic or mjx" in capsys.readouterr().err
+
+
+# --- every other command's argument errors and outputs ------------------------------------------
+
+
+@pytest.mark.xdist_group("observer")  # the session's demo run (conftest)
+def test_track_cli(demo, tmp_path, capsys):
+    """`contactjax track` on a simulated log writes per-step estimates (leading axis T) with the
+    identify arrays; bad arguments give one line and exit status 2."""
+    sim = demo["paper"]["sim"]
+    log = tmp_path / "log.npz"
+    np.savez(log, qpos=sim["qpos"], qvel=sim["qvel"], time=sim["time"], true_point_local=sim["true_point_local"])
+    init = ",".join(f"{x:.6f}" for x in demo["paper"]["u0"].ravel())
+    out = tmp_path / "track.npz"
+    assert main(["track", DLR, str(log), "--tips", DLR_TIPS, f"--init={init}", "--out", str(out)]) == 0
+    r = np.load(out)
+    T = sim["qpos"].shape[0]
+    for k in ("u", "point", "point_local", "normal", "status", "cost", "point_cov", "object_twist", "curvature"):
+        assert r[k].shape[0] == T, k
+    assert np.max(np.linalg.norm(r["point_local"][-1] - sim["true_point_local"][-1], axis=-1)) < 2e-4
+    assert "error vs log's truth" in capsys.readouterr().out
+    for extra, match in [
+        (["--init", "1,2,3"], "--init"),
+        (["--iterations", "0"], "--iterations"),
+        (["--dt", "-1"], "--dt"),
+        (["--meas-std", "0"], "--meas-std"),
+        (["--init-window", "100000"], "--init-window"),
+    ]:
+        capsys.readouterr()
+        rc = main(["track", DLR, str(log), "--tips", DLR_TIPS, "--out", str(tmp_path / "x.npz"), *extra])
+        err = capsys.readouterr().err
+        assert rc == 2 and match in err and len(err.strip().splitlines()) == 1, (extra, err)
+    assert not (tmp_path / "x.npz").exists()
+
+
+def test_cli_bad_config_is_one_line(tmp_path, capsys):
+    p = tmp_path / "bad.toml"
+    p.write_text("[factors]\nm = [3, 'many']\n")
+    assert main(["study", str(p), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "m = 'many'" in err
+    p.write_text("[factors\n")
+    assert main(["study", str(p)]) == 2
+    assert "not valid TOML" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "extra, needle",
+    [
+        (["--m", "1"], "--m"),
+        (["--joint-speed", "0"], "--joint-speed"),
+        (["--criterion", "e"], "--criterion"),
+        (["--keyframe", "nope"], "keyframe"),
+        (["--max-joint-speed", "0.1"], "--max-joint-speed"),
+    ],
+)
+def test_design_cli_bad_arguments(tmp_path, capsys, extra, needle):
+    assert main(["design", "--scene", DLR, "--tips", DLR_TIPS, "--out", str(tmp_path / "d.npz"), *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and needle in err

@@ -14,7 +14,7 @@ import pytest
 from contactjax import closed
 
 
-def _inputs(seed, m=5, n=3, exact=False):
+def _inputs(seed, m=5, n=3, exact=False, noise=0.0):
     """Random contact points p (n, 3, m), twists V (n, 6, m), chart columns G (n, 2, 3, m)."""
     rng = np.random.default_rng(seed)
     p = 0.03 * rng.normal(size=(n, 3, m))
@@ -26,6 +26,7 @@ def _inputs(seed, m=5, n=3, exact=False):
             om = V[i, 3:] - V[0, 3:]
             d = p[i] - p[0]
             V[i, :3] = V[0, :3] + np.cross(w0, d, axis=0) - np.cross(om, p[i], axis=0)
+    V = V + noise * rng.normal(size=V.shape) * np.abs(V).mean(axis=(0, 2))[None, :, None]
     return jnp.asarray(p), jnp.asarray(V), jnp.asarray(G)
 
 
@@ -52,7 +53,7 @@ def _flat_residual(p, V, G, ell, tol):
 @pytest.mark.parametrize("exact", [True, False])
 def test_system_matches_autodiff(exact):
     seed = int(np.random.default_rng().integers(1 << 30))
-    p, V, G = _inputs(seed, exact=exact)
+    p, V, G = _inputs(seed, exact=True, noise=0.0 if exact else 0.02)
     ell, tol = 0.03, 1e-10
     P, Vt, Gt = _tuples(p, V, G)
     cost, g, A, deficient, _, _ = jax.jit(lambda P, Vt, Gt: closed.system(P, Gt, Vt, ell, tol))(P, Vt, Gt)
@@ -72,8 +73,8 @@ def test_system_matches_autodiff(exact):
     if exact:  # Kaufman's matrix is the exact J^T J where the residual vanishes
         assert float(cost) < 1e-25
         assert gap < 1e-9, gap
-    else:  # O(residual) apart, never O(1)
-        assert gap < 0.5, gap
+    else:  # 2 % noise on exact data: O(residual) apart (a wrong term would be O(1) off)
+        assert gap < 0.05, gap  # seen: 1e-4 to 7e-3 over 40 seeds
 
 
 def test_given_w_and_collinear_contacts():

@@ -81,19 +81,3 @@ def test_design_cli_beats_random_motions(tmp_path, capsys):
         assert np.abs(z["qvel"][:, 12:]).max() == 0.0
     assert os.path.isfile(str(tmp_path / "d_report.png"))
     assert "median error ratio" in text
-
-
-@pytest.mark.parametrize(
-    "extra, needle",
-    [
-        (["--m", "1"], "--m"),
-        (["--joint-speed", "0"], "--joint-speed"),
-        (["--criterion", "e"], "--criterion"),
-        (["--keyframe", "nope"], "keyframe"),
-        (["--max-joint-speed", "0.1"], "--max-joint-speed"),
-    ],
-)
-def test_design_cli_bad_arguments(tmp_path, capsys, extra, needle):
-    assert main(["design", "--scene", SCENE, "--tips", TIPS, "--out", str(tmp_path / "d.npz"), *extra]) == 2
-    err = capsys.readouterr().err.strip()
-    assert "\n" not in err and needle in err

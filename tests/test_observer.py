@@ -1,6 +1,7 @@
-"""The online observer (sec. 4) on exact rolling data from the kinematic simulator: the demo's
-reproduction (convergence from the paper's 33 deg start, tracking through rolling), NaN samples,
-the rolling prediction against the simulator, and `contactjax track`."""
+"""The online observer (sec. 4) on exact rolling data from the kinematic simulator (the session's demo
+run, conftest): NaN samples, the rolling prediction against the simulator, collinear contacts,
+float32/float64 cycles at the truth.  The reproduction itself: test_reproduce.py; `contactjax
+track`: test_cli.py."""
 
 import os
 
@@ -10,7 +11,6 @@ import numpy as np
 import pytest
 
 from contactjax import reproduce
-from contactjax.cli import main
 from contactjax.observer import ObserverWeights, observer_init, observer_step, rolling_displacement
 from contactjax.residual import closed_residual_given_w
 from contactjax.solve import Status
@@ -28,47 +28,13 @@ def wrap_deg(x):
     return np.degrees(np.angle(np.exp(1j * x)))
 
 
-@pytest.fixture(scope="module")
-def res():
-    return reproduce.run(noise_seeds=1)
-
-
-def test_reproduction_converges_and_tracks_rolling(res, tmp_path):
-    """The paper's scenario, noise-free: from finger 2's latitude 16 deg off (33 deg), every
-    parameter of every finger ends within 1 deg (the issue's target; the paper: 5-7 and ~20 deg)
-    while the contacts roll over 10-30 deg of latitude on the tips."""
-    sim, err = res["paper"]["sim"], res["paper"]["err"]
-    lat = np.degrees(sim["true_u"][:, :, 1])
-    assert np.all(lat.max(0) - lat.min(0) > 5.0)  # the contacts really move: tracking is tested
-    assert abs(err[0, 1, 1] - (33.0 - lat[0, 1])) < 1e-6  # the offset start
-    assert np.max(np.abs(err[-1])) < 1.0
-    assert np.max(np.abs(err[-400:])) < 1.0  # ... and stays there through the last 10 s of rolling
-    assert np.max(res["paper"]["point_err"][-400:]) < 2e-4  # m
-    # the object's curvature (a 30 mm sphere: 33.3 1/m) was never given; it is learned
-    kappa = res["paper"]["est"].curvature[-1]
-    assert np.all(np.abs(kappa - 1 / 0.03) < 6.0)
-    # the table and the figures are produced
-    text = reproduce.table(res)
-    assert "latitude error at 30 s" in text and "typical" in text
-    paths = reproduce.figures(res, str(tmp_path))
-    assert [os.path.basename(p) for p in paths] == ["fig7_landscape.png", "fig8_latitude.png", "fig9_error.png"]
-    assert all(os.path.getsize(p) > 10_000 for p in paths)
-    # fig. 7: a single sample's L nearly vanishes next to the truth (exact data; the grid point
-    # nearest to it, in the column through the true longitude) and is 10^4 times larger elsewhere
-    ls = res["landscape"]
-    for j in range(4):
-        col = ls["L"][j][:, ls["lon"].shape[1] // 2]
-        near = np.argmin(np.abs(ls["lat"] - ls["truth"][j, 1]))
-        assert col[near - 1 : near + 2].min() < 1e-4 * ls["L"][j].max()
-
-
-def test_rolling_prediction_matches_the_simulator(res):
+def test_rolling_prediction_matches_the_simulator(demo):
     """Montana's rolling kinematics with the true curvature predict the simulator's contact
     displacement on each tip over one 25 ms sample to first order in dt."""
     from contactjax.hands import Hand
 
     hand = Hand.from_mjcf(DLR, TIPS)
-    sim, P, V = res["paper"]["sim"], res["poses"], res["twists"]
+    sim, P, V = demo["paper"]["sim"], demo["poses"], demo["twists"]
     worst = 0.0
     for k in (60, 200, 470, 800, 1000):
         Vo = sim["object_twist"][k]
@@ -84,26 +50,26 @@ def test_rolling_prediction_matches_the_simulator(res):
     assert worst < 0.05
 
 
-def test_nan_samples_hold_the_estimate_and_recover(res):
+def test_nan_samples_hold_the_estimate_and_recover(demo):
     """Samples with NaN poses or twists (and a NaN first sample) are skipped: no NaN anywhere,
     status NONFINITE_INPUT, the previous estimate repeated; the observer still converges."""
     from contactjax.hands import Hand
 
     hand = Hand.from_mjcf(DLR, TIPS)
-    sim = res["paper"]["sim"]
-    P, V = res["poses"].copy(), res["twists"].copy()
+    sim = demo["paper"]["sim"]
+    P, V = demo["poses"].copy(), demo["twists"].copy()
     bad = [0, 300, 301, 302, 650]
     P[[0, 300, 650]] = np.nan
     V[[301, 302]] = np.inf
-    u0 = res["paper"]["u0"]
+    u0 = demo["paper"]["u0"]
     # through the demo's compiled batch program (4 logs: this one and 3 clean copies)
     B = 4
-    Pb = np.concatenate([P[None], np.repeat(res["poses"][None], B - 1, 0)])
-    Vb = np.concatenate([V[None], np.repeat(res["twists"][None], B - 1, 0)])
+    Pb = np.concatenate([P[None], np.repeat(demo["poses"][None], B - 1, 0)])
+    Vb = np.concatenate([V[None], np.repeat(demo["twists"][None], B - 1, 0)])
     out = reproduce.batched_observer(hand.surfaces)(Pb, Vb, np.repeat(u0[None], B, 0))
     est = jax.tree_util.tree_map(lambda a: np.asarray(a)[0], out)
     clean = jax.tree_util.tree_map(lambda a: np.asarray(a)[1], out)
-    np.testing.assert_array_equal(clean.u, res["paper"]["est"].u)  # the batch members are independent
+    np.testing.assert_array_equal(clean.u, demo["paper"]["est"].u)  # the batch members are independent
     for name, x in est._asdict().items():
         if name != "u_cov":
             assert np.all(np.isfinite(x)), name
@@ -112,35 +78,6 @@ def test_nan_samples_hold_the_estimate_and_recover(res):
     for k in (300, 301, 302, 650):
         np.testing.assert_array_equal(est.u[k], est.u[k - 1])
     assert np.max(np.abs(wrap_deg(est.u[-1] - sim["true_u"][-1]))) < 1.0
-
-
-def test_track_cli(res, tmp_path, capsys):
-    """`contactjax track` on a simulated log writes per-step estimates (leading axis T) with the
-    identify arrays; bad arguments give one line and exit status 2."""
-    sim = res["paper"]["sim"]
-    log = tmp_path / "log.npz"
-    np.savez(log, qpos=sim["qpos"], qvel=sim["qvel"], time=sim["time"], true_point_local=sim["true_point_local"])
-    init = ",".join(f"{x:.6f}" for x in res["paper"]["u0"].ravel())
-    out = tmp_path / "track.npz"
-    assert main(["track", DLR, str(log), "--tips", TIPS, f"--init={init}", "--out", str(out)]) == 0
-    r = np.load(out)
-    T = sim["qpos"].shape[0]
-    for k in ("u", "point", "point_local", "normal", "status", "cost", "point_cov", "object_twist", "curvature"):
-        assert r[k].shape[0] == T, k
-    assert np.max(np.linalg.norm(r["point_local"][-1] - sim["true_point_local"][-1], axis=-1)) < 2e-4
-    assert "error vs log's truth" in capsys.readouterr().out
-    for extra, match in [
-        (["--init", "1,2,3"], "--init"),
-        (["--iterations", "0"], "--iterations"),
-        (["--dt", "-1"], "--dt"),
-        (["--meas-std", "0"], "--meas-std"),
-        (["--init-window", "100000"], "--init-window"),
-    ]:
-        capsys.readouterr()
-        rc = main(["track", DLR, str(log), "--tips", TIPS, "--out", str(tmp_path / "x.npz"), *extra])
-        err = capsys.readouterr().err
-        assert rc == 2 and match in err and len(err.strip().splitlines()) == 1, (extra, err)
-    assert not (tmp_path / "x.npz").exists()
 
 
 def test_collinear_contacts_are_flagged():
@@ -154,16 +91,16 @@ def test_collinear_contacts_are_flagged():
 
 
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
-def test_observer_step_float32_at_the_truth(res, dtype):
+def test_observer_step_float32_at_the_truth(demo, dtype):
     """A cycle started at the truth (contacts and w) on exact data stays there, and the state
     and estimate keep the requested dtype."""
     from contactjax.hands import Hand
 
     hand = Hand.from_mjcf(DLR, TIPS)
-    sim = res["paper"]["sim"]
+    sim = demo["paper"]["sim"]
     k = 470
-    P, V = jnp.asarray(res["poses"][k], dtype), jnp.asarray(res["twists"][k], dtype)
-    w0 = sim["object_twist"][k, 3:] - res["twists"][k, 0, 3:]  # the true relative angular velocity
+    P, V = jnp.asarray(demo["poses"][k], dtype), jnp.asarray(demo["twists"][k], dtype)
+    w0 = sim["object_twist"][k, 3:] - demo["twists"][k, 0, 3:]  # the true relative angular velocity
     st = observer_init(hand.surfaces, jnp.asarray(sim["true_u"][k], dtype), P, ObserverWeights(init_std=1e-4), w0=w0)
     st2, est = jax.jit(lambda s, p, v: observer_step(hand.surfaces, s, p, v, 0.025))(st, P, V)
     assert est.point.dtype == dtype and st2.P.dtype == dtype

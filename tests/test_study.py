@@ -57,17 +57,6 @@ def test_bad_config_names_the_key(raw, needle):
     assert needle in str(e.value)
 
 
-def test_cli_bad_config_is_one_line(tmp_path, capsys):
-    p = tmp_path / "bad.toml"
-    p.write_text("[factors]\nm = [3, 'many']\n")
-    assert main(["study", str(p), "--out", str(tmp_path / "o")]) == 2
-    err = capsys.readouterr().err.strip()
-    assert "\n" not in err and "m = 'many'" in err
-    p.write_text("[factors\n")
-    assert main(["study", str(p)]) == 2
-    assert "not valid TOML" in capsys.readouterr().err
-
-
 def test_cells_are_the_full_factorial():
     cfg = study.parse_config({"base": {"m": 7}, "factors": {"twist_noise": [0.0, 0.1], "fingers": [3, 4, 5]}})
     cs = study.cells(cfg)

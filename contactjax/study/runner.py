@@ -75,22 +75,13 @@ class Runner:
         key = static_key(cell)
         if key not in self._progs:
             prog = Program(self.cfg, cell, self.hand, self.setup, self.s0)
+            kw = dict(
+                mesh=self.mesh, in_specs=(PartitionSpec(), PartitionSpec("grasps")), out_specs=PartitionSpec("grasps")
+            )
             try:  # the solver's scan carries start replicated and become per-device: skip the check
-                sm = shard_map(
-                    prog,
-                    mesh=self.mesh,
-                    in_specs=(PartitionSpec(), PartitionSpec("grasps")),
-                    out_specs=PartitionSpec("grasps"),
-                    check_vma=False,
-                )
+                sm = shard_map(prog, **kw, check_vma=False)
             except TypeError:  # older jax: check_rep
-                sm = shard_map(
-                    prog,
-                    mesh=self.mesh,
-                    in_specs=(PartitionSpec(), PartitionSpec("grasps")),
-                    out_specs=PartitionSpec("grasps"),
-                    check_rep=False,
-                )
+                sm = shard_map(prog, **kw, check_rep=False)
             self._progs[key] = jax.jit(sm)
         return self._progs[key]
 
