@@ -199,6 +199,82 @@ def cmd_track(args):
     return 0
 
 
+def cmd_smooth(args):
+    dtype = _dtype(args)
+    _start(x64=dtype == "float64")
+    import numpy as np
+
+    from .hands import Hand
+    from .io import load_log, save_npz
+    from .logs import smooth_log, status_names
+    from .smooth import SmootherWeights
+
+    _out_file(args.out)
+    for name in ("qvel_std", "meas_std", "process_std", "curvature_std"):
+        v = getattr(args, name)
+        if v is not None and not (np.isfinite(v) and v >= 0):
+            raise CLIError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
+    if args.object_curvature is not None and not np.isfinite(args.object_curvature):
+        raise CLIError(f"--object-curvature must be a finite number, got {args.object_curvature}")
+    hand = Hand.from_mjcf(args.model, args.tips)
+    log = load_log(args.log, hand.nq, hand.nv, grasp=args.grasp)
+    T, n = log["qpos"].shape[0], hand.n
+    kw = {k: getattr(args, k) for k in ("meas_std", "process_std", "curvature_std") if getattr(args, k) is not None}
+    if args.object_curvature is not None:
+        kw["object_curvature"] = args.object_curvature
+    print(
+        f"contactjax smooth: {n} tips ({', '.join(hand.tip_names)}), {T} samples, qvel noise {args.qvel_std:g} rad/s, "
+        f"{dtype}"
+    )
+    t0 = time.time()
+    try:
+        est = smooth_log(
+            hand,
+            log["qpos"],
+            log["qvel"],
+            log.get("time"),
+            qvel_std=args.qvel_std,
+            dt=args.dt,
+            weights=SmootherWeights(**kw),
+            dtype=dtype,
+            max_iter=args.iterations,
+        )
+    except ValueError as e:
+        raise _library_error(
+            e,
+            {
+                "qvel_std": "--qvel-std",
+                "dt": "--dt",
+                "max_iter": "--iterations",
+                "times": "the log's time",
+                "poses": "the log",
+            },
+        ) from None
+    print(
+        f"  initial trajectory (windowed global identify + observer) and smoother: {time.time() - t0:.1f} s "
+        f"(compilation included)"
+    )
+    out = dict(
+        est._asdict(), tips=np.asarray(hand.tip_names), contact=np.asarray("rolling-twist"), status_names=status_names()
+    )
+    if "time" in log:
+        out["time"] = log["time"]
+    save_npz(args.out, out)
+    sd = np.sqrt(np.maximum(np.trace(est.point_cov, axis1=-2, axis2=-1), 0.0)) * 1e3  # (T, n) mm
+    print(f"  status {status_names()[int(est.status)]}, {int(est.iterations)} iterations, cost {float(est.cost):.3e}")
+    true = log.get("true_point_local")
+    for i, name in enumerate(hand.tip_names):
+        line = (
+            f"    {name:<14} median 1-sigma {np.median(sd[:, i]):.3f} mm, last curvature {est.curvature[-1, i]:.1f} 1/m"
+        )
+        if true is not None and np.shape(true) == (T, n, 3):
+            err = np.linalg.norm(est.point_local[:, i] - true[:, i], axis=-1) * 1e3
+            line += f"  (error vs log's truth: median {np.median(err):.3f} mm, max {err.max():.3f} mm)"
+        print(line)
+    print(f"wrote {args.out}")
+    return 0
+
+
 def cmd_identify(args):
     dtype = _dtype(args)
     _start(x64=dtype == "float64")
@@ -649,6 +725,28 @@ def build_parser():
         "--grasp", type=int, default=None, help="grasp index of a batched log (from contactjax simulate --grasps)"
     )
     tr.set_defaults(func=cmd_track)
+
+    so = sub.add_parser(
+        "smooth", help="whole-log smoother: the MAP contact trajectory of a rolling log, no guess needed"
+    )
+    so.add_argument("model", metavar="MODEL.xml", help="MJCF model of the hand (and scene)")
+    so.add_argument("log", metavar="LOG.npz", help="joint log: qpos (T, nq), qvel (T, nv), optional time (T,)")
+    so.add_argument("--tips", required=True, help="comma-separated fingertip geom names")
+    so.add_argument("--out", required=True, metavar="OUT.npz")
+    so.add_argument("--qvel-std", type=float, default=2e-3, help="joint-velocity noise (rad/s; default 2e-3)")
+    so.add_argument(
+        "--meas-std", type=float, default=None, help="data-term floor (rad/s, weighted twist; default 1e-5)"
+    )
+    so.add_argument("--process-std", type=float, default=None, help="contact random walk (m/sqrt(s); default 2e-4)")
+    so.add_argument("--object-curvature", type=float, default=None, help="prior object curvature (1/m; default 0)")
+    so.add_argument("--curvature-std", type=float, default=None, help="its prior std (1/m; default 50)")
+    so.add_argument("--iterations", type=int, default=30, help="Levenberg-Marquardt iterations (default 30)")
+    so.add_argument(
+        "--dt", type=float, default=0.025, help="sample interval when the log has no time (default 0.025 s)"
+    )
+    so.add_argument("--dtype", default="float64")
+    so.add_argument("--grasp", type=int, default=None, help="grasp index of a batched log")
+    so.set_defaults(func=cmd_smooth)
 
     i = sub.add_parser("identify", help="contact points of a hand's fingertips from a joint log (qpos, qvel)")
     i.add_argument("model", metavar="MODEL.xml", help="MJCF model of the hand (and scene)")

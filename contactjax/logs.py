@@ -18,7 +18,7 @@ from .contact import get_model
 from .solution import Solution, Status
 from .solve import identify, min_samples
 
-__all__ = ["LogIdentification", "identify_log", "track_log", "status_names"]
+__all__ = ["LogIdentification", "identify_log", "track_log", "smooth_log", "status_names"]
 
 
 def status_names() -> np.ndarray:
@@ -176,3 +176,52 @@ def track_log(
         iterations=iterations,
     )
     return jax.tree_util.tree_map(np.asarray, est), u0, how
+
+
+def smooth_log(
+    hand,
+    qpos,
+    qvel,
+    time=None,
+    *,
+    qvel_std: float = 2e-3,
+    dt: float = 0.025,
+    weights=None,
+    dtype="float64",
+    max_iter: int = 30,
+):
+    """The whole-log smoother (:func:`contactjax.smooth.smooth`) on a joint log.
+
+    Args:
+      hand: :class:`contactjax.hands.Hand`.  qpos (T, nq), qvel (T, nv), time: optional (T,) (s).
+      qvel_std: rad/s, joint-velocity noise; mapped to fingertip-twist covariances through the
+        hand's Jacobians at every logged configuration (:func:`contactjax.smooth.twist_covariance`).
+        Joint-angle noise moves the contacts by about a link length times its std (micrometres for
+        encoders) and is left to the floor ``weights.meas_std``.
+      weights: :class:`contactjax.smooth.SmootherWeights`.  No initial guess is needed.
+    Returns:
+      :class:`contactjax.smooth.Smoothed` (NumPy).  Raises ValueError naming the argument.
+    """
+    from .smooth import smooth, twist_covariance
+
+    if not (np.isfinite(qvel_std) and qvel_std >= 0):
+        raise ValueError(f"qvel_std: expected a finite number >= 0, got {qvel_std}")
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt: expected a positive number of seconds, got {dt}")
+    if int(max_iter) < 1:
+        raise ValueError(f"max_iter: expected a positive integer, got {max_iter}")
+    dt_ = jnp.dtype(dtype)
+    qpos, qvel = jnp.asarray(qpos, dt_), jnp.asarray(qvel, dt_)
+    poses, twists = hand.log_kinematics(qpos, qvel)
+    cov = twist_covariance(hand, qpos, qvel_std) if qvel_std > 0 else None
+    out = smooth(
+        hand.surfaces,
+        poses,
+        twists,
+        None if time is None else jnp.asarray(time, dt_),
+        dt=dt,
+        weights=weights,
+        twist_cov=cov,
+        max_iter=max_iter,
+    )
+    return jax.tree_util.tree_map(np.asarray, out)

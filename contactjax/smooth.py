@@ -1,0 +1,628 @@
+"""Whole-log contact estimation: a rolling-contact smoother and its Cramér-Rao bound.
+
+The maximum-a-posteriori trajectory of every tip's contact over a log of rolling manipulation,
+by Levenberg-Marquardt (:func:`contactjax.lm.minimize`) over the whole trajectory.
+
+**Unknowns**, per sample k: the chart coordinates delta_k,i (2 per finger) of each contact about a
+per-sample anchor (re-centred after every accepted step, as in :func:`contactjax.identify`), and
+the object's curvature kappa_k,i at each contact (1/m, scaled by the tip size in the state), a slow
+random walk.  State y_k = [delta_k (2n); kappa_k * size (n)], 3n numbers per sample.
+
+**Residuals**
+
+* data, per sample (eq. 6-8, closed form of :mod:`contactjax.closed`): e_k(delta_k), the
+  rolling-with-twist loop-closure mismatch with the relative angular velocity eliminated exactly,
+  whitened by its covariance Cov(e_k) = E_k Sigma_k E_k^T + meas_std^2 I, E_k = de_k/dV_k the
+  residual's sensitivity to the fingertip twists and Sigma_k their noise covariance (from the
+  joint-velocity noise mapped through the hand's Jacobians, :func:`twist_covariance`; evaluated at
+  the start and held fixed); meas_std a floor for what that leaves out (pose noise, model error);
+* process, between samples k and k+1, per finger: the contact predicted by Montana's rolling
+  kinematics (:func:`contactjax.observer.rolling_displacement`, with the relative angular velocity
+  of the data term's minimizer) minus the contact at k+1, in the tangent plane, over
+  sqrt(process_std^2 dt + (curvature_rel |displacement|)^2): unmodelled slip and shape;
+* curvature: a random walk (curvature_walk sqrt(dt)) and a prior at the first sample.
+
+**Normal equations.**  Each residual touches one sample or two consecutive ones, so the
+Gauss-Newton matrix is block tridiagonal with 3n x 3n blocks; it is solved in O(T) by block
+elimination (``lax.scan`` forward and back: the Rauch-Tung-Striebel form), and the marginal
+covariance of every sample's state comes from the same factorization (backward recursion
+P_k = S_k^-1 + G_k P_k+1 G_k^T, G_k = S_k^-1 C_k).
+
+**No initial guess.**  :func:`initial_trajectory`: the global multi-start :func:`contactjax.identify`
+on windows of the log (one structure-of-arrays batch), the window with the best-determined
+contacts kept, then the observer run forward from it to the end and backward (time reversed)
+to the start.
+
+**The bound** (:func:`bound`): the Fisher information of the same model at the true trajectory
+(the Gauss-Newton matrix there, with the same noise model and the same process and curvature
+priors: a Bayesian Cramér-Rao bound), inverted for the marginal covariance of every sample's
+contact point.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import lm
+from .geometry import cast_surfaces
+from .linalg import cholesky, forward_substitution, small_spd_inverse
+from .observer import rolling_displacement
+from .residual import closed_residual
+from .solution import Status, local_covariances
+from .spatial import matvec, shift_twist
+
+__all__ = ["SmootherWeights", "Smoothed", "smooth", "bound", "initial_trajectory", "twist_covariance"]
+
+
+class SmootherWeights(NamedTuple):
+    """Noise and prior model of the smoother (traced: changing them does not recompile).
+
+    meas_std: () rad/s, floor of the data residual's standard deviation (weighted twist units:
+      linear parts divided by the length scale), for what the twist noise model leaves out.
+    twist_std: () rad/s, isotropic fingertip twist noise used where no ``twist_cov`` is given.
+    process_std: () m/sqrt(s), random walk of the contact on the tip beyond the rolling model.
+    curvature_rel: () relative error of the rolling model's predicted displacement.
+    object_curvature: () 1/m, prior mean of the object's curvature at the contacts (0 = flat).
+    curvature_std: () 1/m, its prior standard deviation at the first sample (default: weak; a
+      prior of 50 1/m about a flat object biased a 33 1/m sphere's contacts by 0.03 mm).
+    curvature_walk: () 1/m/sqrt(s), random walk of the curvature along the log.
+    """
+
+    meas_std: float = 1e-5
+    twist_std: float = 1e-4
+    process_std: float = 2e-4
+    curvature_rel: float = 0.05
+    object_curvature: float = 0.0
+    curvature_std: float = 1000.0
+    curvature_walk: float = 1.0
+
+
+class Smoothed(NamedTuple):
+    """Smoother output, leading axis T (samples).
+
+    u: (T, n, 2), point_local / normal_local (T, n, 3) in the tip frames, point / normal (T, n, 3)
+    in world coordinates, curvature (T, n) object curvature at each contact (1/m), point_cov
+    (T, n, 3, 3) marginal covariance of each contact point (world, m^2), cost () the MAP
+    objective, iterations (), status () a :class:`contactjax.Status` code for the whole log.
+    """
+
+    u: jax.Array
+    point_local: jax.Array
+    normal_local: jax.Array
+    point: jax.Array
+    normal: jax.Array
+    curvature: jax.Array
+    point_cov: jax.Array
+    cost: jax.Array
+    iterations: jax.Array
+    status: jax.Array
+
+
+class _Data(NamedTuple):
+    """The log, centred per sample: R (T, n, 3, 3), d (T, n, 3), V (T, n, 6), omega (T, n, 3)
+    fingertip angular velocities, dt (T-1,), ell (), Linv (T, D, D) whitening of the data residual."""
+
+    R: jax.Array
+    d: jax.Array
+    V: jax.Array
+    omega: jax.Array
+    dt: jax.Array
+    ell: jax.Array
+    Linv: jax.Array
+
+
+def twist_covariance(hand, qpos, qvel_std, dtype=None):
+    """(T, n, 6, 6) covariance of the fingertip twists from independent joint-velocity noise
+    ``qvel_std`` (rad/s, scalar or (nv,)): J_f Sigma_qvel J_f^T with the hand's Jacobians at each
+    logged configuration (MJX; twists are linear in qvel, so the Jacobian is exact)."""
+    dtype = dtype or jnp.asarray(qpos).dtype
+    qpos = jnp.asarray(qpos, dtype)
+    s2 = jnp.broadcast_to(jnp.asarray(qvel_std, dtype) ** 2, (hand.nv,))
+
+    def one(q):
+        J = jax.jacfwd(lambda v: hand.tip_kinematics(q, v)[1])(jnp.zeros((hand.nv,), dtype))  # (n, 6, nv)
+        return jnp.einsum("nav,v,nbv->nab", J, s2, J)
+
+    return jax.lax.map(one, qpos)
+
+
+def _residual_sensitivity(p, V, ell):
+    """de/dV (D, n, 6) of one sample's closed residual (raw, uncentred twists about the centroid)."""
+    return jax.jacfwd(lambda V_: closed_residual(p, V_, ell)[0])(V)
+
+
+def _prepare(tips, poses, twists, times, twist_cov, weights, points0):
+    """Centred data and the data residual's whitening at the start trajectory ``points0`` (T, n, 3)."""
+    T, n = poses.shape[:2]
+    dtype = poses.dtype
+    R, d = poses[..., :3, :3], poses[..., :3, 3]
+    c = jnp.mean(d, axis=1)
+    dl = d - c[:, None]
+    ell = jnp.sqrt(jnp.mean(jnp.sum(dl * dl, -1)))
+    ell = jnp.where(ell > 0, ell, 1.0)
+    V = shift_twist(twists, c[:, None])
+    dt = jnp.diff(times)
+    p0 = matvec(R, points0) + dl
+    E = jax.vmap(lambda p, v: _residual_sensitivity(p, v, ell))(p0, V)  # (T, D, n, 6)
+    Dr = E.shape[1]
+    if twist_cov is None:
+        S = jnp.broadcast_to(jnp.eye(6, dtype=dtype) * weights.twist_std**2, (T, n, 6, 6))
+    else:
+        S = twist_cov
+    # the centring shift is a rigid change of reference point: the covariance about the centroid
+    C = jax.vmap(lambda c_: _shift_matrix(c_))(c)  # (T, 6, 6): V_c = X V
+    Sc = jnp.einsum("kab,knbc,kdc->knad", C, S, C)
+    cov = jnp.einsum("kdna,knab,kenb->kde", E, Sc, E) + weights.meas_std**2 * jnp.eye(Dr, dtype=dtype)
+    Linv = jax.vmap(_chol_inv)(cov)
+    return _Data(R, dl, V, twists[..., 3:], dt, ell, Linv)
+
+
+def _shift_matrix(c):
+    """X (6, 6) with shift_twist(V, c) = X V: [v + w x c; w] = [I, -hat(c); 0, I] V."""
+    dtype = c.dtype
+    z = jnp.zeros((), dtype)
+    hc = jnp.array([[z, -c[2], c[1]], [c[2], z, -c[0]], [-c[1], c[0], z]])
+    top = jnp.concatenate([jnp.eye(3, dtype=dtype), -hc], 1)
+    bot = jnp.concatenate([jnp.zeros((3, 3), dtype), jnp.eye(3, dtype=dtype)], 1)
+    return jnp.concatenate([top, bot], 0)
+
+
+def _chol_inv(A):
+    """L^-1 (lower) of an SPD A = L L^T: whitening r -> L^-1 r (unrolled: vmapped over samples)."""
+    k = A.shape[0]
+    big = jnp.max(jnp.diagonal(A))
+    L, _ = cholesky([[A[i, j] for j in range(k)] for i in range(k)], 1e-12 * big)
+    eye = jnp.eye(k, dtype=A.dtype)
+    return jnp.stack([jnp.stack(forward_substitution(L, [eye[i, j] for i in range(k)])) for j in range(k)], -1)
+
+
+# --- residuals --------------------------------------------------------------------------------------
+
+
+def _points(tips, anchors, delta):
+    """(T, n, 3) contact points in tip frames from anchors (n arrays (T, a)) and delta (T, n, 2)."""
+    return jnp.stack([jax.vmap(t.chart)(a, delta[:, i]) for i, (t, a) in enumerate(zip(tips, anchors))], 1)
+
+
+def _data_residual(tips, data, anchors_k, delta_k, k):
+    """Whitened data residual (D,) of sample k (anchors_k: n anchors, delta_k (n, 2))."""
+    s = jnp.stack([t.chart(a, delta_k[i]) for i, (t, a) in enumerate(zip(tips, anchors_k))])
+    p = matvec(data.R[k], s) + data.d[k]
+    e, _, _ = closed_residual(p, data.V[k], data.ell)
+    return data.Linv[k] @ e
+
+
+def _rolling_half_step(tips, data, y, anchors, k, sign):
+    """Each finger's contact at sample k moved by half a sample interval of Montana's rolling
+    (forward for sign = +1 over dt_k, backward for sign = -1 over dt_{k-1}): (n, 3) tip points."""
+    n = len(tips)
+    dtype = y.dtype
+    delta = y[: 2 * n].reshape(n, 2)
+    size = jnp.stack([t.size() for t in tips]).astype(dtype)
+    kappa = y[2 * n :] / size
+    s = jnp.stack([t.chart(a, delta[i]) for i, (t, a) in enumerate(zip(tips, anchors))])
+    p = matvec(data.R[k], s) + data.d[k]
+    _, _, w = closed_residual(p, data.V[k], data.ell)
+    omega_o = data.omega[k, 0] + w
+    h = 0.5 * sign * (data.dt[k] if sign > 0 else data.dt[k - 1])
+    out, mags = [], []
+    for i, t in enumerate(tips):
+        anchor = t.recenter(anchors[i], delta[i])
+        om = matvec(data.R[k, i].T, omega_o - data.omega[k, i])
+        # the tip's shape operator and tangent basis at the contact vary slowly: held fixed in the
+        # Jacobian (an inexact Gauss-Newton Jacobian; the residual itself is exact), which makes
+        # the linearization several times cheaper
+        disp = rolling_displacement(t, jax.lax.stop_gradient(anchor), om, kappa[i], h)
+        out.append(t.chart(anchor, disp))
+        mags.append(jnp.sqrt(jnp.sum(disp * disp)))
+    return jnp.stack(out), jnp.stack(mags)
+
+
+def _process_residual(tips, data, weights, a_k, y_k, a_k1, y_k1, k):
+    """Rolling between samples k and k+1 (2n,): the two contacts moved half an interval towards each
+    other by Montana's kinematics (the midpoint rule: second-order accurate in dt) must meet; the
+    gap in the tangent plane, over sqrt(process_std^2 dt + (curvature_rel |displacement|)^2)."""
+    dtype = y_k.dtype
+    fwd, m1 = _rolling_half_step(tips, data, y_k, a_k, k, +1)
+    bwd, m2 = _rolling_half_step(tips, data, y_k1, a_k1, k + 1, -1)
+    dt = data.dt[k]
+    out = []
+    for i, t in enumerate(tips):
+        _, F = t.chart_frame(jax.lax.stop_gradient(a_k1[i]), jnp.zeros((2,), dtype))
+        mag = jax.lax.stop_gradient(m1[i] + m2[i])
+        sig = jnp.sqrt(weights.process_std**2 * dt + (weights.curvature_rel * mag) ** 2) + 1e-12
+        out.append(F[:, :2].T @ (bwd[i] - fwd[i]) / sig)
+    return jnp.concatenate(out)
+
+
+def _curvature_terms(tips, data, weights, kappa_scaled):
+    """Residuals of the curvature walk (T-1, n) and prior (n,), linear in the scaled curvature."""
+    size = jnp.stack([t.size() for t in tips]).astype(kappa_scaled.dtype)
+    kap = kappa_scaled / size
+    walk = (kap[1:] - kap[:-1]) / (weights.curvature_walk * jnp.sqrt(data.dt)[:, None] + 1e-12)
+    prior = (kap[0] - weights.object_curvature) / weights.curvature_std
+    return walk, prior
+
+
+class _State(NamedTuple):
+    anchors: tuple  # n arrays (T, a): per-sample chart anchors
+    kappa: jax.Array  # (T, n) scaled curvature kappa * tip size
+
+
+def _split(x_flat, T, n):
+    y = x_flat.reshape(T, 3 * n)
+    return y[:, : 2 * n].reshape(T, n, 2), y[:, 2 * n :]
+
+
+def _cost(tips, data, weights, st: _State, y):
+    """The MAP objective at the state moved by y (T, 3n) (no re-centring: for trial evaluation)."""
+    T, n = st.kappa.shape
+    delta = y[:, : 2 * n].reshape(T, n, 2)
+    kap = st.kappa + y[:, 2 * n :]
+    ks = jnp.arange(T)
+    anc_k = lambda k: tuple(a[k] for a in st.anchors)  # noqa: E731
+    rd = jax.vmap(lambda k: _data_residual(tips, data, anc_k(k), delta[k], k))(ks)
+    yk = jnp.concatenate([delta.reshape(T, 2 * n), kap], 1)
+    rp = jax.vmap(lambda k: _process_residual(tips, data, weights, anc_k(k), yk[k], anc_k(k + 1), yk[k + 1], k))(
+        ks[:-1]
+    )
+    walk, prior = _curvature_terms(tips, data, weights, kap)
+    return jnp.sum(rd * rd) + jnp.sum(rp * rp) + jnp.sum(walk * walk) + jnp.sum(prior * prior)
+
+
+def _linearize(tips, data, weights):
+    """``state -> lm.Linearization`` with A = (D (T, 3n, 3n), C (T-1, 3n, 3n)) block tridiagonal."""
+
+    def lin(st: _State):
+        T, n = st.kappa.shape
+        N = 3 * n
+        dtype = st.kappa.dtype
+        ks = jnp.arange(T)
+        anc_k = lambda k: tuple(a[k] for a in st.anchors)  # noqa: E731
+
+        def data_k(k):
+            f = lambda dl: _data_residual(tips, data, anc_k(k), dl.reshape(n, 2), k)  # noqa: E731
+            r = f(jnp.zeros((2 * n,), dtype))
+            J = jax.jacfwd(f)(jnp.zeros((2 * n,), dtype))
+            return r, J
+
+        rd, Jd = jax.vmap(data_k)(ks)  # (T, D), (T, D, 2n)
+
+        def proc_k(k):
+            yk = jnp.concatenate([jnp.zeros((2 * n,), dtype), st.kappa[k]])
+            yk1 = jnp.concatenate([jnp.zeros((2 * n,), dtype), st.kappa[k + 1]])
+
+            def f(y0, y1):
+                return _process_residual(tips, data, weights, anc_k(k), y0, anc_k(k + 1), y1, k)
+
+            r = f(yk, yk1)
+            Ja, Jb = jax.jacfwd(f, argnums=(0, 1))(yk, yk1)
+            return r, Ja, Jb
+
+        rp, Ja, Jb = jax.vmap(proc_k)(ks[:-1])  # (T-1, 2n), (T-1, 2n, 3n) twice
+        walk, prior = _curvature_terms(tips, data, weights, st.kappa)
+        size = jnp.stack([t.size() for t in tips]).astype(dtype)
+        # curvature residuals are linear in the scaled curvature q = kappa * size
+        cw = 1.0 / ((weights.curvature_walk * jnp.sqrt(data.dt)[:, None] + 1e-12) * size)  # (T-1, n)
+        cp = 1.0 / (weights.curvature_std * size)  # (n,)
+
+        D = jnp.zeros((T, N, N), dtype)
+        D = D.at[:, : 2 * n, : 2 * n].add(jnp.einsum("kri,krj->kij", Jd, Jd))
+        D = D.at[:-1].add(jnp.einsum("kri,krj->kij", Ja, Ja))
+        D = D.at[1:].add(jnp.einsum("kri,krj->kij", Jb, Jb))
+        idx = jnp.arange(2 * n, N)
+        D = D.at[:-1, idx, idx].add(cw**2)
+        D = D.at[1:, idx, idx].add(cw**2)
+        D = D.at[0, idx, idx].add(cp**2)
+        C = jnp.zeros((T - 1, N, N), dtype)
+        C = C.at[:].add(jnp.einsum("kri,krj->kij", Ja, Jb))
+        C = C.at[:, idx, idx].add(-(cw**2))
+
+        g = jnp.zeros((T, N), dtype)
+        g = g.at[:, : 2 * n].add(jnp.einsum("kri,kr->ki", Jd, rd))
+        g = g.at[:-1].add(jnp.einsum("kri,kr->ki", Ja, rp))
+        g = g.at[1:].add(jnp.einsum("kri,kr->ki", Jb, rp))
+        g = g.at[:-1, 2 * n :].add(-walk * cw)
+        g = g.at[1:, 2 * n :].add(walk * cw)
+        g = g.at[0, 2 * n :].add(prior * cp)
+        cost = jnp.sum(rd * rd) + jnp.sum(rp * rp) + jnp.sum(walk * walk) + jnp.sum(prior * prior)
+        return lm.Linearization(cost, g.reshape(-1), (D, C), None)
+
+    return lin
+
+
+def _inverse(A):
+    """A^-1 of a small SPD block: one LAPACK call unbatched, unrolled Cholesky under vmap."""
+    return small_spd_inverse(A, jnp.finfo(A.dtype).eps)[0]
+
+
+def _block_solve(D, C, b):
+    """x with H x = b for the block-tridiagonal H (diagonal blocks D (T, N, N), upper blocks C
+    (T-1, N, N)) by block elimination (forward and back ``lax.scan``: O(T)); also the inverses
+    S_k^-1 (T, N, N) of the eliminated diagonal blocks, for :func:`_marginals`."""
+    S0i = _inverse(D[0])
+    if D.shape[0] == 1:
+        return (S0i @ b[0])[None], S0i[None]
+
+    def fwd(carry, inp):
+        Si_prev, y_prev = carry
+        Dk, Ck_prev, bk = inp
+        G = Si_prev @ Ck_prev  # S_{k-1}^-1 C_{k-1}
+        Si = _inverse(Dk - Ck_prev.T @ G)
+        yk = bk - G.T @ y_prev
+        return (Si, yk), (Si, yk)
+
+    _, (Si, y) = jax.lax.scan(fwd, (S0i, b[0]), (D[1:], C, b[1:]))
+    Si = jnp.concatenate([S0i[None], Si], 0)
+    y = jnp.concatenate([b[0][None], y], 0)
+
+    def bwd(x_next, inp):
+        Sik, yk, Ck = inp
+        xk = Sik @ (yk - Ck @ x_next)
+        return xk, xk
+
+    xT = Si[-1] @ y[-1]
+    _, xs = jax.lax.scan(bwd, xT, (Si[:-1], y[:-1], C), reverse=True)
+    return jnp.concatenate([xs, xT[None]], 0), Si
+
+
+def _marginals(Si, C):
+    """Diagonal blocks P_k (T, N, N) of H^-1 from the eliminated blocks' inverses S_k^-1 and the
+    upper blocks C_k: P_T = S_T^-1, P_k = S_k^-1 + G_k P_k+1 G_k^T with G_k = S_k^-1 C_k."""
+    if Si.shape[0] == 1:
+        return Si
+
+    def bwd(P_next, inp):
+        Sik, Ck = inp
+        G = Sik @ Ck
+        Pk = Sik + G @ P_next @ G.T
+        return Pk, Pk
+
+    _, Ps = jax.lax.scan(bwd, Si[-1], (Si[:-1], C), reverse=True)
+    return jnp.concatenate([Ps, Si[-1][None]], 0)
+
+
+def _damped_block_solve(cfg, T, N):
+    def solve(A, g, lam):
+        D, C = A
+        diag = jnp.diagonal(D, axis1=1, axis2=2).reshape(-1)
+        Dm = lm.marquardt_diagonal(cfg, diag).reshape(T, N)
+        idx = jnp.arange(N)
+        Dd = D.at[:, idx, idx].add(lam * Dm)
+        x, _ = _block_solve(Dd, C, -g.reshape(T, N))
+        return x.reshape(-1)
+
+    return solve
+
+
+def _retract(tips, T, n):
+    def retract(st: _State, delta):
+        dl, dk = _split(delta, T, n)
+        anchors = tuple(jax.vmap(t.recenter)(a, dl[:, i]) for i, (t, a) in enumerate(zip(tips, st.anchors)))
+        return _State(anchors, st.kappa + dk)
+
+    return retract
+
+
+# the start (initial_trajectory) is already close: little damping; xtol 1e-6 tip sizes (~10 nm)
+_LM = lm.LMConfig(max_iter=30, xtol=1e-6, ftol=1e-10, lam0=1e-5)
+
+
+def _describe(tips, st: _State, poses, P):
+    """Smoothed fields at the state, with marginal state covariances P (T, 3n, 3n)."""
+    T, n = st.kappa.shape
+    dtype = st.kappa.dtype
+    s = _points(tips, st.anchors, jnp.zeros((T, n, 2), dtype))
+    z2 = jnp.zeros((2,), dtype)
+    frames = jnp.stack([jax.vmap(lambda a, t=t: t.chart_frame(a, z2)[1])(st.anchors[i]) for i, t in enumerate(tips)], 1)
+    R, d = poses[..., :3, :3], poses[..., :3, 3]
+    u = jnp.stack([jax.vmap(t.to_u)(s[:, i]) for i, t in enumerate(tips)], 1)
+
+    def cov_k(k):
+        return jnp.stack(
+            [
+                local_covariances(
+                    t, st.anchors[i][k], u[k, i], P[k, 2 * i : 2 * i + 2, 2 * i : 2 * i + 2], R[k, i], 1e-9
+                )[0]
+                for i, t in enumerate(tips)
+            ]
+        )
+
+    point_cov = jax.vmap(cov_k)(jnp.arange(T))
+    size = jnp.stack([t.size() for t in tips]).astype(dtype)
+    return dict(
+        u=u,
+        point_local=s,
+        normal_local=frames[..., 2],
+        point=matvec(R, s) + d,
+        normal=jnp.einsum("knij,knj->kni", R, frames[..., 2]),
+        curvature=st.kappa / size,
+        point_cov=point_cov,
+    )
+
+
+def _validate(tips, poses, twists, times, u0):
+    tips = tuple(tips)
+    if poses.ndim != 4 or poses.shape[-2:] != (4, 4):
+        raise ValueError(f"poses: expected shape (T, n, 4, 4), got {poses.shape}")
+    T, n = poses.shape[:2]
+    if twists.shape != (T, n, 6):
+        raise ValueError(f"twists: expected shape {(T, n, 6)}, got {twists.shape}")
+    if len(tips) != n or n < 3:
+        raise ValueError(f"tips: need n >= 3 fingertip surfaces matching the data's {n} fingers, got {len(tips)}")
+    if T < 3:
+        raise ValueError(f"poses: a log of {T} samples is too short to smooth (need at least 3)")
+    if times is not None and np.shape(times) != (T,):
+        raise ValueError(f"times: expected shape ({T},), got {np.shape(times)}")
+    if u0 is not None and np.shape(u0) != (T, n, 2):
+        raise ValueError(f"u0: expected shape ({T}, {n}, 2), got {np.shape(u0)}")
+    return tips, T, n
+
+
+def smooth(
+    tips,
+    poses,
+    twists,
+    times=None,
+    u0=None,
+    *,
+    dt=0.025,
+    weights: SmootherWeights | None = None,
+    twist_cov=None,
+    kappa0=None,
+    max_iter: int = 30,
+) -> Smoothed:
+    """The MAP contact trajectory of a whole log (module docstring).
+
+    Args:
+      tips: n >= 3 fingertip surfaces.  poses: (T, n, 4, 4) fingertip poses.  twists: (T, n, 6)
+        fingertip twists (world convention).  times: optional (T,) sample times (s), else ``dt``.
+      u0: optional (T, n, 2) starting trajectory (global u); default :func:`initial_trajectory`
+        (no guess needed).  kappa0: optional (n,) or (T, n) starting curvature (1/m).
+      weights: :class:`SmootherWeights`.  twist_cov: optional (T, n, 6, 6) fingertip twist noise
+        covariance (:func:`twist_covariance`); default isotropic ``weights.twist_std``.
+      max_iter: Levenberg-Marquardt iterations over the trajectory.
+    Returns:
+      :class:`Smoothed`.  Non-finite samples are not supported yet (ValueError).
+    """
+    weights = SmootherWeights() if weights is None else weights
+    poses = jnp.asarray(poses)
+    dtype = jnp.result_type(poses.dtype, float)
+    poses, twists = poses.astype(dtype), jnp.asarray(twists, dtype)
+    tips, T, n = _validate(tips, poses, twists, times, u0)
+    if not (bool(jnp.all(jnp.isfinite(poses))) and bool(jnp.all(jnp.isfinite(twists)))):
+        raise ValueError("poses/twists: the smoother needs finite samples (drop or interpolate NaN samples first)")
+    times = jnp.arange(T, dtype=dtype) * dt if times is None else jnp.asarray(times, dtype)
+    if not bool(jnp.all(jnp.diff(times) > 0)):
+        raise ValueError("times: sample times must increase strictly")
+    tips = cast_surfaces(tips, dtype)
+    if u0 is None:
+        u0, k0 = initial_trajectory(tips, poses, twists, times)
+        kappa0 = k0 if kappa0 is None else kappa0
+    kappa0 = jnp.full((T, n), weights.object_curvature, dtype) if kappa0 is None else jnp.broadcast_to(kappa0, (T, n))
+    wt = SmootherWeights(*[jnp.asarray(x, dtype) for x in weights])
+    tc = None if twist_cov is None else jnp.asarray(twist_cov, dtype)
+    return _smooth_jit(
+        tips, poses, twists, times, jnp.asarray(u0, dtype), jnp.asarray(kappa0, dtype), wt, tc, int(max_iter)
+    )
+
+
+@partial(jax.jit, static_argnums=(8,))
+def _smooth_jit(tips, poses, twists, times, u0, kappa0, wt, tc, max_iter):
+    T, n = poses.shape[:2]
+    N = 3 * n
+    dtype = poses.dtype
+    anchors = tuple(jax.vmap(t.anchor_from_u)(u0[:, i]) for i, t in enumerate(tips))
+    size = jnp.stack([t.size() for t in tips]).astype(dtype)
+    st0 = _State(anchors, kappa0 * size)
+    pts0 = _points(tips, anchors, jnp.zeros((T, n, 2), dtype))
+    data = _prepare(tips, poses, twists, times, tc, wt, pts0)
+    cfg = _LM._replace(max_iter=max_iter)
+    lin = _linearize(tips, data, wt)
+    scale = jnp.tile(jnp.concatenate([jnp.repeat(size, 2), jnp.full((n,), jnp.inf, dtype)]), T)
+
+    def evaluate(st):
+        return _cost(tips, data, wt, st, jnp.zeros((T, N), dtype))
+
+    res = lm.minimize(
+        cfg,
+        lin,
+        _retract(tips, T, n),
+        st0,
+        scale,
+        evaluate=evaluate,
+        damped_solve=_damped_block_solve(cfg, T, N),
+        loop="while",
+    )
+    st = res.x
+    # marginal covariances from the undamped information of the last linearization (taken where
+    # the last step started: at convergence that step is below xtol; relinearizing here would
+    # compile the linearization a second time)
+    D, C = res.lin.A
+    _, Si = _block_solve(D, C, jnp.zeros((T, N), dtype))
+    out = _describe(tips, st, poses, _marginals(Si, C))
+    status = jnp.where(res.done, Status.CONVERGED, Status.MAX_ITERATIONS).astype(jnp.int32)
+    return Smoothed(**out, cost=evaluate(st), iterations=res.iters, status=status)
+
+
+def bound(
+    tips,
+    poses,
+    twists,
+    true_u,
+    times=None,
+    *,
+    dt=0.025,
+    weights: SmootherWeights | None = None,
+    twist_cov=None,
+    true_curvature=None,
+):
+    """The Cramér-Rao bound of the smoother's model for a log: (T, n, 3, 3) covariance bound of
+    every contact point (world, m^2), the inverse Fisher information of the same residuals at the
+    true trajectory ``true_u`` (T, n, 2) and curvature (n,) or (T, n) (1/m; default the prior mean).
+    poses, twists: the noise-free log; twist_cov / weights: the noise model (as :func:`smooth`).
+    ``sqrt(trace)`` of a sample's bound is the smallest RMS error any unbiased estimator (with the
+    same priors) can reach there."""
+    weights = SmootherWeights() if weights is None else weights
+    poses = jnp.asarray(poses)
+    dtype = jnp.result_type(poses.dtype, float)
+    poses, twists = poses.astype(dtype), jnp.asarray(twists, dtype)
+    tips, T, n = _validate(tips, poses, twists, times, true_u)
+    times = jnp.arange(T, dtype=dtype) * dt if times is None else jnp.asarray(times, dtype)
+    tips = cast_surfaces(tips, dtype)
+    wt = SmootherWeights(*[jnp.asarray(x, dtype) for x in weights])
+    kap = wt.object_curvature if true_curvature is None else true_curvature
+    kap = jnp.broadcast_to(jnp.asarray(kap, dtype), (T, n))
+    tc = None if twist_cov is None else jnp.asarray(twist_cov, dtype)
+    return _bound_jit(tips, poses, twists, times, jnp.asarray(true_u, dtype), kap, wt, tc)
+
+
+@jax.jit
+def _bound_jit(tips, poses, twists, times, true_u, kap, wt, tc):
+    T, n = poses.shape[:2]
+    N = 3 * n
+    dtype = poses.dtype
+    anchors = tuple(jax.vmap(t.anchor_from_u)(true_u[:, i]) for i, t in enumerate(tips))
+    size = jnp.stack([t.size() for t in tips]).astype(dtype)
+    st = _State(anchors, kap * size)
+    pts = _points(tips, anchors, jnp.zeros((T, n, 2), dtype))
+    data = _prepare(tips, poses, twists, times, tc, wt, pts)
+    D, C = _linearize(tips, data, wt)(st).A
+    _, Si = _block_solve(D, C, jnp.zeros((T, N), dtype))
+    return _describe(tips, st, poses, _marginals(Si, C))["point_cov"]
+
+
+def initial_trajectory(tips, poses, twists, times, n_starts: int = 32):
+    """A starting trajectory without any guess: (u0 (T, n, 2), kappa0 (T, n)).
+
+    Windowed identification cannot start a rolling log: on the paper's motion every 1 s window
+    converged, confidently, about 12 mm from the truth (the contact moves within a window, and one
+    twist direction per segment leaves a family of near-minima).  The rolling model over the whole
+    log does discriminate, so: the observer (:func:`contactjax.observer.track`) is run forward over
+    the log from ``n_starts`` joint starts (seeds on the side of each tip that faces the grasp, as
+    the global search of :func:`contactjax.identify`), all side by side; the run whose data
+    mismatch over the second half of the log is smallest is kept (measured on the paper motion:
+    it ended 0.09 mm from the truth, the wrong basins 1-15 mm); then the observer is run backward
+    (time reversed: the same rolling played backwards) from that run's final estimate, which gives
+    every sample a converged estimate."""
+    from .observer import ObserverWeights, track
+    from .solve import _start_anchors
+
+    T, n = poses.shape[:2]
+    starts = _start_anchors(tips, n_starts, poses[0])
+    U = jnp.stack([jax.vmap(t.to_u)(jax.vmap(t.anchor_point)(starts[i])) for i, t in enumerate(tips)], 1)
+    fwd = jax.vmap(lambda u: track(tips, poses, twists, u, times))(U)  # leading axis: starts
+    score = jnp.median(fwd.cost[:, T // 2 :], axis=1)
+    best = jnp.argmin(jnp.where(jnp.isfinite(score), score, jnp.inf))
+    u_end, k_end = fwd.u[best, -1], fwd.curvature[best, -1]
+    # backward: reversed samples, negated twists, mirrored times; the curvature prior starts at
+    # the forward run's estimate
+    w = ObserverWeights(object_curvature=0.0)
+    bwd = track(tips, poses[::-1], -twists[::-1], u_end, -times[::-1], weights=w)
+    del k_end
+    return bwd.u[::-1], bwd.curvature[::-1]
