@@ -75,11 +75,14 @@ def _dtype(args):
     return args.dtype
 
 
-def _out_file(path):
-    """--out: the folder must exist (checked before any computation)."""
-    folder = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(folder):
-        raise CLIError(f"--out: folder does not exist: {folder}")
+def _out_file(path, *inputs):
+    """--out: writable, not a folder, not one of the command's inputs (checked before any computation)."""
+    from .io import check_writable
+
+    try:
+        check_writable(path, "--out", inputs)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
 
 
 def _library_error(e: ValueError, flags: dict):
@@ -132,7 +135,7 @@ def cmd_track(args):
     from .observer import ObserverWeights
     from .solution import Status
 
-    _out_file(args.out)
+    _out_file(args.out, args.log, args.model)
     for name in ("meas_std", "init_std", "process_std", "curvature_std"):
         v = getattr(args, name)
         if v is not None and not (np.isfinite(v) and v >= 0):
@@ -209,7 +212,7 @@ def cmd_smooth(args):
     from .logs import smooth_log, status_names
     from .smooth import SmootherWeights
 
-    _out_file(args.out)
+    _out_file(args.out, args.log, args.model)
     for name in ("qvel_std", "meas_std", "process_std", "curvature_std"):
         v = getattr(args, name)
         if v is not None and not (np.isfinite(v) and v >= 0):
@@ -294,7 +297,7 @@ def cmd_identify(args):
         raise CLIError("--starts must be a positive integer")
     if args.window is not None and args.window < 1:
         raise CLIError("--window must be a positive integer")
-    _out_file(args.out)
+    _out_file(args.out, args.log, args.model)
     hand = Hand.from_mjcf(args.model, args.tips)
     log = load_log(args.log, hand.nq, hand.nv, grasp=args.grasp)
     T, n = log["qpos"].shape[0], hand.n

@@ -11,7 +11,7 @@ import tempfile
 
 import numpy as np
 
-__all__ = ["load_log", "save_npz"]
+__all__ = ["load_log", "save_npz", "check_writable"]
 
 
 def load_log(path, nq: int, nv: int, name: str = "LOG", grasp: int | None = None) -> dict:
@@ -66,14 +66,46 @@ def load_log(path, nq: int, nv: int, name: str = "LOG", grasp: int | None = None
     return data
 
 
+def check_writable(path, name: str = "--out", inputs=()) -> None:
+    """Fail before any computation if ``path`` cannot be written as an output file: its folder
+    missing or read-only, the path a folder, or the path one of the ``inputs`` (which writing the
+    result would replace).  ValueError naming the argument."""
+    full = os.path.abspath(path)
+    folder = os.path.dirname(full)
+    if not os.path.isdir(folder):
+        raise ValueError(f"{name}: folder does not exist: {folder}")
+    if os.path.isdir(full):
+        raise ValueError(f"{name}: {path} is a folder, not a file")
+    for inp in inputs:
+        if inp is None:
+            continue
+        if os.path.exists(full) and os.path.exists(inp):
+            same = os.path.samefile(inp, full)
+        else:
+            same = os.path.abspath(inp) == full
+        if same:
+            raise ValueError(f"{name}: {path} is an input of this command; writing it would replace it")
+    if not os.access(folder, os.W_OK):
+        raise ValueError(f"{name}: cannot write in {folder} (permission denied)")
+
+
 def save_npz(path, arrays: dict, name: str = "--out") -> None:
     """Write ``arrays`` to ``path`` atomically (a temporary file in the same folder, then a
     rename), so that an interrupted or failed run leaves nothing half-written."""
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):
         raise ValueError(f"{name}: folder does not exist: {folder}")
-    fd, tmp = tempfile.mkstemp(suffix=".npz", dir=folder)
+    if os.path.isdir(path):
+        raise ValueError(f"{name}: {path} is a folder, not a file")
     try:
+        fd, tmp = tempfile.mkstemp(suffix=".npz", dir=folder)
+    except OSError as e:
+        raise ValueError(f"{name}: cannot write in {folder} ({e.strerror})") from None
+    try:
+        # mkstemp creates the file 0600; give it the mode an ordinary open() would (umask)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         with os.fdopen(fd, "wb") as f:
             np.savez(f, **arrays)
         os.replace(tmp, path)

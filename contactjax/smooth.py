@@ -476,6 +476,7 @@ def smooth(
     twist_cov=None,
     kappa0=None,
     max_iter: int = 30,
+    candidates: int = 3,
 ) -> Smoothed:
     """The MAP contact trajectory of a whole log (module docstring).
 
@@ -487,6 +488,10 @@ def smooth(
       weights: :class:`SmootherWeights`.  twist_cov: optional (T, n, 6, 6) fingertip twist noise
         covariance (:func:`twist_covariance`); default isotropic ``weights.twist_std``.
       max_iter: Levenberg-Marquardt iterations over the trajectory.
+      candidates: without ``u0``: the best ``candidates`` starts of :func:`initial_trajectory` are
+        each smoothed (side by side) and the lowest MAP cost kept (the objective has local minima
+        under noise: measured on a noisy rich-motion log, the best observer start smoothed to
+        0.63 mm median error, the second best to 0.39 mm, the truth's basin lies at 0.012 mm).
     Returns:
       :class:`Smoothed`.  Non-finite samples are not supported yet (ValueError).
     """
@@ -501,12 +506,18 @@ def smooth(
     if not bool(jnp.all(jnp.diff(times) > 0)):
         raise ValueError("times: sample times must increase strictly")
     tips = cast_surfaces(tips, dtype)
-    if u0 is None:
-        u0, k0 = initial_trajectory(tips, poses, twists, times)
-        kappa0 = k0 if kappa0 is None else kappa0
-    kappa0 = jnp.full((T, n), weights.object_curvature, dtype) if kappa0 is None else jnp.broadcast_to(kappa0, (T, n))
+    if int(candidates) < 1:
+        raise ValueError(f"candidates: expected a positive integer, got {candidates}")
     wt = SmootherWeights(*[jnp.asarray(x, dtype) for x in weights])
     tc = None if twist_cov is None else jnp.asarray(twist_cov, dtype)
+    if u0 is None:
+        U, K = initial_trajectory(tips, poses, twists, times, candidates=int(candidates))  # (C, T, n, ...)
+        if kappa0 is not None:
+            K = jnp.broadcast_to(jnp.asarray(kappa0, dtype), K.shape)
+        runs = jax.vmap(lambda u, k: _smooth_jit(tips, poses, twists, times, u, k, wt, tc, int(max_iter)))(U, K)
+        best = jnp.argmin(jnp.where(jnp.isfinite(runs.cost), runs.cost, jnp.inf))
+        return jax.tree_util.tree_map(lambda x: x[best], runs)
+    kappa0 = jnp.full((T, n), weights.object_curvature, dtype) if kappa0 is None else jnp.broadcast_to(kappa0, (T, n))
     return _smooth_jit(
         tips, poses, twists, times, jnp.asarray(u0, dtype), jnp.asarray(kappa0, dtype), wt, tc, int(max_iter)
     )
@@ -597,20 +608,20 @@ def _bound_jit(tips, poses, twists, times, true_u, kap, wt, tc):
     return _describe(tips, st, poses, _marginals(Si, C))["point_cov"]
 
 
-def initial_trajectory(tips, poses, twists, times, n_starts: int = 32):
-    """A starting trajectory without any guess: (u0 (T, n, 2), kappa0 (T, n)).
+def initial_trajectory(tips, poses, twists, times, n_starts: int = 32, candidates: int = 1):
+    """Starting trajectories without any guess: (u0 (C, T, n, 2), kappa0 (C, T, n)), C = candidates.
 
     Windowed identification cannot start a rolling log: on the paper's motion every 1 s window
     converged, confidently, about 12 mm from the truth (the contact moves within a window, and one
     twist direction per segment leaves a family of near-minima).  The rolling model over the whole
     log does discriminate, so: the observer (:func:`contactjax.observer.track`) is run forward over
     the log from ``n_starts`` joint starts (seeds on the side of each tip that faces the grasp, as
-    the global search of :func:`contactjax.identify`), all side by side; the run whose data
-    mismatch over the second half of the log is smallest is kept (measured on the paper motion:
-    it ended 0.09 mm from the truth, the wrong basins 1-15 mm); then the observer is run backward
-    (time reversed: the same rolling played backwards) from that run's final estimate, which gives
-    every sample a converged estimate."""
-    from .observer import ObserverWeights, track
+    the global search of :func:`contactjax.identify`), all side by side; the ``candidates`` runs
+    whose data mismatch over the second half of the log is smallest are kept (measured on exact
+    paper-motion data: the best ended 0.09 mm from the truth, the wrong basins 1-15 mm); then the
+    observer is run backward (time reversed: the same rolling played backwards) from each kept
+    run's final estimate, which gives every sample a converged estimate."""
+    from .observer import track
     from .solve import _start_anchors
 
     T, n = poses.shape[:2]
@@ -618,11 +629,7 @@ def initial_trajectory(tips, poses, twists, times, n_starts: int = 32):
     U = jnp.stack([jax.vmap(t.to_u)(jax.vmap(t.anchor_point)(starts[i])) for i, t in enumerate(tips)], 1)
     fwd = jax.vmap(lambda u: track(tips, poses, twists, u, times))(U)  # leading axis: starts
     score = jnp.median(fwd.cost[:, T // 2 :], axis=1)
-    best = jnp.argmin(jnp.where(jnp.isfinite(score), score, jnp.inf))
-    u_end, k_end = fwd.u[best, -1], fwd.curvature[best, -1]
-    # backward: reversed samples, negated twists, mirrored times; the curvature prior starts at
-    # the forward run's estimate
-    w = ObserverWeights(object_curvature=0.0)
-    bwd = track(tips, poses[::-1], -twists[::-1], u_end, -times[::-1], weights=w)
-    del k_end
-    return bwd.u[::-1], bwd.curvature[::-1]
+    keep = jnp.argsort(jnp.where(jnp.isfinite(score), score, jnp.inf))[: min(candidates, n_starts)]
+    # backward: reversed samples, negated twists, mirrored times
+    bwd = jax.vmap(lambda u: track(tips, poses[::-1], -twists[::-1], u, -times[::-1]))(fwd.u[keep, -1])
+    return bwd.u[:, ::-1], bwd.curvature[:, ::-1]

@@ -275,3 +275,47 @@ def test_design_cli_bad_arguments(tmp_path, capsys, extra, needle):
     assert main(["design", "--scene", DLR, "--tips", DLR_TIPS, "--out", str(tmp_path / "d.npz"), *extra]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and needle in err
+
+
+@pytest.mark.parametrize(
+    "extra, needle",
+    [
+        (["--qvel-std", "-1"], "--qvel-std"),
+        (["--meas-std", "nan"], "--meas-std"),
+        (["--object-curvature", "inf"], "--object-curvature"),
+        (["--dtype", "float16"], "--dtype"),
+        (["--iterations", "0"], "--iterations"),
+    ],
+)
+def test_smooth_cli_bad_arguments(good_log, tmp_path, capsys, extra, needle):
+    out = tmp_path / "s.npz"
+    assert main(["smooth", DLR, str(good_log), "--tips", DLR_TIPS, "--out", str(out), *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and needle in err, err
+    assert not out.exists()
+
+
+def test_out_is_checked_before_any_work(good_log, tmp_path, capsys):
+    """--out equal to the input log, or a folder, is refused in one line before any computation
+    (the log is left as it was)."""
+    import shutil
+
+    log = tmp_path / "log.npz"
+    shutil.copy(good_log, log)
+    before = log.read_bytes()
+    for out in (str(log), str(tmp_path)):
+        rc = main(["identify", DLR, str(log), "--tips", DLR_TIPS, "--out", out])
+        err = capsys.readouterr().err.strip()
+        assert rc == 2 and "--out" in err and "\n" not in err, err
+    assert log.read_bytes() == before
+
+
+def test_outputs_get_the_umask_mode(tmp_path):
+    from contactjax.io import save_npz
+
+    old = os.umask(0o022)
+    try:
+        save_npz(tmp_path / "a.npz", {"x": np.zeros(2)})
+    finally:
+        os.umask(old)
+    assert (os.stat(tmp_path / "a.npz").st_mode & 0o777) == 0o644

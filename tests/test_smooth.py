@@ -1,0 +1,121 @@
+"""The whole-log smoother (contactjax.smooth): block-tridiagonal algebra against dense linear algebra,
+exact recovery from no initial guess on a rolling log, the data-noise model against a Monte Carlo of
+the residual and the bound against the smoother's own covariance, and bad input."""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from contactjax import smooth as SM
+from contactjax.hands import Hand
+
+pytestmark = pytest.mark.xdist_group("observer")  # the session's demo run (conftest): its rolling log
+
+DLR = os.path.join(os.path.dirname(__file__), "..", "assets", "scenes", "dlr3_sphere.xml")
+TIPS = "f1_tip,f2_tip,f3_tip"
+
+
+def _dense(D, C):
+    T, N = D.shape[:2]
+    H = np.zeros((T * N, T * N))
+    for k in range(T):
+        H[k * N : (k + 1) * N, k * N : (k + 1) * N] = D[k]
+        if k < T - 1:
+            H[k * N : (k + 1) * N, (k + 1) * N : (k + 2) * N] = C[k]
+            H[(k + 1) * N : (k + 2) * N, k * N : (k + 1) * N] = C[k].T
+    return H
+
+
+def test_block_solve_and_marginals_match_dense_algebra():
+    rng = np.random.default_rng()
+    T, N = 7, 5
+    J = rng.normal(size=(T, 3 * N, N)), rng.normal(size=(T - 1, 2 * N, N)), rng.normal(size=(T - 1, 2 * N, N))
+    D = np.einsum("kri,krj->kij", J[0], J[0])
+    D[:-1] += np.einsum("kri,krj->kij", J[1], J[1])
+    D[1:] += np.einsum("kri,krj->kij", J[2], J[2])
+    C = np.einsum("kri,krj->kij", J[1], J[2])
+    b = rng.normal(size=(T, N))
+    x, Si = SM._block_solve(jnp.asarray(D), jnp.asarray(C), jnp.asarray(b))
+    H = _dense(D, C)
+    np.testing.assert_allclose(np.asarray(x).reshape(-1), np.linalg.solve(H, b.reshape(-1)), rtol=1e-9, atol=1e-12)
+    P = np.asarray(SM._marginals(Si, jnp.asarray(C)))
+    Hi = np.linalg.inv(H)
+    for k in range(T):
+        np.testing.assert_allclose(P[k], Hi[k * N : (k + 1) * N, k * N : (k + 1) * N], rtol=1e-8, atol=1e-12)
+
+
+@pytest.fixture(scope="module")
+def rolling(demo):
+    """The demo's 30 s paper-motion log (exact rolling, 1 200 samples) and its truth."""
+    hand = Hand.from_mjcf(DLR, TIPS)
+    sim = demo["paper"]["sim"]
+    P, V = jnp.asarray(demo["poses"]), jnp.asarray(demo["twists"])
+    return hand, P, V, jnp.asarray(sim["time"]), sim["true_point_local"], sim["true_u"]
+
+
+def test_exact_recovery_without_an_initial_guess(rolling):
+    """Exact rolling data, no start given: every contact at every sample to 1e-5 m (the target is
+    0.01 mm; measured 1.5e-7 m), converged; windowed identify and track's default start are about
+    12-15 mm off on this log.  The learned curvature (a 30 mm sphere: 33.3 1/m) within the rolling
+    model's 1 / (100 tip sizes) floor and the spread."""
+    hand, P, V, times, truth, _ = rolling
+    out = SM.smooth(hand.surfaces, P, V, times, candidates=2)
+    err = np.linalg.norm(np.asarray(out.point_local) - truth, axis=-1)
+    assert err.max() < 1e-5, err.max()
+    assert int(out.status) == 0
+    assert np.all(np.isfinite(np.asarray(out.point_cov)))
+    assert np.all(np.abs(np.asarray(out.curvature)[-1] - 1 / 0.03) < 3.0)
+
+
+def test_noise_model_and_bound_are_consistent(rolling):
+    """The data residual's covariance model (twist noise through de/dV) against a Monte Carlo of the
+    residual itself, at the truth; and the bound equals the smoother's own marginal covariance
+    where both linearize at the same trajectory (exact data at the truth)."""
+    from contactjax.residual import closed_residual
+    from contactjax.spatial import matvec, shift_twist
+
+    hand, P, V, times, truth, true_u = rolling
+    sl = slice(280, 340)
+    P, V, times, truth, true_u = P[sl], V[sl], times[sl], truth[sl], jnp.asarray(true_u[sl])
+    std = 2e-4
+    w = SM.SmootherWeights(twist_std=std, object_curvature=1 / 0.03, curvature_std=20.0)
+    wt = SM.SmootherWeights(*[jnp.asarray(x) for x in w])
+    data = SM._prepare(hand.surfaces, P, V, times, None, wt, jnp.asarray(truth))
+    k = 25
+    L = np.asarray(data.Linv[k])
+    model = np.linalg.inv(L.T @ L)
+    R, d = P[k, :, :3, :3], P[k, :, :3, 3]
+    c = d.mean(0)
+    p = matvec(R, jnp.asarray(truth[k])) + d - c
+    noise = std * jax.random.normal(jax.random.PRNGKey(0), (4000,) + V[k].shape, V.dtype)
+    E = np.asarray(jax.vmap(lambda nz: closed_residual(p, shift_twist(V[k] + nz, c[None]), data.ell)[0])(noise))
+    np.testing.assert_allclose(E.std(0), np.sqrt(np.diag(model)), rtol=0.06)
+    crb = np.asarray(SM.bound(hand.surfaces, P, V, true_u, times, weights=w, true_curvature=1 / 0.03))
+    own = SM.smooth(hand.surfaces, P, V, times, true_u, weights=w, kappa0=1 / 0.03, max_iter=1)
+    np.testing.assert_allclose(np.asarray(own.point_cov), crb, rtol=0.2, atol=1e-3 * np.abs(crb).max())
+
+
+@pytest.mark.parametrize(
+    "what, kw, msg",
+    [
+        ("short", dict(T=2), "too short"),
+        ("nan", dict(nan=True), "finite"),
+        ("times", dict(times=np.zeros(10)), "times"),
+        ("tips", dict(ntips=2), "tips"),
+        ("u0", dict(u0=np.zeros((3, 3, 2))), "u0"),
+    ],
+)
+def test_bad_input_is_a_clear_error(what, kw, msg):
+    hand = Hand.from_mjcf(DLR, TIPS)
+    T = kw.get("T", 10)
+    P = np.broadcast_to(np.eye(4), (T, 3, 4, 4)).copy()
+    P[:, :, 0, 3] = np.arange(3) * 0.03
+    V = np.zeros((T, 3, 6))
+    if kw.get("nan"):
+        V[4, 1, 2] = np.nan
+    tips = hand.surfaces[: kw.get("ntips", 3)]
+    with pytest.raises(ValueError, match=msg):
+        SM.smooth(tips, P, V, kw.get("times"), kw.get("u0"))
