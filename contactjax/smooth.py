@@ -69,7 +69,7 @@ class SmootherWeights(NamedTuple):
     curvature_rel: () relative error of the rolling model's predicted displacement.
     object_curvature: () 1/m, prior mean of the object's curvature at the contacts (0 = flat).
     curvature_std: () 1/m, its prior standard deviation at the first sample (default: weak; a
-      prior of 50 1/m about a flat object biased a 33 1/m sphere's contacts by 0.03 mm).
+      strong prior about a flat object biases the contacts: DEVELOPMENT.md hazards).
     curvature_walk: () 1/m/sqrt(s), random walk of the curvature along the log.
     """
 
@@ -216,7 +216,7 @@ def _rolling_half_step(tips, data, y, anchors, k, sign):
         om = matvec(data.R[k, i].T, omega_o - data.omega[k, i])
         # the tip's shape operator and tangent basis at the contact vary slowly: held fixed in the
         # Jacobian (an inexact Gauss-Newton Jacobian; the residual itself is exact), which makes
-        # the linearization several times cheaper
+        # the linearization several times cheaper (DEVELOPMENT.md hazards)
         disp = rolling_displacement(t, jax.lax.stop_gradient(anchor), om, kappa[i], h)
         out.append(t.chart(anchor, disp))
         mags.append(jnp.sqrt(jnp.sum(disp * disp)))
@@ -489,9 +489,9 @@ def smooth(
         covariance (:func:`twist_covariance`); default isotropic ``weights.twist_std``.
       max_iter: Levenberg-Marquardt iterations over the trajectory.
       candidates: without ``u0``: the best ``candidates`` starts of :func:`initial_trajectory` are
-        each smoothed (side by side) and the lowest MAP cost kept (the objective has local minima
-        under noise: measured on a noisy rich-motion log, the best observer start smoothed to
-        0.63 mm median error, the second best to 0.39 mm, the truth's basin lies at 0.012 mm).
+        each smoothed (side by side) and the lowest MAP cost kept: under noise the objective has
+        local minima, and the best observer start is not always in the best basin
+        (docs/smoother.md, DEVELOPMENT.md hazards).
     Returns:
       :class:`Smoothed`.  Non-finite samples are not supported yet (ValueError).
     """
@@ -611,16 +611,15 @@ def _bound_jit(tips, poses, twists, times, true_u, kap, wt, tc):
 def initial_trajectory(tips, poses, twists, times, n_starts: int = 32, candidates: int = 1):
     """Starting trajectories without any guess: (u0 (C, T, n, 2), kappa0 (C, T, n)), C = candidates.
 
-    Windowed identification cannot start a rolling log: on the paper's motion every 1 s window
-    converged, confidently, about 12 mm from the truth (the contact moves within a window, and one
-    twist direction per segment leaves a family of near-minima).  The rolling model over the whole
-    log does discriminate, so: the observer (:func:`contactjax.observer.track`) is run forward over
-    the log from ``n_starts`` joint starts (seeds on the side of each tip that faces the grasp, as
-    the global search of :func:`contactjax.identify`), all side by side; the ``candidates`` runs
-    whose data mismatch over the second half of the log is smallest are kept (measured on exact
-    paper-motion data: the best ended 0.09 mm from the truth, the wrong basins 1-15 mm); then the
-    observer is run backward (time reversed: the same rolling played backwards) from each kept
-    run's final estimate, which gives every sample a converged estimate."""
+    Windowed identification cannot start a rolling log (the contact moves within a window, and
+    one twist direction per segment of the paper's motion leaves a family of near-minima: every
+    window can converge confidently to a wrong point; docs/smoother.md).  The rolling model over the
+    whole log does discriminate, so: the observer (:func:`contactjax.observer.track`) is run forward
+    over the log from ``n_starts`` joint starts (seeds on the side of each tip that faces the grasp,
+    as the global search of :func:`contactjax.identify`), all side by side; the ``candidates`` runs
+    whose data mismatch over the second half of the log is smallest are kept; then the observer is
+    run backward (time reversed: the same rolling played backwards) from each kept run's final
+    estimate, which gives every sample a converged estimate."""
     from .observer import track
     from .solve import _start_anchors
 

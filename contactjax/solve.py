@@ -73,7 +73,8 @@ def _linearize(model, method, tips, meas):
     The closed form (rolling with twist) is linearized analytically by the structure-of-arrays
     kernel with a batch of one (:func:`contactjax.batch.linearize`: exact gradient, Kaufman's
     variable-projection Gauss-Newton matrix), the same code the batch path runs; forward-mode
-    autodiff of the closed residual measured 2x slower (benchmarks/RESULTS.md).  The generic
+    autodiff of the component-wise closed form is much slower (benchmarks/RESULTS.md, "One solver
+    core").  The generic
     projection is linearized by forward-mode autodiff (2n directions).
     """
     n = len(tips)

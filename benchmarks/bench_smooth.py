@@ -1,0 +1,84 @@
+"""The whole-log smoother against the online observer on simulated rolling logs.
+
+    python benchmarks/bench_smooth.py [--motions paper,rich] [--noise none,encoder] [--seconds 30]
+
+For each motion and joint-noise level: an exact rolling log from the kinematic simulator (the
+three-finger hand of assets/scenes/dlr3_sphere.xml, 12 mm tips on a 30 mm sphere, 25 ms samples),
+joint noise added (encoder: qpos 5e-5 rad, qvel 2e-3 rad/s; potentiometer: 5e-4 rad, 1e-2 rad/s),
+then ``contactjax.logs.smooth_log`` (no initial guess) and ``track_log`` (its default start) on the
+same log.  Prints the contact-point error against the simulator's truth (median, p90, max over
+every sample and finger) and wall times (compilation included in the first configuration; the
+smoother's second call on the same log shapes is timed again after compilation).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+NOISE = {"none": (0.0, 0.0), "encoder": (5e-5, 2e-3), "potentiometer": (5e-4, 1e-2)}
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--motions", default="paper,rich")
+    ap.add_argument("--noise", default="none,encoder")
+    ap.add_argument("--seconds", type=float, default=30.0)
+    ap.add_argument("--seed", type=int, default=3)
+    a = ap.parse_args()
+    from contactjax.runtime import pin_to_one_core
+
+    pin_to_one_core(0)
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    jax.config.update("jax_enable_x64", True)
+    from contactjax.hands import Hand
+    from contactjax.logs import smooth_log, track_log
+    from contactjax.sim.kinematic import RollingScene, paper_motion, rich_motion, simulate
+
+    root = os.path.join(os.path.dirname(__file__), "..", "assets")
+    hand = Hand.from_mjcf(os.path.join(root, "scenes", "dlr3_sphere.xml"), "f1_tip,f2_tip,f3_tip")
+    scene = RollingScene.from_hand(hand)
+    sim_fn = jax.jit(lambda q, mo: simulate(scene, q, mo, a.seconds))
+    print(f"# bench_smooth  jax {jax.__version__}  {jax.devices()[0].platform}  {time.strftime('%Y-%m-%d %H:%M')}")
+    head = f"{'motion':<7}{'noise':<14}{'estimator':<10}{'median mm':>11}{'p90 mm':>9}{'max mm':>9}{'wall s':>8}"
+    print(head)
+    timed = False
+    for motion in a.motions.split(","):
+        mo = paper_motion(seed=a.seed) if motion == "paper" else rich_motion(a.seconds, seed=a.seed)
+        sim = jax.tree_util.tree_map(np.asarray, sim_fn(jnp.asarray(hand.model.key_qpos[0]), mo))
+        truth = sim["true_point_local"]
+        for level in a.noise.split(","):
+            qs, vs = NOISE[level]
+            rng = np.random.default_rng(a.seed)
+            qpos = sim["qpos"] + qs * rng.normal(size=sim["qpos"].shape)
+            qvel = sim["qvel"] + vs * rng.normal(size=sim["qvel"].shape)
+            rows = []
+            t0 = time.time()
+            sm = smooth_log(hand, qpos, qvel, sim["time"], qvel_std=max(vs, 1e-4))
+            rows.append(("smooth", sm.point_local, time.time() - t0))
+            if not timed:
+                t0 = time.time()
+                smooth_log(hand, qpos, qvel, sim["time"], qvel_std=max(vs, 1e-4))
+                rows.append(("(again)", sm.point_local, time.time() - t0))
+                timed = True
+            t0 = time.time()
+            try:
+                tr, _, _ = track_log(hand, qpos, qvel, sim["time"])
+                rows.append(("track", tr.point_local, time.time() - t0))
+            except ValueError as e:
+                print(f"  track: {e}")
+            for name, pts, wall in rows:
+                e = np.linalg.norm(pts - truth, axis=-1) * 1e3
+                print(
+                    f"{motion:<7}{level:<14}{name:<10}{np.median(e):>11.4f}{np.percentile(e, 90):>9.4f}"
+                    f"{e.max():>9.4f}{wall:>8.1f}",
+                    flush=True,
+                )
+
+
+if __name__ == "__main__":
+    main()
