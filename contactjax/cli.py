@@ -85,6 +85,16 @@ def _out_file(path, *inputs):
         raise CLIError(str(e)) from None
 
 
+def _non_negative(args, *names):
+    """Each named option, where given, must be a finite number >= 0."""
+    import math
+
+    for name in names:
+        v = getattr(args, name)
+        if v is not None and not (math.isfinite(v) and v >= 0):
+            raise CLIError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
+
+
 def _library_error(e: ValueError, flags: dict):
     """A library ValueError 'name: ...' as a CLI error naming the flag."""
     msg = str(e)
@@ -136,10 +146,7 @@ def cmd_track(args):
     from .solution import Status
 
     _out_file(args.out, args.log, args.model)
-    for name in ("meas_std", "init_std", "process_std", "curvature_std"):
-        v = getattr(args, name)
-        if v is not None and not (np.isfinite(v) and v >= 0):
-            raise CLIError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
+    _non_negative(args, "meas_std", "init_std", "process_std", "curvature_std")
     if args.meas_std is not None and args.meas_std <= 0:
         raise CLIError("--meas-std must be > 0")
     hand = Hand.from_mjcf(args.model, args.tips)
@@ -213,10 +220,7 @@ def cmd_smooth(args):
     from .smooth import SmootherWeights
 
     _out_file(args.out, args.log, args.model)
-    for name in ("qvel_std", "meas_std", "process_std", "curvature_std"):
-        v = getattr(args, name)
-        if v is not None and not (np.isfinite(v) and v >= 0):
-            raise CLIError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
+    _non_negative(args, "qvel_std", "meas_std", "process_std", "curvature_std")
     if args.object_curvature is not None and not np.isfinite(args.object_curvature):
         raise CLIError(f"--object-curvature must be a finite number, got {args.object_curvature}")
     hand = Hand.from_mjcf(args.model, args.tips)
@@ -302,9 +306,9 @@ def cmd_identify(args):
     log = load_log(args.log, hand.nq, hand.nv, grasp=args.grasp)
     T, n = log["qpos"].shape[0], hand.n
     K = T if args.window is None else args.window
+    W = T // K if K else 0
     print(
-        f"contactjax identify: {n} tips ({', '.join(hand.tip_names)}), {T} samples -> {max(T // K, 1)} window(s) of "
-        f"{K}, "
+        f"contactjax identify: {n} tips ({', '.join(hand.tip_names)}), {T} samples -> {W} window(s) of {K}, "
         f"contact {model.name!r}, {dtype}"
     )
     t0 = time.time()
@@ -362,8 +366,16 @@ def cmd_simulate(args):
         raise CLIError(f"--engine must be kinematic or mjx, got {args.engine!r}")
     if args.grasps < 1:
         raise CLIError("--grasps must be a positive integer")
-    if not args.seconds > 0:
-        raise CLIError("--seconds must be positive")
+    import math
+
+    if not (math.isfinite(args.seconds) and args.seconds > 0):
+        raise CLIError(f"--seconds must be a positive finite number, got {args.seconds}")
+    if args.substeps < 1:
+        raise CLIError(f"--substeps must be a positive integer, got {args.substeps}")
+    for name in ("qpos_noise", "qvel_noise"):
+        v = getattr(args, name)
+        if not (math.isfinite(v) and v >= 0):
+            raise CLIError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
     if args.motion not in ("paper", "rich"):
         raise CLIError(f"--motion must be paper or rich, got {args.motion!r}")
     out_dir = os.path.dirname(os.path.abspath(args.out))

@@ -123,12 +123,15 @@ def twist_covariance(hand, qpos, qvel_std, dtype=None):
     dtype = dtype or jnp.asarray(qpos).dtype
     qpos = jnp.asarray(qpos, dtype)
     s2 = jnp.broadcast_to(jnp.asarray(qvel_std, dtype) ** 2, (hand.nv,))
+    key = ("twist_covariance", jnp.dtype(dtype).name)  # one compiled program per hand and dtype
+    if key not in hand._mjx:
 
-    def one(q):
-        J = jax.jacfwd(lambda v: hand.tip_kinematics(q, v)[1])(jnp.zeros((hand.nv,), dtype))  # (n, 6, nv)
-        return jnp.einsum("nav,v,nbv->nab", J, s2, J)
+        def one(q, s2):
+            J = jax.jacfwd(lambda v: hand.tip_kinematics(q, v)[1])(jnp.zeros((hand.nv,), q.dtype))  # (n, 6, nv)
+            return jnp.einsum("nav,v,nbv->nab", J, s2, J)
 
-    return jax.lax.map(one, qpos)
+        hand._mjx[key] = jax.jit(lambda qs, s2: jax.lax.map(lambda q: one(q, s2), qs))
+    return hand._mjx[key](qpos, s2)
 
 
 def _residual_sensitivity(p, V, ell):
@@ -511,28 +514,47 @@ def smooth(
     wt = SmootherWeights(*[jnp.asarray(x, dtype) for x in weights])
     tc = None if twist_cov is None else jnp.asarray(twist_cov, dtype)
     if u0 is None:
-        U, K = initial_trajectory(tips, poses, twists, times, candidates=int(candidates))  # (C, T, n, ...)
-        if kappa0 is not None:
-            K = jnp.broadcast_to(jnp.asarray(kappa0, dtype), K.shape)
-        runs = jax.vmap(lambda u, k: _smooth_jit(tips, poses, twists, times, u, k, wt, tc, int(max_iter)))(U, K)
-        best = jnp.argmin(jnp.where(jnp.isfinite(runs.cost), runs.cost, jnp.inf))
-        return jax.tree_util.tree_map(lambda x: x[best], runs)
+        k0 = None if kappa0 is None else jnp.broadcast_to(jnp.asarray(kappa0, dtype), (T, n))
+        return _smooth_global_jit(tips, poses, twists, times, k0, wt, tc, int(max_iter), int(candidates))
     kappa0 = jnp.full((T, n), weights.object_curvature, dtype) if kappa0 is None else jnp.broadcast_to(kappa0, (T, n))
     return _smooth_jit(
         tips, poses, twists, times, jnp.asarray(u0, dtype), jnp.asarray(kappa0, dtype), wt, tc, int(max_iter)
     )
 
 
+def _setup(tips, poses, twists, times, u, kappa, wt, tc):
+    """(state at the trajectory u (T, n, 2) and curvature kappa (T, n), centred data with the data
+    residual's whitening there, tip sizes (n,))."""
+    T, n = poses.shape[:2]
+    dtype = poses.dtype
+    anchors = tuple(jax.vmap(t.anchor_from_u)(u[:, i]) for i, t in enumerate(tips))
+    size = jnp.stack([t.size() for t in tips]).astype(dtype)
+    pts = _points(tips, anchors, jnp.zeros((T, n, 2), dtype))
+    return _State(anchors, kappa * size), _prepare(tips, poses, twists, times, tc, wt, pts), size
+
+
+@partial(jax.jit, static_argnums=(7, 8))
+def _smooth_global_jit(tips, poses, twists, times, kappa0, wt, tc, max_iter, candidates):
+    """No start given: the candidates of :func:`initial_trajectory`, each smoothed side by side, the
+    lowest MAP cost kept (one compiled program, reused by every call of the same shapes)."""
+    U, K = initial_trajectory(tips, poses, twists, times, candidates=candidates)  # (C, T, n, ...)
+    if kappa0 is not None:
+        K = jnp.broadcast_to(kappa0, K.shape)
+    runs = jax.vmap(lambda u, k: _smooth_body(tips, poses, twists, times, u, k, wt, tc, max_iter))(U, K)
+    best = jnp.argmin(jnp.where(jnp.isfinite(runs.cost), runs.cost, jnp.inf))
+    return jax.tree_util.tree_map(lambda x: x[best], runs)
+
+
 @partial(jax.jit, static_argnums=(8,))
 def _smooth_jit(tips, poses, twists, times, u0, kappa0, wt, tc, max_iter):
+    return _smooth_body(tips, poses, twists, times, u0, kappa0, wt, tc, max_iter)
+
+
+def _smooth_body(tips, poses, twists, times, u0, kappa0, wt, tc, max_iter):
     T, n = poses.shape[:2]
     N = 3 * n
     dtype = poses.dtype
-    anchors = tuple(jax.vmap(t.anchor_from_u)(u0[:, i]) for i, t in enumerate(tips))
-    size = jnp.stack([t.size() for t in tips]).astype(dtype)
-    st0 = _State(anchors, kappa0 * size)
-    pts0 = _points(tips, anchors, jnp.zeros((T, n, 2), dtype))
-    data = _prepare(tips, poses, twists, times, tc, wt, pts0)
+    st0, data, size = _setup(tips, poses, twists, times, u0, kappa0, wt, tc)
     cfg = _LM._replace(max_iter=max_iter)
     lin = _linearize(tips, data, wt)
     scale = jnp.tile(jnp.concatenate([jnp.repeat(size, 2), jnp.full((n,), jnp.inf, dtype)]), T)
@@ -596,15 +618,9 @@ def bound(
 @jax.jit
 def _bound_jit(tips, poses, twists, times, true_u, kap, wt, tc):
     T, n = poses.shape[:2]
-    N = 3 * n
-    dtype = poses.dtype
-    anchors = tuple(jax.vmap(t.anchor_from_u)(true_u[:, i]) for i, t in enumerate(tips))
-    size = jnp.stack([t.size() for t in tips]).astype(dtype)
-    st = _State(anchors, kap * size)
-    pts = _points(tips, anchors, jnp.zeros((T, n, 2), dtype))
-    data = _prepare(tips, poses, twists, times, tc, wt, pts)
+    st, data, _ = _setup(tips, poses, twists, times, true_u, kap, wt, tc)
     D, C = _linearize(tips, data, wt)(st).A
-    _, Si = _block_solve(D, C, jnp.zeros((T, N), dtype))
+    _, Si = _block_solve(D, C, jnp.zeros((T, 3 * n), poses.dtype))
     return _describe(tips, st, poses, _marginals(Si, C))["point_cov"]
 
 

@@ -148,6 +148,9 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
     unknown = set(raw) - {"study", "hand", "base", "factors"}
     if unknown:
         raise config_error(f"unknown table(s) {sorted(unknown)}; expected [study], [hand], [base], [factors]")
+    for tbl in ("study", "hand", "base", "factors"):
+        if tbl in raw and not isinstance(raw[tbl], dict):
+            raise config_error(f"{tbl} = {raw[tbl]!r}: must be a table ([{tbl}])")
     st = dict(raw.get("study", {}))
     known = {"name", "source", "grasps", "chunk", "seed", "dtype", "max_iter", "n_starts", "success_mm", "solver"}
     if set(st) - known:
@@ -197,6 +200,17 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
         if "model" not in h or "tips" not in h:
             raise config_error("[hand] needs model (MJCF path, relative to the config file) and tips (geom names)")
         hand_model = h["model"]
+        if not isinstance(hand_model, str):
+            raise config_error(f"[hand] model = {hand_model!r}: must be a path (a string)")
+        if not (
+            isinstance(h["tips"], str) or (isinstance(h["tips"], list) and all(isinstance(t, str) for t in h["tips"]))
+        ):
+            raise config_error(
+                f"[hand] tips = {h['tips']!r}: must be geom or body names (a string or a list of strings)"
+            )
+        for k in ("keyframe", "object"):
+            if k in h and not isinstance(h[k], str):
+                raise config_error(f"[hand] {k} = {h[k]!r}: must be a name (a string)")
         if path and not os.path.isabs(hand_model):
             hand_model = os.path.join(os.path.dirname(os.path.abspath(path)), hand_model)
         if not os.path.isfile(hand_model):
