@@ -54,7 +54,7 @@ from .linalg import cholesky, forward_substitution, small_spd_inverse
 from .observer import rolling_displacement
 from .residual import closed_residual
 from .solution import Status, local_covariances
-from .spatial import matvec, shift_twist
+from .spatial import hat, matvec, shift_twist
 
 __all__ = ["SmootherWeights", "Smoothed", "smooth", "bound", "initial_trajectory", "twist_covariance"]
 
@@ -168,9 +168,7 @@ def _prepare(tips, poses, twists, times, twist_cov, weights, points0):
 def _shift_matrix(c):
     """X (6, 6) with shift_twist(V, c) = X V: [v + w x c; w] = [I, -hat(c); 0, I] V."""
     dtype = c.dtype
-    z = jnp.zeros((), dtype)
-    hc = jnp.array([[z, -c[2], c[1]], [c[2], z, -c[0]], [-c[1], c[0], z]])
-    top = jnp.concatenate([jnp.eye(3, dtype=dtype), -hc], 1)
+    top = jnp.concatenate([jnp.eye(3, dtype=dtype), -hat(c)], 1)
     bot = jnp.concatenate([jnp.zeros((3, 3), dtype), jnp.eye(3, dtype=dtype)], 1)
     return jnp.concatenate([top, bot], 0)
 
@@ -262,11 +260,11 @@ def _split(x_flat, T, n):
     return y[:, : 2 * n].reshape(T, n, 2), y[:, 2 * n :]
 
 
-def _cost(tips, data, weights, st: _State, y):
-    """The MAP objective at the state moved by y (T, 3n) (no re-centring: for trial evaluation)."""
+def _cost(tips, data, weights, st: _State):
+    """The MAP objective at the state (its anchors, delta = 0): the trial evaluation."""
     T, n = st.kappa.shape
-    delta = y[:, : 2 * n].reshape(T, n, 2)
-    kap = st.kappa + y[:, 2 * n :]
+    delta = jnp.zeros((T, n, 2), st.kappa.dtype)
+    kap = st.kappa
     ks = jnp.arange(T)
     anc_k = lambda k: tuple(a[k] for a in st.anchors)  # noqa: E731
     rd = jax.vmap(lambda k: _data_residual(tips, data, anc_k(k), delta[k], k))(ks)
@@ -511,6 +509,10 @@ def smooth(
     tips = cast_surfaces(tips, dtype)
     if int(candidates) < 1:
         raise ValueError(f"candidates: expected a positive integer, got {candidates}")
+    if int(max_iter) < 1:
+        raise ValueError(f"max_iter: expected a positive integer, got {max_iter}")
+    if not (np.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt: expected a positive number of seconds, got {dt}")
     wt = SmootherWeights(*[jnp.asarray(x, dtype) for x in weights])
     tc = None if twist_cov is None else jnp.asarray(twist_cov, dtype)
     if u0 is None:
@@ -560,7 +562,7 @@ def _smooth_body(tips, poses, twists, times, u0, kappa0, wt, tc, max_iter):
     scale = jnp.tile(jnp.concatenate([jnp.repeat(size, 2), jnp.full((n,), jnp.inf, dtype)]), T)
 
     def evaluate(st):
-        return _cost(tips, data, wt, st, jnp.zeros((T, N), dtype))
+        return _cost(tips, data, wt, st)
 
     res = lm.minimize(
         cfg,
