@@ -198,9 +198,11 @@ def _data_residual(tips, data, anchors_k, delta_k, k):
     return data.Linv[k] @ e
 
 
-def _rolling_half_step(tips, data, y, anchors, k, sign):
+def _rolling_half_step(tips, data, y, anchors, k, sign, exact=False):
     """Each finger's contact at sample k moved by half a sample interval of Montana's rolling
-    (forward for sign = +1 over dt_k, backward for sign = -1 over dt_{k-1}): (n, 3) tip points."""
+    (forward for sign = +1 over dt_k, backward for sign = -1 over dt_{k-1}): (n, 3) tip points.
+    ``exact``: differentiate the tip's shape operator and tangent basis too (the bound)."""
+    hold = (lambda x: x) if exact else jax.lax.stop_gradient
     n = len(tips)
     dtype = y.dtype
     delta = y[: 2 * n].reshape(n, 2)
@@ -218,23 +220,24 @@ def _rolling_half_step(tips, data, y, anchors, k, sign):
         # the tip's shape operator and tangent basis at the contact vary slowly: held fixed in the
         # Jacobian (an inexact Gauss-Newton Jacobian; the residual itself is exact), which makes
         # the linearization several times cheaper (DEVELOPMENT.md hazards)
-        disp = rolling_displacement(t, jax.lax.stop_gradient(anchor), om, kappa[i], h)
+        disp = rolling_displacement(t, hold(anchor), om, kappa[i], h)
         out.append(t.chart(anchor, disp))
         mags.append(jnp.sqrt(jnp.sum(disp * disp)))
     return jnp.stack(out), jnp.stack(mags)
 
 
-def _process_residual(tips, data, weights, a_k, y_k, a_k1, y_k1, k):
+def _process_residual(tips, data, weights, a_k, y_k, a_k1, y_k1, k, exact=False):
     """Rolling between samples k and k+1 (2n,): the two contacts moved half an interval towards each
     other by Montana's kinematics (the midpoint rule: second-order accurate in dt) must meet; the
     gap in the tangent plane, over sqrt(process_std^2 dt + (curvature_rel |displacement|)^2)."""
     dtype = y_k.dtype
-    fwd, m1 = _rolling_half_step(tips, data, y_k, a_k, k, +1)
-    bwd, m2 = _rolling_half_step(tips, data, y_k1, a_k1, k + 1, -1)
+    hold = (lambda x: x) if exact else jax.lax.stop_gradient
+    fwd, m1 = _rolling_half_step(tips, data, y_k, a_k, k, +1, exact)
+    bwd, m2 = _rolling_half_step(tips, data, y_k1, a_k1, k + 1, -1, exact)
     dt = data.dt[k]
     out = []
     for i, t in enumerate(tips):
-        _, F = t.chart_frame(jax.lax.stop_gradient(a_k1[i]), jnp.zeros((2,), dtype))
+        _, F = t.chart_frame(hold(a_k1[i]), jnp.zeros((2,), dtype))
         mag = jax.lax.stop_gradient(m1[i] + m2[i])
         sig = jnp.sqrt(weights.process_std**2 * dt + (weights.curvature_rel * mag) ** 2) + 1e-12
         out.append(F[:, :2].T @ (bwd[i] - fwd[i]) / sig)
@@ -276,8 +279,9 @@ def _cost(tips, data, weights, st: _State):
     return jnp.sum(rd * rd) + jnp.sum(rp * rp) + jnp.sum(walk * walk) + jnp.sum(prior * prior)
 
 
-def _linearize(tips, data, weights):
-    """``state -> lm.Linearization`` with A = (D (T, 3n, 3n), C (T-1, 3n, 3n)) block tridiagonal."""
+def _linearize(tips, data, weights, exact=False):
+    """``state -> lm.Linearization`` with A = (D (T, 3n, 3n), C (T-1, 3n, 3n)) block tridiagonal.
+    ``exact``: the exact Jacobian of the process residuals (else the tip's shape is held fixed)."""
 
     def lin(st: _State):
         T, n = st.kappa.shape
@@ -299,7 +303,7 @@ def _linearize(tips, data, weights):
             yk1 = jnp.concatenate([jnp.zeros((2 * n,), dtype), st.kappa[k + 1]])
 
             def f(y0, y1):
-                return _process_residual(tips, data, weights, anc_k(k), y0, anc_k(k + 1), y1, k)
+                return _process_residual(tips, data, weights, anc_k(k), y0, anc_k(k + 1), y1, k, exact)
 
             r = f(yk, yk1)
             Ja, Jb = jax.jacfwd(f, argnums=(0, 1))(yk, yk1)
@@ -621,7 +625,7 @@ def bound(
 def _bound_jit(tips, poses, twists, times, true_u, kap, wt, tc):
     T, n = poses.shape[:2]
     st, data, _ = _setup(tips, poses, twists, times, true_u, kap, wt, tc)
-    D, C = _linearize(tips, data, wt)(st).A
+    D, C = _linearize(tips, data, wt, exact=True)(st).A
     _, Si = _block_solve(D, C, jnp.zeros((T, 3 * n), poses.dtype))
     return _describe(tips, st, poses, _marginals(Si, C))["point_cov"]
 

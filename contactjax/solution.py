@@ -17,7 +17,15 @@ from .linalg import spd_inverse
 from .residual import contact_geometry
 from .spatial import matvec
 
-__all__ = ["Status", "Solution", "finish", "local_covariances", "information_inverse"]
+__all__ = [
+    "Status",
+    "Solution",
+    "finish",
+    "local_covariances",
+    "information_inverse",
+    "convexity_violation",
+    "CONVEX_TOL",
+]
 
 
 class Status(enum.IntEnum):
@@ -28,6 +36,13 @@ class Status(enum.IntEnum):
     DEGENERATE = 2  #: J~_c,h rank deficient (e.g. collinear contacts) or too few independent motions
     UNDERDETERMINED = 3  #: Table 1 case 3 for this n and contact model: u cannot be identified
     NONFINITE_INPUT = 4  #: NaN/inf in poses or twists; outputs are NaN
+    INCONSISTENT = 5  #: the contacts cannot all lie on one convex object (a wrong minimum: the back of a tip)
+    NONFINITE_RESULT = 6  #: finite input, but the cost or the solution overflowed the dtype; outputs are NaN
+
+
+#: the contacts' largest convexity violation (:func:`convexity_violation`, a fraction of their
+#: spread) above which a solution is INCONSISTENT and a global-search start is passed over
+CONVEX_TOL = 0.1
 
 
 class Solution(NamedTuple):
@@ -68,6 +83,25 @@ class Solution(NamedTuple):
     cov: jax.Array
     point_cov: jax.Array
     u_cov: jax.Array
+
+
+def convexity_violation(point, normal):
+    """() How far n contacts are from lying on one convex object, for one grasp.
+
+    A convex object lies on the positive side of the tangent plane at each of its contacts: with
+    n_i the outward fingertip normal at contact p_i, (p_j - p_i) . n_i >= 0 for every other contact
+    p_j.  Returns max over pairs of -(p_j - p_i) . n_i, over the contacts' RMS distance from their
+    centroid (0 when consistent).  A minimum on the back of a tip (its normal facing away from the
+    grasp) gives about 1; noise of a few per cent of the grasp size gives a few hundredths.
+
+    Args:
+      point: (n, 3) contact points.  normal: (n, 3) outward fingertip normals (same frame).
+    """
+    gap = jnp.einsum("ik,ijk->ij", normal, point[None, :, :] - point[:, None, :])  # (p_j - p_i) . n_i
+    c = jnp.mean(point, 0)
+    spread = jnp.sqrt(jnp.mean(jnp.sum((point - c) ** 2, -1)))
+    worst = jnp.max(jnp.maximum(-gap, 0.0))
+    return worst / jnp.where(spread > 0, spread, 1.0)
 
 
 def information_inverse(A, ref):
@@ -142,18 +176,23 @@ def finish(
         for i, (t, a) in enumerate(zip(nd_tips, nd_anchors))
     ]
 
+    point, normal = matvec(R0, s) + d0, frame[:, :, 2]
     status = jnp.where(converged, Status.CONVERGED, Status.MAX_ITERATIONS)
+    status = jnp.where(convexity_violation(point, normal) > CONVEX_TOL, Status.INCONSISTENT, status)
     status = jnp.where(jnp.any(deficient) | (rcond < rcond_tol), Status.DEGENERATE, status)
     if underdetermined:
         status = jnp.full_like(status, Status.UNDERDETERMINED)
+    overflow = ~(jnp.isfinite(cost) & jnp.all(jnp.isfinite(s)) & jnp.all(jnp.isfinite(object_twist)))
+    status = jnp.where(overflow, Status.NONFINITE_RESULT, status)
     status = jnp.where(finite, status, Status.NONFINITE_INPUT).astype(jnp.int32)
+    valid = finite & ~overflow
 
     sol = Solution(
         u=u,
         point_local=s,
         normal_local=F[:, :, 2],
-        point=matvec(R0, s) + d0,
-        normal=frame[:, :, 2],
+        point=point,
+        normal=normal,
         frame=frame,
         object_twist=object_twist,
         contact_velocity=object_twist[:, None, :] - twists,
@@ -165,6 +204,6 @@ def finish(
         point_cov=jnp.stack([c[0] for c in covs]),
         u_cov=jnp.stack([c[1] for c in covs]),
     )
-    # never a silent number: every float of a grasp with non-finite input is NaN
-    floats = {k: jnp.where(finite, v, jnp.nan) for k, v in sol._asdict().items() if k not in ("iterations", "status")}
+    # never a silent number: every float of a grasp with non-finite input or result is NaN
+    floats = {k: jnp.where(valid, v, jnp.nan) for k, v in sol._asdict().items() if k not in ("iterations", "status")}
     return sol._replace(**floats)

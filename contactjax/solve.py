@@ -40,7 +40,7 @@ from .contact import MODELS, get_model, solvability
 from .geometry import cast_surfaces
 from .linalg import spd_solve
 from .residual import closed_residual, contact_geometry, object_twist, prepare, residual, residual_dim
-from .solution import Solution, Status, finish
+from .solution import CONVEX_TOL, Solution, Status, convexity_violation, finish
 from .spatial import cross, matvec, safe_normalize
 
 __all__ = ["Status", "Solution", "identify", "min_samples"]
@@ -249,7 +249,8 @@ def _solve_one(cfg: _Config, tips, poses, twists, init, length_scale) -> Solutio
         starts = _start_anchors(nd_tips, cfg.n_starts, jax.lax.stop_gradient(poses_c[0]))
         scfg = cfg.lm._replace(max_iter=cfg.start_iter)
         runs = jax.vmap(lambda anc: _lm(scfg, smodel, smethod, nd_tips, nd_meas, anc))(starts)
-        best = jnp.argmin(runs.lin.cost)
+        viol = jax.vmap(lambda anc: _violation(nd_tips, anc, poses_c[0]))(runs.x)
+        best = _best_start(runs.lin.cost, viol)
         anchors = jax.tree_util.tree_map(lambda a: a[best], runs.x)
         if (smodel, smethod) != (cfg.model, cfg.method):
             anchors = _lm(cfg.lm, smodel, smethod, nd_tips, nd_meas, anchors).x
@@ -279,7 +280,10 @@ def _solve_soa(cfg: _Config, tips, poses, twists, init, length_scale) -> Solutio
         runs = soa.minimize(
             cfg.lm._replace(max_iter=cfg.start_iter), nd_tips, rep, jnp.repeat(floor, S), flat, cfg.rcond_tol
         )
-        best = jnp.argmin(runs.lin.cost.reshape(B, S), axis=1)
+        anc_first = tuple(jnp.moveaxis(a, -1, 0) for a in runs.x)  # (B * S, ...)
+        poses0 = jnp.repeat(jax.lax.stop_gradient(poses_c[:, 0]), S, axis=0)
+        viol = jax.vmap(lambda anc, p0: _violation(nd_tips, anc, p0))(anc_first, poses0)
+        best = jax.vmap(_best_start)(runs.lin.cost.reshape(B, S), viol.reshape(B, S))
         anchors = tuple(a.reshape(a.shape[:-1] + (B, S))[..., jnp.arange(B), best] for a in runs.x)
     else:
         anchors = tuple(_vmap_last_u(t)(init[:, i]) for i, t in enumerate(nd_tips))
@@ -289,6 +293,26 @@ def _solve_soa(cfg: _Config, tips, poses, twists, init, length_scale) -> Solutio
     delta = jax.vmap(lambda t_meas, anc: _ift_delta(cfg.model, cfg.method, tips, t_meas, anc))(meas, state.x)
     per_sample = soa.closed_outputs(nd_tips, state.x, delta, soa.soa(meas), meas.center, cfg.rcond_tol)
     return jax.vmap(lambda *a: _finish(cfg, tips, *a))(poses_c, twists_c, finite, meas, state, delta, per_sample)
+
+
+def _violation(tips, anchors, poses0):
+    """() :func:`contactjax.solution.convexity_violation` of one start's contacts at sample 0."""
+    dtype = poses0.dtype
+    z = jnp.zeros((2,), dtype)
+    frames = [t.chart_frame(a, z) for t, a in zip(tips, anchors)]
+    R, d = poses0[:, :3, :3], poses0[:, :3, 3]
+    s = jnp.stack([f[0] for f in frames])
+    nrm = jnp.stack([f[1][:, 2] for f in frames])
+    return convexity_violation(matvec(R, s) + d, matvec(R, nrm))
+
+
+def _best_start(cost, viol):
+    """Index of the global search's winner among S starts: the lowest cost among the starts whose
+    contacts can lie on one convex object; the lowest cost overall if none can.  Under noise a
+    wrong minimum on the back of the tips can undercut the true one (DEVELOPMENT.md hazards)."""
+    ok = viol <= CONVEX_TOL
+    key = jnp.where(ok & jnp.isfinite(cost), cost, jnp.inf)
+    return jnp.where(jnp.any(ok), jnp.argmin(key), jnp.argmin(cost))
 
 
 def _vmap_last_u(tip):

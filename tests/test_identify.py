@@ -103,7 +103,13 @@ def test_underdetermined_and_degenerate_and_nonfinite():
     sol = f(poses, G.twists)
     np.testing.assert_array_equal(np.delete(np.asarray(sol.point), 2, 0), np.delete(np.asarray(sol0.point), 2, 0))
     st = np.asarray(sol.status)
-    assert st[2] == S.NONFINITE_INPUT and np.isin(np.delete(st, 2), [S.CONVERGED, S.MAX_ITERATIONS]).all()
+    # from the arbitrary start some grasps reach a wrong minimum (15-19 mm off): INCONSISTENT says so
+    assert (
+        st[2] == S.NONFINITE_INPUT and np.isin(np.delete(st, 2), [S.CONVERGED, S.MAX_ITERATIONS, S.INCONSISTENT]).all()
+    )
+    err = np.abs(np.asarray(sol0.point_local - G.true_point_local)).max((-1, -2))
+    ok = np.isin(np.asarray(sol0.status), [S.CONVERGED, S.MAX_ITERATIONS])
+    assert (err[ok] < 1e-6).all() and (err[~ok] > 1e-3).all(), (err, np.asarray(sol0.status))
     assert np.isnan(np.asarray(sol.point[2])).all()
     grad = jax.grad(lambda t: jnp.sum(f(poses, t).point[0]))(G.twists)
     assert np.isfinite(np.asarray(grad)).all()
