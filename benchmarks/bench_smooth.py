@@ -1,14 +1,16 @@
 """The whole-log smoother against the online observer on simulated rolling logs.
 
-    python benchmarks/bench_smooth.py [--motions paper,rich] [--noise none,encoder] [--seconds 30]
+    python benchmarks/bench_smooth.py [--motions paper,rich] [--noise none,encoder] [--seconds 30] [--lag L]
 
 For each motion and joint-noise level: an exact rolling log from the kinematic simulator (the
 three-finger hand of assets/scenes/dlr3_sphere.xml, 12 mm tips on a 30 mm sphere, 25 ms samples),
 joint noise added (encoder: qpos 5e-5 rad, qvel 2e-3 rad/s; potentiometer: 5e-4 rad, 1e-2 rad/s),
 then ``contactjax.logs.smooth_log`` (no initial guess) and ``track_log`` (its default start) on the
-same log.  Prints the contact-point error against the simulator's truth (median, p90, max over
-every sample and finger) and wall times (compilation included in the first configuration; the
-smoother's second call on the same log shapes is timed again after compilation).
+same log (and, with ``--lag``, the online fixed-lag smoother).  Prints the contact-point error
+against the simulator's truth (median, p90, max over every sample and finger), the smoother's
+chi-square (cost / dof: about 1 where the noise model holds) and wall times (compilation included
+in the first configuration; the smoother's second call on the same log shapes is timed again
+after compilation).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ def main():
     ap.add_argument("--noise", default="none,encoder")
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--lag", type=int, default=None, help="also run the fixed-lag smoother with this lag")
     a = ap.parse_args()
     from contactjax.runtime import pin_to_one_core
 
@@ -44,7 +47,10 @@ def main():
     scene = RollingScene.from_hand(hand)
     sim_fn = jax.jit(lambda q, mo: simulate(scene, q, mo, a.seconds))
     print(f"# bench_smooth  jax {jax.__version__}  {jax.devices()[0].platform}  {time.strftime('%Y-%m-%d %H:%M')}")
-    head = f"{'motion':<7}{'noise':<14}{'estimator':<10}{'median mm':>11}{'p90 mm':>9}{'max mm':>9}{'wall s':>8}"
+    head = (
+        f"{'motion':<7}{'noise':<14}{'estimator':<10}{'median mm':>11}{'p90 mm':>9}{'max mm':>9}{'cost/dof':>9}"
+        f"{'wall s':>8}"
+    )
     print(head)
     timed = False
     for motion in a.motions.split(","):
@@ -59,23 +65,28 @@ def main():
             rows = []
             t0 = time.time()
             sm = smooth_log(hand, qpos, qvel, sim["time"], qvel_std=max(vs, 1e-4))
-            rows.append(("smooth", sm.point_local, time.time() - t0))
+            chi = float(sm.cost) / float(sm.dof)
+            rows.append(("smooth", sm.point_local, time.time() - t0, chi))
             if not timed:
                 t0 = time.time()
                 smooth_log(hand, qpos, qvel, sim["time"], qvel_std=max(vs, 1e-4))
-                rows.append(("(again)", sm.point_local, time.time() - t0))
+                rows.append(("(again)", sm.point_local, time.time() - t0, chi))
                 timed = True
+            if a.lag is not None:
+                t0 = time.time()
+                fl = smooth_log(hand, qpos, qvel, sim["time"], qvel_std=max(vs, 1e-4), lag=a.lag)
+                rows.append((f"lag {a.lag}", fl.point_local, time.time() - t0, float(fl.cost) / float(fl.dof)))
             t0 = time.time()
             try:
                 tr, _, _ = track_log(hand, qpos, qvel, sim["time"])
-                rows.append(("track", tr.point_local, time.time() - t0))
+                rows.append(("track", tr.point_local, time.time() - t0, float("nan")))
             except ValueError as e:
                 print(f"  track: {e}")
-            for name, pts, wall in rows:
+            for name, pts, wall, chi in rows:
                 e = np.linalg.norm(pts - truth, axis=-1) * 1e3
                 print(
                     f"{motion:<7}{level:<14}{name:<10}{np.median(e):>11.4f}{np.percentile(e, 90):>9.4f}"
-                    f"{e.max():>9.4f}{wall:>8.1f}",
+                    f"{e.max():>9.4f}{chi:>9.3f}{wall:>8.1f}",
                     flush=True,
                 )
 

@@ -245,11 +245,13 @@ def cmd_smooth(args):
             weights=SmootherWeights(**kw),
             dtype=dtype,
             max_iter=args.iterations,
+            lag=args.lag,
         )
     except ValueError as e:
         raise _library_error(
             e,
             {
+                "lag": "--lag",
                 "qvel_std": "--qvel-std",
                 "dt": "--dt",
                 "max_iter": "--iterations",
@@ -258,7 +260,7 @@ def cmd_smooth(args):
             },
         ) from None
     print(
-        f"  initial trajectory (windowed global identify + observer) and smoother: {time.time() - t0:.1f} s "
+        f"  initial trajectory (multi-start observer, forward and back) and smoother: {time.time() - t0:.1f} s "
         f"(compilation included)"
     )
     out = dict(
@@ -268,7 +270,10 @@ def cmd_smooth(args):
         out["time"] = log["time"]
     save_npz(args.out, out)
     sd = np.sqrt(np.maximum(np.trace(est.point_cov, axis1=-2, axis2=-1), 0.0)) * 1e3  # (T, n) mm
-    print(f"  status {status_names()[int(est.status)]}, {int(est.iterations)} iterations, cost {float(est.cost):.3e}")
+    print(
+        f"  status {status_names()[int(est.status)]}, {int(est.iterations)} iterations, cost {float(est.cost):.1f} "
+        f"(chi-square: about {float(est.dof):.0f} +- {np.sqrt(2 * float(est.dof)):.0f} where the noise model holds)"
+    )
     true = log.get("true_point_local")
     for i, name in enumerate(hand.tip_names):
         line = (
@@ -754,8 +759,14 @@ def build_parser():
     )
     so.add_argument("--process-std", type=float, default=None, help="contact random walk (m/sqrt(s); default 2e-4)")
     so.add_argument("--object-curvature", type=float, default=None, help="prior object curvature (1/m; default 0)")
-    so.add_argument("--curvature-std", type=float, default=None, help="its prior std (1/m; default 50)")
+    so.add_argument("--curvature-std", type=float, default=None, help="its prior std (1/m; default 1000: weak)")
     so.add_argument("--iterations", type=int, default=30, help="Levenberg-Marquardt iterations (default 30)")
+    so.add_argument(
+        "--lag",
+        type=int,
+        default=None,
+        help="online fixed-lag smoothing: sample k uses the samples up to k + LAG only (default: the whole log)",
+    )
     so.add_argument(
         "--dt", type=float, default=0.025, help="sample interval when the log has no time (default 0.025 s)"
     )

@@ -153,6 +153,20 @@ class _ConvexSurface(_Surface):
         return 2.0 * self.center - p
 
 
+def _checked(name, x, minimum=0.0, strict=True):
+    """``jnp.asarray(x, float)``; concrete values must be finite and > minimum (>= if not
+    ``strict``), else a ValueError naming the argument (traced values pass: checked by the caller)."""
+    try:
+        a = np.asarray(x, float)
+    except (TypeError, jax.errors.TracerArrayConversionError, jax.errors.ConcretizationTypeError):
+        return jnp.asarray(x, float)
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: expected finite numbers, got {a.tolist()}")
+    if strict and not np.all(a > minimum) or not strict and not np.all(a >= minimum):
+        raise ValueError(f"{name}: expected {'>' if strict else '>='} {minimum} (metres), got {a.tolist()}")
+    return jnp.asarray(x, float)
+
+
 @_pytree
 class Sphere(_ConvexSurface):
     """Sphere of ``radius`` about ``center`` (3,) in the fingertip frame.
@@ -167,7 +181,7 @@ class Sphere(_ConvexSurface):
 
     @staticmethod
     def create(radius, center=(0.0, 0.0, 0.0)):
-        return Sphere(jnp.asarray(radius, float), jnp.asarray(center, float))
+        return Sphere(_checked("radius", radius), _checked("center", center, -np.inf))
 
     def point(self, u):
         return self.center + self.radius * _lonlat_dir(u)
@@ -210,8 +224,8 @@ class Ellipsoid(_ConvexSurface):
 
     @staticmethod
     def create(radii, center=(0.0, 0.0, 0.0), rotation=None):
-        R = jnp.eye(3) if rotation is None else jnp.asarray(rotation, float)
-        return Ellipsoid(jnp.asarray(radii, float), jnp.asarray(center, float), R)
+        R = jnp.eye(3) if rotation is None else _checked("rotation", rotation, -np.inf)
+        return Ellipsoid(_checked("radii", radii), _checked("center", center, -np.inf), R)
 
     def _local(self, x):
         return matvec(self.rotation.T, x - self.center)
@@ -274,8 +288,13 @@ class Capsule(_ConvexSurface):
 
     @staticmethod
     def create(radius, half_length, center=(0.0, 0.0, 0.0), rotation=None):
-        R = jnp.eye(3) if rotation is None else jnp.asarray(rotation, float)
-        return Capsule(jnp.asarray(radius, float), jnp.asarray(half_length, float), jnp.asarray(center, float), R)
+        R = jnp.eye(3) if rotation is None else _checked("rotation", rotation, -np.inf)
+        return Capsule(
+            _checked("radius", radius),
+            _checked("half_length", half_length, strict=False),
+            _checked("center", center, -np.inf),
+            R,
+        )
 
     def _local(self, x):
         return matvec(self.rotation.T, x - self.center)

@@ -189,8 +189,10 @@ def smooth_log(
     weights=None,
     dtype="float64",
     max_iter: int = 30,
+    lag: int | None = None,
 ):
-    """The whole-log smoother (:func:`contactjax.smooth.smooth`) on a joint log.
+    """The whole-log smoother (:func:`contactjax.smooth.smooth`) on a joint log; with ``lag`` the
+    online fixed-lag smoother (:func:`contactjax.smooth.fixed_lag`: sample k from samples <= k + lag).
 
     Args:
       hand: :class:`contactjax.hands.Hand`.  qpos (T, nq), qvel (T, nv), time: optional (T,) (s).
@@ -202,7 +204,7 @@ def smooth_log(
     Returns:
       :class:`contactjax.smooth.Smoothed` (NumPy).  Raises ValueError naming the argument.
     """
-    from .smooth import smooth, twist_covariance
+    from .smooth import fixed_lag, smooth, twist_covariance
 
     if not (np.isfinite(qvel_std) and qvel_std >= 0):
         raise ValueError(f"qvel_std: expected a finite number >= 0, got {qvel_std}")
@@ -210,18 +212,15 @@ def smooth_log(
         raise ValueError(f"dt: expected a positive number of seconds, got {dt}")
     if int(max_iter) < 1:
         raise ValueError(f"max_iter: expected a positive integer, got {max_iter}")
+    if lag is not None and (int(lag) != lag or lag < 0):
+        raise ValueError(f"lag: expected an integer >= 0 samples, got {lag}")
     dt_ = jnp.dtype(dtype)
     qpos, qvel = jnp.asarray(qpos, dt_), jnp.asarray(qvel, dt_)
     poses, twists = hand.log_kinematics(qpos, qvel)
     cov = twist_covariance(hand, qpos, qvel_std) if qvel_std > 0 else None
-    out = smooth(
-        hand.surfaces,
-        poses,
-        twists,
-        None if time is None else jnp.asarray(time, dt_),
-        dt=dt,
-        weights=weights,
-        twist_cov=cov,
-        max_iter=max_iter,
-    )
+    times = None if time is None else jnp.asarray(time, dt_)
+    if lag is None:
+        out = smooth(hand.surfaces, poses, twists, times, dt=dt, weights=weights, twist_cov=cov, max_iter=max_iter)
+    else:
+        out = fixed_lag(hand.surfaces, poses, twists, times, lag=int(lag), dt=dt, weights=weights, twist_cov=cov)
     return jax.tree_util.tree_map(np.asarray, out)

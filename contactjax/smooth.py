@@ -10,12 +10,17 @@ random walk.  State y_k = [delta_k (2n); kappa_k * size (n)], 3n numbers per sam
 
 **Residuals**
 
-* data, per sample (eq. 6-8, closed form of :mod:`contactjax.closed`): e_k(delta_k), the
-  rolling-with-twist loop-closure mismatch with the relative angular velocity eliminated exactly,
-  whitened by its covariance Cov(e_k) = E_k Sigma_k E_k^T + meas_std^2 I, E_k = de_k/dV_k the
+* data, per sample (eq. 6-8, closed form of :mod:`contactjax.closed`): e_k(delta_k, w_k), the
+  rolling-with-twist loop-closure mismatch, linear in the relative angular velocity w_k; whitened
+  by its covariance at fixed w, Cov(e_k) = E_k Sigma_k E_k^T + meas_std^2 I, E_k = de_k/dV_k the
   residual's sensitivity to the fingertip twists and Sigma_k their noise covariance (from the
-  joint-velocity noise mapped through the hand's Jacobians, :func:`twist_covariance`; evaluated at
-  the start and held fixed); meas_std a floor for what that leaves out (pose noise, model error);
+  joint-velocity noise mapped through the hand's Jacobians, :func:`twist_covariance`); then w_k
+  eliminated by weighted least squares (:func:`_weighted_fit`), so the whitened cost is
+  chi-square (``Smoothed.dof``).  The whitening is evaluated at the start and held for one LM
+  run; ``_PASSES`` runs re-evaluate it at the previous run's trajectory.  meas_std is a floor
+  for what the model leaves out (pose noise, model error).  (Whitening the residual *after*
+  eliminating w, whose covariance is singular in a direction that turns with the contacts, made
+  every start a false minimum: DEVELOPMENT.md hazards.)
 * process, between samples k and k+1, per finger: the contact predicted by Montana's rolling
   kinematics (:func:`contactjax.observer.rolling_displacement`, with the relative angular velocity
   of the data term's minimizer) minus the contact at k+1, in the tangent plane, over
@@ -50,13 +55,13 @@ import numpy as np
 
 from . import lm
 from .geometry import cast_surfaces
-from .linalg import cholesky, forward_substitution, small_spd_inverse
+from .linalg import back_substitution, cholesky, forward_substitution, small_spd_inverse
 from .observer import rolling_displacement
 from .residual import closed_residual
 from .solution import Status, local_covariances
 from .spatial import hat, matvec, shift_twist
 
-__all__ = ["SmootherWeights", "Smoothed", "smooth", "bound", "initial_trajectory", "twist_covariance"]
+__all__ = ["SmootherWeights", "Smoothed", "smooth", "fixed_lag", "bound", "initial_trajectory", "twist_covariance"]
 
 
 class SmootherWeights(NamedTuple):
@@ -88,7 +93,9 @@ class Smoothed(NamedTuple):
     u: (T, n, 2), point_local / normal_local (T, n, 3) in the tip frames, point / normal (T, n, 3)
     in world coordinates, curvature (T, n) object curvature at each contact (1/m), point_cov
     (T, n, 3, 3) marginal covariance of each contact point (world, m^2), cost () the MAP
-    objective, iterations (), status () a :class:`contactjax.Status` code for the whole log.
+    objective, iterations (), status () a :class:`contactjax.Status` code for the whole log, dof ()
+    the residual's degrees of freedom: where the noise model holds, cost is about dof (chi-square,
+    std sqrt(2 dof)); a cost far above it means a wrong minimum or a wrong noise model.
     """
 
     u: jax.Array
@@ -101,6 +108,7 @@ class Smoothed(NamedTuple):
     cost: jax.Array
     iterations: jax.Array
     status: jax.Array
+    dof: jax.Array
 
 
 class _Data(NamedTuple):
@@ -135,8 +143,37 @@ def twist_covariance(hand, qpos, qvel_std, dtype=None):
 
 
 def _residual_sensitivity(p, V, ell):
-    """de/dV (D, n, 6) of one sample's closed residual (raw, uncentred twists about the centroid)."""
-    return jax.jacfwd(lambda V_: closed_residual(p, V_, ell)[0])(V)
+    """de/dV (D, n, 6) of one sample's residual e(w) at a fixed relative angular velocity w (the
+    unweighted minimizer at p).  At fixed w the twist noise reaches every component of e, so its
+    covariance is full rank; the residual with w eliminated lies in a subspace that turns with p,
+    and a whitening built from its (rank-deficient) covariance at one trajectory weights the
+    directions that vanish there by 1 / meas_std^2: every other trajectory, the truth included,
+    then looks far worse than the start (DEVELOPMENT.md hazards)."""
+    w = jax.lax.stop_gradient(closed_residual(p, V, ell)[2])
+    return jax.jacfwd(lambda V_: closed_residual(p, V_, ell, w)[0])(V)
+
+
+def _weighted_fit(p, V, ell, Linv):
+    """Whitened residual r (D,) of one sample with w eliminated by weighted least squares, and w.
+
+    e(w) = q + A w is linear in w (:mod:`contactjax.closed`); with the whitening L^-1 of its
+    covariance at fixed w, r(w) = L^-1 (q + A w) and w = argmin |r(w)|^2 (generalized least
+    squares: the cost is chi-square with D - 3 degrees of freedom at the truth)."""
+    dtype = p.dtype
+    z = jnp.zeros((3,), dtype)
+    q = closed_residual(p, V, ell, z)[0]
+    A = jax.jacfwd(lambda w: closed_residual(p, V, ell, w)[0])(z)  # (D, 3), exact: e is linear in w
+    a, B = Linv @ q, Linv @ A
+    N = B.T @ B
+    N = N + (jnp.finfo(dtype).eps * jnp.trace(N) + jnp.finfo(dtype).tiny) * jnp.eye(3, dtype=dtype)
+    w = -_spd_solve3(N, B.T @ a)
+    return a + B @ w, w
+
+
+def _spd_solve3(N, b):
+    """N^-1 b for a 3 x 3 SPD N (unrolled Cholesky: vmapped over samples)."""
+    L, _ = cholesky([[N[i, j] for j in range(3)] for i in range(3)], jnp.finfo(N.dtype).eps * jnp.max(jnp.diagonal(N)))
+    return jnp.stack(back_substitution(L, forward_substitution(L, [b[i] for i in range(3)])))
 
 
 def _prepare(tips, poses, twists, times, twist_cov, weights, points0):
@@ -194,8 +231,7 @@ def _data_residual(tips, data, anchors_k, delta_k, k):
     """Whitened data residual (D,) of sample k (anchors_k: n anchors, delta_k (n, 2))."""
     s = jnp.stack([t.chart(a, delta_k[i]) for i, (t, a) in enumerate(zip(tips, anchors_k))])
     p = matvec(data.R[k], s) + data.d[k]
-    e, _, _ = closed_residual(p, data.V[k], data.ell)
-    return data.Linv[k] @ e
+    return _weighted_fit(p, data.V[k], data.ell, data.Linv[k])[0]
 
 
 def _rolling_half_step(tips, data, y, anchors, k, sign, exact=False):
@@ -210,7 +246,7 @@ def _rolling_half_step(tips, data, y, anchors, k, sign, exact=False):
     kappa = y[2 * n :] / size
     s = jnp.stack([t.chart(a, delta[i]) for i, (t, a) in enumerate(zip(tips, anchors))])
     p = matvec(data.R[k], s) + data.d[k]
-    _, _, w = closed_residual(p, data.V[k], data.ell)
+    _, w = _weighted_fit(p, data.V[k], data.ell, data.Linv[k])
     omega_o = data.omega[k, 0] + w
     h = 0.5 * sign * (data.dt[k] if sign > 0 else data.dt[k - 1])
     out, mags = [], []
@@ -416,6 +452,8 @@ def _retract(tips, T, n):
 
 # the start (initial_trajectory) is already close: little damping; xtol 1e-6 tip sizes (~10 nm)
 _LM = lm.LMConfig(max_iter=30, xtol=1e-6, ftol=1e-10, lam0=1e-5)
+# LM runs, each re-whitening the data at the previous run's trajectory (_smooth_body)
+_PASSES = 2
 
 
 def _describe(tips, st: _State, poses, P):
@@ -546,47 +584,202 @@ def _smooth_global_jit(tips, poses, twists, times, kappa0, wt, tc, max_iter, can
     U, K = initial_trajectory(tips, poses, twists, times, candidates=candidates)  # (C, T, n, ...)
     if kappa0 is not None:
         K = jnp.broadcast_to(kappa0, K.shape)
-    runs = jax.vmap(lambda u, k: _smooth_body(tips, poses, twists, times, u, k, wt, tc, max_iter))(U, K)
-    best = jnp.argmin(jnp.where(jnp.isfinite(runs.cost), runs.cost, jnp.inf))
+    runs, nll = jax.vmap(lambda u, k: _smooth_body(tips, poses, twists, times, u, k, wt, tc, max_iter))(U, K)
+    best = jnp.argmin(jnp.where(jnp.isfinite(nll), nll, jnp.inf))
     return jax.tree_util.tree_map(lambda x: x[best], runs)
 
 
 @partial(jax.jit, static_argnums=(8,))
 def _smooth_jit(tips, poses, twists, times, u0, kappa0, wt, tc, max_iter):
-    return _smooth_body(tips, poses, twists, times, u0, kappa0, wt, tc, max_iter)
+    return _smooth_body(tips, poses, twists, times, u0, kappa0, wt, tc, max_iter)[0]
 
 
-def _smooth_body(tips, poses, twists, times, u0, kappa0, wt, tc, max_iter):
+def _hold_first(lin):
+    """The linearization with the first sample's state held (its step is zero): the fixed-lag
+    smoother conditions each window on the estimate just before it."""
+
+    def held(st):
+        out = lin(st)
+        D, C = out.A
+        N = D.shape[-1]
+        g = out.g.reshape(D.shape[0], N).at[0].set(0.0).reshape(-1)
+        return out._replace(g=g, A=(D.at[0].set(jnp.eye(N, dtype=D.dtype)), C.at[0].set(0.0)))
+
+    return held
+
+
+def _smooth_body(tips, poses, twists, times, u0, kappa0, wt, tc, max_iter, passes=_PASSES, hold_first=False):
+    """``passes`` LM runs, each with the data residual's whitening evaluated at the previous run's
+    trajectory (the first at the start): the noise covariance depends on the contact points, and
+    whitening once at a start 2 mm off left its bias in the result (DEVELOPMENT.md hazards).
+    One ``lax.scan`` over the passes, so the linearization is compiled once."""
     T, n = poses.shape[:2]
     N = 3 * n
     dtype = poses.dtype
-    st0, data, size = _setup(tips, poses, twists, times, u0, kappa0, wt, tc)
     cfg = _LM._replace(max_iter=max_iter)
-    lin = _linearize(tips, data, wt)
-    scale = jnp.tile(jnp.concatenate([jnp.repeat(size, 2), jnp.full((n,), jnp.inf, dtype)]), T)
 
-    def evaluate(st):
-        return _cost(tips, data, wt, st)
+    def one_pass(carry, _):
+        u, kappa, iters = carry[0], carry[1], carry[2]
+        st0, data, size = _setup(tips, poses, twists, times, u, kappa, wt, tc)
+        lin = _linearize(tips, data, wt)
+        lin = _hold_first(lin) if hold_first else lin
+        scale = jnp.tile(jnp.concatenate([jnp.repeat(size, 2), jnp.full((n,), jnp.inf, dtype)]), T)
+        res = lm.minimize(
+            cfg,
+            lin,
+            _retract(tips, T, n),
+            st0,
+            scale,
+            evaluate=lambda st: _cost(tips, data, wt, st),
+            damped_solve=_damped_block_solve(cfg, T, N),
+            loop="while",
+        )
+        st = res.x
+        # marginal covariances from the undamped information of the last linearization (taken where
+        # the last step started: at convergence that step is below xtol; relinearizing here would
+        # compile the linearization a second time)
+        D, C = res.lin.A
+        _, Si = _block_solve(D, C, jnp.zeros((T, N), dtype))
+        out = _describe(tips, st, poses, _marginals(Si, C))
+        cost = _cost(tips, data, wt, st)
+        # log det of the data covariance: the whitening differs between runs, and comparing the
+        # MAP costs of two runs needs the full negative log-likelihood
+        logdet = -2.0 * jnp.sum(jnp.log(jnp.abs(jnp.diagonal(data.Linv, axis1=1, axis2=2))))
+        status = jnp.where(res.done, Status.CONVERGED, Status.MAX_ITERATIONS).astype(jnp.int32)
+        sm = Smoothed(**out, cost=cost, iterations=iters + res.iters, status=status, dof=jnp.zeros((), dtype))
+        return (out["u"], out["curvature"], iters + res.iters, sm, cost + logdet), None
 
-    res = lm.minimize(
-        cfg,
-        lin,
-        _retract(tips, T, n),
-        st0,
-        scale,
-        evaluate=evaluate,
-        damped_solve=_damped_block_solve(cfg, T, N),
-        loop="while",
+    template = jax.eval_shape(lambda c: one_pass(c, None)[0], (u0, kappa0, jnp.zeros((), jnp.int32), None, None))
+    zeros = jax.tree_util.tree_map(lambda t: jnp.zeros(t.shape, t.dtype), template)
+    carry0 = (u0, kappa0, jnp.zeros((), jnp.int32), zeros[3], zeros[4])
+    (_, _, _, sm, nll), _ = jax.lax.scan(one_pass, carry0, None, length=passes)
+    # residual dimensions minus unknowns: per sample 3(n - 1) data components less the 3 of w, 2n
+    # process, n curvature (walk and prior); 3n unknowns per sample
+    return sm._replace(dof=jnp.asarray(T * (3 * n - 6) - 2 * n, dtype)), nll
+
+
+def fixed_lag(
+    tips,
+    poses,
+    twists,
+    times=None,
+    *,
+    lag: int,
+    history: int | None = None,
+    dt=0.025,
+    weights: SmootherWeights | None = None,
+    twist_cov=None,
+    max_iter: int = 10,
+    candidates: int = 3,
+    u0=None,
+    warmup: int = 200,
+) -> Smoothed:
+    """Online fixed-lag smoothing: the estimate of sample k uses the samples up to k + ``lag`` only.
+
+    The same model and solver as :func:`smooth`, on a sliding window of ``history + lag + 1``
+    samples.  The first ``warmup`` samples are smoothed together without a guess (:func:`smooth`:
+    a short window carries too little information to find the right basin, so an online user waits
+    for them once, and their estimates come at sample ``warmup``); then, for every new
+    sample t, the window ending at t is smoothed from the previous window's estimate (shifted by one
+    sample), its first sample held at that estimate (the window is conditioned on the past through
+    the rolling and curvature residuals that link it to the window), and sample t - lag is output.
+    With ``lag >= T - 1`` this is :func:`smooth` itself.  One window solve per sample: the cost is
+    about (window / T) of a full smoothing per sample.
+
+    Args:
+      lag: samples of look-ahead (>= 0).  history: samples before the output sample in each window
+        (default ``max(lag, 8)``).  max_iter: LM iterations per window.  u0: optional (T, n, 2) or
+        (warmup, n, 2) start of the warm-up (default: no guess).  warmup: samples smoothed together
+        at the start (at least one window).  Others as :func:`smooth`.
+    Returns:
+      :class:`Smoothed` with the leading axis T; ``point_cov`` is each output sample's marginal in
+      its window; cost / dof / status of the last window (status MAX_ITERATIONS if any window was).
+    """
+    weights = SmootherWeights() if weights is None else weights
+    poses = jnp.asarray(poses)
+    dtype = jnp.result_type(poses.dtype, float)
+    poses, twists = poses.astype(dtype), jnp.asarray(twists, dtype)
+    tips, T, n = _validate(tips, poses, twists, times, None)
+    if u0 is not None and (np.ndim(u0) != 3 or np.shape(u0)[1:] != (n, 2)):
+        raise ValueError(f"u0: expected shape (T, {n}, 2), got {np.shape(u0)}")
+    if int(lag) != lag or lag < 0:
+        raise ValueError(f"lag: expected an integer >= 0 samples, got {lag}")
+    history = max(int(lag), 8) if history is None else history
+    if int(history) != history or history < 1:
+        raise ValueError(f"history: expected an integer >= 1 samples, got {history}")
+    if lag >= T - 1:
+        return smooth(
+            tips, poses, twists, times, u0, dt=dt, weights=weights, twist_cov=twist_cov, candidates=candidates
+        )
+    M = min(int(history) + int(lag) + 1, T)
+    if int(warmup) != warmup or warmup < 1:
+        raise ValueError(f"warmup: expected an integer >= 1 samples, got {warmup}")
+    W0 = min(max(M, int(warmup)), T)
+    times = jnp.arange(T, dtype=dtype) * dt if times is None else jnp.asarray(times, dtype)
+    first = smooth(
+        tips,
+        poses[:W0],
+        twists[:W0],
+        times[:W0],
+        None if u0 is None else jnp.asarray(u0)[:W0],
+        dt=dt,
+        weights=weights,
+        twist_cov=None if twist_cov is None else twist_cov[:W0],
+        candidates=candidates,
     )
-    st = res.x
-    # marginal covariances from the undamped information of the last linearization (taken where
-    # the last step started: at convergence that step is below xtol; relinearizing here would
-    # compile the linearization a second time)
-    D, C = res.lin.A
-    _, Si = _block_solve(D, C, jnp.zeros((T, N), dtype))
-    out = _describe(tips, st, poses, _marginals(Si, C))
-    status = jnp.where(res.done, Status.CONVERGED, Status.MAX_ITERATIONS).astype(jnp.int32)
-    return Smoothed(**out, cost=evaluate(st), iterations=res.iters, status=status)
+    if W0 == T:
+        return first
+    tips = cast_surfaces(tips, dtype)
+    wt = SmootherWeights(*[jnp.asarray(x, dtype) for x in weights])
+    tc = None if twist_cov is None else jnp.asarray(twist_cov, dtype)
+    return _fixed_lag_jit(tips, poses, twists, times, wt, tc, first, int(lag), M, int(max_iter))
+
+
+@partial(jax.jit, static_argnums=(7, 8, 9))
+def _fixed_lag_jit(tips, poses, twists, times, wt, tc, first: Smoothed, lag, M, max_iter):
+    W0 = first.u.shape[0]
+    T, n = poses.shape[:2]
+
+    def window(carry, t):
+        u, kap = carry["u"], carry["curvature"]  # (M, n, 2), (M, n): the previous window's estimate
+        u0 = jnp.concatenate([u[1:], u[-1:]], 0)
+        k0 = jnp.concatenate([kap[1:], kap[-1:]], 0)
+        s = t - M + 1
+        cut = lambda x: jax.lax.dynamic_slice_in_dim(x, s, M, 0)  # noqa: E731
+        sm, _ = _smooth_body(
+            tips,
+            cut(poses),
+            cut(twists),
+            cut(times),
+            u0,
+            k0,
+            wt,
+            None if tc is None else cut(tc),
+            max_iter,
+            passes=1,
+            hold_first=True,
+        )
+        j = M - 1 - lag
+        fields = {f: getattr(sm, f) for f in _PER_SAMPLE}
+        return fields, ({f: v[j] for f, v in fields.items()}, sm.status, sm.iterations, sm.cost, sm.dof)
+
+    carry0 = {f: getattr(first, f)[W0 - M :] for f in _PER_SAMPLE}
+    last, (outs, status, iters, cost, dof) = jax.lax.scan(window, carry0, jnp.arange(W0, T))
+    # samples 0 .. W0 - lag - 1 from the warm-up, then one per window, then the last lag samples
+    # from the last window (the log ends there)
+    head = W0 - lag
+    fields = {f: jnp.concatenate([getattr(first, f)[:head], outs[f], last[f][M - lag :]], 0) for f in _PER_SAMPLE}
+    bad = jnp.any(status != Status.CONVERGED) | (first.status != Status.CONVERGED)
+    return Smoothed(
+        **fields,
+        cost=cost[-1],
+        iterations=first.iterations + jnp.sum(iters),
+        status=jnp.where(bad, Status.MAX_ITERATIONS, Status.CONVERGED).astype(jnp.int32),
+        dof=dof[-1],
+    )
+
+
+_PER_SAMPLE = ("u", "point_local", "normal_local", "point", "normal", "curvature", "point_cov")
 
 
 def bound(

@@ -41,8 +41,10 @@ class Status(enum.IntEnum):
 
 
 #: the contacts' largest convexity violation (:func:`convexity_violation`, a fraction of their
-#: spread) above which a solution is INCONSISTENT and a global-search start is passed over
-CONVEX_TOL = 0.1
+#: spread) above which a solution is INCONSISTENT and a global-search start is passed over.  A
+#: minimum on the back of the tips reads about 1.7; the study's hand source, whose contacts are
+#: jittered over each tip independently (no common object), reaches a few tenths at exact truths.
+CONVEX_TOL = 0.5
 
 
 class Solution(NamedTuple):

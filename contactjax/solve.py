@@ -35,7 +35,7 @@ import numpy as np
 
 from . import batch as soa
 from . import lm
-from .closed import default_rcond_tol
+from .closed import default_rcond_tol, information_rcond_tol
 from .contact import MODELS, get_model, solvability
 from .geometry import cast_surfaces
 from .linalg import spd_solve
@@ -226,7 +226,7 @@ def _finish(cfg: _Config, tips, poses_c, twists_c, finite, meas, state: lm.LMSta
         Vo,
         dof=max(m * rank - 2 * n, 1),
         info_scale=info_scale,
-        rcond_tol=cfg.rcond_tol,
+        rcond_tol=information_rcond_tol(poses_c.dtype),
         underdetermined=solvability(n, cfg.model, refined=True) == 3,
     )
 
@@ -419,6 +419,8 @@ def identify(
         init = jnp.asarray(init)
         if init.shape[: len(batch)] != batch:
             raise ValueError(f"init: expected shape {batch + (poses.shape[-3], 2)}, got {init.shape}")
+        if not isinstance(init, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(init))):
+            raise ValueError("init: expected finite surface parameters (a NaN start gives a NaN answer)")
     cfg, tips, dtype = _configure(
         tips,
         poses[one],

@@ -29,7 +29,7 @@ def test_convexity_violation_of_a_grasp_and_of_the_back_of_a_tip():
     back = nrm.copy()
     back[1] = -back[1]
     v = float(convexity_violation(jnp.asarray(p), jnp.asarray(back)))
-    assert v > 5 * CONVEX_TOL
+    assert v > CONVEX_TOL
     Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
     v2 = float(convexity_violation(jnp.asarray(7.0 * p @ Q.T + 1.0), jnp.asarray(back @ Q.T)))
     assert np.isclose(v, v2)
@@ -77,3 +77,50 @@ def test_overflowing_finite_input_is_not_converged(probe, scale, what):
     assert int(sol.status) in (S.NONFINITE_RESULT, S.DEGENERATE), int(sol.status)
     if int(sol.status) == S.NONFINITE_RESULT:
         assert np.isnan(np.asarray(sol.point)).all()
+
+
+@pytest.mark.parametrize(
+    "make, msg",
+    [
+        (lambda: cj.Sphere.create(-0.012), "radius"),
+        (lambda: cj.Sphere.create(float("nan")), "radius"),
+        (lambda: cj.Ellipsoid.create((0.01, 0.0, 0.01)), "radii"),
+        (lambda: cj.Capsule.create(0.01, -0.02), "half_length"),
+        (lambda: cj.Sphere.create(0.01, (0.0, float("inf"), 0.0)), "center"),
+    ],
+)
+def test_bad_surfaces_are_refused_naming_the_argument(make, msg):
+    """A negative radius used to identify 'converged' contacts on an inside-out sphere."""
+    with pytest.raises(ValueError, match=msg):
+        make()
+
+
+def test_non_finite_init_is_refused(probe):
+    hand, d = probe
+    poses, twists = hand.log_kinematics(jnp.asarray(d["qpos"], jnp.float64), jnp.asarray(d["qvel"], jnp.float64))
+    init = np.zeros((3, 2))
+    init[1, 0] = np.nan
+    with pytest.raises(ValueError, match="init"):
+        cj.identify(hand.surfaces, poses, twists, init=init)
+
+
+def test_float32_degenerate_threshold_keeps_degenerate_grasps_and_spares_good_ones():
+    """float32: the information threshold is 10 eps (rcond of J^T J is the square of J's); the
+    truly degenerate grasps (one motion repeated; collinear contacts) are still DEGENERATE, and
+    random well-posed grasps converge."""
+    import jax
+
+    from contactjax.synth import random_grasp
+
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    tips = [cj.Sphere.create(0.010 + 0.001 * i) for i in range(3)]
+    g = random_grasp(jax.random.PRNGKey(3), tips, 10)
+    rep = lambda x: jnp.broadcast_to(x[:1], x.shape)  # noqa: E731
+    s = cj.identify(tips, f32(rep(g.poses)), f32(rep(g.twists)), init=f32(g.true_u + 0.05))
+    assert int(s.status) == S.DEGENERATE
+    g = random_grasp(jax.random.PRNGKey(2), tips, 10, collinear=True, pose_jitter=(0.0, 0.0))
+    s = cj.identify(tips, f32(g.poses), f32(g.twists), init=f32(g.true_u + 0.05))
+    assert int(s.status) == S.DEGENERATE
+    G = jax.vmap(lambda k: random_grasp(k, tips, 10))(jax.random.split(jax.random.PRNGKey(5), 64))
+    s = cj.identify(tips, f32(G.poses), f32(G.twists), init=f32(G.true_u + 0.05))
+    assert np.isin(np.asarray(s.status), [S.CONVERGED, S.MAX_ITERATIONS]).all()

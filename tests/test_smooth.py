@@ -91,11 +91,33 @@ def test_noise_model_and_bound_are_consistent(rolling):
     c = d.mean(0)
     p = matvec(R, jnp.asarray(truth[k])) + d - c
     noise = std * jax.random.normal(jax.random.PRNGKey(0), (4000,) + V[k].shape, V.dtype)
-    E = np.asarray(jax.vmap(lambda nz: closed_residual(p, shift_twist(V[k] + nz, c[None]), data.ell)[0])(noise))
+    # the model is the covariance of the residual at a fixed relative angular velocity w (the
+    # noise-free minimizer): there the noise reaches every component
+    w0 = closed_residual(p, shift_twist(V[k], c[None]), data.ell)[2]
+    noisy = jax.vmap(lambda nz: shift_twist(V[k] + nz, c[None]))(noise)
+    E = np.asarray(jax.vmap(lambda v: closed_residual(p, v, data.ell, w0)[0])(noisy))
     np.testing.assert_allclose(E.std(0), np.sqrt(np.diag(model)), rtol=0.06)
+    # with w eliminated by weighted least squares, the whitened residual is chi-square with
+    # 3(n - 1) - 3 = 3 degrees of freedom
+    r = np.asarray(jax.vmap(lambda v: SM._weighted_fit(p, v, data.ell, data.Linv[k])[0])(noisy))
+    chi2 = np.sum(r * r, -1)
+    assert abs(chi2.mean() - 3.0) < 0.2 and abs(chi2.var() - 6.0) < 1.2, (chi2.mean(), chi2.var())
     crb = np.asarray(SM.bound(hand.surfaces, P, V, true_u, times, weights=w, true_curvature=1 / 0.03))
-    own = SM.smooth(hand.surfaces, P, V, times, true_u, weights=w, kappa0=1 / 0.03, max_iter=1)
+    own = SM.smooth(hand.surfaces, P, V, times, true_u, weights=w, kappa0=1 / 0.03)
     np.testing.assert_allclose(np.asarray(own.point_cov), crb, rtol=0.2, atol=1e-3 * np.abs(crb).max())
+
+    # efficiency at a small size: twist noise drawn from the model, smoothed from the truth (the
+    # smoother must leave it: it moved from 0.24 mm offsets before the whitening was fixed).  The
+    # truth rolls without slip, so the Bayesian bound (which also averages over the slip the process
+    # model admits) is an upper reference: RMSE <= 1.25 sqrt(CRB), and not far below it
+    err2 = []
+    for r in range(24):
+        nz = std * jax.random.normal(jax.random.PRNGKey(100 + r), V.shape, V.dtype)
+        est = SM.smooth(hand.surfaces, P, V + nz, times, true_u, weights=w, kappa0=1 / 0.03)
+        err2.append(np.sum((np.asarray(est.point_local) - truth) ** 2, -1))
+    rmse = np.sqrt(np.mean(err2, 0))
+    ratio = rmse / np.sqrt(np.trace(crb, axis1=-2, axis2=-1))
+    assert 0.3 < np.median(ratio) <= 1.25, np.median(ratio)
 
 
 @pytest.mark.parametrize(
@@ -119,3 +141,31 @@ def test_bad_input_is_a_clear_error(what, kw, msg):
     tips = hand.surfaces[: kw.get("ntips", 3)]
     with pytest.raises(ValueError, match=msg):
         SM.smooth(tips, P, V, kw.get("times"), kw.get("u0"))
+
+
+@pytest.mark.timeout(900)  # three smoother programs compile here (about 2 min each on one core)
+def test_fixed_lag_equals_the_smoother_at_full_lag_and_recovers_exact_data(rolling):
+    """lag >= T - 1 is the full smoother; a short lag on exact rolling data recovers every sample
+    (each window conditioned on the estimate just before it)."""
+    hand, P, V, times, truth, true_u = rolling
+    sl = slice(280, 340)
+    P, V, times, truth, true_u = P[sl], V[sl], times[sl], truth[sl], jnp.asarray(true_u[sl])
+    T = P.shape[0]
+    u0 = true_u + 0.02
+    # 1.5 s of one twist direction does not determine the curvature: the object's is given (a weak
+    # prior about a flat object moved these contacts 0.2-0.4 mm, even from the truth)
+    w = SM.SmootherWeights(object_curvature=1 / 0.03, curvature_std=1.0)
+    full = SM.smooth(hand.surfaces, P, V, times, u0, weights=w)
+    same = SM.fixed_lag(hand.surfaces, P, V, times, lag=T - 1, u0=u0, weights=w)
+    for a, b in zip(full, same):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # the windows' bookkeeping (shift, held sample, output assembly) on exact data from the truth:
+    # an off-by-one sample would show as the contact's motion per sample (about 25 um).  (From a
+    # 0.02 rad offset, 20 samples of one twist direction do not pin the warm-up: 0.3 mm.)
+    fl = SM.fixed_lag(hand.surfaces, P, V, times, lag=5, history=10, u0=true_u, warmup=20, weights=w)
+    assert fl.point_local.shape == (T, 3, 3)
+    err = np.linalg.norm(np.asarray(fl.point_local) - truth, axis=-1)
+    assert err.max() < 1e-5, err.max()
+    assert np.all(np.isfinite(np.asarray(fl.point_cov)))
+    with pytest.raises(ValueError, match="lag"):
+        SM.fixed_lag(hand.surfaces, P, V, times, lag=-1)

@@ -148,6 +148,16 @@ def test_study_cli_exact_noisy_and_resume(synth_study, capsys):
     assert {f: os.path.getmtime(os.path.join(out2, "cells", f)) for f in files} == mtimes
     rows = _rows(out2)
     assert len(rows) == 3 and float(rows[2]["point_err_median_mm"]) > float(rows[1]["point_err_median_mm"])
+    # a damaged cell file (a run killed while writing) is recomputed, not a traceback
+    bad = os.path.join(out2, "cells", files[0])
+    with open(bad, "wb") as f:
+        f.write(b"PK\x03\x04 truncated")
+    assert main(["study", cfg2, "--out", out2]) == 0
+    text = capsys.readouterr().out
+    assert "unreadable or incomplete; recomputing" in text
+    np.testing.assert_allclose(
+        [float(r["point_err_median_mm"]) for r in _rows(out2)], [float(r["point_err_median_mm"]) for r in rows]
+    )
     # the default solver (identify_batch) against vmap(identify), grasp by grasp, on the noisy cell
     import dataclasses
 

@@ -109,6 +109,21 @@ class Runner:
         return {k: np.concatenate([o[k] for o in outs], 0) for k in outs[0]}
 
 
+def _load_cell(path, grasps):
+    """(results, seconds) of a finished cell file, or None if it is unreadable (a run stopped while
+    writing, a disk error) or does not hold ``grasps`` results: then the cell is recomputed."""
+    keys = ("point_err", "normal_err", "status", "iterations", "infeasible")
+    try:
+        with np.load(path) as z:
+            res = {k: z[k] for k in keys}
+            secs = float(z["seconds"])
+    except Exception:  # noqa: BLE001 - any damage to the file means: compute the cell again
+        return None
+    if any(len(res[k]) != grasps for k in keys):
+        return None
+    return res, secs
+
+
 def run_study(cfg: StudyConfig, out_dir: str, devices=None, progress=None, log=print) -> list[dict]:
     """Run (or resume) every cell; returns one row per cell (factors + metrics + seconds).
 
@@ -126,10 +141,11 @@ def run_study(cfg: StudyConfig, out_dir: str, devices=None, progress=None, log=p
         h = cfg.hash_of(cell)
         path = os.path.join(out_dir, "cells", f"{h}.npz")
         label = f"cell {ci + 1}/{len(all_cells)}"
-        if os.path.isfile(path):
-            with np.load(path) as z:
-                res = {k: z[k] for k in ("point_err", "normal_err", "status", "iterations", "infeasible")}
-                secs = float(z["seconds"])
+        res = _load_cell(path, cfg.grasps) if os.path.isfile(path) else None
+        if res is None and os.path.isfile(path):
+            log(f"  {label}: {os.path.relpath(path, out_dir)} is unreadable or incomplete; recomputing the cell")
+        if res is not None:
+            res, secs = res
             resumed = True
         else:
             if runner is None:
