@@ -338,7 +338,9 @@ def cmd_identify(args):
         )
         for i, name in enumerate(hand.tip_names):
             p = sol.point_local[w, i] * 1e3
-            line = f"    {name:<14} point in tip frame [{p[0]:8.3f} {p[1]:8.3f} {p[2]:8.3f}] mm  +- {sd[w, i]:.2e} mm"
+            known = int(sol.status[w]) in (Status.CONVERGED, Status.MAX_ITERATIONS) and np.isfinite(sd[w, i])
+            spread = f"+- {sd[w, i]:.2e} mm" if known else f"(no error bar: {Status(int(sol.status[w])).name.lower()})"
+            line = f"    {name:<14} point in tip frame [{p[0]:8.3f} {p[1]:8.3f} {p[2]:8.3f}] mm  {spread}"
             if true is not None and np.shape(true)[-2:] == (n, 3):
                 tl = np.asarray(true).reshape(-1, n, 3)
                 ref = tl[min(starts[w], tl.shape[0] - 1)] if tl.shape[0] > 1 else tl[0]
@@ -871,12 +873,30 @@ def build_parser():
     return p
 
 
+def _exit_on_interrupt(command):
+    """Ctrl-C ends the process at once (exit 130, one line).  A KeyboardInterrupt raised while XLA
+    compiles or runs a large program unwinds through its runtime and segfaulted seconds later
+    (exit 139); outputs are written atomically, so stopping here loses nothing written."""
+    import signal
+
+    def handler(signum, frame):
+        print(f"contactjax {command}: interrupted", file=sys.stderr, flush=True)
+        os._exit(130)
+
+    try:
+        signal.signal(signal.SIGINT, handler)
+    except ValueError:  # not the main thread (an embedding application): leave its handling alone
+        pass
+
+
 def main(argv=None):
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
     except SystemExit as e:  # argparse already printed its one-line usage error
         return int(e.code or 0)
+    if argv is None:  # the console script, not a test calling main([...])
+        _exit_on_interrupt(args.command)
     try:
         return args.func(args)
     except CLIError as e:

@@ -169,6 +169,37 @@ def test_cli_exit_code_as_a_process(tmp_path):
     assert "Traceback" not in r.stderr and "MODEL: no such file" in r.stderr
 
 
+def test_ctrl_c_exits_130_at_once_while_compiling(tmp_path):
+    """SIGINT while the windowed identification compiles: exit 130 with one line within seconds,
+    and no output file.  (Reported: exit 139, a segfault 7-38 s after the signal, on other logs;
+    not reproduced on this one, where the old KeyboardInterrupt path also exited 130.)"""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "o.npz"
+    cmd = [sys.executable, "-m", "contactjax.cli", "identify", "assets/scenes/dlr3_sphere.xml"]
+    cmd += ["assets/logs/dlr3_sphere_probe.npz", "--tips", "f1_tip,f2_tip,f3_tip", "--window", "4", "--out", str(out)]
+    env = {**os.environ, "CONTACTJAX_NO_PIN": "1", "CONTACTJAX_CACHE": str(tmp_path / "cache"), "PYTHONUNBUFFERED": "1"}
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        deadline = time.time() + 60
+        line = p.stdout.readline()  # the banner: arguments parsed, the handler is in place
+        assert line.startswith("contactjax identify"), line
+        time.sleep(5.0)
+        assert p.poll() is None and time.time() < deadline
+        p.send_signal(signal.SIGINT)
+        t0 = time.time()
+        rc = p.wait(timeout=20)
+        err = p.stderr.read()
+    finally:
+        p.kill()
+    assert rc == 130 and time.time() - t0 < 10, (rc, err)
+    assert "interrupted" in err and "Traceback" not in err
+    assert not out.exists()
+
+
 def test_simulate_then_identify_the_log(tmp_path, capsys):
     """`contactjax simulate` (kinematic engine) writes a multi-grasp log that `identify` reads
     with --grasp; its ground truth lies on the tips and every contact is kept.  With
