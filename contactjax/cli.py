@@ -19,6 +19,7 @@ end to end (:mod:`contactjax.reproduce`): table beside the paper's figures, figu
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
@@ -165,6 +166,8 @@ def cmd_track(args):
         for k in ("meas_std", "init_std", "process_std", "curvature_std")
         if getattr(args, k) is not None
     }
+    if args.object_curvature is not None and not np.isfinite(args.object_curvature):
+        raise CLIError(f"--object-curvature must be a finite number, got {args.object_curvature}")
     if args.object_curvature is not None:
         kw["object_curvature"] = args.object_curvature
     print(f"contactjax track: {n} tips ({', '.join(hand.tip_names)}), {T} samples, {dtype}")
@@ -605,15 +608,12 @@ def cmd_design(args):
         if v < lo:
             raise CLIError(f"{name} must be an integer >= {lo}, got {v}")
     for name, v in (("--joint-speed", args.joint_speed), ("--lr", args.lr)):
-        if not v > 0:
-            raise CLIError(f"{name} must be positive, got {v}")
-    for name, v in (
-        ("--max-joint-speed", args.max_joint_speed),
-        ("--qpos-noise", args.qpos_noise),
-        ("--qvel-noise", args.qvel_noise),
-    ):
-        if not v >= 0:
-            raise CLIError(f"{name} must be >= 0, got {v}")
+        if not (v > 0 and math.isfinite(v)):
+            raise CLIError(f"{name} must be a finite positive number, got {v}")
+    for name in ("max_joint_speed", "qpos_noise", "qvel_noise", "qpos_jitter", "init_error_deg"):
+        v = getattr(args, name, 0.0)
+        if v is not None and not (v >= 0 and math.isfinite(v)):
+            raise CLIError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
     if args.criterion not in ("a", "d"):
         raise CLIError(
             f"--criterion must be a (A-optimal: expected squared error) or d (log-det), got {args.criterion!r}"

@@ -61,6 +61,9 @@ def load_log(path, nq: int, nv: int, name: str = "LOG", grasp: int | None = None
         time = np.asarray(data["time"], float)
         if time.shape != (qpos.shape[0],):
             raise ValueError(f"{name}: time must have shape ({qpos.shape[0]},), got {time.shape}")
+        if not np.all(np.isfinite(time)):
+            bad = np.flatnonzero(~np.isfinite(time))
+            raise ValueError(f"{name}: time has {bad.size} non-finite values (first at sample {bad[0]})")
     data["qpos"] = qpos.astype(float)
     data["qvel"] = qvel.astype(float)
     return data

@@ -88,6 +88,7 @@ def _edit(good_log, tmp_path, **changes):
         ("qpos_width", "qpos has 18 columns but the model has nq = 19"),
         ("qvel_width", "qvel has 17 columns"),
         ("nan", "non-finite values (first at sample 2, column 4)"),
+        ("nan_time", "time has 1 non-finite values (first at sample 3)"),
         ("too_short", "too few samples"),
         ("window_short", "--window 1: too few samples"),
         ("no_qvel", "has no array 'qvel'"),
@@ -116,6 +117,10 @@ def test_identify_bad_input(case, match, good_log, tmp_path, capsys):
         q = z["qvel"].copy()
         q[2, 4] = np.nan
         log = _edit(good_log, tmp_path, qvel=q)
+    elif case == "nan_time":
+        t = z["time"].astype(float).copy()
+        t[3] = np.nan
+        log = _edit(good_log, tmp_path, time=t)
     elif case == "too_short":
         log = _edit(good_log, tmp_path, qpos=z["qpos"][:1], qvel=z["qvel"][:1], time=z["time"][:1])
     elif case == "window_short":
@@ -273,6 +278,7 @@ def test_track_cli(demo, tmp_path, capsys):
         (["--dt", "-1"], "--dt"),
         (["--meas-std", "0"], "--meas-std"),
         (["--init-window", "100000"], "--init-window"),
+        (["--object-curvature", "nan"], "--object-curvature"),
     ]:
         capsys.readouterr()
         rc = main(["track", DLR, str(log), "--tips", DLR_TIPS, "--out", str(tmp_path / "x.npz"), *extra])
@@ -290,6 +296,9 @@ def test_cli_bad_config_is_one_line(tmp_path, capsys):
     p.write_text("[factors\n")
     assert main(["study", str(p)]) == 2
     assert "not valid TOML" in capsys.readouterr().err
+    p.write_text("[base]\nspeed = 0.0\n[factors]\nomega = [0.0, 0.5]\n")
+    assert main(["study", str(p), "--out", str(tmp_path / "o")]) == 2
+    assert "omega = speed = 0" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize(
@@ -300,6 +309,8 @@ def test_cli_bad_config_is_one_line(tmp_path, capsys):
         (["--criterion", "e"], "--criterion"),
         (["--keyframe", "nope"], "keyframe"),
         (["--max-joint-speed", "0.1"], "--max-joint-speed"),
+        (["--lr", "inf"], "--lr"),
+        (["--qpos-jitter", "nan"], "--qpos-jitter"),
     ],
 )
 def test_design_cli_bad_arguments(tmp_path, capsys, extra, needle):

@@ -192,6 +192,10 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
         factors[k] = [_check_level(k, v) for v in levels]
         if len(set(map(str, factors[k]))) != len(factors[k]):
             raise config_error(f"[factors] {k} has repeated levels")
+    if "omega" in base and "speed" in base:
+        om, sp = factors.get("omega", [base["omega"]]), factors.get("speed", [base["speed"]])
+        if any(float(o) == 0 for o in om) and any(float(v) == 0 for v in sp):
+            raise config_error("omega = speed = 0 in some cell: its grasps would not move (no information, NaN errors)")
     hand_model, tips, keyframe, obj = None, (), "grasp", "object"
     if source == "hand":
         h = dict(raw.get("hand", {}))
