@@ -172,7 +172,13 @@ def cmd_track(args):
         kw["object_curvature"] = args.object_curvature
     print(f"contactjax track: {n} tips ({', '.join(hand.tip_names)}), {T} samples, {dtype}")
     t0 = time.time()
-    flags = {"init": "--init", "init_window": "--init-window", "iterations": "--iterations", "dt": "--dt"}
+    flags = {
+        "init": "--init",
+        "init_window": "--init-window",
+        "iterations": "--iterations",
+        "dt": "--dt",
+        "time": "the log's time",
+    }
     try:
         est, _, how = track_log(
             hand,

@@ -142,6 +142,12 @@ def track_log(
         raise ValueError(f"iterations: expected a positive integer, got {iterations}")
     if not (np.isfinite(dt) and dt > 0):
         raise ValueError(f"dt: expected a positive number of seconds, got {dt}")
+    if time is not None and not np.all(np.diff(np.asarray(time, float)) > 0):
+        k = int(np.flatnonzero(~(np.diff(np.asarray(time, float)) > 0))[0])
+        raise ValueError(
+            f"time: sample times must increase strictly (the observer integrates over them); sample {k + 1} is "
+            f"at {float(time[k + 1]):g} s after {float(time[k]):g} s"
+        )
     poses, twists = hand.log_kinematics(jnp.asarray(qpos, dt_), jnp.asarray(qvel, dt_))
     if init is not None:
         u0 = np.asarray(init, float)

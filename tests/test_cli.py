@@ -284,6 +284,13 @@ def test_track_cli(demo, tmp_path, capsys):
         rc = main(["track", DLR, str(log), "--tips", DLR_TIPS, "--out", str(tmp_path / "x.npz"), *extra])
         err = capsys.readouterr().err
         assert rc == 2 and match in err and len(err.strip().splitlines()) == 1, (extra, err)
+    z = dict(np.load(log))
+    t = z["time"].astype(float).copy()
+    t[5] = t[4]  # a repeated timestamp: the observer would integrate over dt = 0
+    np.savez(tmp_path / "badtime.npz", **{**z, "time": t})
+    rc = main(["track", DLR, str(tmp_path / "badtime.npz"), "--tips", DLR_TIPS, "--out", str(tmp_path / "x.npz")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "the log's time: sample times must increase strictly" in err, err
     assert not (tmp_path / "x.npz").exists()
 
 
