@@ -55,7 +55,7 @@ import numpy as np
 
 from . import lm
 from .geometry import cast_surfaces
-from .linalg import back_substitution, cholesky, forward_substitution, small_spd_inverse
+from .linalg import cholesky, forward_substitution, small_spd_inverse, spd_solve
 from .observer import rolling_displacement
 from .residual import closed_residual
 from .solution import Status, local_covariances
@@ -166,14 +166,8 @@ def _weighted_fit(p, V, ell, Linv):
     a, B = Linv @ q, Linv @ A
     N = B.T @ B
     N = N + (jnp.finfo(dtype).eps * jnp.trace(N) + jnp.finfo(dtype).tiny) * jnp.eye(3, dtype=dtype)
-    w = -_spd_solve3(N, B.T @ a)
+    w = -spd_solve(N, B.T @ a, jnp.finfo(dtype).eps)[0]
     return a + B @ w, w
-
-
-def _spd_solve3(N, b):
-    """N^-1 b for a 3 x 3 SPD N (unrolled Cholesky: vmapped over samples)."""
-    L, _ = cholesky([[N[i, j] for j in range(3)] for i in range(3)], jnp.finfo(N.dtype).eps * jnp.max(jnp.diagonal(N)))
-    return jnp.stack(back_substitution(L, forward_substitution(L, [b[i] for i in range(3)])))
 
 
 def _prepare(tips, poses, twists, times, twist_cov, weights, points0):
@@ -267,13 +261,12 @@ def _process_residual(tips, data, weights, a_k, y_k, a_k1, y_k1, k, exact=False)
     other by Montana's kinematics (the midpoint rule: second-order accurate in dt) must meet; the
     gap in the tangent plane, over sqrt(process_std^2 dt + (curvature_rel |displacement|)^2)."""
     dtype = y_k.dtype
-    hold = (lambda x: x) if exact else jax.lax.stop_gradient
     fwd, m1 = _rolling_half_step(tips, data, y_k, a_k, k, +1, exact)
     bwd, m2 = _rolling_half_step(tips, data, y_k1, a_k1, k + 1, -1, exact)
     dt = data.dt[k]
     out = []
     for i, t in enumerate(tips):
-        _, F = t.chart_frame(hold(a_k1[i]), jnp.zeros((2,), dtype))
+        _, F = t.chart_frame(a_k1[i], jnp.zeros((2,), dtype))  # the anchor: no tangent to hold
         mag = jax.lax.stop_gradient(m1[i] + m2[i])
         sig = jnp.sqrt(weights.process_std**2 * dt + (weights.curvature_rel * mag) ** 2) + 1e-12
         out.append(F[:, :2].T @ (bwd[i] - fwd[i]) / sig)
