@@ -14,6 +14,7 @@ the slip the process model admits) and the simulated truth does not slip.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 
@@ -24,6 +25,7 @@ def main():
     ap.add_argument("--logs", type=int, default=10)
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--qvel-std", type=float, default=2e-3)
+    ap.add_argument("--weights", default="default,rigid", help="comma-separated: default, rigid")
     a = ap.parse_args()
     from contactjax.runtime import pin_to_one_core
 
@@ -54,12 +56,15 @@ def main():
         "default": S.SmootherWeights(),
         "rigid": S.SmootherWeights(process_std=1e-7, curvature_rel=1e-5, curvature_walk=1e-4),
     }
-    for name, w in weights.items():
+    from tqdm import tqdm
+
+    for name in a.weights.split(","):
+        w = weights[name]
         t0 = time.time()
         B = np.asarray(S.bound(tips, poses, twists0, true_u, times, weights=w, twist_cov=cov, true_curvature=kappa))
         crb = np.sqrt(np.trace(B, axis1=-2, axis2=-1)) * 1e3
         err2 = []
-        for r in range(a.logs):
+        for r in tqdm(range(a.logs), desc=f"{name} weights", unit="log", file=sys.stderr, mininterval=10):
             rng = np.random.default_rng(1000 + r)
             qv = sim["qvel"] + a.qvel_std * rng.normal(size=sim["qvel"].shape)
             _, tw = hand.log_kinematics(qpos, jnp.asarray(qv))

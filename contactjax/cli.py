@@ -191,10 +191,10 @@ def cmd_track(args):
             weights=ObserverWeights(**kw),
             iterations=args.iterations,
             dtype=dtype,
+            on_init=lambda how: print(f"  initial contacts: {'--init' if init is not None else how}; observer running"),
         )
     except ValueError as e:
         raise _library_error(e, flags) from None
-    print(f"  initial contacts: {'--init' if init is not None else how}")
     print(f"  kinematics, initial identification and observer: {time.time() - t0:.1f} s (compilation included)")
     out = dict(
         est._asdict(), tips=np.asarray(hand.tip_names), contact=np.asarray("rolling-twist"), status_names=status_names()
@@ -347,7 +347,8 @@ def cmd_identify(args):
         )
         for i, name in enumerate(hand.tip_names):
             p = sol.point_local[w, i] * 1e3
-            known = int(sol.status[w]) in (Status.CONVERGED, Status.MAX_ITERATIONS) and np.isfinite(sd[w, i])
+            known = int(sol.status[w]) in (Status.CONVERGED, Status.MAX_ITERATIONS, Status.AMBIGUOUS)
+            known = known and np.isfinite(sd[w, i])
             spread = f"+- {sd[w, i]:.2e} mm" if known else f"(no error bar: {Status(int(sol.status[w])).name.lower()})"
             line = f"    {name:<14} point in tip frame [{p[0]:8.3f} {p[1]:8.3f} {p[2]:8.3f}] mm  {spread}"
             if true is not None and np.shape(true)[-2:] == (n, 3):
@@ -355,6 +356,13 @@ def cmd_identify(args):
                 ref = tl[min(starts[w], tl.shape[0] - 1)] if tl.shape[0] > 1 else tl[0]
                 line += f"  (error vs log's truth {np.linalg.norm(sol.point_local[w, i] - ref[i]) * 1e3:.1e} mm)"
             print(line)
+        if int(sol.status[w]) == Status.AMBIGUOUS:
+            r = sol.runner_up_point_local[w] * 1e3
+            print(
+                f"    ambiguous: a distinct minimum of cost {sol.runner_up_cost[w]:.2e} explains the data about as well"
+                " (the error bars above hold within the winner's basin only); its points in the tip frames [mm]: "
+                + ", ".join(f"{nm} [{q[0]:.3f} {q[1]:.3f} {q[2]:.3f}]" for nm, q in zip(hand.tip_names, r))
+            )
     if W > 4:
         med = np.nanmedian(sd, axis=0)
         print(
@@ -386,6 +394,12 @@ def cmd_simulate(args):
 
     if not (math.isfinite(args.seconds) and args.seconds > 0):
         raise CLIError(f"--seconds must be a positive finite number, got {args.seconds}")
+    if args.seconds < 0.025:
+        raise CLIError(
+            f"--seconds {args.seconds:g} is shorter than one 25 ms log interval (a log needs at least 2 samples)"
+        )
+    if args.seed < 0:
+        raise CLIError(f"--seed must be a non-negative integer, got {args.seed}")
     if args.substeps < 1:
         raise CLIError(f"--substeps must be a positive integer, got {args.substeps}")
     for name in ("qpos_noise", "qvel_noise"):
@@ -632,7 +646,12 @@ def cmd_design(args):
     try:
         hand, setup, s0 = load_hand_grasp(args.scene, args.tips, args.keyframe, args.object)
     except ValueError as e:
-        raise CLIError(f"--{e}" if str(e).startswith("keyframe") else str(e)) from None
+        msg = str(e)
+        if msg.startswith("keyframe") and msg.endswith("; tips"):  # a tip off the object: the keyframe or the tip
+            msg = "--keyframe / --tips" + msg[len("keyframe") : -len("; tips")]
+        elif msg.startswith("keyframe"):
+            msg = "--" + msg
+        raise CLIError(msg) from None
     spec = design.DesignSpec(
         m=args.m,
         joint_speed=args.joint_speed,
@@ -882,17 +901,33 @@ def build_parser():
 def _exit_on_interrupt(command):
     """Ctrl-C ends the process at once (exit 130, one line).  A KeyboardInterrupt raised while XLA
     compiles or runs a large program unwinds through its runtime and segfaulted seconds later
-    (exit 139); outputs are written atomically, so stopping here loses nothing written."""
-    import signal
+    (exit 139); outputs are written atomically, so stopping here loses nothing written.
 
-    def handler(signum, frame):
+    A Python signal handler runs only when the main thread returns to the interpreter, which it
+    does not while one long XLA program (the observer over a whole log) compiles or runs.  So the
+    signal also wakes a watcher thread through ``signal.set_wakeup_fd``; XLA releases the GIL while
+    it works, and the watcher exits within milliseconds."""
+    import signal
+    import threading
+
+    def die():
         print(f"contactjax {command}: interrupted", file=sys.stderr, flush=True)
         os._exit(130)
 
+    def watch(fd):
+        while True:
+            got = os.read(fd, 64)
+            if not got or signal.SIGINT in got:
+                die()
+
     try:
-        signal.signal(signal.SIGINT, handler)
+        signal.signal(signal.SIGINT, lambda signum, frame: die())
+        r, w = os.pipe()
+        os.set_blocking(w, False)
+        signal.set_wakeup_fd(w, warn_on_full_buffer=False)
     except ValueError:  # not the main thread (an embedding application): leave its handling alone
-        pass
+        return
+    threading.Thread(target=watch, args=(r,), daemon=True, name="contactjax-sigint").start()
 
 
 def main(argv=None):
@@ -903,6 +938,8 @@ def main(argv=None):
         return int(e.code or 0)
     if argv is None:  # the console script, not a test calling main([...])
         _exit_on_interrupt(args.command)
+        # progress lines reach a pipe (tee, a log file) as they are printed, not at exit
+        sys.stdout.reconfigure(line_buffering=True)
     try:
         return args.func(args)
     except CLIError as e:

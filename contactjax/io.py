@@ -48,8 +48,8 @@ def load_log(path, nq: int, nv: int, name: str = "LOG", grasp: int | None = None
             raise ValueError(f"{name}: {key} must be 2-D (T, {width}), got shape {arr.shape}")
         if arr.shape[1] != width:
             raise ValueError(f"{name}: {key} has {arr.shape[1]} columns but the model has {dim} = {width}")
-        if not np.issubdtype(arr.dtype, np.number):
-            raise ValueError(f"{name}: {key} is not numeric (dtype {arr.dtype})")
+        if not np.issubdtype(arr.dtype, np.number) or np.iscomplexobj(arr):
+            raise ValueError(f"{name}: {key} is not real numeric (dtype {arr.dtype})")
     if qpos.shape[0] != qvel.shape[0]:
         raise ValueError(f"{name}: qpos has {qpos.shape[0]} samples but qvel has {qvel.shape[0]}")
     for key, arr in (("qpos", qpos), ("qvel", qvel)):
@@ -58,6 +58,8 @@ def load_log(path, nq: int, nv: int, name: str = "LOG", grasp: int | None = None
             t, j = np.argwhere(bad)[0]
             raise ValueError(f"{name}: {key} has {int(bad.sum())} non-finite values (first at sample {t}, column {j})")
     if "time" in data:
+        if not np.issubdtype(np.asarray(data["time"]).dtype, np.number) or np.iscomplexobj(data["time"]):
+            raise ValueError(f"{name}: time is not real numeric (dtype {np.asarray(data['time']).dtype})")
         time = np.asarray(data["time"], float)
         if time.shape != (qpos.shape[0],):
             raise ValueError(f"{name}: time must have shape ({qpos.shape[0]},), got {time.shape}")

@@ -56,6 +56,9 @@ class LogIdentification(NamedTuple):
                 "point_cov",
                 "u_cov",
                 "object_twist",
+                "runner_up_point_local",
+                "runner_up_point",
+                "runner_up_cost",
             )
         }
         out.update(
@@ -122,6 +125,7 @@ def track_log(
     weights=None,
     iterations: int = 1,
     dtype="float64",
+    on_init=None,
 ):
     """Run the online observer over a joint log.
 
@@ -130,6 +134,8 @@ def track_log(
       init: optional (n, 2) initial u (radians); default: :func:`contactjax.identify` on the first
         ``init_window`` samples.  dt: sample interval without ``time``.
       weights, iterations: see :func:`contactjax.observer.observer_step`.
+      on_init: optional callable, given ``how`` once the initial contacts are known and before the
+        observer runs (the CLI prints it, so progress shows while the long observer program runs).
     Returns:
       (estimate, u0, how): the :class:`contactjax.observer.Estimate` (NumPy, leading axis T), the
       initial u and a sentence saying where it came from.  Raises ValueError naming the argument.
@@ -151,9 +157,10 @@ def track_log(
     poses, twists = hand.log_kinematics(jnp.asarray(qpos, dt_), jnp.asarray(qvel, dt_))
     if init is not None:
         u0 = np.asarray(init, float)
-        if u0.shape != (n, 2) or not np.all(np.isfinite(u0)):
+        if u0.shape != (n, 2) or not np.all(np.isfinite(u0)) or np.abs(u0).max() > 1e3:
             raise ValueError(
-                f"init: expected {2 * n} finite numbers (u1, u2 per tip, radians), got {np.ravel(init).tolist()}"
+                f"init: expected {2 * n} finite numbers (u1, u2 per tip: radians, or metres along a capsule; "
+                f"|u| <= 1e3), got {np.ravel(init).tolist()}"
             )
         how = "given"
     else:
@@ -170,6 +177,8 @@ def track_log(
                 f"init: the first {init_window} samples do not identify the contacts (status {st}); pass init"
             )
         how = f"identify on the first {init_window} samples (status {st})"
+    if on_init is not None:
+        on_init(how)
     times = None if time is None else jnp.asarray(time, dt_)
     est = track(
         hand.surfaces,

@@ -264,6 +264,9 @@ def _describe(tips, anchors, kappa, w, P, pose, twist, ell):
         cov=P,
         point_cov=jnp.stack(point_cov),
         u_cov=jnp.stack(u_cov),
+        runner_up_point_local=jnp.full_like(s, jnp.nan),  # an observer keeps one hypothesis
+        runner_up_point=jnp.full_like(s, jnp.nan),
+        runner_up_cost=jnp.full((), jnp.inf, dtype),
         curvature=kappa,
     )
     return est, e, deficient, omega_o

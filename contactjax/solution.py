@@ -12,6 +12,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .linalg import spd_inverse
 from .residual import contact_geometry
@@ -25,6 +26,7 @@ __all__ = [
     "information_inverse",
     "convexity_violation",
     "CONVEX_TOL",
+    "point_region",
 ]
 
 
@@ -38,6 +40,7 @@ class Status(enum.IntEnum):
     NONFINITE_INPUT = 4  #: NaN/inf in poses or twists; outputs are NaN
     INCONSISTENT = 5  #: the contacts cannot all lie on one convex object (a wrong minimum: the back of a tip)
     NONFINITE_RESULT = 6  #: finite input, but the cost or the solution overflowed the dtype; outputs are NaN
+    AMBIGUOUS = 7  #: converged, but a distinct feasible minimum (``runner_up_*``) explains the data about as well
 
 
 #: the contacts' largest convexity violation (:func:`convexity_violation`, a fraction of their
@@ -65,9 +68,15 @@ class Solution(NamedTuple):
     status: () int32 :class:`Status` code.
     rcond: () reciprocal condition estimate of the Gauss-Newton information J^T J.
     cov: (2n, 2n) Gauss-Newton covariance of the chart coordinates, sigma^2 (J^T J)^{-1},
-      sigma^2 = cost / degrees of freedom.
+      sigma^2 = cost / dof, dof = m * rank - 2n the residual degrees of freedom (regions from it:
+      Student-t / F quantiles, :func:`point_region`).
     point_cov: (n, 3, 3) covariance of each contact point, world coordinates at sample 0 (m^2).
     u_cov: (n, 2, 2) covariance of u; +inf where the global parameterization is singular.
+    runner_up_point_local: (n, 3) the contacts (tip frames) of the global search's best distinct
+      feasible alternative minimum; NaN where there is none (or ``init`` was given).
+    runner_up_point: (n, 3) the same in world coordinates at sample 0.
+    runner_up_cost: () its cost L; inf where there is none.  ``status`` is AMBIGUOUS where it
+      exceeds ``cost`` by at most 9 noise variances (``solve.AMBIGUITY_CHI2``, sigma^2 = cost / dof).
     """
 
     u: jax.Array
@@ -85,6 +94,9 @@ class Solution(NamedTuple):
     cov: jax.Array
     point_cov: jax.Array
     u_cov: jax.Array
+    runner_up_point_local: jax.Array
+    runner_up_point: jax.Array
+    runner_up_cost: jax.Array
 
 
 def convexity_violation(point, normal):
@@ -104,6 +116,23 @@ def convexity_violation(point, normal):
     spread = jnp.sqrt(jnp.mean(jnp.sum((point - c) ** 2, -1)))
     worst = jnp.max(jnp.maximum(-gap, 0.0))
     return worst / jnp.where(spread > 0, spread, 1.0)
+
+
+def point_region(dof, p=0.9973):
+    """The squared Mahalanobis radius e^T point_cov^+ e of a contact point's p-region.
+
+    ``point_cov`` has rank 2 (a contact moves in its tip's tangent plane) and its noise variance
+    sigma^2 = cost / dof is estimated from the residual, so e^T point_cov^+ e / 2 follows an F
+    distribution with (2, dof) degrees of freedom (Hotelling), whose quantile has a closed form:
+    dof ((1 - p)^(-2/dof) - 1).  It tends to the 2-D chi-square quantile -2 ln(1 - p) (11.83 for
+    the normal 3-sigma mass 99.73 %) as dof grows; at the README log's dof of 42 it is 13.7.
+
+    Args:
+      dof: residual degrees of freedom, m * rank - 2n (rank 3(n-1) - 3 for rolling with twist).
+      p: the probability the region holds.
+    """
+    dof = np.asarray(dof, float)
+    return dof * ((1.0 - p) ** (-2.0 / dof) - 1.0)
 
 
 def information_inverse(A, ref):
@@ -205,7 +234,14 @@ def finish(
         cov=cov,
         point_cov=jnp.stack([c[0] for c in covs]),
         u_cov=jnp.stack([c[1] for c in covs]),
+        runner_up_point_local=jnp.full((len(tips), 3), jnp.nan, dtype),
+        runner_up_point=jnp.full((len(tips), 3), jnp.nan, dtype),
+        runner_up_cost=jnp.array(jnp.inf, dtype),
     )
+    # a degenerate or underdetermined grasp has no error bar: its covariances are +inf, not the
+    # sigma^2 (J^T J)^-1 of a singular J^T J (which reads 0 for a log without motion)
+    unknown = (status == Status.DEGENERATE) | (status == Status.UNDERDETERMINED)
+    sol = sol._replace(**{k: jnp.where(unknown, jnp.inf, getattr(sol, k)) for k in ("cov", "point_cov", "u_cov")})
     # never a silent number: every float of a grasp with non-finite input or result is NaN
     floats = {k: jnp.where(valid, v, jnp.nan) for k, v in sol._asdict().items() if k not in ("iterations", "status")}
     return sol._replace(**floats)

@@ -244,24 +244,33 @@ def _solve_one(cfg: _Config, tips, poses, twists, init, length_scale) -> Solutio
     n = poses.shape[1]
     finite, poses_c, twists_c, meas = _prepare(tips, poses, twists, length_scale)
     nd_tips, nd_meas = jax.lax.stop_gradient((tips, meas))
+    p0 = jax.lax.stop_gradient(poses_c[0])
+
+    def refine(anc):
+        return _sliding_side(cfg, nd_tips, nd_meas, p0, _lm(cfg.lm, cfg.model, cfg.method, nd_tips, nd_meas, anc))
+
     if init is None:
         smodel, smethod = _relaxation(cfg, n)
-        starts = _start_anchors(nd_tips, cfg.n_starts, jax.lax.stop_gradient(poses_c[0]))
+        starts = _start_anchors(nd_tips, cfg.n_starts, p0)
         scfg = cfg.lm._replace(max_iter=cfg.start_iter)
         runs = jax.vmap(lambda anc: _lm(scfg, smodel, smethod, nd_tips, nd_meas, anc))(starts)
-        viol = jax.vmap(lambda anc: _violation(nd_tips, anc, poses_c[0]))(runs.x)
+        viol = jax.vmap(lambda anc: _violation(nd_tips, anc, p0))(runs.x)
         best = _best_start(runs.lin.cost, viol)
-        anchors = jax.tree_util.tree_map(lambda a: a[best], runs.x)
+        alt, has_alt = _runner_up_start(nd_tips, runs.x, runs.lin.cost, viol, best)
+        # the winner and the runner-up are refined side by side; the lower refined cost wins
+        pair = jax.tree_util.tree_map(lambda a: a[jnp.stack([best, alt])], runs.x)
         if (smodel, smethod) != (cfg.model, cfg.method):
-            anchors = _lm(cfg.lm, smodel, smethod, nd_tips, nd_meas, anchors).x
+            pair = jax.vmap(lambda anc: _lm(cfg.lm, smodel, smethod, nd_tips, nd_meas, anc).x)(pair)
+        states = jax.vmap(refine)(pair)
+        state, alt_state = _order_pair(nd_tips, states, has_alt, p0)
     else:
-        anchors = tuple(t.anchor_from_u(init[i]) for i, t in enumerate(nd_tips))
-    state = _lm(cfg.lm, cfg.model, cfg.method, nd_tips, nd_meas, anchors)
-    state = _sliding_side(cfg, nd_tips, nd_meas, jax.lax.stop_gradient(poses_c[0]), state)
+        state = refine(tuple(t.anchor_from_u(init[i]) for i, t in enumerate(nd_tips)))
+        alt_state = None
     delta = _ift_delta(cfg.model, cfg.method, tips, meas, state.x)
-    return _finish(
+    sol = _finish(
         cfg, tips, poses_c, twists_c, finite, meas, state, delta, _per_sample(cfg, tips, state.x, delta, meas)
     )
+    return _with_runner_up(cfg, nd_tips, sol, state, alt_state, has_alt if init is None else None, p0)
 
 
 def _solve_soa(cfg: _Config, tips, poses, twists, init, length_scale) -> Solution:
@@ -271,28 +280,116 @@ def _solve_soa(cfg: _Config, tips, poses, twists, init, length_scale) -> Solutio
     nd_tips, nd_meas = jax.lax.stop_gradient((tips, meas))
     data = soa.soa(nd_meas)
     floor = jax.vmap(_floor)(nd_meas)
+    p0 = jax.lax.stop_gradient(poses_c[:, 0])
     if init is None:
         # identify's global search with all B * n_starts start problems side by side
         S = cfg.n_starts
-        starts = jax.vmap(lambda p0: _start_anchors(nd_tips, S, p0))(jax.lax.stop_gradient(poses_c[:, 0]))
+        starts = jax.vmap(lambda p: _start_anchors(nd_tips, S, p))(p0)
         flat = tuple(jnp.moveaxis(a.reshape((B * S,) + a.shape[2:]), 0, -1) for a in starts)
         rep = jax.tree_util.tree_map(lambda x: jnp.repeat(x, S, axis=-1), data)  # grasp b -> columns b*S..b*S+S-1
         runs = soa.minimize(
             cfg.lm._replace(max_iter=cfg.start_iter), nd_tips, rep, jnp.repeat(floor, S), flat, cfg.rcond_tol
         )
-        anc_first = tuple(jnp.moveaxis(a, -1, 0) for a in runs.x)  # (B * S, ...)
-        poses0 = jnp.repeat(jax.lax.stop_gradient(poses_c[:, 0]), S, axis=0)
-        viol = jax.vmap(lambda anc, p0: _violation(nd_tips, anc, p0))(anc_first, poses0)
-        best = jax.vmap(_best_start)(runs.lin.cost.reshape(B, S), viol.reshape(B, S))
-        anchors = tuple(a.reshape(a.shape[:-1] + (B, S))[..., jnp.arange(B), best] for a in runs.x)
+        anc = tuple(jnp.moveaxis(a, -1, 0).reshape((B, S) + a.shape[:-1]) for a in runs.x)  # (B, S, ...)
+        viol = jax.vmap(jax.vmap(lambda a, p: _violation(nd_tips, a, p), (0, None)))(anc, p0)
+        cost = runs.lin.cost.reshape(B, S)
+        best = jax.vmap(_best_start)(cost, viol)
+        alt, has_alt = jax.vmap(lambda a, c, v, b: _runner_up_start(nd_tips, a, c, v, b))(anc, cost, viol, best)
+        pick = lambda i: tuple(jnp.moveaxis(a[jnp.arange(B), i], 0, -1) for a in anc)  # noqa: E731
+        # the winner and the runner-up of every grasp refined side by side: columns b and B + b
+        pair = tuple(jnp.concatenate([a, b], -1) for a, b in zip(pick(best), pick(alt)))
+        twice = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, x], -1), data)
+        st = soa.minimize(cfg.lm, nd_tips, twice, jnp.concatenate([floor, floor]), pair, cfg.rcond_tol)
+        both = jax.tree_util.tree_map(
+            lambda x: jnp.swapaxes(jnp.moveaxis(x, -1, 0).reshape((2, B) + x.shape[:-1]), 0, 1), st
+        )
+        state, alt_state = jax.vmap(lambda s2, h, p: _order_pair(nd_tips, s2, h, p))(both, has_alt, p0)
     else:
         anchors = tuple(_vmap_last_u(t)(init[:, i]) for i, t in enumerate(nd_tips))
-    st = soa.minimize(cfg.lm, nd_tips, data, floor, anchors, cfg.rcond_tol)
-    # back to batch first for the per-grasp finishing
-    state = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), st)
+        st = soa.minimize(cfg.lm, nd_tips, data, floor, anchors, cfg.rcond_tol)
+        state = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), st)  # back to batch first
+        alt_state = has_alt = None
     delta = jax.vmap(lambda t_meas, anc: _ift_delta(cfg.model, cfg.method, tips, t_meas, anc))(meas, state.x)
     per_sample = soa.closed_outputs(nd_tips, state.x, delta, soa.soa(meas), meas.center, cfg.rcond_tol)
-    return jax.vmap(lambda *a: _finish(cfg, tips, *a))(poses_c, twists_c, finite, meas, state, delta, per_sample)
+    sol = jax.vmap(lambda *a: _finish(cfg, tips, *a))(poses_c, twists_c, finite, meas, state, delta, per_sample)
+    if init is not None:
+        return jax.vmap(lambda s1, st1, p: _with_runner_up(cfg, nd_tips, s1, st1, None, None, p))(sol, state, p0)
+    return jax.vmap(lambda *a: _with_runner_up(cfg, nd_tips, *a))(sol, state, alt_state, has_alt, p0)
+
+
+def _points0(tips, anchors):
+    """(n, 3) the contact points in the tip frames at the anchors (chart coordinates 0)."""
+    z = jnp.zeros((2,), jax.tree_util.tree_leaves(anchors)[0].dtype)
+    return jnp.stack([t.chart(a, z) for t, a in zip(tips, anchors)])
+
+
+def _apart(tips, pa, pb, fraction):
+    """() bool: some contact of pa lies more than ``fraction`` of its tip's size from pb's."""
+    size = jnp.stack([t.size() for t in tips]).astype(pa.dtype)
+    return jnp.any(jnp.sum((pa - pb) ** 2, -1) > (fraction * size) ** 2)
+
+
+def _runner_up_start(tips, x, cost, viol, best):
+    """(index, exists) of the global search's runner-up among S starts (anchors ``x`` batch
+    first): the lowest-cost start whose contacts can lie on one convex object and that is not in
+    the winner's basin (some contact 2 * DISTINCT tip sizes away; the starts' short runs have not
+    settled, so the separation asked here is wider than the one judged after refinement)."""
+    pts = jax.vmap(lambda a: _points0(tips, a))(x)  # (S, n, 3)
+    far = jax.vmap(lambda p: _apart(tips, p, pts[best], 2 * DISTINCT))(pts)
+    ok = (viol <= CONVEX_TOL) & jnp.isfinite(cost) & far
+    return jnp.argmin(jnp.where(ok, cost, jnp.inf)), jnp.any(ok)
+
+
+def _order_pair(tips, states, has_alt, p0):
+    """(winner, runner-up) of the two refined candidates (``states`` stacked on a leading axis of
+    2): the runner-up takes the lead where it is feasible and its refined cost is lower, since the
+    starts' short runs can rank two basins wrongly."""
+    viol = jax.vmap(lambda a: _violation(tips, a, p0))(states.x)
+    c = states.lin.cost
+    swap = has_alt & (viol[1] <= CONVEX_TOL) & (c[1] < c[0])
+    first = jnp.where(swap, 1, 0)
+    return jax.tree_util.tree_map(lambda a: a[first], states), jax.tree_util.tree_map(lambda a: a[1 - first], states)
+
+
+def _with_runner_up(cfg: _Config, tips, sol: Solution, state, alt_state, has_alt, p0) -> Solution:
+    """The Solution with its runner-up and the AMBIGUOUS test.
+
+    The runner-up counts where it exists, its refined contacts are feasible (convex-consistent),
+    its cost finite, and some contact lies more than DISTINCT tip sizes from the winner's.  The
+    grasp is AMBIGUOUS (instead of CONVERGED) where it explains the data about as well as the
+    winner: L_runner - L_best < AMBIGUITY_CHI2 * sigma^2, sigma^2 = L_best / dof the noise variance
+    the residual estimates (a likelihood ratio of at most exp(AMBIGUITY_CHI2 / 2) for Gaussian
+    noise).  With no global search (``init`` given) there is no runner-up: NaN and inf."""
+    n = len(tips)
+    dtype = sol.point.dtype
+    nan_pts = jnp.full((n, 3), jnp.nan, dtype)
+    if alt_state is None:
+        return sol._replace(
+            runner_up_point_local=nan_pts, runner_up_point=nan_pts, runner_up_cost=jnp.array(jnp.inf, dtype)
+        )
+    pb, pa = _points0(tips, state.x), _points0(tips, alt_state.x)
+    feasible = _violation(tips, alt_state.x, p0) <= CONVEX_TOL
+    ca, cb = alt_state.lin.cost, state.lin.cost
+    valid = has_alt & feasible & jnp.isfinite(ca) & _apart(tips, pa, pb, DISTINCT) & jnp.isfinite(sol.cost)
+    m = sol.object_twist.shape[0]
+    _, rank = residual_dim(cfg.model, n, cfg.method)
+    sigma2 = jnp.maximum(cb, 0.0) / max(m * rank - 2 * n, 1)
+    ambiguous = valid & (ca - cb <= AMBIGUITY_CHI2 * sigma2)
+    status = jnp.where(ambiguous & (sol.status == Status.CONVERGED), Status.AMBIGUOUS, sol.status)
+    world = matvec(p0[:, :3, :3], pa) + p0[:, :3, 3]
+    return sol._replace(
+        status=status.astype(sol.status.dtype),
+        runner_up_point_local=jnp.where(valid, pa, jnp.nan),
+        runner_up_point=jnp.where(valid, world, jnp.nan),
+        runner_up_cost=jnp.where(valid, ca, jnp.inf).astype(dtype),
+    )
+
+
+#: the runner-up is AMBIGUOUS with the winner where its cost exceeds the winner's by at most this
+#: many noise variances (sigma^2 = L / dof): a Gaussian likelihood ratio of exp(4.5), about 90 : 1.
+AMBIGUITY_CHI2 = 9.0
+#: two minima are distinct where some contact differs by more than this fraction of its tip's size.
+DISTINCT = 0.1
 
 
 def _violation(tips, anchors, poses0):
@@ -409,9 +506,15 @@ def identify(
     """
     poses = jnp.asarray(poses)
     twists = jnp.asarray(twists)
+    for name, x in (("poses", poses), ("twists", twists)):
+        if jnp.iscomplexobj(x) or not (jnp.issubdtype(x.dtype, jnp.number) or x.dtype == bool):
+            raise ValueError(f"{name}: expected real numbers, got dtype {x.dtype}")
     if poses.ndim < 4 or poses.shape[-2:] != (4, 4):
         raise ValueError(f"poses: expected shape (..., m, n, 4, 4), got {poses.shape}")
     batch = poses.shape[:-4]
+    if 0 in batch:
+        raise ValueError(f"poses: the batch is empty (shape {poses.shape})")
+    _check_rigid(poses)
     one = (0,) * len(batch)
     if twists.shape[: len(batch)] != batch or twists.ndim != poses.ndim - 1:
         raise ValueError(f"twists: expected shape {batch + poses.shape[-4:-2] + (6,)}, got {twists.shape}")
@@ -555,6 +658,32 @@ def _start_anchors(tips, n_starts, poses0=None):
         perm = np.arange(n_starts) if i == 0 else rng.permutation(n_starts)
         out.append(seeds[perm])
     return tuple(out)
+
+
+def _check_rigid(poses):
+    """ValueError naming ``poses`` where a pose is not a rigid transform (rotation block not
+    orthonormal, or last row not [0 0 0 1]): the residual assumes rigid fingertip frames, and a
+    scaled or rounded pose gives a confident answer to another problem.  Skipped under tracing;
+    NaN entries are left to the NONFINITE_INPUT status."""
+    if isinstance(poses, jax.core.Tracer) or poses.size == 0:
+        return
+    tol = 1e-3 if poses.dtype == jnp.float64 else 1e-2
+    err = _rigidity(poses)
+    if float(err) > tol:  # NaN compares False
+        raise ValueError(
+            f"poses: not rigid transforms (max |R^T R - I| or last-row error {float(err):.3g} > {tol:g}): each pose "
+            "must be a rotation and a translation, [[R, d], [0 0 0 1]]"
+        )
+
+
+@jax.jit
+def _rigidity(poses):
+    p = poses.astype(jnp.result_type(poses.dtype, jnp.float32))
+    R = p[..., :3, :3]
+    eye = jnp.eye(3, dtype=p.dtype)
+    orth = jnp.max(jnp.abs(jnp.einsum("...ki,...kj->...ij", R, R) - eye))
+    last = jnp.max(jnp.abs(p[..., 3, :] - jnp.array([0, 0, 0, 1], p.dtype)))
+    return jnp.maximum(orth, last)
 
 
 def _validate(tips, poses, twists, model, init):

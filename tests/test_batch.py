@@ -141,6 +141,9 @@ def test_identify_batch_float32():
         ("twists", dict(twists=np.zeros((4, 8, 3, 5))), "twists"),
         ("init", dict(init=np.zeros((4, 2, 2))), "init"),
         ("chunk", dict(chunk=0), "chunk"),
+        ("empty batch", dict(poses=np.zeros((0, 8, 3, 4, 4)), twists=np.zeros((0, 8, 3, 6)), init=None), "empty"),
+        ("complex", dict(poses=np.broadcast_to(np.eye(4), (4, 8, 3, 4, 4)).astype(complex)), "real numbers"),
+        ("not rigid", dict(poses=2.0 * np.broadcast_to(np.eye(4), (4, 8, 3, 4, 4))), "not rigid"),
     ],
 )
 def test_identify_batch_bad_input_names_the_argument(what, kw, msg):

@@ -89,6 +89,8 @@ def _edit(good_log, tmp_path, **changes):
         ("qvel_width", "qvel has 17 columns"),
         ("nan", "non-finite values (first at sample 2, column 4)"),
         ("nan_time", "time has 1 non-finite values (first at sample 3)"),
+        ("alpha_time", "LOG: time is not real numeric"),
+        ("complex_log", "LOG: qpos is not real numeric"),
         ("too_short", "too few samples"),
         ("window_short", "--window 1: too few samples"),
         ("no_qvel", "has no array 'qvel'"),
@@ -121,6 +123,10 @@ def test_identify_bad_input(case, match, good_log, tmp_path, capsys):
         t = z["time"].astype(float).copy()
         t[3] = np.nan
         log = _edit(good_log, tmp_path, time=t)
+    elif case == "alpha_time":
+        log = _edit(good_log, tmp_path, time=np.array(["a"] * len(z["time"])))
+    elif case == "complex_log":
+        log = _edit(good_log, tmp_path, qpos=z["qpos"] + 1e-3j)
     elif case == "too_short":
         log = _edit(good_log, tmp_path, qpos=z["qpos"][:1], qvel=z["qvel"][:1], time=z["time"][:1])
     elif case == "window_short":
@@ -174,33 +180,54 @@ def test_cli_exit_code_as_a_process(tmp_path):
     assert "Traceback" not in r.stderr and "MODEL: no such file" in r.stderr
 
 
-def test_ctrl_c_exits_130_at_once_while_compiling(tmp_path):
-    """SIGINT while the windowed identification compiles: exit 130 with one line within seconds,
-    and no output file.  (Reported: exit 139, a segfault 7-38 s after the signal, on other logs;
-    not reproduced on this one, where the old KeyboardInterrupt path also exited 130.)"""
+@pytest.mark.parametrize("verb", ["identify", "track"])
+def test_ctrl_c_exits_130_within_2_s_while_xla_works(tmp_path, verb):
+    """SIGINT while XLA compiles (identify --window) or while one long observer program runs (track
+    on a 1 600-sample log, where the main thread does not return to Python for tens of seconds and a
+    Python signal handler alone ran only at the end: exit 0, the interrupt lost): exit 130 with one
+    line within 2 s, and no output file.  (Reported: exit 139, a segfault 7-38 s after the signal, on
+    other logs; not reproduced here.)"""
     import signal
     import subprocess
     import sys
     import time
 
+    import numpy as np
+
     out = tmp_path / "o.npz"
-    cmd = [sys.executable, "-m", "contactjax.cli", "identify", "assets/scenes/dlr3_sphere.xml"]
-    cmd += ["assets/logs/dlr3_sphere_probe.npz", "--tips", "f1_tip,f2_tip,f3_tip", "--window", "4", "--out", str(out)]
+    model, tips = "assets/scenes/dlr3_sphere.xml", ["--tips", "f1_tip,f2_tip,f3_tip", "--out", str(out)]
+    if verb == "identify":
+        cmd = ["identify", model, "assets/logs/dlr3_sphere_probe.npz", "--window", "4", *tips]
+        marker, wait = "contactjax identify", 5.0  # the banner: arguments parsed, the handler is in place
+    else:
+        d = np.load("assets/logs/dlr3_sphere_probe.npz")
+        reps = 100
+        t = np.arange(d["qpos"].shape[0] * reps) * 0.025
+        np.savez(tmp_path / "long.npz", qpos=np.tile(d["qpos"], (reps, 1)), qvel=np.tile(d["qvel"], (reps, 1)), time=t)
+        cmd = ["track", model, str(tmp_path / "long.npz"), *tips]
+        marker, wait = "  initial contacts", 1.0  # printed as the observer program starts
     env = {**os.environ, "CONTACTJAX_NO_PIN": "1", "CONTACTJAX_CACHE": str(tmp_path / "cache"), "PYTHONUNBUFFERED": "1"}
-    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    p = subprocess.Popen(
+        [sys.executable, "-m", "contactjax.cli", *cmd],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     try:
-        deadline = time.time() + 60
-        line = p.stdout.readline()  # the banner: arguments parsed, the handler is in place
-        assert line.startswith("contactjax identify"), line
-        time.sleep(5.0)
-        assert p.poll() is None and time.time() < deadline
+        deadline = time.time() + 300
+        while not (line := p.stdout.readline()).startswith(marker):
+            assert line and time.time() < deadline, line
+        time.sleep(wait)
+        assert p.poll() is None, "finished before the signal: the test proves nothing"
         p.send_signal(signal.SIGINT)
         t0 = time.time()
         rc = p.wait(timeout=20)
+        took = time.time() - t0
         err = p.stderr.read()
     finally:
         p.kill()
-    assert rc == 130 and time.time() - t0 < 10, (rc, err)
+    assert rc == 130 and took < 2.0, (rc, took, err)
     assert "interrupted" in err and "Traceback" not in err
     assert not out.exists()
 
@@ -306,6 +333,29 @@ def test_cli_bad_config_is_one_line(tmp_path, capsys):
     p.write_text("[base]\nspeed = 0.0\n[factors]\nomega = [0.0, 0.5]\n")
     assert main(["study", str(p), "--out", str(tmp_path / "o")]) == 2
     assert "omega = speed = 0" in capsys.readouterr().err
+    p.write_bytes(b"\xff\xfe\x00binary")
+    assert main(["study", str(p)]) == 2
+    assert "CONFIG:" in capsys.readouterr().err
+    # a [hand] that does not load is refused before the output folder is made
+    hand = tmp_path / "hand.toml"
+    hand.write_text(
+        f'[study]\nsource = "hand"\ngrasps = 2\n[hand]\nmodel = "{os.path.abspath(DLR)}"\ntips = "f1_tip,f9_tip"\n'
+    )
+    assert main(["study", str(hand), "--out", str(tmp_path / "res")]) == 2
+    assert "f9_tip" in capsys.readouterr().err
+    assert not (tmp_path / "res").exists()
+
+
+@pytest.mark.parametrize(
+    "extra, needle",
+    [(["--seconds", "0.001"], "--seconds"), (["--seed", "-1"], "--seed"), (["--substeps", "0"], "--substeps")],
+)
+def test_simulate_cli_bad_arguments(tmp_path, capsys, extra, needle):
+    out = tmp_path / "s.npz"
+    assert main(["simulate", "--scene", DLR, "--tips", DLR_TIPS, "--out", str(out), *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and needle in err, err
+    assert not out.exists()
 
 
 @pytest.mark.parametrize(
@@ -318,10 +368,12 @@ def test_cli_bad_config_is_one_line(tmp_path, capsys):
         (["--max-joint-speed", "0.1"], "--max-joint-speed"),
         (["--lr", "inf"], "--lr"),
         (["--qpos-jitter", "nan"], "--qpos-jitter"),
+        (["--tips", "f1_tip,f2_tip,object"], "--tips"),
     ],
 )
 def test_design_cli_bad_arguments(tmp_path, capsys, extra, needle):
-    assert main(["design", "--scene", DLR, "--tips", DLR_TIPS, "--out", str(tmp_path / "d.npz"), *extra]) == 2
+    tips = [] if "--tips" in extra else ["--tips", DLR_TIPS]
+    assert main(["design", "--scene", DLR, *tips, "--out", str(tmp_path / "d.npz"), *extra]) == 2
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and needle in err
 

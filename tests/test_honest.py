@@ -124,3 +124,81 @@ def test_float32_degenerate_threshold_keeps_degenerate_grasps_and_spares_good_on
     G = jax.vmap(lambda k: random_grasp(k, tips, 10))(jax.random.split(jax.random.PRNGKey(5), 64))
     s = cj.identify(tips, f32(G.poses), f32(G.twists), init=f32(G.true_u + 0.05))
     assert np.isin(np.asarray(s.status), [S.CONVERGED, S.MAX_ITERATIONS]).all()
+
+
+@pytest.mark.parametrize("qvel_std", [1e-4, 1e-3, 1e-2])
+def test_reported_3_sigma_covers_the_true_point(probe, qvel_std):
+    """Monte Carlo of the README log with joint noise (qvel_std rad/s, qpos 2.5 % of it in rad):
+    the reported point covariance's 3-sigma region (99.73 % mass; :func:`point_region`, the F
+    quantile, since sigma^2 is estimated from 42 residual degrees of freedom) holds the true point
+    in >= 99 % of the converged contacts, and the covariance is not inflated to get there (the
+    median Mahalanobis distance is the F distribution's, 1.41, within 30 %)."""
+    import jax
+
+    from contactjax.solution import point_region
+
+    hand, d = probe
+    B = 256
+    rng = np.random.default_rng(11)
+    qv = d["qvel"][None] + qvel_std * rng.normal(size=(B,) + d["qvel"].shape)
+    qp = d["qpos"][None] + 0.025 * qvel_std * rng.normal(size=(B,) + d["qpos"].shape)
+    poses, twists = jax.vmap(hand.log_kinematics)(jnp.asarray(qp, jnp.float64), jnp.asarray(qv, jnp.float64))
+    sol = cj.identify(hand.surfaces, poses, twists)
+    ok = np.asarray(sol.status) == S.CONVERGED
+    assert ok.mean() > 0.9, np.bincount(np.asarray(sol.status))
+    R0 = np.asarray(poses[:, 0, :, :3, :3])
+    e = np.einsum("bnij,bnj->bni", R0, np.asarray(sol.point_local) - d["true_point_local"])[ok]
+    C = np.asarray(sol.point_cov)[ok]
+    d2 = np.einsum("bni,bnij,bnj->bn", e, np.linalg.pinv(C, rcond=1e-9, hermitian=True), e)
+    dof = 3 * d["qpos"].shape[0] - 6
+    assert np.mean(d2 <= point_region(dof)) >= 0.99, np.sort(d2.ravel())[-8:]
+    med = point_region(dof, 0.5)
+    assert med / 1.3 < np.median(d2) < med * 1.3, (np.median(d2), med)
+
+
+def test_runner_up_and_ambiguous_follow_their_rule():
+    """Low-information grasps (4 samples, 0.1 rad/s twist noise), where the global search finds
+    several feasible minima: a returned runner-up is feasible, distinct (a contact more than
+    DISTINCT tip sizes away), not cheaper than the winner, and the grasp is AMBIGUOUS exactly where
+    its cost is within AMBIGUITY_CHI2 noise variances of the winner's (and the winner converged)."""
+    import jax
+
+    from contactjax import solve
+    from contactjax.synth import random_grasp
+
+    tips = [cj.Sphere.create(0.012)] * 3
+    keys = jax.random.split(jax.random.PRNGKey(0), 256)
+    m = 4
+    g = jax.vmap(lambda k: random_grasp(k, tips, m, twist_noise=0.1, pose_jitter=(0.01, 0.001)))(keys)
+    sol = cj.identify(tips, g.poses, g.twists)
+    st, c, cr = np.asarray(sol.status), np.asarray(sol.cost), np.asarray(sol.runner_up_cost)
+    has = np.isfinite(cr)
+    assert has.sum() >= 2 and (st == S.AMBIGUOUS).sum() >= 1, (has.sum(), np.bincount(st))
+    assert np.all(np.isnan(np.asarray(sol.runner_up_point_local)[~has]))
+    ru = np.asarray(sol.runner_up_point_local)[has]
+    gap = np.linalg.norm(ru - np.asarray(sol.point_local)[has], axis=-1).max(-1)
+    assert np.all(gap > solve.DISTINCT * 0.012)
+    assert np.all(cr[has] >= c[has] * (1 - 1e-9))
+    nrm = np.stack([np.asarray(jax.vmap(t.normal_at)(jnp.asarray(ru[:, i]))) for i, t in enumerate(tips)], 1)
+    R0 = np.asarray(g.poses[has, 0, :, :3, :3])
+    world_p = np.einsum("bnij,bnj->bni", R0, ru) + np.asarray(g.poses[has, 0, :, :3, 3])
+    assert np.allclose(world_p, np.asarray(sol.runner_up_point)[has])
+    viol = [
+        float(convexity_violation(jnp.asarray(p), jnp.asarray(np.einsum("nij,nj->ni", R, q))))
+        for p, R, q in zip(world_p, R0, nrm)
+    ]
+    assert max(viol) <= CONVEX_TOL
+    dof = m * 3 - 6
+    near = has & (cr - c <= solve.AMBIGUITY_CHI2 * c / dof)
+    # AMBIGUOUS exactly where near and otherwise converged: nothing near is reported CONVERGED
+    assert not np.any(near & (st == S.CONVERGED))
+    assert np.all(near[st == S.AMBIGUOUS])
+
+
+def test_exact_readme_log_has_no_ambiguity(probe):
+    """On exact data the second minimum (the back of the tips) is infeasible: no runner-up, CONVERGED."""
+    hand, d = probe
+    poses, twists = hand.log_kinematics(jnp.asarray(d["qpos"], jnp.float64), jnp.asarray(d["qvel"], jnp.float64))
+    sol = cj.identify(hand.surfaces, poses, twists)
+    assert int(sol.status) == S.CONVERGED
+    assert np.isinf(float(sol.runner_up_cost)) and np.isnan(np.asarray(sol.runner_up_point_local)).all()

@@ -71,7 +71,7 @@ def test_nan_samples_hold_the_estimate_and_recover(demo):
     clean = jax.tree_util.tree_map(lambda a: np.asarray(a)[1], out)
     np.testing.assert_array_equal(clean.u, demo["paper"]["est"].u)  # the batch members are independent
     for name, x in est._asdict().items():
-        if name != "u_cov":
+        if name != "u_cov" and not name.startswith("runner_up"):  # an observer has no runner-up (NaN, inf)
             assert np.all(np.isfinite(x)), name
     assert set(np.flatnonzero(est.status == Status.NONFINITE_INPUT)) == set(bad)
     np.testing.assert_allclose(est.u[0], u0, atol=1e-12)  # before any data: the initial guess

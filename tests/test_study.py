@@ -49,6 +49,9 @@ pytestmark = pytest.mark.xdist_group("study")
         ),
         ({"tables": {}}, "tables"),
         ({"study": {"solver": "lbfgs"}}, "solver"),
+        ({"study": {"seed": "abc"}}, "seed"),
+        ({"study": {"seed": 1.7}}, "seed"),
+        ({"study": {"seed": -3}}, "seed"),
     ],
 )
 def test_bad_config_names_the_key(raw, needle):

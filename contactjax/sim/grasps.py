@@ -164,8 +164,6 @@ def load_hand_grasp(model, tips, keyframe="grasp", object_geom="object"):
     q0 = np.asarray(hand.model.key_qpos[k])
     s0, dist = grasp_contacts(hand, q0, object_geom)
     if np.abs(dist).max() > 1e-4:
-        raise ValueError(
-            f"keyframe: in {keyframe!r} not every tip touches {object_geom!r} (distances {np.round(dist, 5).tolist()} "
-            f"m)"
-        )
+        off = [f"{t} at {d:.5f} m" for t, d in zip(hand.tip_names, np.asarray(dist, float)) if abs(d) > 1e-4]
+        raise ValueError(f"keyframe: in {keyframe!r} not every tip touches {object_geom!r} ({', '.join(off)}); tips")
     return hand, ProbeSetup(hand, q0), s0

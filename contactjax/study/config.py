@@ -132,6 +132,12 @@ def _check_level(name, v):
     return v
 
 
+def _seed(v):
+    if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+        raise config_error(f"[study] seed = {v!r}: must be a non-negative integer")
+    return v
+
+
 def load_config(path: str) -> StudyConfig:
     """Read and validate a study TOML file; every error names the key (ValueError)."""
     try:
@@ -139,7 +145,9 @@ def load_config(path: str) -> StudyConfig:
             raw = tomllib.load(f)
     except FileNotFoundError:
         raise ValueError(f"CONFIG: no such file: {path}") from None
-    except tomllib.TOMLDecodeError as e:
+    except IsADirectoryError:
+        raise ValueError(f"CONFIG: {path} is a folder, not a TOML file") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"CONFIG: {path} is not valid TOML: {e}") from None
     return parse_config(raw, path)
 
@@ -233,7 +241,7 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
         source=source,
         grasps=pos_int("grasps", 1024),
         chunk=pos_int("chunk", 1024),
-        seed=int(st.get("seed", 0)),
+        seed=_seed(st.get("seed", 0)),
         dtype=dtype,
         max_iter=pos_int("max_iter", 20),
         n_starts=pos_int("n_starts", 32),

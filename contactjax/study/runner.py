@@ -132,9 +132,10 @@ def run_study(cfg: StudyConfig, out_dir: str, devices=None, progress=None, log=p
     """
     from ..io import save_npz
 
-    os.makedirs(os.path.join(out_dir, "cells"), exist_ok=True)
     all_cells = cells(cfg)
-    runner = None
+    # the hand is loaded (and checked) before anything is written: a bad [hand] leaves no folder
+    runner = Runner(cfg, devices) if cfg.source == "hand" else None
+    os.makedirs(os.path.join(out_dir, "cells"), exist_ok=True)
     rows = []
     total = len(all_cells) * cfg.grasps
     for ci, cell in enumerate(all_cells):
