@@ -117,9 +117,9 @@ def cmd_demo(args):
     print("segments), 25 ms sampling; the online observer sees joint angles and velocities only (object size")
     print("unknown), finger 2's latitude starts at 33 deg.  Ground truth: the exact rolling simulator.\n")
     t0 = time.time()
-    stages = ["simulating", "fingertip", "observer", "error landscapes"]
+    stages = ["simulating", "fingertip", "observer"] + ([] if args.no_smoother else ["smoother"]) + ["error landscapes"]
     if args.rich:
-        stages = stages[:3] + stages[:3] + stages[3:]
+        stages = stages[:-1] + stages[:3] + stages[-1:]  # paper (and its smoother), rich, landscapes
     state = {"i": 0}
 
     def progress(label):
@@ -127,7 +127,7 @@ def cmd_demo(args):
         sys.stdout.write(f"  [{state['i']}/{len(stages)}] {time.time() - t0:6.1f} s  {label}\n")
         sys.stdout.flush()
 
-    res = reproduce.run(noise_seeds=args.seeds, rich=args.rich, progress=progress)
+    res = reproduce.run(noise_seeds=args.seeds, rich=args.rich, progress=progress, smoother=not args.no_smoother)
     paths = reproduce.figures(res, out_dir)
     print(f"  done in {time.time() - t0:.1f} s (compilation included; a second run reuses the compilation cache)\n")
     print(reproduce.table(res))
@@ -742,6 +742,11 @@ def build_parser():
     d = sub.add_parser("demo", help="the paper's section-5 simulation reproduced: table and figures 7-9")
     d.add_argument("--out", default="demo_out", help="folder for the figures (default: demo_out)")
     d.add_argument("--seeds", type=int, default=8, help="noisy logs per joint-noise level (default: 8)")
+    d.add_argument(
+        "--no-smoother",
+        action="store_true",
+        help="leave out the whole-log smoother's rows (it compiles for about 2 min on one core)",
+    )
     d.add_argument("--rich", action="store_true", help="also run a richer probing motion (adds about 40 s)")
     d.set_defaults(func=cmd_demo)
 

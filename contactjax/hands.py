@@ -123,6 +123,8 @@ class Hand:
       surfaces: (n,) engine surfaces (:mod:`contactjax.geometry`) in each geom's frame.
       tip_dofs: (n,) tuples of the dof indices that move each tip (root to tip).
       couplings: the model's active joint couplings (:class:`Coupling`).
+      keepout: (n,) per tip, the solid geoms on its own link in its frame, where no contact can lie
+        (:func:`contactjax.keepout.from_model`; pass to :func:`contactjax.identify` as ``keepout``).
     """
 
     model: object
@@ -132,6 +134,7 @@ class Hand:
     surfaces: tuple
     tip_dofs: tuple
     couplings: tuple
+    keepout: tuple = ()
     _mjx: dict = field(default_factory=dict, repr=False)  # MJX models per dtype, jitted log functions
 
     @property
@@ -208,7 +211,18 @@ class Hand:
                     coef=tuple(float(c) for c in m.eq_data[e, :5]),
                 )
             )
-        return Hand(m, tips, np.asarray(geoms), np.asarray(bodies), tuple(surfaces), tuple(dofs), tuple(couplings))
+        from .keepout import from_model
+
+        return Hand(
+            m,
+            tips,
+            np.asarray(geoms),
+            np.asarray(bodies),
+            tuple(surfaces),
+            tuple(dofs),
+            tuple(couplings),
+            from_model(m, geoms),
+        )
 
     # ----------------------------------------------------------------------------------------
     def mjx_model(self, dtype=None):

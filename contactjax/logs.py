@@ -105,10 +105,11 @@ def identify_log(
     twists = twists[: W * K].reshape(W, K, n, 6)
     if W == 1:  # one grasp: the per-grasp program (it compiles faster than the batch kernel)
         sol = jax.tree_util.tree_map(
-            lambda x: x[None], identify(hand.surfaces, poses[0], twists[0], model.free, n_starts=n_starts)
+            lambda x: x[None],
+            identify(hand.surfaces, poses[0], twists[0], model.free, n_starts=n_starts, keepout=hand.keepout),
         )
     else:  # many windows: a batch (identify picks the structure-of-arrays kernel where it applies)
-        sol = identify(hand.surfaces, poses, twists, model.free, n_starts=n_starts)
+        sol = identify(hand.surfaces, poses, twists, model.free, n_starts=n_starts, keepout=hand.keepout)
     sol = jax.tree_util.tree_map(np.asarray, sol)
     return LogIdentification(sol, K, np.arange(W) * K, T - W * K, model.name)
 
@@ -169,7 +170,7 @@ def track_log(
             raise ValueError(f"init_window: must be at least {need} samples for {n} fingers")
         if init_window > T:
             raise ValueError(f"init_window: {init_window} is longer than the log ({T} samples)")
-        sol0 = identify(hand.surfaces, poses[:init_window], twists[:init_window])
+        sol0 = identify(hand.surfaces, poses[:init_window], twists[:init_window], keepout=hand.keepout)
         u0 = np.asarray(sol0.u)
         st = Status(int(sol0.status)).name.lower()
         if not np.all(np.isfinite(u0)):

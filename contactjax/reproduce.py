@@ -38,11 +38,19 @@ def _wrap_deg(x):
 
 
 def run(
-    seconds: float = 30.0, start_lat_deg: float = 33.0, noise_seeds: int = 8, rich: bool = False, progress=None
+    seconds: float = 30.0,
+    start_lat_deg: float = 33.0,
+    noise_seeds: int = 8,
+    rich: bool = False,
+    progress=None,
+    smoother: bool = True,
 ) -> dict:
     """Simulate, observe and measure.  Returns a dict of numpy arrays and timings.
 
-    progress: optional callable(label) called as each stage starts.
+    progress: optional callable(label) called as each stage starts.  smoother: also refine the
+    observer's trajectory of the paper motion over the whole log (:func:`contactjax.smooth.smooth`
+    started at it, joint-velocity noise model of each level) on the noise-free log and the first
+    noisy log of each level.
     """
     import jax
     import jax.numpy as jnp
@@ -97,6 +105,8 @@ def run(
         perr = np.linalg.norm(e.point - sim["true_point"][None], axis=-1)
         est = jax.tree_util.tree_map(lambda a: a[0], e)
         out[name] = dict(sim=sim, est=est, u0=u0, err=err[0], point_err=perr[0])
+        if name == "paper" and smoother:
+            out["smooth"] = _smooth_logs(hand, levels, noise_seeds, qs, P, V, e, sim, say, out["timings"])
         if name == "paper":
             out["poses"], out["twists"] = np.asarray(P[0]), np.asarray(V[0])
             S = noise_seeds
@@ -112,6 +122,31 @@ def run(
 
 
 _BATCHED = {}
+
+
+def _smooth_logs(hand, levels, S, qs, P, V, e, sim, say, timings):
+    """The whole-log smoother started at the observer's trajectory (a forward pass then the
+    smoother), on log 0 (noise-free) and the first noisy log of each level: point errors (L, T, n)
+    and u errors (deg, L, T, n, 2)."""
+    import jax.numpy as jnp
+
+    from . import smooth as S_
+
+    say("smoother on the paper motion: the observer's trajectory refined over the whole log, one log per level")
+    t0 = time.time()
+    times = jnp.asarray(sim["time"])
+    perr, uerr = [], []
+    for li, (_, _, sv) in enumerate(levels):
+        b = 0 if li == 0 else 1 + (li - 1) * S
+        # the noise model of the level; the noise-free log gets the finest level's (a weight, not a claim)
+        cov = S_.twist_covariance(hand, jnp.asarray(qs[b]), max(sv, levels[1][2] if len(levels) > 1 else 1e-4))
+        sm = S_.smooth(
+            hand.surfaces, P[b], V[b], times, u0=jnp.asarray(e.u[b]), kappa0=jnp.asarray(e.curvature[b]), twist_cov=cov
+        )
+        perr.append(np.linalg.norm(np.asarray(sm.point) - sim["true_point"], axis=-1))
+        uerr.append(_wrap_deg(np.asarray(sm.u) - sim["true_u"]))
+    timings["smoother_paper"] = time.time() - t0
+    return dict(point_err=np.stack(perr), err=np.stack(uerr))
 
 
 def batched_observer(tips, weights=None):
@@ -223,6 +258,12 @@ def table(res) -> str:
         f"{'error area on the tip':<30}{PAPER['area_mm2'] + ' mm^2':<19}" + "".join(f"{x[5]:>11.2e} mm2" for x in rows)
     )
     lines.append(f"{'contact point error at 30 s':<30}{'':<19}" + "".join(f"{x[6]:>13.3f} mm" for x in rows))
+    if "smooth" in res:
+        pe = res["smooth"]["point_err"][0]  # (T, n), the noise-free log
+        lines.append(
+            f"{'  smoother, whole log':<30}{'':<19}{pe[-1].max() * 1e3:>13.3g} mm"
+            f"   (the observer's trajectory refined; median over the log {np.median(pe.max(-1)) * 1e3:.2g} mm)"
+        )
     tm = res["timings"]
     lines.append(
         f"{'observer cost per grasp-cycle':<30}{PAPER['cycle_ms'] + ' ms':<19}"
@@ -235,6 +276,7 @@ def table(res) -> str:
     lines.append(
         f"{'level':<10}{'qpos':>9}{'qvel':>9}{'lat @30s':>12}{'lon @30s':>12}"
         f"{'mean lat 5s':>13}{'mean lon 5s':>13}{'point @30s':>13}"
+        + (f"{'smoother @30s':>15}{'smoother med':>14}" if "smooth" in res else "")
     )
     nz = res["noise"]
     for li, (lab, sq, sv) in enumerate(NOISE_LEVELS):
@@ -248,6 +290,17 @@ def table(res) -> str:
             f"deg{np.median(end[..., 0].max(-1)):>8.2f} deg"
             f"{np.median(mean5[..., 1].max(-1)):>9.2f} deg{np.median(mean5[..., 0].max(-1)):>9.2f} "
             f"deg{np.median(pe):>10.3f} mm"
+            + (
+                f"{res['smooth']['point_err'][li][-1].max() * 1e3:>12.3f} mm"
+                f"{np.median(res['smooth']['point_err'][li].max(-1)) * 1e3:>11.3f} mm"
+                if "smooth" in res
+                else ""
+            )
+        )
+    if "smooth" in res:
+        lines.append(
+            "(smoother: contactjax.smooth.smooth started at the observer's trajectory, one log per level "
+            "(the first seed), worst finger; median over all samples)"
         )
     return "\n".join(lines)
 
@@ -348,6 +401,13 @@ def figures(res, outdir) -> list[str]:
                     ls=ls_,
                     label=f"{lab} joint noise (median of seeds, worst finger)",
                 )
+            if "smooth" in res:
+                sm = res["smooth"]["point_err"]
+                axs[2].semilogy(
+                    t, sm[0].max(-1) * 1e3 + 1e-6, color="m", lw=1.2, label="smoother, noise-free (worst finger)"
+                )
+                li = [x[0] for x in NOISE_LEVELS].index("fine")
+                axs[2].semilogy(t, sm[li].max(-1) * 1e3, color="m", lw=0.8, ls="--", label="smoother, fine joint noise")
             for a in axs:
                 for s in seg:
                     a.axvline(s, color="0.75", lw=0.8)

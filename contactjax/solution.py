@@ -41,6 +41,7 @@ class Status(enum.IntEnum):
     INCONSISTENT = 5  #: the contacts cannot all lie on one convex object (a wrong minimum: the back of a tip)
     NONFINITE_RESULT = 6  #: finite input, but the cost or the solution overflowed the dtype; outputs are NaN
     AMBIGUOUS = 7  #: converged, but a distinct feasible minimum (``runner_up_*``) explains the data about as well
+    INFEASIBLE = 8  #: a contact lies inside its finger's own link (``keepout``, :mod:`contactjax.keepout`)
 
 
 #: the contacts' largest convexity violation (:func:`convexity_violation`, a fraction of their

@@ -38,6 +38,7 @@ from . import lm
 from .closed import default_rcond_tol, information_rcond_tol
 from .contact import MODELS, get_model, solvability
 from .geometry import cast_surfaces
+from .keepout import KEEPOUT_TOL, depth
 from .linalg import spd_solve
 from .residual import closed_residual, contact_geometry, object_twist, prepare, residual, residual_dim
 from .solution import CONVEX_TOL, Solution, Status, convexity_violation, finish
@@ -239,7 +240,7 @@ def _sliding_side(cfg: _Config, tips, meas, poses0, state: lm.LMState) -> lm.LMS
     return state._replace(x=anchors, lin=_linearize(cfg.model, cfg.method, tips, meas)(anchors))
 
 
-def _solve_one(cfg: _Config, tips, poses, twists, init, length_scale) -> Solution:
+def _solve_one(cfg: _Config, tips, poses, twists, init, length_scale, keepout) -> Solution:
     """One grasp, per-grasp code (vmap-able)."""
     n = poses.shape[1]
     finite, poses_c, twists_c, meas = _prepare(tips, poses, twists, length_scale)
@@ -254,15 +255,15 @@ def _solve_one(cfg: _Config, tips, poses, twists, init, length_scale) -> Solutio
         starts = _start_anchors(nd_tips, cfg.n_starts, p0)
         scfg = cfg.lm._replace(max_iter=cfg.start_iter)
         runs = jax.vmap(lambda anc: _lm(scfg, smodel, smethod, nd_tips, nd_meas, anc))(starts)
-        viol = jax.vmap(lambda anc: _violation(nd_tips, anc, p0))(runs.x)
-        best = _best_start(runs.lin.cost, viol)
-        alt, has_alt = _runner_up_start(nd_tips, runs.x, runs.lin.cost, viol, best)
+        bad = jax.vmap(lambda anc: _infeasible(nd_tips, anc, p0, keepout))(runs.x)
+        best = _best_start(runs.lin.cost, bad)
+        alt, has_alt = _runner_up_start(nd_tips, runs.x, runs.lin.cost, bad, best)
         # the winner and the runner-up are refined side by side; the lower refined cost wins
         pair = jax.tree_util.tree_map(lambda a: a[jnp.stack([best, alt])], runs.x)
         if (smodel, smethod) != (cfg.model, cfg.method):
             pair = jax.vmap(lambda anc: _lm(cfg.lm, smodel, smethod, nd_tips, nd_meas, anc).x)(pair)
         states = jax.vmap(refine)(pair)
-        state, alt_state = _order_pair(nd_tips, states, has_alt, p0)
+        state, alt_state = _order_pair(nd_tips, states, has_alt, p0, keepout)
     else:
         state = refine(tuple(t.anchor_from_u(init[i]) for i, t in enumerate(nd_tips)))
         alt_state = None
@@ -270,10 +271,10 @@ def _solve_one(cfg: _Config, tips, poses, twists, init, length_scale) -> Solutio
     sol = _finish(
         cfg, tips, poses_c, twists_c, finite, meas, state, delta, _per_sample(cfg, tips, state.x, delta, meas)
     )
-    return _with_runner_up(cfg, nd_tips, sol, state, alt_state, has_alt if init is None else None, p0)
+    return _with_runner_up(cfg, nd_tips, sol, state, alt_state, has_alt if init is None else None, p0, keepout)
 
 
-def _solve_soa(cfg: _Config, tips, poses, twists, init, length_scale) -> Solution:
+def _solve_soa(cfg: _Config, tips, poses, twists, init, length_scale, keepout) -> Solution:
     """A block of B grasps, rolling with twist, structure of arrays (:mod:`contactjax.batch`)."""
     B = poses.shape[0]
     finite, poses_c, twists_c, meas = jax.vmap(lambda p, v: _prepare(tips, p, v, length_scale))(poses, twists)
@@ -291,10 +292,10 @@ def _solve_soa(cfg: _Config, tips, poses, twists, init, length_scale) -> Solutio
             cfg.lm._replace(max_iter=cfg.start_iter), nd_tips, rep, jnp.repeat(floor, S), flat, cfg.rcond_tol
         )
         anc = tuple(jnp.moveaxis(a, -1, 0).reshape((B, S) + a.shape[:-1]) for a in runs.x)  # (B, S, ...)
-        viol = jax.vmap(jax.vmap(lambda a, p: _violation(nd_tips, a, p), (0, None)))(anc, p0)
+        bad = jax.vmap(jax.vmap(lambda a, p: _infeasible(nd_tips, a, p, keepout), (0, None)))(anc, p0)
         cost = runs.lin.cost.reshape(B, S)
-        best = jax.vmap(_best_start)(cost, viol)
-        alt, has_alt = jax.vmap(lambda a, c, v, b: _runner_up_start(nd_tips, a, c, v, b))(anc, cost, viol, best)
+        best = jax.vmap(_best_start)(cost, bad)
+        alt, has_alt = jax.vmap(lambda a, c, v, b: _runner_up_start(nd_tips, a, c, v, b))(anc, cost, bad, best)
         pick = lambda i: tuple(jnp.moveaxis(a[jnp.arange(B), i], 0, -1) for a in anc)  # noqa: E731
         # the winner and the runner-up of every grasp refined side by side: columns b and B + b
         pair = tuple(jnp.concatenate([a, b], -1) for a, b in zip(pick(best), pick(alt)))
@@ -303,7 +304,7 @@ def _solve_soa(cfg: _Config, tips, poses, twists, init, length_scale) -> Solutio
         both = jax.tree_util.tree_map(
             lambda x: jnp.swapaxes(jnp.moveaxis(x, -1, 0).reshape((2, B) + x.shape[:-1]), 0, 1), st
         )
-        state, alt_state = jax.vmap(lambda s2, h, p: _order_pair(nd_tips, s2, h, p))(both, has_alt, p0)
+        state, alt_state = jax.vmap(lambda s2, h, p: _order_pair(nd_tips, s2, h, p, keepout))(both, has_alt, p0)
     else:
         anchors = tuple(_vmap_last_u(t)(init[:, i]) for i, t in enumerate(nd_tips))
         st = soa.minimize(cfg.lm, nd_tips, data, floor, anchors, cfg.rcond_tol)
@@ -313,8 +314,10 @@ def _solve_soa(cfg: _Config, tips, poses, twists, init, length_scale) -> Solutio
     per_sample = soa.closed_outputs(nd_tips, state.x, delta, soa.soa(meas), meas.center, cfg.rcond_tol)
     sol = jax.vmap(lambda *a: _finish(cfg, tips, *a))(poses_c, twists_c, finite, meas, state, delta, per_sample)
     if init is not None:
-        return jax.vmap(lambda s1, st1, p: _with_runner_up(cfg, nd_tips, s1, st1, None, None, p))(sol, state, p0)
-    return jax.vmap(lambda *a: _with_runner_up(cfg, nd_tips, *a))(sol, state, alt_state, has_alt, p0)
+        return jax.vmap(lambda s1, st1, p: _with_runner_up(cfg, nd_tips, s1, st1, None, None, p, keepout))(
+            sol, state, p0
+        )
+    return jax.vmap(lambda *a: _with_runner_up(cfg, nd_tips, *a, keepout))(sol, state, alt_state, has_alt, p0)
 
 
 def _points0(tips, anchors):
@@ -329,29 +332,29 @@ def _apart(tips, pa, pb, fraction):
     return jnp.any(jnp.sum((pa - pb) ** 2, -1) > (fraction * size) ** 2)
 
 
-def _runner_up_start(tips, x, cost, viol, best):
+def _runner_up_start(tips, x, cost, bad, best):
     """(index, exists) of the global search's runner-up among S starts (anchors ``x`` batch
     first): the lowest-cost start whose contacts can lie on one convex object and that is not in
     the winner's basin (some contact 2 * DISTINCT tip sizes away; the starts' short runs have not
     settled, so the separation asked here is wider than the one judged after refinement)."""
     pts = jax.vmap(lambda a: _points0(tips, a))(x)  # (S, n, 3)
     far = jax.vmap(lambda p: _apart(tips, p, pts[best], 2 * DISTINCT))(pts)
-    ok = (viol <= CONVEX_TOL) & jnp.isfinite(cost) & far
+    ok = ~bad & jnp.isfinite(cost) & far
     return jnp.argmin(jnp.where(ok, cost, jnp.inf)), jnp.any(ok)
 
 
-def _order_pair(tips, states, has_alt, p0):
+def _order_pair(tips, states, has_alt, p0, keepout):
     """(winner, runner-up) of the two refined candidates (``states`` stacked on a leading axis of
     2): the runner-up takes the lead where it is feasible and its refined cost is lower, since the
     starts' short runs can rank two basins wrongly."""
-    viol = jax.vmap(lambda a: _violation(tips, a, p0))(states.x)
+    bad = jax.vmap(lambda a: _infeasible(tips, a, p0, keepout))(states.x)
     c = states.lin.cost
-    swap = has_alt & (viol[1] <= CONVEX_TOL) & (c[1] < c[0])
+    swap = has_alt & ~bad[1] & (c[1] < c[0])
     first = jnp.where(swap, 1, 0)
     return jax.tree_util.tree_map(lambda a: a[first], states), jax.tree_util.tree_map(lambda a: a[1 - first], states)
 
 
-def _with_runner_up(cfg: _Config, tips, sol: Solution, state, alt_state, has_alt, p0) -> Solution:
+def _with_runner_up(cfg: _Config, tips, sol: Solution, state, alt_state, has_alt, p0, keepout) -> Solution:
     """The Solution with its runner-up and the AMBIGUOUS test.
 
     The runner-up counts where it exists, its refined contacts are feasible (convex-consistent),
@@ -359,16 +362,22 @@ def _with_runner_up(cfg: _Config, tips, sol: Solution, state, alt_state, has_alt
     grasp is AMBIGUOUS (instead of CONVERGED) where it explains the data about as well as the
     winner: L_runner - L_best < AMBIGUITY_CHI2 * sigma^2, sigma^2 = L_best / dof the noise variance
     the residual estimates (a likelihood ratio of at most exp(AMBIGUITY_CHI2 / 2) for Gaussian
-    noise).  With no global search (``init`` given) there is no runner-up: NaN and inf."""
+    noise).  With no global search (``init`` given) there is no runner-up: NaN and inf.
+
+    A converged (or max-iterations) winner with a contact inside its finger's own link
+    (``keepout``) is INFEASIBLE."""
     n = len(tips)
     dtype = sol.point.dtype
     nan_pts = jnp.full((n, 3), jnp.nan, dtype)
+    settled = (sol.status == Status.CONVERGED) | (sol.status == Status.MAX_ITERATIONS)
+    inside = _inside_link(tips, state.x, keepout)
+    sol = sol._replace(status=jnp.where(settled & inside, Status.INFEASIBLE, sol.status).astype(sol.status.dtype))
     if alt_state is None:
         return sol._replace(
             runner_up_point_local=nan_pts, runner_up_point=nan_pts, runner_up_cost=jnp.array(jnp.inf, dtype)
         )
     pb, pa = _points0(tips, state.x), _points0(tips, alt_state.x)
-    feasible = _violation(tips, alt_state.x, p0) <= CONVEX_TOL
+    feasible = ~_infeasible(tips, alt_state.x, p0, keepout)
     ca, cb = alt_state.lin.cost, state.lin.cost
     valid = has_alt & feasible & jnp.isfinite(ca) & _apart(tips, pa, pb, DISTINCT) & jnp.isfinite(sol.cost)
     m = sol.object_twist.shape[0]
@@ -392,22 +401,37 @@ AMBIGUITY_CHI2 = 9.0
 DISTINCT = 0.1
 
 
-def _violation(tips, anchors, poses0):
-    """() :func:`contactjax.solution.convexity_violation` of one start's contacts at sample 0."""
+def _infeasible(tips, anchors, poses0, keepout):
+    """() bool: one start's (or solution's) contacts at sample 0 cannot be: they cannot all lie on
+    one convex object (:func:`contactjax.solution.convexity_violation` above CONVEX_TOL), or some
+    contact lies inside its finger's own link (:mod:`contactjax.keepout`, deeper than KEEPOUT_TOL
+    tip sizes)."""
+    return _inconsistent(tips, anchors, poses0) | _inside_link(tips, anchors, keepout)
+
+
+def _inconsistent(tips, anchors, poses0):
     dtype = poses0.dtype
     z = jnp.zeros((2,), dtype)
     frames = [t.chart_frame(a, z) for t, a in zip(tips, anchors)]
     R, d = poses0[:, :3, :3], poses0[:, :3, 3]
     s = jnp.stack([f[0] for f in frames])
     nrm = jnp.stack([f[1][:, 2] for f in frames])
-    return convexity_violation(matvec(R, s) + d, matvec(R, nrm))
+    return convexity_violation(matvec(R, s) + d, matvec(R, nrm)) > CONVEX_TOL
 
 
-def _best_start(cost, viol):
-    """Index of the global search's winner among S starts: the lowest cost among the starts whose
-    contacts can lie on one convex object; the lowest cost overall if none can.  Under noise a
+def _inside_link(tips, anchors, keepout):
+    if not keepout or not any(keepout):
+        return jnp.zeros((), bool)
+    s = _points0(tips, anchors)
+    depths = [depth(k, s[i], t.size().astype(s.dtype)) for i, (t, k) in enumerate(zip(tips, keepout))]
+    return jnp.max(jnp.stack(depths)) > KEEPOUT_TOL
+
+
+def _best_start(cost, bad):
+    """Index of the global search's winner among S starts: the lowest cost among the feasible
+    starts (not ``bad``: :func:`_infeasible`); the lowest cost overall if none is.  Under noise a
     wrong minimum on the back of the tips can undercut the true one (DEVELOPMENT.md hazards)."""
-    ok = viol <= CONVEX_TOL
+    ok = ~bad
     key = jnp.where(ok & jnp.isfinite(cost), cost, jnp.inf)
     return jnp.where(jnp.any(ok), jnp.argmin(key), jnp.argmin(cost))
 
@@ -418,14 +442,15 @@ def _vmap_last_u(tip):
 
 
 @partial(jax.jit, static_argnums=(0, 1, 6))
-def _identify_jit(cfg: _Config, path: str, tips, poses, twists, init, chunk, length_scale):
+def _identify_jit(cfg: _Config, path: str, tips, poses, twists, init, chunk, length_scale, keepout):
     if path == "one":
-        return _solve_one(cfg, tips, poses, twists, init, length_scale)
+        return _solve_one(cfg, tips, poses, twists, init, length_scale, keepout)
     if path == "soa":
-        block = lambda p, v, i: _solve_soa(cfg, tips, p, v, i, length_scale)  # noqa: E731
+        block = lambda p, v, i: _solve_soa(cfg, tips, p, v, i, length_scale, keepout)  # noqa: E731
     else:
         block = jax.vmap(
-            lambda p, v, i: _solve_one(cfg, tips, p, v, i, length_scale), in_axes=(0, 0, None if init is None else 0)
+            lambda p, v, i: _solve_one(cfg, tips, p, v, i, length_scale, keepout),
+            in_axes=(0, 0, None if init is None else 0),
         )
     return _blocked(block, chunk, poses, twists, init)
 
@@ -471,6 +496,7 @@ def identify(
     ftol: float | None = None,
     solver: str = "auto",
     chunk: int | None = -1,
+    keepout=None,
 ) -> Solution:
     """Identify the contact point on every fingertip of one grasp or of a batch (eq. 9-10).
 
@@ -500,6 +526,10 @@ def identify(
       chunk: grasps per block for a batch (blocks run one after another); ``None``: one block;
         default: on the CPU 4096 for the kernel (4096 // n_starts with init=None), 256 for vmap;
         one block on accelerators.
+      keepout: optional, per tip a sequence of :class:`contactjax.keepout.Primitive` (tip frame)
+        where no contact can lie, e.g. ``hand.keepout`` (the solid geoms on each tip's own link,
+        from the MJCF).  The global search passes over starts with a contact inside them, and a
+        solution there is INFEASIBLE.  ``None``: no region (only the convexity test).
     Returns:
       :class:`Solution` with the batch's leading axes on every field.  jit- and vmap-able, and
       differentiable in (tips, poses, twists) on every path (implicit function theorem).
@@ -539,9 +569,10 @@ def identify(
     )
     init = None if init is None else init.astype(dtype)
     ls = None if length_scale is None else jnp.asarray(length_scale, dtype)
+    keepout = _keepout(keepout, len(tips), dtype)
     poses, twists = poses.astype(dtype), twists.astype(dtype)
     if not batch:
-        return _identify_jit(cfg, "one", tips, poses, twists, init, None, ls)
+        return _identify_jit(cfg, "one", tips, poses, twists, init, None, ls, keepout)
 
     if solver not in SOLVERS:
         raise ValueError(f"solver: expected one of {SOLVERS}, got {solver!r}")
@@ -564,7 +595,7 @@ def identify(
     B = int(np.prod(batch))
     flat = lambda x: None if x is None else x.reshape((B,) + x.shape[len(batch) :])  # noqa: E731
     sol = _identify_jit(
-        cfg, path, tips, flat(poses), flat(twists), flat(init), None if chunk is None else int(chunk), ls
+        cfg, path, tips, flat(poses), flat(twists), flat(init), None if chunk is None else int(chunk), ls, keepout
     )
     return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), sol)
 
@@ -660,6 +691,18 @@ def _start_anchors(tips, n_starts, poses0=None):
     return tuple(out)
 
 
+def _keepout(keepout, n, dtype):
+    """``keepout`` checked (ValueError naming it) and cast: a tuple of n tuples of Primitives."""
+    from .keepout import Primitive
+
+    if keepout is None:
+        return tuple(() for _ in range(n))
+    keepout = tuple(tuple(k) for k in keepout)
+    if len(keepout) != n or not all(isinstance(p, Primitive) for k in keepout for p in k):
+        raise ValueError(f"keepout: expected {n} sequences (one per tip) of contactjax.keepout.Primitive")
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), keepout)
+
+
 def _check_rigid(poses):
     """ValueError naming ``poses`` where a pose is not a rigid transform (rotation block not
     orthonormal, or last row not [0 0 0 1]): the residual assumes rigid fingertip frames, and a
@@ -668,10 +711,13 @@ def _check_rigid(poses):
     if isinstance(poses, jax.core.Tracer) or poses.size == 0:
         return
     tol = 1e-3 if poses.dtype == jnp.float64 else 1e-2
-    err = _rigidity(poses)
-    if float(err) > tol:  # NaN compares False
+    try:
+        err = float(_rigidity(poses))
+    except jax.errors.ConcretizationTypeError:  # constant poses inside a caller's jit: skipped
+        return
+    if err > tol:  # NaN compares False
         raise ValueError(
-            f"poses: not rigid transforms (max |R^T R - I| or last-row error {float(err):.3g} > {tol:g}): each pose "
+            f"poses: not rigid transforms (max |R^T R - I| or last-row error {err:.3g} > {tol:g}): each pose "
             "must be a rotation and a translation, [[R, d], [0 0 0 1]]"
         )
 

@@ -104,20 +104,22 @@ def test_non_finite_init_is_refused(probe):
         cj.identify(hand.surfaces, poses, twists, init=init)
 
 
-def test_float32_degenerate_threshold_keeps_degenerate_grasps_and_spares_good_ones():
-    """float32: the information threshold is 10 eps (rcond of J^T J is the square of J's); the
-    truly degenerate grasps (one motion repeated; collinear contacts) are still DEGENERATE, and
-    random well-posed grasps converge."""
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_degenerate_threshold_keeps_degenerate_grasps_and_spares_good_ones(dtype):
+    """Both dtypes: the information threshold is 10 eps (rcond of J^T J is the square of J's); the
+    truly degenerate grasps (one motion repeated; collinear contacts) are DEGENERATE, with no error
+    bar (+inf covariance), and 64 random well-posed grasps are never flagged."""
     import jax
 
     from contactjax.synth import random_grasp
 
-    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    f32 = lambda x: jnp.asarray(x, dtype)  # noqa: E731
     tips = [cj.Sphere.create(0.010 + 0.001 * i) for i in range(3)]
     g = random_grasp(jax.random.PRNGKey(3), tips, 10)
     rep = lambda x: jnp.broadcast_to(x[:1], x.shape)  # noqa: E731
     s = cj.identify(tips, f32(rep(g.poses)), f32(rep(g.twists)), init=f32(g.true_u + 0.05))
     assert int(s.status) == S.DEGENERATE
+    assert np.all(np.isinf(np.asarray(s.point_cov)))
     g = random_grasp(jax.random.PRNGKey(2), tips, 10, collinear=True, pose_jitter=(0.0, 0.0))
     s = cj.identify(tips, f32(g.poses), f32(g.twists), init=f32(g.true_u + 0.05))
     assert int(s.status) == S.DEGENERATE
@@ -202,3 +204,85 @@ def test_exact_readme_log_has_no_ambiguity(probe):
     sol = cj.identify(hand.surfaces, poses, twists)
     assert int(sol.status) == S.CONVERGED
     assert np.isinf(float(sol.runner_up_cost)) and np.isnan(np.asarray(sol.runner_up_point_local)).all()
+
+
+@pytest.mark.parametrize("kind", ["sphere", "capsule", "cylinder", "box", "ellipsoid"])
+def test_keepout_signed_distance_against_sampled_surfaces(kind):
+    """Each primitive's signed distance: negative inside, positive outside, and for the exact kinds
+    equal to the distance to a dense sampling of the surface (fresh random primitive and points)."""
+    import jax
+
+    from contactjax import keepout as K
+
+    rng = np.random.default_rng()
+    Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    size = rng.uniform(0.005, 0.02, 3)
+    prim = K.Primitive.create(kind, rng.normal(size=3) * 0.01, Q, size)
+    # the surface, densely, in the primitive's frame
+    u = rng.normal(size=(200_000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    r, h = size[0], size[1]
+    if kind == "sphere":
+        surf = r * u
+    elif kind == "ellipsoid":
+        surf = u * size
+    elif kind == "box":  # uniform on each face
+        surf = rng.uniform(-1, 1, (len(u), 3)) * size
+        ax = rng.integers(0, 3, len(u))
+        surf[np.arange(len(u)), ax] = np.sign(u[:, 0]) * size[ax]
+    else:
+        z = rng.uniform(-h, h, len(u))
+        ring = u[:, :2] / np.linalg.norm(u[:, :2], axis=1, keepdims=True)
+        side = np.c_[r * ring, z]
+        if kind == "capsule":
+            caps = r * u + np.c_[np.zeros((len(u), 2)), np.sign(u[:, 2]) * h]
+        else:
+            rad = r * np.sqrt(rng.uniform(0, 1, len(u)))[:, None] * ring
+            caps = np.c_[rad, np.sign(u[:, 2]) * h]
+        surf = np.concatenate([side, caps])
+    world = surf @ Q.T + prim.pos
+    pts = prim.pos + rng.normal(size=(200, 3)) * 1.5 * size.max()
+    sd = np.asarray(jax.vmap(lambda p: K.signed_distance(prim, p))(jnp.asarray(pts)))
+    brute = np.min(np.linalg.norm(pts[:, None, :] - world[None, ::5, :], axis=-1), axis=1)
+    local = (pts - prim.pos) @ Q
+    if kind == "sphere":
+        inside = np.linalg.norm(local, axis=1) < r
+    elif kind == "ellipsoid":
+        inside = np.linalg.norm(local / size, axis=1) < 1
+    elif kind == "box":
+        inside = np.all(np.abs(local) < size, axis=1)
+    elif kind == "cylinder":
+        inside = (np.linalg.norm(local[:, :2], axis=1) < r) & (np.abs(local[:, 2]) < h)
+    else:
+        zc = np.clip(local[:, 2], -h, h)
+        inside = np.linalg.norm(local - np.c_[np.zeros((200, 2)), zc], axis=1) < r
+    far = np.abs(brute) > 1e-3 * size.max()  # away from the surface, where the sign is unambiguous
+    assert np.array_equal((sd < 0)[far], inside[far])
+    if kind != "ellipsoid":  # exact distances; the sampling resolves about 2 % of the size
+        np.testing.assert_allclose(np.abs(sd), brute, atol=0.03 * size.max())
+
+
+def test_keepout_from_the_mjcf_and_the_search(probe):
+    """The dlr3 tips' keep-out regions are their distal links (one capsule each, in the tip frame):
+    the README log's true contacts lie outside, the back-of-tip minimum deep inside.  A keep-out
+    region laid over the true contact of one tip makes the exact log's answer INFEASIBLE (every
+    start there is passed over; no feasible minimum is left), never CONVERGED."""
+    from contactjax import keepout as K
+
+    hand, d = probe
+    assert all(len(k) == 1 and k[0].kind == "capsule" for k in hand.keepout)
+    for i, t in enumerate(hand.surfaces):
+        s = jnp.asarray(d["true_point_local"][i])
+        assert float(K.depth(hand.keepout[i], s, t.size())) == 0.0
+        back = t.point(jnp.array([np.pi, -1.30]))  # the wrong minimum of the honest-answers issue
+        assert float(K.depth(hand.keepout[i], back, t.size())) > K.KEEPOUT_TOL
+    poses, twists = hand.log_kinematics(jnp.asarray(d["qpos"], jnp.float64), jnp.asarray(d["qvel"], jnp.float64))
+    sol = cj.identify(hand.surfaces, poses, twists, keepout=hand.keepout)
+    assert int(sol.status) == S.CONVERGED
+    over = [K.Primitive.create("sphere", d["true_point_local"][0], size=[0.004])]
+    ko = (tuple(over), (), ())
+    sol = cj.identify(hand.surfaces, poses, twists, keepout=ko)
+    err = np.linalg.norm(np.asarray(sol.point_local) - d["true_point_local"], axis=-1)
+    assert int(sol.status) != S.CONVERGED, (int(sol.status), err)
+    with pytest.raises(ValueError, match="keepout"):
+        cj.identify(hand.surfaces, poses, twists, keepout=((), ()))
