@@ -30,13 +30,21 @@ class CLIError(Exception):
 
 
 class _Progress:
-    """A progress bar (tqdm: rate and ETA; silent when stdout is not a terminal) fed by the
-    library's ``progress(done, total[, label])`` callbacks."""
+    """A progress bar (tqdm: rate and ETA) fed by the library's ``progress(done, total[, label])``
+    callbacks.  Off a terminal (a pipe, a log file) a bar would be noise, so it prints one plain
+    line per new label instead (e.g. each study cell as it starts), with the work done so far."""
 
     def __init__(self, label):
         self.label, self.bar = label, None
+        self.plain = not sys.stdout.isatty()
+        self.last, self.t0 = None, time.time()
 
     def __call__(self, done, total, label=None):
+        if self.plain:
+            if label is not None and label != self.last:
+                self.last = label
+                print(f"  {label}: {done}/{total} done, {time.time() - self.t0:.0f} s", flush=True)
+            return
         from tqdm import tqdm
 
         if self.bar is None:
@@ -325,6 +333,7 @@ def cmd_identify(args):
         f"contactjax identify: {n} tips ({', '.join(hand.tip_names)}), {T} samples -> {W} window(s) of {K}, "
         f"contact {model.name!r}, {dtype}"
     )
+    print("  fingertip kinematics through MJX, then identification (compiled on first use, then cached)")
     t0 = time.time()
     try:
         res = identify_log(
