@@ -653,14 +653,9 @@ def cmd_design(args):
     if args.max_joint_speed and args.max_joint_speed < args.joint_speed:
         raise CLIError("--max-joint-speed must be at least --joint-speed (the RMS budget)")
     try:
-        hand, setup, s0 = load_hand_grasp(args.scene, args.tips, args.keyframe, args.object)
+        hand, setup, s0 = load_hand_grasp(args.scene, args.tips, args.keyframe, args.object, ("--keyframe", "--tips"))
     except ValueError as e:
-        msg = str(e)
-        if msg.startswith("keyframe") and msg.endswith("; tips"):  # a tip off the object: the keyframe or the tip
-            msg = "--keyframe / --tips" + msg[len("keyframe") : -len("; tips")]
-        elif msg.startswith("keyframe"):
-            msg = "--" + msg
-        raise CLIError(msg) from None
+        raise CLIError(str(e)) from None
     spec = design.DesignSpec(
         m=args.m,
         joint_speed=args.joint_speed,

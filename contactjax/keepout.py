@@ -100,10 +100,7 @@ def from_model(model, tip_geoms) -> tuple:
     in the tip geom's frame.  model: ``mujoco.MjModel``; tip_geoms: geom ids."""
     import mujoco
 
-    names = {int(mujoco.mjtGeom.mjGEOM_SPHERE): "sphere", int(mujoco.mjtGeom.mjGEOM_CAPSULE): "capsule"}
-    names[int(mujoco.mjtGeom.mjGEOM_CYLINDER)] = "cylinder"
-    names[int(mujoco.mjtGeom.mjGEOM_BOX)] = "box"
-    names[int(mujoco.mjtGeom.mjGEOM_ELLIPSOID)] = "ellipsoid"
+    names = {int(getattr(mujoco.mjtGeom, f"mjGEOM_{k.upper()}")): k for k in KINDS}
     tips = {int(g) for g in tip_geoms}
 
     def pose(g):

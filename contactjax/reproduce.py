@@ -127,7 +127,7 @@ _BATCHED = {}
 def _smooth_logs(hand, levels, S, qs, P, V, e, sim, say, timings):
     """The whole-log smoother started at the observer's trajectory (a forward pass then the
     smoother), on log 0 (noise-free) and the first noisy log of each level: point errors (L, T, n)
-    and u errors (deg, L, T, n, 2)."""
+    in metres."""
     import jax.numpy as jnp
 
     from . import smooth as S_
@@ -135,7 +135,7 @@ def _smooth_logs(hand, levels, S, qs, P, V, e, sim, say, timings):
     say("smoother on the paper motion: the observer's trajectory refined over the whole log, one log per level")
     t0 = time.time()
     times = jnp.asarray(sim["time"])
-    perr, uerr = [], []
+    perr = []
     for li, (_, _, sv) in enumerate(levels):
         b = 0 if li == 0 else 1 + (li - 1) * S
         # the noise model of the level; the noise-free log gets the finest level's (a weight, not a claim)
@@ -144,9 +144,8 @@ def _smooth_logs(hand, levels, S, qs, P, V, e, sim, say, timings):
             hand.surfaces, P[b], V[b], times, u0=jnp.asarray(e.u[b]), kappa0=jnp.asarray(e.curvature[b]), twist_cov=cov
         )
         perr.append(np.linalg.norm(np.asarray(sm.point) - sim["true_point"], axis=-1))
-        uerr.append(_wrap_deg(np.asarray(sm.u) - sim["true_u"]))
     timings["smoother_paper"] = time.time() - t0
-    return dict(point_err=np.stack(perr), err=np.stack(uerr))
+    return dict(point_err=np.stack(perr))
 
 
 def batched_observer(tips, weights=None):

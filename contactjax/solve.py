@@ -38,7 +38,7 @@ from . import lm
 from .closed import default_rcond_tol, information_rcond_tol
 from .contact import MODELS, get_model, solvability
 from .geometry import cast_surfaces
-from .keepout import KEEPOUT_TOL, depth
+from .keepout import KEEPOUT_TOL, Primitive, depth
 from .linalg import spd_solve
 from .residual import closed_residual, contact_geometry, object_twist, prepare, residual, residual_dim
 from .solution import CONVEX_TOL, Solution, Status, convexity_violation, finish
@@ -334,8 +334,8 @@ def _apart(tips, pa, pb, fraction):
 
 def _runner_up_start(tips, x, cost, bad, best):
     """(index, exists) of the global search's runner-up among S starts (anchors ``x`` batch
-    first): the lowest-cost start whose contacts can lie on one convex object and that is not in
-    the winner's basin (some contact 2 * DISTINCT tip sizes away; the starts' short runs have not
+    first): the lowest-cost feasible start (not ``bad``: :func:`_infeasible`) that is not in the
+    winner's basin (some contact 2 * DISTINCT tip sizes away; the starts' short runs have not
     settled, so the separation asked here is wider than the one judged after refinement)."""
     pts = jax.vmap(lambda a: _points0(tips, a))(x)  # (S, n, 3)
     far = jax.vmap(lambda p: _apart(tips, p, pts[best], 2 * DISTINCT))(pts)
@@ -357,7 +357,7 @@ def _order_pair(tips, states, has_alt, p0, keepout):
 def _with_runner_up(cfg: _Config, tips, sol: Solution, state, alt_state, has_alt, p0, keepout) -> Solution:
     """The Solution with its runner-up and the AMBIGUOUS test.
 
-    The runner-up counts where it exists, its refined contacts are feasible (convex-consistent),
+    The runner-up counts where it exists, its refined contacts are feasible (:func:`_infeasible`),
     its cost finite, and some contact lies more than DISTINCT tip sizes from the winner's.  The
     grasp is AMBIGUOUS (instead of CONVERGED) where it explains the data about as well as the
     winner: L_runner - L_best < AMBIGUITY_CHI2 * sigma^2, sigma^2 = L_best / dof the noise variance
@@ -370,7 +370,7 @@ def _with_runner_up(cfg: _Config, tips, sol: Solution, state, alt_state, has_alt
     dtype = sol.point.dtype
     nan_pts = jnp.full((n, 3), jnp.nan, dtype)
     settled = (sol.status == Status.CONVERGED) | (sol.status == Status.MAX_ITERATIONS)
-    inside = _inside_link(tips, state.x, keepout)
+    inside = _inside_link(tips, _points0(tips, state.x), keepout)
     sol = sol._replace(status=jnp.where(settled & inside, Status.INFEASIBLE, sol.status).astype(sol.status.dtype))
     if alt_state is None:
         return sol._replace(
@@ -406,23 +406,20 @@ def _infeasible(tips, anchors, poses0, keepout):
     one convex object (:func:`contactjax.solution.convexity_violation` above CONVEX_TOL), or some
     contact lies inside its finger's own link (:mod:`contactjax.keepout`, deeper than KEEPOUT_TOL
     tip sizes)."""
-    return _inconsistent(tips, anchors, poses0) | _inside_link(tips, anchors, keepout)
-
-
-def _inconsistent(tips, anchors, poses0):
-    dtype = poses0.dtype
-    z = jnp.zeros((2,), dtype)
+    z = jnp.zeros((2,), poses0.dtype)
     frames = [t.chart_frame(a, z) for t, a in zip(tips, anchors)]
-    R, d = poses0[:, :3, :3], poses0[:, :3, 3]
     s = jnp.stack([f[0] for f in frames])
     nrm = jnp.stack([f[1][:, 2] for f in frames])
-    return convexity_violation(matvec(R, s) + d, matvec(R, nrm)) > CONVEX_TOL
+    R, d = poses0[:, :3, :3], poses0[:, :3, 3]
+    inconsistent = convexity_violation(matvec(R, s) + d, matvec(R, nrm)) > CONVEX_TOL
+    return inconsistent | _inside_link(tips, s, keepout)
 
 
-def _inside_link(tips, anchors, keepout):
-    if not keepout or not any(keepout):
+def _inside_link(tips, s, keepout):
+    """() bool: some contact s (n, 3) (tip frames) lies deeper than KEEPOUT_TOL tip sizes inside
+    its tip's keep-out region."""
+    if not any(keepout):
         return jnp.zeros((), bool)
-    s = _points0(tips, anchors)
     depths = [depth(k, s[i], t.size().astype(s.dtype)) for i, (t, k) in enumerate(zip(tips, keepout))]
     return jnp.max(jnp.stack(depths)) > KEEPOUT_TOL
 
@@ -693,8 +690,6 @@ def _start_anchors(tips, n_starts, poses0=None):
 
 def _keepout(keepout, n, dtype):
     """``keepout`` checked (ValueError naming it) and cast: a tuple of n tuples of Primitives."""
-    from .keepout import Primitive
-
     if keepout is None:
         return tuple(() for _ in range(n))
     keepout = tuple(tuple(k) for k in keepout)

@@ -148,10 +148,11 @@ def hand_measure(hand, setup, g: HandGrasp, Vo, key, qpos_noise, qvel_noise, qve
     return poses, twists, err
 
 
-def load_hand_grasp(model, tips, keyframe="grasp", object_geom="object"):
+def load_hand_grasp(model, tips, keyframe="grasp", object_geom="object", names=("keyframe", "tips")):
     """(hand, ProbeSetup, s0): a hand at a keyframe grasp, with the keyframe's contact points s0
     (n, 3) in the tip frames.  ValueError naming the argument when the keyframe is missing or a
-    tip does not touch the object."""
+    tip does not touch the object; ``names`` are the keyframe's and the tips' argument names as the
+    caller spells them (``("--keyframe", "--tips")`` for the CLI)."""
     import mujoco
 
     from ..hands import Hand
@@ -160,10 +161,12 @@ def load_hand_grasp(model, tips, keyframe="grasp", object_geom="object"):
     hand = Hand.from_mjcf(model, tips)
     k = mujoco.mj_name2id(hand.model, mujoco.mjtObj.mjOBJ_KEY, keyframe)
     if k < 0:
-        raise ValueError(f"keyframe: no keyframe named {keyframe!r} in {model}")
+        raise ValueError(f"{names[0]}: no keyframe named {keyframe!r} in {model}")
     q0 = np.asarray(hand.model.key_qpos[k])
     s0, dist = grasp_contacts(hand, q0, object_geom)
     if np.abs(dist).max() > 1e-4:
         off = [f"{t} at {d:.5f} m" for t, d in zip(hand.tip_names, np.asarray(dist, float)) if abs(d) > 1e-4]
-        raise ValueError(f"keyframe: in {keyframe!r} not every tip touches {object_geom!r} ({', '.join(off)}); tips")
+        raise ValueError(
+            f"{names[0]} / {names[1]}: in {keyframe!r} not every tip touches {object_geom!r} ({', '.join(off)})"
+        )
     return hand, ProbeSetup(hand, q0), s0

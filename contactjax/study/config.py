@@ -132,12 +132,6 @@ def _check_level(name, v):
     return v
 
 
-def _seed(v):
-    if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-        raise config_error(f"[study] seed = {v!r}: must be a non-negative integer")
-    return v
-
-
 def load_config(path: str) -> StudyConfig:
     """Read and validate a study TOML file; every error names the key (ValueError)."""
     try:
@@ -167,10 +161,11 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
     if source not in ("synth", "hand"):
         raise config_error(f'[study] source = {source!r}: must be "synth" or "hand"')
 
-    def pos_int(k, d):
+    def pos_int(k, d, least=1):
         v = st.get(k, d)
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise config_error(f"[study] {k} = {v!r}: must be a positive integer")
+        if isinstance(v, bool) or not isinstance(v, int) or v < least:
+            what = "a positive integer" if least == 1 else f"an integer >= {least}"
+            raise config_error(f"[study] {k} = {v!r}: must be {what}")
         return v
 
     dtype = st.get("dtype", "float64")
@@ -241,7 +236,7 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
         source=source,
         grasps=pos_int("grasps", 1024),
         chunk=pos_int("chunk", 1024),
-        seed=_seed(st.get("seed", 0)),
+        seed=pos_int("seed", 0, least=0),
         dtype=dtype,
         max_iter=pos_int("max_iter", 20),
         n_starts=pos_int("n_starts", 32),
