@@ -1,10 +1,10 @@
 """contactjax: contact point identification in multi-fingered grasps from joint data alone,
 after Haidacher & Hirzinger (ICRA 2002).  See README.md for the conventions."""
 
-from . import contact, geometry, lm, residual, spatial, synth
+from . import contact, geometry, lm, residual, spatial, synth, velocity
 from .batch import identify_batch
 from .contact import MODELS, ContactModel, contact_jacobian, get_model, loop_closure, solvability, stacked_jacobian
-from .geometry import Capsule, Ellipsoid, FunctionSurface, Sphere, check_surface
+from .geometry import Capsule, ConvexMesh, Ellipsoid, FunctionSurface, Sphere, check_surface
 from .solution import Solution, Status
 from .solve import identify, min_samples
 
@@ -13,6 +13,7 @@ __version__ = "0.1.0"
 __all__ = [
     "Capsule",
     "ContactModel",
+    "ConvexMesh",
     "Ellipsoid",
     "FunctionSurface",
     "MODELS",
@@ -34,4 +35,5 @@ __all__ = [
     "spatial",
     "stacked_jacobian",
     "synth",
+    "velocity",
 ]

@@ -104,6 +104,49 @@ def _non_negative(args, *names):
             raise CLIError(f"--{name.replace('_', '-')} must be a finite number >= 0, got {v}")
 
 
+def _load_log(args, hand):
+    """The command's log; qvel differentiated from qpos (``--diff-window``) where the log has none,
+    with its time or ``--rate``.  Prints one line when it differentiates."""
+    from . import velocity
+    from .io import load_log
+
+    if args.diff_window is not None and args.diff_window < velocity.DEFAULT_DEGREE + 1:
+        raise CLIError(f"--diff-window must be an integer >= {velocity.DEFAULT_DEGREE + 1} (samples)")
+    window = args.diff_window or velocity.DEFAULT_WINDOW
+    log = load_log(
+        args.log,
+        hand.nq,
+        hand.nv,
+        grasp=args.grasp,
+        velocities=lambda q, t: hand.joint_velocities(q, t, window=window),
+        rate=args.rate,
+    )
+    if "qvel_source" in log:
+        import numpy as np
+
+        gain = velocity.noise_gain(log["time"], window)
+        log["qvel_gain"] = float(np.median(gain))
+        print(
+            f"  qvel differentiated from qpos (Savitzky-Golay, window {window}, degree {velocity.DEFAULT_DEGREE}): "
+            f"qvel noise = {log['qvel_gain']:.3g}/s x qpos noise (median over samples)"
+        )
+    return log
+
+
+def _log_arguments(p):
+    """--rate and --diff-window: logs without qvel (or without time)."""
+    p.add_argument(
+        "--rate", type=float, default=None, metavar="HZ", help="sample rate of a log without 'time' (samples/s)"
+    )
+    p.add_argument(
+        "--diff-window",
+        type=int,
+        default=None,
+        metavar="K",
+        help="for a log without qvel: samples per Savitzky-Golay fit of qpos (default 9, cubic)",
+    )
+
+
 def _library_error(e: ValueError, flags: dict):
     """A library ValueError 'name: ...' as a CLI error naming the flag."""
     msg = str(e)
@@ -149,7 +192,7 @@ def cmd_track(args):
     import numpy as np
 
     from .hands import Hand
-    from .io import load_log, save_npz
+    from .io import save_npz
     from .logs import status_names, track_log
     from .observer import ObserverWeights
     from .solution import Status
@@ -159,7 +202,7 @@ def cmd_track(args):
     if args.meas_std is not None and args.meas_std <= 0:
         raise CLIError("--meas-std must be > 0")
     hand = Hand.from_mjcf(args.model, args.tips)
-    log = load_log(args.log, hand.nq, hand.nv, grasp=args.grasp)
+    log = _load_log(args, hand)
     T, n = log["qpos"].shape[0], hand.n
     init = None
     if args.init is not None:
@@ -232,17 +275,19 @@ def cmd_smooth(args):
     import numpy as np
 
     from .hands import Hand
-    from .io import load_log, save_npz
+    from .io import save_npz
     from .logs import smooth_log, status_names
     from .smooth import SmootherWeights
 
     _out_file(args.out, args.log, args.model)
-    _non_negative(args, "qvel_std", "meas_std", "process_std", "curvature_std")
+    _non_negative(args, "qvel_std", "qpos_std", "meas_std", "process_std", "curvature_std")
     if args.object_curvature is not None and not np.isfinite(args.object_curvature):
         raise CLIError(f"--object-curvature must be a finite number, got {args.object_curvature}")
     hand = Hand.from_mjcf(args.model, args.tips)
-    log = load_log(args.log, hand.nq, hand.nv, grasp=args.grasp)
+    log = _load_log(args, hand)
     T, n = log["qpos"].shape[0], hand.n
+    if args.qvel_std is None:
+        args.qvel_std = args.qpos_std * log["qvel_gain"] if "qvel_gain" in log else 2e-3
     kw = {k: getattr(args, k) for k in ("meas_std", "process_std", "curvature_std") if getattr(args, k) is not None}
     if args.object_curvature is not None:
         kw["object_curvature"] = args.object_curvature
@@ -311,7 +356,7 @@ def cmd_identify(args):
 
     from .contact import get_model
     from .hands import Hand
-    from .io import load_log, save_npz
+    from .io import save_npz
     from .logs import identify_log
     from .solution import Status
 
@@ -325,7 +370,7 @@ def cmd_identify(args):
         raise CLIError("--window must be a positive integer")
     _out_file(args.out, args.log, args.model)
     hand = Hand.from_mjcf(args.model, args.tips)
-    log = load_log(args.log, hand.nq, hand.nv, grasp=args.grasp)
+    log = _load_log(args, hand)
     T, n = log["qpos"].shape[0], hand.n
     K = T if args.window is None else args.window
     W = T // K if K else 0
@@ -479,7 +524,10 @@ def cmd_simulate(args):
     if scales is not None:
         res["object_scale"] = scales
     gap = np.abs(res["gap"]).max(axis=(1, 2))
-    valid = np.isfinite(res["qvel"]).all(axis=(1, 2)) & (gap < 1e-6)
+    # a mesh tip's keyframe touches MuJoCo's hull, which its rounded surface lies up to deviation()
+    # inside: the first sample may open that gap (the stabilization closes it within one interval)
+    gap_tol = max([1e-6] + [1.5 * float(t.deviation()) for t in hand.surfaces if hasattr(t, "deviation")])
+    valid = np.isfinite(res["qvel"]).all(axis=(1, 2)) & (gap < gap_tol)
     if "initial_gap" in res:  # a finger that could not reach the resized object
         valid &= np.abs(res["initial_gap"]).max(axis=1) < 1e-9
     clean_qpos, clean_qvel = res["qpos"], res["qvel"]
@@ -498,7 +546,7 @@ def cmd_simulate(args):
     print(
         f"  {steps} grasp-steps in {el:.1f} s ({steps / el:,.0f}/s including compilation); max |gap| {gap.max():.1e} m"
     )
-    print(f"  valid grasps (finite, every contact kept to 1e-6 m): {int(valid.sum())}/{args.grasps}")
+    print(f"  valid grasps (finite, every contact kept to {gap_tol:.2g} m): {int(valid.sum())}/{args.grasps}")
     shape = "(T, ...)" if args.grasps == 1 else "(N, T, ...): pick one grasp with contactjax identify --grasp K"
     print(f"wrote {args.out}: qpos, qvel, time, true_point, true_normal, true_point_local, true_u, ... {shape}")
     return 0
@@ -756,8 +804,16 @@ def build_parser():
 
     tr = sub.add_parser("track", help="online observer (sec. 4): contact estimates at every sample of a joint log")
     tr.add_argument("model", metavar="MODEL.xml", help="MJCF model of the hand (and scene)")
-    tr.add_argument("log", metavar="LOG.npz", help="joint log: qpos (T, nq), qvel (T, nv), optional time (T,)")
-    tr.add_argument("--tips", required=True, help="comma-separated fingertip geom names")
+    tr.add_argument(
+        "log",
+        metavar="LOG.npz",
+        help="joint log: qpos (T, nq), qvel (T, nv) (or none: differentiated), optional time (T,)",
+    )
+    tr.add_argument(
+        "--tips",
+        required=True,
+        help="comma-separated fingertips: geom names, body names (their collision geom) or #K (geom id)",
+    )
     tr.add_argument("--out", required=True, metavar="OUT.npz")
     tr.add_argument(
         "--init",
@@ -780,16 +836,34 @@ def build_parser():
     tr.add_argument(
         "--grasp", type=int, default=None, help="grasp index of a batched log (from contactjax simulate --grasps)"
     )
+    _log_arguments(tr)
     tr.set_defaults(func=cmd_track)
 
     so = sub.add_parser(
         "smooth", help="whole-log smoother: the MAP contact trajectory of a rolling log, no guess needed"
     )
     so.add_argument("model", metavar="MODEL.xml", help="MJCF model of the hand (and scene)")
-    so.add_argument("log", metavar="LOG.npz", help="joint log: qpos (T, nq), qvel (T, nv), optional time (T,)")
-    so.add_argument("--tips", required=True, help="comma-separated fingertip geom names")
+    so.add_argument(
+        "log",
+        metavar="LOG.npz",
+        help="joint log: qpos (T, nq), qvel (T, nv) (or none: differentiated), optional time (T,)",
+    )
+    so.add_argument(
+        "--tips",
+        required=True,
+        help="comma-separated fingertips: geom names, body names (their collision geom) or #K (geom id)",
+    )
     so.add_argument("--out", required=True, metavar="OUT.npz")
-    so.add_argument("--qvel-std", type=float, default=2e-3, help="joint-velocity noise (rad/s; default 2e-3)")
+    so.add_argument(
+        "--qvel-std",
+        type=float,
+        default=None,
+        help="joint-velocity noise (rad/s; default 2e-3, or --qpos-std times the differentiator's gain for a log "
+        "without qvel)",
+    )
+    so.add_argument(
+        "--qpos-std", type=float, default=5e-5, help="joint-angle noise of a log without qvel (rad; default 5e-5)"
+    )
     so.add_argument(
         "--meas-std", type=float, default=None, help="data-term floor (rad/s, weighted twist; default 1e-5)"
     )
@@ -808,12 +882,21 @@ def build_parser():
     )
     so.add_argument("--dtype", default="float64")
     so.add_argument("--grasp", type=int, default=None, help="grasp index of a batched log")
+    _log_arguments(so)
     so.set_defaults(func=cmd_smooth)
 
     i = sub.add_parser("identify", help="contact points of a hand's fingertips from a joint log (qpos, qvel)")
     i.add_argument("model", metavar="MODEL.xml", help="MJCF model of the hand (and scene)")
-    i.add_argument("log", metavar="LOG.npz", help="joint log: qpos (T, nq), qvel (T, nv), optional time (T,)")
-    i.add_argument("--tips", required=True, help="comma-separated fingertip geom names (sphere, ellipsoid, capsule)")
+    i.add_argument(
+        "log",
+        metavar="LOG.npz",
+        help="joint log: qpos (T, nq), qvel (T, nv) (or none: differentiated), optional time (T,)",
+    )
+    i.add_argument(
+        "--tips",
+        required=True,
+        help="comma-separated fingertips: geom names, body names (their collision geom) or #K (geom id)",
+    )
     i.add_argument("--out", required=True, metavar="OUT.npz", help="result file")
     i.add_argument("--contact", default="rolling-twist", help="rolling-twist (default), rolling or sliding")
     i.add_argument("--window", type=int, default=None, metavar="K", help="identify each run of K samples separately")
@@ -826,6 +909,7 @@ def build_parser():
         metavar="K",
         help="for a log of several grasps (qpos (N, T, nq)): the grasp to use",
     )
+    _log_arguments(i)
     i.set_defaults(func=cmd_identify)
 
     sm = sub.add_parser("simulate", help="ground-truth logs: fingers rolling on a moved object")
@@ -837,7 +921,11 @@ def build_parser():
     sm.add_argument(
         "--scene", required=True, metavar="SCENE.xml", help="MJCF with the hand, a free object and keyframe 0 = a grasp"
     )
-    sm.add_argument("--tips", required=True, help="comma-separated fingertip geom names")
+    sm.add_argument(
+        "--tips",
+        required=True,
+        help="comma-separated fingertips: geom names, body names (their collision geom) or #K (geom id)",
+    )
     sm.add_argument("--object", default="object", help="object geom name (default: object)")
     sm.add_argument(
         "--motion",
@@ -875,7 +963,11 @@ def build_parser():
     de.add_argument(
         "--scene", required=True, metavar="SCENE.xml", help="MJCF with the hand, an object and a grasp keyframe"
     )
-    de.add_argument("--tips", required=True, help="comma-separated fingertip geom names")
+    de.add_argument(
+        "--tips",
+        required=True,
+        help="comma-separated fingertips: geom names, body names (their collision geom) or #K (geom id)",
+    )
     de.add_argument("--keyframe", default="grasp")
     de.add_argument("--object", default="object", help="object geom name (default: object)")
     de.add_argument("--m", type=int, default=6, help="number of test motions (default 6)")

@@ -35,6 +35,9 @@ __all__ = [
     "Sphere",
     "Ellipsoid",
     "Capsule",
+    "ConvexMesh",
+    "MESH_ROUNDING",
+    "MESH_CONCAVITY_TOL",
     "FunctionSurface",
     "frame_from_partials",
     "cast_surfaces",
@@ -348,6 +351,244 @@ class Capsule(_ConvexSurface):
         phi = jnp.asarray(i * math.pi * (3.0 - math.sqrt(5.0)), self.radius.dtype)
         s = t * (self.half_length + 0.5 * math.pi * self.radius)
         return jax.vmap(lambda a, b: self.point(jnp.stack([a, b])))(phi, s)
+
+
+#: default rounding of a :class:`ConvexMesh`: the smooth surface lies at most this fraction of the
+#: hull's size inside the hull (0.05 %: 5 um on a 10 mm tip)
+MESH_ROUNDING = 5e-4
+
+#: a mesh is convex enough when none of its vertices lies deeper than this fraction of its size
+#: inside its convex hull (MuJoCo collides with the hull; a deeper dent means the finger's real
+#: surface is not the one the contacts are reported on)
+MESH_CONCAVITY_TOL = 0.05
+
+
+def _hull_planes(vertices, faces):
+    """Unique outward face planes (normals (F, 3), offsets (F,): n . x <= h inside) of triangles
+    ``faces`` (K, 3) over ``vertices`` (V, 3); coplanar triangles are merged (a repeated plane would
+    shift the smooth surface inward by tau log 2 there)."""
+    V = np.asarray(vertices, float)
+    P = V[np.asarray(faces, int)]
+    n = np.cross(P[:, 1] - P[:, 0], P[:, 2] - P[:, 0])
+    area = np.linalg.norm(n, axis=1)
+    keep = area > 1e-12 * max(1.0, float(np.max(area, initial=0.0)))
+    n = n[keep] / area[keep, None]
+    h = np.sum(n * P[keep, 0], 1)
+    c = V.mean(0)
+    flip = h - n @ c < 0  # orient outward (the centroid of a convex hull's vertices is inside)
+    n[flip], h[flip] = -n[flip], -h[flip]
+    scale = float(np.max(np.linalg.norm(V - c, axis=1), initial=1.0))
+    out_n, out_h = [], []
+    for ni, hi in zip(n, h):
+        if any(float(ni @ nj) > 1 - 1e-9 and abs(hi - hj) < 1e-9 * scale for nj, hj in zip(out_n, out_h)):
+            continue
+        out_n.append(ni)
+        out_h.append(hi)
+    return np.asarray(out_n), np.asarray(out_h)
+
+
+@_pytree
+class ConvexMesh(_ConvexSurface):
+    """A convex polyhedral fingertip (a MuJoCo mesh geom, which MuJoCo collides as its convex hull),
+    as a smooth convex surface that hugs the hull.
+
+    The hull is {x : n_f . x <= h_f for every face f}.  The surface is the zero level set of
+
+        g(x) = tau log sum_f exp((n_f . x - h_f) / tau),
+
+    a log-sum-exp of the face planes: g is convex and smooth, so its sublevel set is a smooth convex
+    body (finite curvature, about 1/tau, across the hull's edges; the rolling models need one), and
+    max_f (n_f . x - h_f) <= g(x) <= max_f (n_f . x - h_f) + tau log F.  On g = 0 the distance to the
+    hull's boundary is therefore at most tau log F = ``rounding`` (inside the hull; on a face, away
+    from its edges, the gap is exponentially small).  :meth:`deviation` measures it at the hull's
+    vertices, where it is largest.
+
+    Global parameter u = (longitude, latitude) of the direction from ``center`` (the mean of the
+    hull's vertices), as for a sphere: f(u) = the surface point on the ray c + t d(u), found by
+    Newton's method on g from the hull's own (exact, piecewise) radial distance, where g >= 0, so the
+    iteration decreases monotonically to the root.  Poles at +-z; the solver's charts are pole-free
+    (tangent-plane projection, as for the other built-in shapes).
+
+    Fields: normals (F, 3), offsets (F,), center (3,), tau (), vertices (V, 3) of the hull (for
+    :meth:`size`, :meth:`deviation`), triangles (K, 3, 3) of the hull (for :meth:`closest`).  Build
+    with :meth:`create`.
+    """
+
+    normals: Any
+    offsets: Any
+    center: Any
+    tau: Any
+    vertices: Any
+    triangles: Any
+
+    @staticmethod
+    def create(vertices, faces, rounding=None):
+        """From a convex hull's ``vertices`` (V, 3) and outward or inward triangles ``faces``
+        (K, 3) (e.g. MuJoCo's ``mesh_graph`` hull, :func:`contactjax.hands.mesh_hull`).
+
+        rounding: the largest distance of the smooth surface inside the hull, metres (default
+          :data:`MESH_ROUNDING` times the hull's size).
+        Raises ValueError naming the argument for non-finite vertices, a flat or empty hull, or a
+        rounding that is not positive and finite.
+        """
+        V = np.asarray(vertices, float)
+        F = np.asarray(faces)
+        if V.ndim != 2 or V.shape[1] != 3 or V.shape[0] < 4 or not np.all(np.isfinite(V)):
+            raise ValueError(f"vertices: expected (V >= 4, 3) finite numbers, got shape {V.shape}")
+        if F.ndim != 2 or F.shape[1] != 3 or F.shape[0] < 4 or not np.issubdtype(F.dtype, np.integer):
+            raise ValueError(f"faces: expected (K >= 4, 3) integer vertex indices, got shape {F.shape}")
+        if F.min() < 0 or F.max() >= V.shape[0]:
+            raise ValueError(f"faces: vertex indices must lie in [0, {V.shape[0]}), got {F.min()}..{F.max()}")
+        n, h = _hull_planes(V, F)
+        c = V.mean(0)
+        size = float(np.max(np.linalg.norm(V - c, axis=1)))
+        depth = np.min(h[None] - V @ n.T, axis=1) if len(n) else np.zeros(0)
+        inner = float(np.min(h - n @ c)) if len(n) >= 4 else 0.0
+        if len(n) < 4 or inner <= 1e-6 * size:
+            raise ValueError("vertices: the hull is flat or empty (no interior): not a fingertip")
+        if np.any(depth < -1e-6 * size):
+            raise ValueError("faces: the faces are not the convex hull of the vertices (a vertex lies outside a face)")
+        if rounding is None:
+            rounding = MESH_ROUNDING * size
+        rounding = float(rounding)
+        if not (math.isfinite(rounding) and rounding > 0):
+            raise ValueError(f"rounding: expected a positive finite distance in metres, got {rounding}")
+        rounding = min(rounding, 0.5 * inner)  # the centre must stay inside the smooth body
+        tau = rounding / max(math.log(len(n)), 1.0)
+        tri = V[F]
+        area = np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
+        tri = tri[area > 1e-12 * size * size]
+        return ConvexMesh(
+            jnp.asarray(n), jnp.asarray(h), jnp.asarray(c), jnp.asarray(tau), jnp.asarray(V), jnp.asarray(tri)
+        )
+
+    def g(self, x):
+        """The smooth convex function whose zero level set is the surface (metres)."""
+        z = (matvec_rows(self.normals, x) - self.offsets) / self.tau
+        zmax = jax.lax.stop_gradient(jnp.max(z))
+        return self.tau * (zmax + jnp.log(jnp.sum(jnp.exp(z - zmax))))
+
+    def _grad(self, x):
+        z = (matvec_rows(self.normals, x) - self.offsets) / self.tau
+        w = jax.nn.softmax(z)
+        return w @ self.normals
+
+    def _radial(self, d, iterations=6):
+        """Distance t from the centre to the surface along the unit direction d (3,)."""
+        d = jnp.where(jnp.sum(d * d) > 0, d, jnp.asarray([0.0, 0.0, 1.0], d.dtype))
+        nd = matvec_rows(self.normals, d)
+        rel = self.offsets - matvec_rows(self.normals, self.center)  # > 0: the centre is inside
+        pos = nd > 1e-9
+        t = jnp.min(jnp.where(pos, rel / jnp.where(pos, nd, 1.0), jnp.inf))  # the hull's radial distance
+        for _ in range(iterations):  # g is convex along the ray and >= 0 at the hull: monotone Newton
+            x = self.center + t * d
+            slope = jnp.sum(self._grad(x) * d)
+            t = t - self.g(x) / jnp.where(slope > 0, slope, 1.0)
+        return t
+
+    def point(self, u):
+        return self.center + self._radial(_lonlat_dir(u)) * _lonlat_dir(u)
+
+    def to_u(self, p):
+        return _dir_lonlat(p - self.center)
+
+    def project(self, x):
+        d = safe_normalize(x - self.center)
+        return self.center + self._radial(d) * d
+
+    def normal_at(self, p):
+        return safe_normalize(self._grad(p))
+
+    def hull_closest(self, x):
+        """Nearest point of the polyhedral hull's boundary to x (3,): the nearest over its triangles
+        (closed form per triangle, Ericson's Voronoi regions, vectorized)."""
+        q = jax.vmap(lambda t: _closest_on_triangle(x, t[0], t[1], t[2]))(self.triangles)  # (K, 3)
+        return q[jnp.argmin(jnp.sum((q - x) ** 2, -1))]
+
+    def closest(self, x, iterations=4):
+        """Nearest surface point to an outside point x (3,).
+
+        The hull's nearest point (:meth:`hull_closest`) lies within the rounding of the answer; from
+        its radial projection, Newton's method on |chart(delta) - x|^2 in the pole-free chart, whose
+        Hessian keeps the curvature term (J^T J - sum_i r_i d^2 chart_i / d delta^2: positive
+        definite for a convex surface and an outside point; across a rounded edge, curvature about
+        1/tau, it keeps the step inside the rounding), halving a step that does not bring the point
+        nearer.  A fixed count, so it vmaps."""
+        p = self.project(self.hull_closest(x))
+        alpha = jnp.ones((), x.dtype)
+        z = jnp.zeros((2,), x.dtype)
+        for _ in range(iterations):
+            c = lambda d, p=p: self.chart(p, d)  # noqa: E731
+            J = jax.jacfwd(c)(z)  # (3, 2)
+            Hc = jax.jacfwd(jax.jacfwd(c))(z)  # (3, 2, 2)
+            r = x - p
+            g = -(J.T @ r)
+            H = J.T @ J - jnp.einsum("i,ijk->jk", r, Hc)
+            det = H[0, 0] * H[1, 1] - H[0, 1] * H[1, 0]
+            ok = (det > 0) & (H[0, 0] > 0)
+            inv = jnp.stack([jnp.stack([H[1, 1], -H[0, 1]]), jnp.stack([-H[1, 0], H[0, 0]])]) / jnp.where(ok, det, 1.0)
+            step = jnp.where(ok, -(inv @ g), -g / jnp.maximum(jnp.trace(J.T @ J), 1e-30))
+            cand = c(alpha * step)
+            better = jnp.sum((cand - x) ** 2) < jnp.sum(r * r)
+            p = jnp.where(better, cand, p)
+            alpha = jnp.where(better, jnp.minimum(2.0 * alpha, 1.0), 0.5 * alpha)
+        return p
+
+    def antipode(self, p):
+        """The surface point opposite p through the centre (a mesh need not be centrally
+        symmetric: this is the other side of the tip, which is what the sliding models' side test
+        needs, not the exact point of opposite normal)."""
+        return self.project(2.0 * self.center - p)
+
+    def size(self):
+        return jnp.max(safe_norm(self.vertices - self.center))
+
+    def deviation(self):
+        """The largest radial distance between the hull and the smooth surface, at the hull's
+        vertices (metres; at most ``tau log F``)."""
+        d = safe_normalize(self.vertices - self.center)
+        t = jax.vmap(self._radial)(d)
+        return jnp.max(safe_norm(self.vertices - self.center) - t)
+
+    def seeds(self, k):
+        d = jnp.asarray(_fibonacci_dirs(k), self.center.dtype)
+        return jax.vmap(self.project)(self.center + d)
+
+
+def _closest_on_triangle(p, a, b, c):
+    """Nearest point to p (3,) of the triangle (a, b, c) (Ericson, Real-Time Collision Detection,
+    5.1.5), every Voronoi region evaluated and the right one selected (no branches: vmaps)."""
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = jnp.sum(ab * ap), jnp.sum(ac * ap)
+    bp = p - b
+    d3, d4 = jnp.sum(ab * bp), jnp.sum(ac * bp)
+    cp = p - c
+    d5, d6 = jnp.sum(ab * cp), jnp.sum(ac * cp)
+    vc = d1 * d4 - d3 * d2
+    vb = d5 * d2 - d1 * d6
+    va = d3 * d6 - d5 * d4
+
+    def div(x, y):
+        return x / jnp.where(y != 0, y, 1.0)
+
+    face_den = va + vb + vc
+    on_face = a + ab * div(vb, face_den) + ac * div(vc, face_den)
+    on_ab = a + div(d1, d1 - d3) * ab
+    on_ac = a + div(d2, d2 - d6) * ac
+    on_bc = b + div(d4 - d3, (d4 - d3) + (d5 - d6)) * (c - b)
+    out = on_face
+    out = jnp.where((va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0), on_bc, out)
+    out = jnp.where((vb <= 0) & (d2 >= 0) & (d6 <= 0), on_ac, out)
+    out = jnp.where((vc <= 0) & (d1 >= 0) & (d3 <= 0), on_ab, out)
+    out = jnp.where((d6 >= 0) & (d5 <= d6), c, out)
+    out = jnp.where((d3 >= 0) & (d4 <= d3), b, out)
+    out = jnp.where((d1 <= 0) & (d2 <= 0), a, out)
+    return out
+
+
+def matvec_rows(A, x):
+    """A (k, 3) @ x (3,), written as a sum of columns (fuses under vmap; no dot on tiny axes)."""
+    return A[:, 0] * x[0] + A[:, 1] * x[1] + A[:, 2] * x[2]
 
 
 class FunctionSurface(_Surface):

@@ -26,11 +26,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .geometry import Capsule, Ellipsoid, Sphere
+from .geometry import MESH_CONCAVITY_TOL, Capsule, ConvexMesh, Ellipsoid, Sphere
 from .runtime import chunked_vmap
 from .spatial import cross, pose
 
-__all__ = ["Hand", "Coupling", "geom_surface", "load_model", "mjx_module"]
+__all__ = ["Hand", "Coupling", "geom_surface", "load_model", "mesh_hull", "mjx_module"]
 
 _GEOM_NAMES = {
     0: "plane",
@@ -45,9 +45,132 @@ _GEOM_NAMES = {
 }
 
 
+#: geom types a fingertip can be (MuJoCo's mjtGeom numbers)
+TIP_TYPES = (2, 3, 4, 7)
+
+
+def _geom_label(model, geom: int) -> str:
+    import mujoco
+
+    name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, geom)
+    return repr(name) if name else f"#{geom} (unnamed)"
+
+
+def mesh_hull(model, geom: int, arg: str = "tips"):
+    """The convex hull MuJoCo collides a mesh geom with: (vertices (V, 3), triangles (K, 3),
+    concavity), vertices in the geom's frame (MuJoCo stores mesh vertices there), concavity = the
+    deepest mesh vertex inside the hull as a fraction of the hull's size.
+
+    Raises ValueError naming ``arg`` for a mesh without a hull (MuJoCo computes one for meshes that
+    can collide) or one that is not convex enough (:data:`contactjax.geometry.MESH_CONCAVITY_TOL`).
+    """
+    mesh = int(model.geom_dataid[geom])
+    a, nv_ = int(model.mesh_vertadr[mesh]), int(model.mesh_vertnum[mesh])
+    vert = np.asarray(model.mesh_vert[a : a + nv_], float)
+    gadr = int(model.mesh_graphadr[mesh])
+    if gadr < 0:
+        raise ValueError(
+            f"{arg}: mesh geom {_geom_label(model, geom)} has no convex hull in the model (MuJoCo builds one for "
+            f"meshes that collide: give the geom a nonzero contype/conaffinity)"
+        )
+    g = model.mesh_graph[gadr:]
+    numvert, numface = int(g[0]), int(g[1])
+    off = 2 + 2 * numvert + numvert + 3 * numface  # numvert, numface, vert_edgeadr, vert_globalid, edge_localid
+    faces = np.asarray(g[off : off + 3 * numface], int).reshape(numface, 3)
+    hull_ids = np.unique(faces)
+    V = vert[hull_ids]
+    remap = {int(k): i for i, k in enumerate(hull_ids)}
+    F = np.vectorize(remap.__getitem__)(faces)
+    surf_n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    keep = np.linalg.norm(surf_n, axis=1) > 0
+    nrm = surf_n[keep] / np.linalg.norm(surf_n[keep], axis=1, keepdims=True)
+    h = np.sum(nrm * V[F[keep, 0]], 1)
+    c = V.mean(0)
+    flip = h - nrm @ c < 0
+    nrm[flip], h[flip] = -nrm[flip], -h[flip]
+    size = float(np.max(np.linalg.norm(V - c, axis=1)))
+    depth = np.min(h[None] - vert @ nrm.T, axis=1)  # each mesh vertex's distance inside the hull
+    concavity = float(np.max(depth)) / size
+    if concavity > MESH_CONCAVITY_TOL:
+        raise ValueError(
+            f"{arg}: mesh geom {_geom_label(model, geom)} is not convex enough: a vertex lies "
+            f"{1e3 * concavity * size:.3g} mm inside its convex hull ({100 * concavity:.1f} % of its size; the limit "
+            f"is {100 * MESH_CONCAVITY_TOL:.0f} %, since MuJoCo collides with the hull, not the mesh)"
+        )
+    return V, F, concavity
+
+
+def is_collision_geom(model, geom: int) -> bool:
+    """MuJoCo's collision geoms: a nonzero contype or conaffinity, or group 3 (the MuJoCo Menagerie
+    convention: collision geoms in group 3, visual ones in group 2 with contype = conaffinity = 0;
+    group 3 also covers models that collide only through explicit ``<pair>`` elements)."""
+    return bool(model.geom_contype[geom] or model.geom_conaffinity[geom] or int(model.geom_group[geom]) == 3)
+
+
+def _short_list(items, k=12):
+    items = list(items)
+    return ", ".join(items[:k]) + (f", ... ({len(items)} in all)" if len(items) > k else "") if items else "(none)"
+
+
+def resolve_tip(model, token: str, arg: str = "tips") -> int:
+    """The geom id a ``--tips`` entry names.
+
+    Rule, in this order: a geom of that name; ``#K``, geom id K; a body of that name, whose one
+    collision geom (:func:`is_collision_geom`) of a tip type (sphere, ellipsoid, capsule, mesh) it
+    is -- the MuJoCo Menagerie's unnamed fingertip geoms are reached through their tip bodies
+    (``ff_tip``, ...).  ValueError naming ``arg``: no such geom or body; a body with no such geom
+    (its geoms are listed); a body with several (listed, each as ``#K``, to pick one).
+    """
+    import mujoco
+
+    token = str(token).strip()
+    g = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, token)
+    if g >= 0:
+        return int(g)
+    if token.startswith("#"):
+        try:
+            k = int(token[1:])
+        except ValueError:
+            k = -1
+        if not 0 <= k < model.ngeom:
+            raise ValueError(f"{arg}: {token!r} is not a geom id (#0 .. #{model.ngeom - 1})")
+        return k
+    b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, token)
+    if b < 0:
+        geoms = [n for n in (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, i) for i in range(model.ngeom)) if n]
+        bodies = [
+            n for n in (mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, i) for i in range(1, model.nbody)) if n
+        ]
+        raise ValueError(
+            f"{arg}: no geom or body named {token!r} in the model (named geoms: {_short_list(geoms)}; "
+            f"bodies: {_short_list(bodies)})"
+        )
+    on_body = [i for i in range(model.ngeom) if int(model.geom_bodyid[i]) == b]
+    cands = [i for i in on_body if is_collision_geom(model, i) and int(model.geom_type[i]) in TIP_TYPES]
+
+    def describe(i):
+        kind = _GEOM_NAMES.get(int(model.geom_type[i]), int(model.geom_type[i]))
+        role = "collision" if is_collision_geom(model, i) else "visual"
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, i)
+        return f"#{i} {kind} ({role}{', ' + repr(name) if name else ''})"
+
+    if not cands:
+        raise ValueError(
+            f"{arg}: body {token!r} has no collision geom of a tip type (sphere, ellipsoid, capsule, mesh); "
+            f"its geoms: {_short_list(describe(i) for i in on_body)}"
+        )
+    if len(cands) > 1:
+        raise ValueError(
+            f"{arg}: body {token!r} has {len(cands)} collision geoms of a tip type: "
+            f"{_short_list(describe(i) for i in cands)}; name one (a geom name or #K)"
+        )
+    return int(cands[0])
+
+
 def geom_surface(model, geom: int, arg: str = "tips"):
-    """Engine surface of a MuJoCo geom (sphere, ellipsoid, capsule) in the geom's own frame;
-    ValueError naming ``arg`` for any other geom type."""
+    """Engine surface of a MuJoCo geom (sphere, ellipsoid, capsule, or a mesh as its convex hull,
+    :class:`contactjax.geometry.ConvexMesh`) in the geom's own frame; ValueError naming ``arg`` for
+    any other geom type."""
     kind = int(model.geom_type[geom])
     size = np.asarray(model.geom_size[geom], float)
     if kind == 2:
@@ -56,11 +179,15 @@ def geom_surface(model, geom: int, arg: str = "tips"):
         return Ellipsoid.create(size[:3])
     if kind == 3:
         return Capsule.create(size[0], size[1])
-    import mujoco
-
-    name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, geom)
+    if kind == 7:
+        V, F, _ = mesh_hull(model, geom, arg)
+        try:
+            return ConvexMesh.create(V, F)
+        except ValueError as e:
+            raise ValueError(f"{arg}: mesh geom {_geom_label(model, geom)}: {e}") from None
     raise ValueError(
-        f"{arg}: geom {name!r} is a {_GEOM_NAMES.get(kind, kind)}; it must be a sphere, ellipsoid or capsule geom"
+        f"{arg}: geom {_geom_label(model, geom)} is a {_GEOM_NAMES.get(kind, kind)}; it must be a sphere, "
+        f"ellipsoid, capsule or (convex) mesh geom"
     )
 
 
@@ -118,7 +245,8 @@ class Hand:
 
     Attributes (static, NumPy / Python):
       model: the ``mujoco.MjModel``.
-      tip_names: (n,) geom names of the fingertips, in the order of the engine's fingers.
+      tip_names: (n,) the fingertips as the caller named them (geom or body names, ``#K``), in the
+        order of the engine's fingers.
       tip_geoms, tip_bodies: (n,) geom and body ids.
       surfaces: (n,) engine surfaces (:mod:`contactjax.geometry`) in each geom's frame.
       tip_dofs: (n,) tuples of the dof indices that move each tip (root to tip).
@@ -149,14 +277,37 @@ class Hand:
     def nv(self) -> int:
         return int(self.model.nv)
 
+    @property
+    def joint_layout(self) -> tuple:
+        """Per joint (type, qpos address, dof address) in MuJoCo's numbering (mjtJoint types),
+        for :func:`contactjax.velocity.differentiate`."""
+        m = self.model
+        return tuple((int(m.jnt_type[j]), int(m.jnt_qposadr[j]), int(m.jnt_dofadr[j])) for j in range(m.njnt))
+
+    def joint_velocities(self, qpos, time, window=None, degree=None):
+        """qvel (T, nv) differentiated from qpos (T, nq) and time (T,)
+        (:func:`contactjax.velocity.differentiate`; quaternion joints included)."""
+        from . import velocity
+
+        return velocity.differentiate(
+            qpos,
+            time,
+            self.joint_layout,
+            velocity.DEFAULT_WINDOW if window is None else window,
+            velocity.DEFAULT_DEGREE if degree is None else degree,
+        )
+
     @staticmethod
     def from_mjcf(path_or_xml, tips) -> Hand:
         """Args:
           path_or_xml: MJCF file path, MJCF string, or a ``mujoco.MjModel``.
-          tips: geom names of the fingertips (sphere, ellipsoid or capsule geoms), or one
-            comma-separated string.
-        Raises ValueError naming the argument for a model that does not load, an unknown geom,
-        an unsupported geom type, a repeated tip or a tip that no joint moves.
+          tips: the fingertips, or one comma-separated string of them; each a geom name, a body
+            name (that body's one collision geom of a tip type: :func:`resolve_tip`), or ``#K``
+            (geom id K, for an unnamed geom).  Tip types: sphere, ellipsoid, capsule, convex mesh
+            (:class:`contactjax.geometry.ConvexMesh`, MuJoCo's hull of the mesh).
+        Raises ValueError naming the argument for a model that does not load, an unknown name, a
+        body with no or several candidate geoms, an unsupported geom type, a mesh that is not
+        convex enough, a repeated tip or a tip that no joint moves.
         """
         import mujoco
 
@@ -165,16 +316,12 @@ class Hand:
             tips = [t.strip() for t in tips.split(",") if t.strip()]
         tips = tuple(tips)
         if len(tips) < 2:
-            raise ValueError(f"tips: need at least 2 fingertip geoms, got {len(tips)}")
+            raise ValueError(f"tips: need at least 2 fingertips, got {len(tips)}")
         if len(set(tips)) != len(tips):
-            raise ValueError(f"tips: repeated geom name in {','.join(tips)}")
-        names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) for g in range(m.ngeom)]
+            raise ValueError(f"tips: repeated name in {','.join(tips)}")
         geoms, bodies, surfaces, dofs = [], [], [], []
         for t in tips:
-            g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, t)
-            if g < 0:
-                known = ", ".join(n for n in names if n) or "(no named geoms)"
-                raise ValueError(f"tips: no geom named {t!r} in the model (named geoms: {known})")
+            g = resolve_tip(m, t)
             surf = geom_surface(m, g, "tips")
             b = int(m.geom_bodyid[g])
             chain = []
@@ -186,9 +333,11 @@ class Hand:
                 bb = int(m.body_parentid[bb])
             if not chain:
                 raise ValueError(
-                    f"tips: geom {t!r} is on body {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b)!r}, which no "
+                    f"tips: {t!r} is on body {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b)!r}, which no "
                     f"joint moves"
                 )
+            if g in geoms:
+                raise ValueError(f"tips: {t!r} names the same geom as {tips[geoms.index(g)]!r}")
             geoms.append(g)
             bodies.append(b)
             surfaces.append(surf)
@@ -221,7 +370,7 @@ class Hand:
             tuple(surfaces),
             tuple(dofs),
             tuple(couplings),
-            from_model(m, geoms),
+            from_model(m, geoms, surfaces),
         )
 
     # ----------------------------------------------------------------------------------------

@@ -1,7 +1,9 @@
 """Joint logs in and results out (npz).  Validation with messages that name the problem.
 
 LOG.npz: ``qpos`` (T, nq) and ``qvel`` (T, nv) in the model's own ordering, optional ``time``
-(T,); any ``true_*`` arrays (ground truth written by the simulators) are passed through.
+(T,); any ``true_*`` arrays (ground truth written by the simulators) are passed through.  A log
+without ``qvel`` has its velocities differentiated from ``qpos`` (:mod:`contactjax.velocity`), given
+its ``time`` or a sample rate.
 """
 
 from __future__ import annotations
@@ -14,11 +16,20 @@ import numpy as np
 __all__ = ["load_log", "save_npz", "check_writable"]
 
 
-def load_log(path, nq: int, nv: int, name: str = "LOG", grasp: int | None = None) -> dict:
-    """Read and check a joint log.  Raises ValueError naming ``name`` and the problem.
+def load_log(
+    path, nq: int, nv: int, name: str = "LOG", grasp: int | None = None, velocities=None, rate: float | None = None
+) -> dict:
+    """Read and check a joint log.  Raises ValueError naming ``name`` (or ``--rate``) and the problem.
 
     A log of several grasps (``qpos`` (N, T, nq), as ``contactjax simulate --grasps N`` writes)
-    needs ``grasp``: that grasp's arrays are returned (every array with leading axis N is sliced)."""
+    needs ``grasp``: that grasp's arrays are returned (every array with leading axis N is sliced).
+
+    velocities: ``f(qpos (T, nq), time (T,)) -> qvel (T, nv)`` (e.g. :meth:`Hand.joint_velocities`)
+      for a log without ``qvel``; then ``data["qvel_source"]`` is ``"differentiated"``.  Without it,
+      a log must have ``qvel``.
+    rate: samples per second of a log without ``time`` (its time becomes k / rate); refused for a
+      log that has its own ``time``.
+    """
     if not os.path.isfile(path):
         raise ValueError(f"{name}: no such file: {path}")
     try:
@@ -26,9 +37,24 @@ def load_log(path, nq: int, nv: int, name: str = "LOG", grasp: int | None = None
             data = {k: np.asarray(z[k]) for k in z.files}
     except Exception as e:  # zipfile.BadZipFile, ValueError, pickle refusals, ...
         raise ValueError(f"{name}: {path} is not a readable npz file ({type(e).__name__})") from None
-    for key in ("qpos", "qvel"):
-        if key not in data:
-            raise ValueError(f"{name}: {path} has no array {key!r} (found: {', '.join(sorted(data)) or 'nothing'})")
+    found = ", ".join(sorted(data)) or "nothing"
+    if "qpos" not in data:
+        raise ValueError(f"{name}: {path} has no array 'qpos' (found: {found})")
+    if rate is not None:
+        if not (isinstance(rate, (int, float)) and np.isfinite(rate) and rate > 0):
+            raise ValueError(f"--rate: expected a positive sample rate in Hz, got {rate}")
+        if "time" in data:
+            raise ValueError(f"--rate: {path} has its own 'time'; leave --rate out")
+    derive = "qvel" not in data
+    if derive:
+        if velocities is None:
+            raise ValueError(f"{name}: {path} has no array 'qvel' (found: {found})")
+        if "time" not in data and rate is None:
+            raise ValueError(
+                f"{name}: {path} has no 'qvel' and no 'time' to differentiate qpos by (found: {found}); give --rate HZ "
+                f"for a log sampled at a fixed rate"
+            )
+        data["qvel"] = np.zeros(np.shape(data["qpos"])[:-1] + (nv,))  # placeholder: shapes are checked first
     qpos, qvel = data["qpos"], data["qvel"]
     if qpos.ndim == 3:
         N = qpos.shape[0]
@@ -68,6 +94,15 @@ def load_log(path, nq: int, nv: int, name: str = "LOG", grasp: int | None = None
             raise ValueError(f"{name}: time has {bad.size} non-finite values (first at sample {bad[0]})")
     data["qpos"] = qpos.astype(float)
     data["qvel"] = qvel.astype(float)
+    if rate is not None:
+        data["time"] = np.arange(qpos.shape[0]) / float(rate)
+    if derive:
+        try:
+            data["qvel"] = np.asarray(velocities(data["qpos"], np.asarray(data["time"], float)), float)
+        except ValueError as e:
+            msg = str(e)
+            raise ValueError(f"{name}: {msg.replace('window:', '--diff-window:', 1)}") from None
+        data["qvel_source"] = np.asarray("differentiated")
     return data
 
 

@@ -6,9 +6,11 @@ solution there is INFEASIBLE (:class:`contactjax.solution.Status`).
 :func:`from_model` derives the regions from an MJCF model (what :meth:`contactjax.hands.Hand.from_mjcf`
 stores as ``hand.keepout``); a user can also build :class:`Primitive` objects by hand and pass them to
 :func:`contactjax.identify` as ``keepout``.  The rule for the MJCF: every other geom of a supported
-primitive type (sphere, capsule, cylinder, box, ellipsoid) on the tip geom's body, whatever its
-contype/conaffinity or group (a visual link is still solid), and no other fingertip.  Geoms on other
-bodies (the middle phalanx, across the DIP joint) move relative to the tip and are left out; mesh and
+primitive type (sphere, capsule, cylinder, box, ellipsoid) on the tip geom's link (its body and the
+bodies welded to it without a joint, :func:`link_bodies`), whatever its
+contype/conaffinity or group (a visual link is still solid), and no other fingertip, nor a geom that
+holds most of its tip inside it (a visual copy of the tip).  Geoms on other
+links (the middle phalanx, across the DIP joint) move relative to the tip and are left out; mesh and
 plane geoms are left out too (then only the convexity test of the solution guards the search).
 """
 
@@ -22,7 +24,7 @@ import numpy as np
 
 from .spatial import safe_norm
 
-__all__ = ["Primitive", "signed_distance", "depth", "from_model", "KINDS", "KEEPOUT_TOL"]
+__all__ = ["Primitive", "signed_distance", "depth", "from_model", "KINDS", "KEEPOUT_TOL", "link_bodies"]
 
 #: the primitive kinds (MuJoCo geom types of the same names)
 KINDS = ("sphere", "capsule", "cylinder", "box", "ellipsoid")
@@ -95,31 +97,58 @@ def depth(prims, p, size):
     return jnp.maximum(-jnp.min(sd), 0.0) / size
 
 
-def from_model(model, tip_geoms) -> tuple:
+def link_bodies(model, body: int) -> set:
+    """The bodies rigidly attached to ``body`` (welded: no joint between them), ``body`` included:
+    a MuJoCo Menagerie fingertip is often its own joint-less body on the distal phalanx."""
+    root = int(body)
+    while root > 0 and int(model.body_jntnum[root]) == 0 and int(model.body_parentid[root]) > 0:
+        root = int(model.body_parentid[root])
+    group = {root}
+    changed = True
+    while changed:
+        changed = False
+        for b in range(1, model.nbody):
+            if b not in group and int(model.body_parentid[b]) in group and int(model.body_jntnum[b]) == 0:
+                group.add(b)
+                changed = True
+    return group
+
+
+def from_model(model, tip_geoms, surfaces=None) -> tuple:
     """Per tip, the tuple of :class:`Primitive` of its keep-out region (module docstring rule),
-    in the tip geom's frame.  model: ``mujoco.MjModel``; tip_geoms: geom ids."""
+    in the tip geom's frame.  model: ``mujoco.MjModel``; tip_geoms: geom ids; surfaces: the tips'
+    engine surfaces (optional): a geom that holds most of its tip's surface inside it (a visual
+    shell drawn over the tip, as MuJoCo Menagerie models have) is a copy of the tip, not a link,
+    and is left out."""
     import mujoco
 
     names = {int(getattr(mujoco.mjtGeom, f"mjGEOM_{k.upper()}")): k for k in KINDS}
     tips = {int(g) for g in tip_geoms}
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)  # relative poses within a rigid group do not depend on qpos
 
     def pose(g):
-        R = np.zeros(9)
-        mujoco.mju_quat2Mat(R, model.geom_quat[g])
-        return np.asarray(model.geom_pos[g], float), R.reshape(3, 3)
+        return np.asarray(data.geom_xpos[g], float), np.asarray(data.geom_xmat[g], float).reshape(3, 3)
 
     out = []
-    for g in tip_geoms:
+    for i, g in enumerate(tip_geoms):
         g = int(g)
         pt, Rt = pose(g)
+        link = link_bodies(model, int(model.geom_bodyid[g]))
+        seeds = None if surfaces is None else np.asarray(surfaces[i].seeds(64), float)
         prims = []
         for o in range(model.ngeom):
-            if o in tips or int(model.geom_bodyid[o]) != int(model.geom_bodyid[g]):
+            if o in tips or int(model.geom_bodyid[o]) not in link:
                 continue
             kind = names.get(int(model.geom_type[o]))
             if kind is None:
                 continue
             po, Ro = pose(o)
-            prims.append(Primitive.create(kind, Rt.T @ (po - pt), Rt.T @ Ro, model.geom_size[o]))
+            prim = Primitive.create(kind, Rt.T @ (po - pt), Rt.T @ Ro, model.geom_size[o])
+            if seeds is not None:
+                sd = np.asarray(jax.vmap(lambda p, prim=prim: signed_distance(prim, p))(jnp.asarray(seeds)))
+                if np.mean(sd < 0) > 0.5:
+                    continue  # a shell over the tip
+            prims.append(prim)
         out.append(tuple(prims))
     return tuple(out)

@@ -92,6 +92,21 @@ SCENES = {
         (0, 0, 0),
         [{"f1_mcp": 20, "f1_pip": 90}, {"f2_mcp": 20, "f2_pip": 90}, {"f3_mcp": 20, "f3_pip": 90}],
     ),
+    # the Menagerie-style hand: tips by body name, the scene beside the hand (its meshdir is relative
+    # to the main file, as in the Menagerie's scene.xml files)
+    "menagerie3_sphere": (
+        "menagerie3/menagerie3.xml",
+        ["ff_tip", "mf_tip", "th_tip"],
+        "sphere",
+        (0, 0, 0.07),
+        (0, 0, 0),
+        [
+            {"ff_mcp": 20, "ff_pip": 90, "ff_dip": 90},
+            {"mf_mcp": 20, "mf_pip": 90},
+            {"th_mcp": 20, "th_pip": 90, "th_abd": 4},
+        ],
+        "hands/menagerie3",
+    ),
     "dlr3_box": (
         "dlr3.xml",
         ["f1_tip", "f2_tip", "f3_tip"],
@@ -129,8 +144,8 @@ def close_fingers(m, hand, tips, directions):
     d = mujoco.MjData(m)
     obj = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "object")
     q = m.qpos0.copy()
-    for tip, closed in zip(tips, directions):
-        g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, tip)
+    for tip, g, closed in zip(tips, hand.tip_geoms, directions):
+        g = int(g)
         adr = {
             m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, j)]: np.radians(a) for j, a in closed.items()
         }
@@ -160,17 +175,19 @@ def close_fingers(m, hand, tips, directions):
 
 def main():
     write_objects()
-    for scene, (hand_file, tips, obj, pos, euler, directions) in SCENES.items():
+    for scene, (hand_file, tips, obj, pos, euler, directions, *where) in SCENES.items():
+        folder = where[0] if where else "scenes"
+        include = os.path.basename(hand_file) if where else f"../hands/{hand_file}"
         body = object_xml(obj, pos, euler)
         head = (
             f'<!-- Grasp scene "{scene}" (written by scripts/make_scenes.py): hand {hand_file}, object "{obj}",\n'
             f'     keyframe "grasp" with the tips {", ".join(tips)} touching the object. -->\n'
         )
         xml = (
-            f'{head}<mujoco model="{scene}">\n  <include file="../hands/{hand_file}"/>\n  <worldbody>\n{body}  '
+            f'{head}<mujoco model="{scene}">\n  <include file="{include}"/>\n  <worldbody>\n{body}  '
             f"</worldbody>\n</mujoco>\n"
         )
-        path = os.path.join(ROOT, "scenes", f"{scene}.xml")
+        path = os.path.join(ROOT, folder, f"{scene}.xml")
         with open(path, "w") as f:
             f.write(xml)
         m = mujoco.MjModel.from_xml_path(path)
@@ -188,8 +205,8 @@ def main():
         mujoco.mj_forward(m, d)
         obj_id = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "object")
         print(f"{scene}: nq={m.nq} nv={m.nv}")
-        for tip in tips:
-            g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, tip)
+        for tip, g in zip(tips, Hand.from_mjcf(m, tips).tip_geoms):
+            g = int(g)
             ft = np.zeros(6)
             dist = mujoco.mj_geomDistance(m, d, g, obj_id, 1.0, ft)
             print(f"  {tip:<12} distance {dist:+.1e} m  contact at {np.round(ft[:3], 4)}")

@@ -83,7 +83,7 @@ def _edit(good_log, tmp_path, **changes):
     [
         ("missing_model", "MODEL: no such file"),
         ("missing_log", "LOG: no such file"),
-        ("unknown_geom", "no geom named 'f9_tip'"),
+        ("unknown_geom", "no geom or body named 'f9_tip'"),
         ("box_tip", "is a cylinder; it must be a sphere"),
         ("qpos_width", "qpos has 18 columns but the model has nq = 19"),
         ("qvel_width", "qvel has 17 columns"),
@@ -93,7 +93,11 @@ def _edit(good_log, tmp_path, **changes):
         ("complex_log", "LOG: qpos is not real numeric"),
         ("too_short", "too few samples"),
         ("window_short", "--window 1: too few samples"),
-        ("no_qvel", "has no array 'qvel'"),
+        ("no_qvel", "has no 'qvel' and no 'time' to differentiate qpos by"),
+        ("rate_and_time", "--rate: "),
+        ("bad_rate", "--rate: expected a positive sample rate"),
+        ("diff_window", "--diff-window must be an integer >= 4"),
+        ("rate_short", "--diff-window: the log has 8 samples, fewer than the differentiation window of 9"),
         ("not_npz", "not a readable npz"),
         ("bad_contact", "--contact"),
         ("out_folder", "--out: folder does not exist"),
@@ -135,6 +139,18 @@ def test_identify_bad_input(case, match, good_log, tmp_path, capsys):
         p = tmp_path / "q.npz"
         np.savez(p, qpos=z["qpos"])
         log = str(p)
+    elif case == "rate_and_time":
+        extra = ["--rate", "40"]
+    elif case == "bad_rate":
+        p = tmp_path / "q.npz"
+        np.savez(p, qpos=z["qpos"])
+        log, extra = str(p), ["--rate", "-5"]
+    elif case == "diff_window":
+        extra = ["--diff-window", "2"]
+    elif case == "rate_short":
+        p = tmp_path / "q.npz"
+        np.savez(p, qpos=z["qpos"])
+        log, extra = str(p), ["--rate", "40"]
     elif case == "not_npz":
         p = tmp_path / "x.npz"
         p.write_text("hello")
@@ -299,6 +315,19 @@ def test_track_cli(demo, tmp_path, capsys):
         assert r[k].shape[0] == T, k
     assert np.max(np.linalg.norm(r["point_local"][-1] - sim["true_point_local"][-1], axis=-1)) < 2e-4
     assert "error vs log's truth" in capsys.readouterr().out
+    # the same log without qvel (and without time: --rate): velocities differentiated from qpos
+    np.savez(tmp_path / "noqvel.npz", qpos=sim["qpos"], true_point_local=sim["true_point_local"])
+    out2 = tmp_path / "track2.npz"
+    rc = main(["track", DLR, str(tmp_path / "noqvel.npz"), "--tips", DLR_TIPS, f"--init={init}", "--rate", "40"])
+    assert rc == 2  # --out is required (argparse)
+    capsys.readouterr()
+    argv = ["track", DLR, str(tmp_path / "noqvel.npz"), "--tips", DLR_TIPS, f"--init={init}", "--rate", "40"]
+    assert main([*argv, "--out", str(out2)]) == 0
+    assert "qvel differentiated from qpos" in capsys.readouterr().out
+    r2 = np.load(out2)
+    np.testing.assert_allclose(r2["time"], np.arange(T) / 40.0)
+    err2 = np.linalg.norm(r2["point_local"][-1] - sim["true_point_local"][-1], axis=-1)
+    assert np.max(err2) < 1e-3, err2  # exact qpos: the differentiator's truncation error only
     for extra, match in [
         (["--init", "1,2,3"], "--init"),
         (["--iterations", "0"], "--iterations"),

@@ -19,11 +19,30 @@ def user_sphere():
     return cj.FunctionSurface(f, (jnp.asarray(0.011),), (-np.pi, -1.2), (np.pi, 1.2))
 
 
+def faceted_ellipsoid(radii=(0.011, 0.010, 0.013), nlon=10, lats=(-54, -18, 18, 54), offset=(0.001, -0.002, 0.002)):
+    """A coarse convex polyhedron (rings of vertices on an ellipsoid, plus its poles) and its
+    outward triangles: a mesh fingertip like assets/hands/menagerie3/assets/tip_pad.obj."""
+    lon = 2 * np.pi * np.arange(nlon) / nlon
+    V = [[0, 0, -1.0]] + [
+        [np.cos(la) * np.cos(a), np.cos(la) * np.sin(a), np.sin(la)] for la in np.radians(lats) for a in lon
+    ]
+    V = np.asarray(V + [[0, 0, 1.0]]) * np.asarray(radii) + np.asarray(offset)
+    ring = lambda r, k: 1 + r * nlon + (k % nlon)  # noqa: E731
+    F = []
+    for k in range(nlon):
+        F.append([0, ring(0, k + 1), ring(0, k)])
+        for r in range(len(lats) - 1):
+            F += [[ring(r, k), ring(r, k + 1), ring(r + 1, k + 1)], [ring(r, k), ring(r + 1, k + 1), ring(r + 1, k)]]
+        F.append([ring(len(lats) - 1, k), ring(len(lats) - 1, k + 1), len(V) - 1])
+    return V, np.asarray(F)
+
+
 SURFACES = {
     "sphere": lambda: cj.Sphere.create(0.012, (0.001, -0.002, 0.003)),
     "ellipsoid": lambda: cj.Ellipsoid.create((0.010, 0.014, 0.018), (0.0, 0.001, 0.002), _rot(1)),
     "capsule": lambda: cj.Capsule.create(0.009, 0.015, (0.001, 0.0, -0.002), _rot(2)),
     "user": user_sphere,
+    "mesh": lambda: cj.ConvexMesh.create(*faceted_ellipsoid()),
 }
 ORTHOGONAL = ["sphere", "capsule", "user"]
 
@@ -142,3 +161,64 @@ def test_nan_safe_gradients_at_singular_points():
     assert np.all(np.isfinite(g))
     g = jax.grad(lambda x: jnp.sum(s.project(x)))(jnp.zeros(3))
     assert np.all(np.isfinite(g))
+
+
+def test_convex_mesh_hugs_its_hull():
+    """The rounded surface lies inside the hull, within the stated bound tau log F, exactly on the
+    faces away from their edges; its outward normals are the face normals there."""
+    V, F = faceted_ellipsoid()
+    s = cj.ConvexMesh.create(V, F)
+    N, H = np.asarray(s.normals), np.asarray(s.offsets)
+    bound = float(s.tau) * np.log(len(N))
+    rng = np.random.default_rng(0)
+    P = np.asarray(jax.vmap(s.project)(jnp.asarray(np.asarray(s.center) + rng.normal(size=(4000, 3)))))
+    depth = np.min(H[None] - P @ N.T, axis=1)  # distance inside the hull's boundary
+    assert depth.min() > -1e-12 and depth.max() <= bound * (1 + 1e-9)
+    assert 0 < float(s.deviation()) <= bound
+    # face centroids: on the hull to rounding error, normal = the face normal
+    tri = np.asarray(V)[F]
+    cen = tri.mean(1)
+    q = np.asarray(jax.vmap(s.project)(jnp.asarray(cen)))
+    np.testing.assert_allclose(q, cen, atol=1e-12)
+    nf = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    nf /= np.linalg.norm(nf, axis=1, keepdims=True)
+    np.testing.assert_allclose(np.asarray(jax.vmap(s.normal_at)(jnp.asarray(q))), nf, atol=1e-9)
+
+
+def test_convex_mesh_closest_point_is_the_nearest():
+    """closest(x) against a dense sampling of the surface, for outside points in every direction
+    (many nearest points lie in the rounding of an edge or a vertex)."""
+    s = cj.ConvexMesh.create(*faceted_ellipsoid())
+    rng = np.random.default_rng(1)
+    U = np.asarray(jax.vmap(s.project)(jnp.asarray(np.asarray(s.center) + rng.normal(size=(50000, 3)))))
+    d = rng.normal(size=(64, 3))
+    X = np.asarray(s.center) + 0.04 * d / np.linalg.norm(d, axis=1, keepdims=True)
+    P = np.asarray(jax.jit(jax.vmap(s.closest))(jnp.asarray(X)))
+    mine = np.linalg.norm(P - X, axis=1)
+    sampled = np.min(np.linalg.norm(U[None] - X[:, None], axis=2), axis=1)
+    assert np.all(mine <= sampled + 1e-9), (mine - sampled).max()
+    # optimality: x - p is along the outward normal at p (to a few mrad inside an edge's rounding,
+    # where the normal turns by the edge's angle within about tau = 1 um: a displacement of nm)
+    n = np.asarray(jax.vmap(s.normal_at)(jnp.asarray(P)))
+    cosang = np.sum((X - P) * n, 1) / mine
+    assert cosang.min() > 1 - 1e-5
+
+
+def test_convex_mesh_nan_safe_at_the_centre_and_bad_input():
+    s = cj.ConvexMesh.create(*faceted_ellipsoid())
+    c = jnp.asarray(s.center)
+    g = jax.grad(lambda x: jnp.sum(s.project(x)))(c)  # the radial projection's singular point
+    assert np.all(np.isfinite(np.asarray(g))) and np.all(np.isfinite(np.asarray(s.project(c))))
+    V, F = faceted_ellipsoid()
+    with pytest.raises(ValueError, match="rounding"):
+        cj.ConvexMesh.create(V, F, rounding=-1.0)
+    with pytest.raises(ValueError, match="flat or empty"):
+        cj.ConvexMesh.create(V * np.array([1.0, 1.0, 0.0]), F)
+    with pytest.raises(ValueError, match="faces: vertex indices"):
+        cj.ConvexMesh.create(V, F + 1000)
+    with pytest.raises(ValueError, match="vertices: expected"):
+        cj.ConvexMesh.create(V[:, :2], F)
+    with pytest.raises(ValueError, match="not the convex hull"):
+        W = V.copy()
+        W[0] *= 3.0  # a pole far outside its own faces
+        cj.ConvexMesh.create(W, F[F.min(1) > 0])

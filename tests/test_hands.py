@@ -21,6 +21,7 @@ MODELS = {
     "allegro4": ("hands/allegro4.xml", ALLEGRO_TIPS),
     "dlr3_sphere": ("scenes/dlr3_sphere.xml", DLR_TIPS),
     "allegro4_ellipsoid": ("scenes/allegro4_ellipsoid.xml", ALLEGRO_TIPS),
+    "menagerie3": ("hands/menagerie3/menagerie3_sphere.xml", "ff_tip,mf_tip,th_tip"),
 }
 
 
@@ -180,8 +181,10 @@ def test_moving_base_gives_the_same_contacts_as_the_fixed_hand():
 @pytest.mark.parametrize(
     "tips,match",
     [
-        ("f1_tip,nope", "no geom named 'nope'"),
+        ("f1_tip,nope", "no geom or body named 'nope'"),
         ("f1_tip,palm", "is a cylinder"),
+        ("f1_tip,f1_distal", "names the same geom as 'f1_tip'"),
+        ("f1_tip,#999", "is not a geom id"),
         ("f1_tip,f1_tip", "repeated"),
         ("f1_tip", "at least 2"),
     ],

@@ -47,8 +47,10 @@ def twist_jacobian(model, data, point, body):
     return np.vstack([jacp + np.asarray(hat(np.asarray(point, float))) @ jacr, jacr])  # v_origin = v_p + p x w
 
 
-def tip_contact_frames(hand, data, points_local):
-    """World contact frames (n, 4, 4) at tip-local points (geom frames), and (n, 3) local normals."""
+def tip_contact_frames(hand, data, points_local, project=True):
+    """World contact frames (n, 4, 4) at tip-local points (geom frames), and (n, 3) local normals.
+    With ``project=False`` the frames sit at the given points themselves (e.g. points that MuJoCo C
+    found on a mesh's hull); their orientation is the surface's frame at the nearest surface point."""
     import jax.numpy as jnp
 
     frames, normals = [], []
@@ -57,6 +59,8 @@ def tip_contact_frames(hand, data, points_local):
         p = surf.project(s)
         anchor = surf.anchor_from_point(p)
         pc, F = surf.chart_frame(anchor, jnp.zeros((2,), p.dtype))
+        if not project:
+            pc = s
         Tf = np.eye(4)
         Tf[:3, :3] = data.geom_xmat[g].reshape(3, 3)
         Tf[:3, 3] = data.geom_xpos[g]
@@ -90,13 +94,16 @@ def probing_log(
     shared_scale=1.0,
     qpos_noise=0.0,
     qvel_noise=0.0,
+    project=True,
 ):
     """m exact test motions of the object at the hand configuration ``qpos``.
 
     Args:
       hand: :class:`contactjax.hands.Hand`.
       qpos: (nq,) configuration (coupled joints are set from their drivers).
-      points_local: (n, 3) contact points in each tip geom's frame (projected onto the tip).
+      points_local: (n, 3) contact points in each tip geom's frame (projected onto the tip's engine
+        surface unless ``project`` is False: then used as given, e.g. MuJoCo C's points on a mesh's
+        hull; the truth reported is then those points).
       m: number of samples.
       contact: contact model the fingers keep (name or free set, as in ``identify``).
       seed: NumPy seed.  omega: rad/s of the object's angular velocity.  speed: m/s of the
@@ -121,7 +128,7 @@ def probing_log(
     d.qpos[:] = q
     mujoco.mj_kinematics(mj, d)
     mujoco.mj_comPos(mj, d)
-    Tc, normals_local = tip_contact_frames(hand, d, np.asarray(points_local, float))
+    Tc, normals_local = tip_contact_frames(hand, d, np.asarray(points_local, float), project)
     n = hand.n
     E, free = hand.coupling_matrix(q)  # qvel = E @ qvel[free]
     free_set = {int(f): k for k, f in enumerate(free)}
@@ -186,7 +193,10 @@ def probing_log(
     if qvel_noise:
         qvel = qvel + qvel_noise * rng.normal(size=qvel.shape)
     s_local = np.stack(
-        [np.asarray(surf.project(jnp.asarray(points_local[i], float))) for i, surf in enumerate(hand.surfaces)]
+        [
+            np.asarray(surf.project(jnp.asarray(points_local[i], float))) if project else np.asarray(points_local[i])
+            for i, surf in enumerate(hand.surfaces)
+        ]
     )
     u = np.stack([np.asarray(surf.to_u(jnp.asarray(s_local[i]))) for i, surf in enumerate(hand.surfaces)])
     return dict(

@@ -1,0 +1,182 @@
+"""Hands as the MuJoCo Menagerie publishes them (assets/hands/menagerie3): tips by body name,
+mesh fingertips against MuJoCo C's own hull, welded tip bodies, visual shells, bad tips."""
+
+import os
+
+import jax
+import mujoco
+import numpy as np
+import pytest
+
+import contactjax as cj
+from contactjax.cli import main
+from contactjax.hands import Hand, resolve_tip
+from contactjax.sim import grasp_contacts, probing_log
+
+ASSETS = os.path.join(os.path.dirname(__file__), "..", "assets")
+SCENE = os.path.join(ASSETS, "hands/menagerie3/menagerie3_sphere.xml")
+TIPS = "ff_tip,mf_tip,th_tip"  # body names: the tip geoms are unnamed, as in the Menagerie
+
+
+@pytest.fixture(scope="module")
+def hand():
+    return Hand.from_mjcf(SCENE, TIPS)
+
+
+def test_body_names_pick_the_collision_geoms(hand):
+    m = hand.model
+    kinds = [int(m.geom_type[g]) for g in hand.tip_geoms]
+    assert kinds == [
+        int(mujoco.mjtGeom.mjGEOM_CAPSULE),
+        int(mujoco.mjtGeom.mjGEOM_SPHERE),
+        int(mujoco.mjtGeom.mjGEOM_MESH),
+    ]
+    for g, body in zip(hand.tip_geoms, TIPS.split(",")):
+        assert mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, int(m.geom_bodyid[g])) == body
+        assert m.geom_group[g] == 3 and m.geom_contype[g] != 0  # not the visual mesh beside it
+    assert [type(s).__name__ for s in hand.surfaces] == ["Capsule", "Sphere", "ConvexMesh"]
+    by_id = Hand.from_mjcf(SCENE, ",".join(f"#{g}" for g in hand.tip_geoms))
+    np.testing.assert_array_equal(by_id.tip_geoms, hand.tip_geoms)
+    assert by_id.tip_dofs == hand.tip_dofs
+    # a fixed tendon (ff_pip + ff_dip, with an actuator) is not a kinematic coupling; the equalities are
+    assert sorted(c.name for c in hand.couplings) == ["mf_coupling", "th_coupling"]
+
+
+def test_body_names_give_the_same_contacts_as_geom_names():
+    """dlr3: the tip bodies f*_distal hold a link capsule (no collisions) and the tip sphere."""
+    scene = os.path.join(ASSETS, "scenes/dlr3_sphere.xml")
+    by_geom = Hand.from_mjcf(scene, "f1_tip,f2_tip,f3_tip")
+    by_body = Hand.from_mjcf(scene, "f1_distal,f2_distal,f3_distal")
+    np.testing.assert_array_equal(by_body.tip_geoms, by_geom.tip_geoms)
+    q = by_geom.model.key_qpos[0]
+    pts, _ = grasp_contacts(by_geom, q)
+    log = probing_log(by_geom, q, pts, 12, seed=3)
+    sols = []
+    for h in (by_geom, by_body):
+        P, V = h.log_kinematics(log["qpos"], log["qvel"])
+        sols.append(cj.identify(h.surfaces, P, V, keepout=h.keepout))
+    assert all(int(s.status) == cj.Status.CONVERGED for s in sols)
+    np.testing.assert_array_equal(np.asarray(sols[0].point_local), np.asarray(sols[1].point_local))
+    np.testing.assert_allclose(np.asarray(sols[0].point_local), log["true_point_local"], atol=1e-9)
+
+
+def test_keepout_covers_welded_links_but_not_visual_shells(hand):
+    """Menagerie tips are joint-less bodies on the distal link: the link's capsule is rigid with the
+    tip and keeps contacts out; mf's visual sphere drawn over its tip is not a link."""
+    for i, k in enumerate(hand.keepout):
+        assert [p.kind for p in k] == ["capsule"], (i, k)
+        assert float(k[0].pos[2]) < -0.01  # behind the tip, on the finger's axis
+
+
+def _hull_point(hand, q, direction):
+    """MuJoCo C's nearest point on the thumb's mesh hull to a far sphere in ``direction`` (tip
+    frame): mj_geomDistance, independent of the engine's surface code."""
+    m = hand.model
+    d = mujoco.MjData(m)
+    g = int(hand.tip_geoms[2])
+    obj = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "object")
+    adr = m.jnt_qposadr[m.body_jntadr[m.geom_bodyid[obj]]]
+    d.qpos[:] = q
+    mujoco.mj_kinematics(m, d)
+    R, x = d.geom_xmat[g].reshape(3, 3), d.geom_xpos[g].copy()
+    d.qpos[adr : adr + 3] = x + R @ (0.05 * direction)
+    mujoco.mj_kinematics(m, d)
+    ft = np.zeros(6)
+    mujoco.mj_geomDistance(m, d, g, obj, 1.0, ft)
+    return R.T @ (ft[:3] - x)
+
+
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_mesh_tip_recovered_on_mujoco_hull_faces_edges_vertices(hand, dtype):
+    """Exact probing logs whose thumb contact is a point MuJoCo C found on the mesh's hull (on a face,
+    an edge or a vertex), the other tips at their grasp contacts: identification to 0.02 mm (the
+    issue's target is 0.1 mm; the smooth surface lies within 0.004 mm of the hull)."""
+    mesh = hand.surfaces[2]
+    assert float(mesh.deviation()) < 1e-5
+    N, H = np.asarray(mesh.normals, float), np.asarray(mesh.offsets, float)
+    q = hand.model.key_qpos[0]
+    pts, _ = grasp_contacts(hand, q)
+    c = np.asarray(mesh.center, float)
+    base = (pts[2] - c) / np.linalg.norm(pts[2] - c)
+    rng = np.random.default_rng(7)
+    found = {1: [], 2: [], 3: []}
+    for _ in range(80):
+        dvec = base + 0.5 * rng.normal(size=3)
+        p = _hull_point(hand, q, dvec / np.linalg.norm(dvec))
+        active = int(np.sum(N @ p - H > -1e-7))  # 1 face plane: a face; 2: an edge; 3+: a vertex
+        assert active >= 1  # MuJoCo's point lies on the hull
+        found[min(active, 3)].append(p)
+    assert all(len(v) >= 2 for v in found.values()), {k: len(v) for k, v in found.items()}
+    tips = cj.geometry.cast_surfaces(hand.surfaces, dtype)
+    keep = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype), hand.keepout)
+    for kind, points in found.items():
+        for j, p in enumerate(points[:2]):
+            P0 = pts.copy()
+            P0[2] = p
+            log = probing_log(hand, q, P0, 16, seed=10 * kind + j, project=False)
+            assert log["max_constraint_error"] < 1e-12
+            P, V = hand.log_kinematics(np.asarray(log["qpos"], dtype), np.asarray(log["qvel"], dtype))
+            sol = cj.identify(tips, P, V, keepout=keep, max_iter=60)
+            err = np.linalg.norm(np.asarray(sol.point_local, float) - P0, axis=1)
+            assert int(sol.status) in (cj.Status.CONVERGED, cj.Status.INCONSISTENT), (kind, j, int(sol.status))
+            assert err.max() < 2e-5, (kind, j, err)
+
+
+def test_cli_identify_on_the_menagerie_style_hand(hand, tmp_path, capsys):
+    """The CLI with body-name tips on an exact MuJoCo-C probing log at the scene's grasp."""
+    q = hand.model.key_qpos[0]
+    pts, dist = grasp_contacts(hand, q)
+    assert np.all(np.abs(dist) < 1e-6)
+    log = probing_log(hand, q, pts, 16, seed=2, project=False)
+    np.savez(tmp_path / "log.npz", **{k: v for k, v in log.items() if k != "max_constraint_error"})
+    out = tmp_path / "out.npz"
+    assert main(["identify", SCENE, str(tmp_path / "log.npz"), "--tips", TIPS, "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "error vs log's truth" in text
+    r = np.load(out)
+    assert list(r["tips"]) == TIPS.split(",") and int(r["status"][0]) == 0
+    assert np.max(np.linalg.norm(r["point_local"][0] - pts, axis=1)) < 1e-4
+
+
+MESH_XML = """<mujoco><asset><mesh name="m" vertex="{v}"/></asset><worldbody>
+<body name="a"><joint axis="1 0 0"/><geom name="ta" size="0.01"/></body>
+<body name="b" pos="0.1 0 0"><joint axis="1 0 0"/><geom type="mesh" mesh="m"/></body>
+<body name="c" pos="0.2 0 0"><joint axis="1 0 0"/><geom size="0.01"/><geom size="0.01" pos="0 0 0.01"/></body>
+<body name="d" pos="0.3 0 0"><joint axis="1 0 0"/><geom type="box" size="0.01 0.01 0.01"/>
+<geom type="mesh" mesh="m" contype="0" conaffinity="0" group="2"/></body>
+</worldbody></mujoco>"""
+
+
+def _star(dent):
+    """A convex octahedron-like cloud whose +z apex is pushed in by ``dent`` (metres)."""
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(60, 3))
+    v = 0.01 * d / np.linalg.norm(d, axis=1, keepdims=True)
+    v = np.vstack([v, [[0, 0, 0.0102 - dent]]])
+    return " ".join(f"{x:.6f}" for x in v.ravel())
+
+
+@pytest.mark.parametrize(
+    "tips,dent,match",
+    [
+        ("ta,c", 0.0, "body 'c' has 2 collision geoms of a tip type: #2 sphere"),
+        ("ta,d", 0.0, "body 'd' has no collision geom of a tip type"),
+        ("ta,b", 0.0, None),
+        ("ta,b", 0.004, "is not convex enough: a vertex lies"),
+        ("ta,#4", 0.0, "is a box; it must be a sphere, ellipsoid, capsule or"),
+        ("ta,zz", 0.0, "no geom or body named 'zz'"),
+    ],
+)
+def test_bad_tips(tips, dent, match):
+    m = mujoco.MjModel.from_xml_string(MESH_XML.format(v=_star(dent)))
+    if match is None:
+        h = Hand.from_mjcf(m, tips)
+        assert type(h.surfaces[1]).__name__ == "ConvexMesh"
+        return
+    with pytest.raises(ValueError, match=match):
+        Hand.from_mjcf(m, tips)
+
+
+def test_resolve_tip_prefers_geom_names():
+    m = mujoco.MjModel.from_xml_string(MESH_XML.format(v=_star(0.0)))
+    assert resolve_tip(m, "ta") == 0 and resolve_tip(m, "a") == 0 and resolve_tip(m, "#1") == 1
