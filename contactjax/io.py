@@ -97,6 +97,11 @@ def load_log(
     if rate is not None:
         data["time"] = np.arange(qpos.shape[0]) / float(rate)
     if derive:
+        if qpos.shape[0] > 1 and float(np.max(np.ptp(data["qpos"], axis=0))) <= 1e-12:
+            raise ValueError(
+                f"{name}: {path} has no 'qvel', and its qpos does not change (the hand holds one configuration): "
+                f"differentiated velocities would be zero; a log of probing motions at one configuration needs its qvel"
+            )
         try:
             data["qvel"] = np.asarray(velocities(data["qpos"], np.asarray(data["time"], float)), float)
         except ValueError as e:

@@ -97,6 +97,7 @@ def _edit(good_log, tmp_path, **changes):
         ("rate_and_time", "--rate: "),
         ("bad_rate", "--rate: expected a positive sample rate"),
         ("diff_window", "--diff-window must be an integer >= 4"),
+        ("held_still", "qpos does not change (the hand holds one configuration)"),
         ("rate_short", "--diff-window: the log has 8 samples, fewer than the differentiation window of 9"),
         ("not_npz", "not a readable npz"),
         ("bad_contact", "--contact"),
@@ -147,9 +148,13 @@ def test_identify_bad_input(case, match, good_log, tmp_path, capsys):
         log, extra = str(p), ["--rate", "-5"]
     elif case == "diff_window":
         extra = ["--diff-window", "2"]
-    elif case == "rate_short":
+    elif case == "held_still":
         p = tmp_path / "q.npz"
         np.savez(p, qpos=z["qpos"])
+        log, extra = str(p), ["--rate", "40"]
+    elif case == "rate_short":
+        p = tmp_path / "q.npz"
+        np.savez(p, qpos=z["qpos"] + 1e-3 * np.arange(len(z["qpos"]))[:, None])
         log, extra = str(p), ["--rate", "40"]
     elif case == "not_npz":
         p = tmp_path / "x.npz"

@@ -180,3 +180,22 @@ def test_bad_tips(tips, dent, match):
 def test_resolve_tip_prefers_geom_names():
     m = mujoco.MjModel.from_xml_string(MESH_XML.format(v=_star(0.0)))
     assert resolve_tip(m, "ta") == 0 and resolve_tip(m, "a") == 0 and resolve_tip(m, "#1") == 1
+
+
+@pytest.mark.parametrize(
+    "tips,dent,needle",
+    [
+        ("ta,d", 0.0, "body 'd' has no collision geom of a tip type"),
+        ("ta,b", 0.004, "is not convex enough"),
+        ("ta,c", 0.0, "name one (a geom name or #K)"),
+    ],
+)
+def test_cli_bad_tips_are_one_line(tmp_path, capsys, tips, dent, needle):
+    xml = tmp_path / "hand.xml"
+    xml.write_text(MESH_XML.format(v=_star(dent)))
+    np.savez(tmp_path / "log.npz", qpos=np.zeros((8, 4)), qvel=np.zeros((8, 4)))
+    out = tmp_path / "out.npz"
+    rc = main(["identify", str(xml), str(tmp_path / "log.npz"), "--tips", tips, "--out", str(out)])
+    err = capsys.readouterr().err
+    assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists()
