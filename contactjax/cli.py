@@ -546,7 +546,8 @@ def cmd_simulate(args):
     print(
         f"  {steps} grasp-steps in {el:.1f} s ({steps / el:,.0f}/s including compilation); max |gap| {gap.max():.1e} m"
     )
-    print(f"  valid grasps (finite, every contact kept to {gap_tol:.2g} m): {int(valid.sum())}/{args.grasps}")
+    tol = f"{gap_tol:.2g}".replace("e-0", "e-")
+    print(f"  valid grasps (finite, every contact kept to {tol} m): {int(valid.sum())}/{args.grasps}")
     shape = "(T, ...)" if args.grasps == 1 else "(N, T, ...): pick one grasp with contactjax identify --grasp K"
     print(f"wrote {args.out}: qpos, qvel, time, true_point, true_normal, true_point_local, true_u, ... {shape}")
     return 0

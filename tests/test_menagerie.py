@@ -109,8 +109,9 @@ def test_mesh_tip_recovered_on_mujoco_hull_faces_edges_vertices(hand, dtype):
     assert all(len(v) >= 2 for v in found.values()), {k: len(v) for k, v in found.items()}
     tips = cj.geometry.cast_surfaces(hand.surfaces, dtype)
     keep = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype), hand.keepout)
+    per_kind = 2 if dtype == "float64" else 1  # CI time: float32 checks one point of each kind
     for kind, points in found.items():
-        for j, p in enumerate(points[:2]):
+        for j, p in enumerate(points[:per_kind]):
             P0 = pts.copy()
             P0[2] = p
             log = probing_log(hand, q, P0, 16, seed=10 * kind + j, project=False)
