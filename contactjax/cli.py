@@ -106,7 +106,8 @@ def _non_negative(args, *names):
 
 def _load_log(args, hand):
     """The command's log; qvel differentiated from qpos (``--diff-window``) where the log has none,
-    with its time or ``--rate``.  Prints one line when it differentiates."""
+    with its time or ``--rate`` (then ``log["qvel_note"]`` is the line the command prints under its
+    header)."""
     from . import velocity
     from .io import load_log
 
@@ -126,7 +127,7 @@ def _load_log(args, hand):
 
         gain = velocity.noise_gain(log["time"], window)
         log["qvel_gain"] = float(np.median(gain))
-        print(
+        log["qvel_note"] = (
             f"  qvel differentiated from qpos (Savitzky-Golay, window {window}, degree {velocity.DEFAULT_DEGREE}): "
             f"qvel noise = {log['qvel_gain']:.3g}/s x qpos noise (median over samples)"
         )
@@ -222,6 +223,8 @@ def cmd_track(args):
     if args.object_curvature is not None:
         kw["object_curvature"] = args.object_curvature
     print(f"contactjax track: {n} tips ({', '.join(hand.tip_names)}), {T} samples, {dtype}")
+    if "qvel_note" in log:
+        print(log["qvel_note"])
     t0 = time.time()
     flags = {
         "init": "--init",
@@ -295,6 +298,8 @@ def cmd_smooth(args):
         f"contactjax smooth: {n} tips ({', '.join(hand.tip_names)}), {T} samples, qvel noise {args.qvel_std:g} rad/s, "
         f"{dtype}"
     )
+    if "qvel_note" in log:
+        print(log["qvel_note"])
     t0 = time.time()
     try:
         est = smooth_log(
@@ -378,6 +383,8 @@ def cmd_identify(args):
         f"contactjax identify: {n} tips ({', '.join(hand.tip_names)}), {T} samples -> {W} window(s) of {K}, "
         f"contact {model.name!r}, {dtype}"
     )
+    if "qvel_note" in log:
+        print(log["qvel_note"])
     print("  fingertip kinematics through MJX, then identification (compiled on first use, then cached)")
     t0 = time.time()
     try:

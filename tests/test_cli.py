@@ -420,6 +420,9 @@ def test_design_cli_bad_arguments(tmp_path, capsys, extra, needle):
         (["--object-curvature", "inf"], "--object-curvature"),
         (["--dtype", "float16"], "--dtype"),
         (["--iterations", "0"], "--iterations"),
+        (["--qpos-std", "-1"], "--qpos-std"),
+        (["--rate", "40"], "--rate: "),
+        (["--diff-window", "3"], "--diff-window must be an integer >= 4"),
     ],
 )
 def test_smooth_cli_bad_arguments(good_log, tmp_path, capsys, extra, needle):
