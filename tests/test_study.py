@@ -199,6 +199,12 @@ def test_hand_study_exact_and_noisy(tmp_path):
     exact, noisy = rows
     assert exact["point_err_p90_mm"] < 1e-6 and exact["success_rate"] == 1.0 and exact["infeasible"] == 0
     assert 0.02 < noisy["point_err_median_mm"] < 5.0 and np.isfinite(noisy["normal_err_p90_deg"])
+    # the status columns account for every grasp that did not converge
+    for r in rows:
+        counts = [r[k] for k in r if k.startswith("n_")]
+        assert len(counts) == len(cj.Status) - 1
+        assert sum(counts) == round(cfg.grasps * (1 - r["converged_rate"]))
+    assert exact["n_max_iterations"] == exact["n_inconsistent"] == 0
 
 
 SHARD = r"""

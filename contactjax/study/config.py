@@ -62,6 +62,16 @@ METRICS = (
     "converged_rate",
     "mean_iterations",
     "infeasible",
+    # grasps per solver status other than converged (contactjax.solution.Status), so that a study
+    # shows why its grasps failed, not only how many
+    "n_max_iterations",
+    "n_degenerate",
+    "n_underdetermined",
+    "n_nonfinite_input",
+    "n_inconsistent",
+    "n_nonfinite_result",
+    "n_ambiguous",
+    "n_infeasible",
 )
 
 

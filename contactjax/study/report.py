@@ -13,7 +13,9 @@ __all__ = ["summarize", "write_csv", "plots"]
 
 def summarize(res: dict, success_mm: float) -> dict:
     """One cell's metrics from its per-grasp arrays (NaN-safe: a non-finite error counts as a
-    failure and is left out of the percentiles, never silently dropped from the success rate)."""
+    failure and is left out of the percentiles, never silently dropped from the success rate).
+    ``infeasible`` counts grasps whose simulated truth was invalid; ``n_<status>`` the grasps the
+    solver gave each status other than converged (``n_infeasible``: a contact inside its link)."""
     from ..solution import Status
 
     pe = np.asarray(res["point_err"], float) * 1e3  # (B, n) mm
@@ -35,6 +37,7 @@ def summarize(res: dict, success_mm: float) -> dict:
         converged_rate=float((st == Status.CONVERGED).mean()),
         mean_iterations=float(np.mean(res["iterations"])),
         infeasible=int(np.sum(res["infeasible"])),
+        **{f"n_{s.name.lower()}": int(np.sum(st == s)) for s in Status if s != Status.CONVERGED},
     )
 
 
