@@ -620,8 +620,40 @@ def _simulate_mjx(args, hand):
     return 0
 
 
+def _distributed(args):
+    """--coordinator/--num-processes/--process-id: join a multi-process study (jax.distributed;
+    before any JAX computation).  All three or none."""
+    given = [args.coordinator is not None, args.num_processes is not None, args.process_id is not None]
+    if not any(given):
+        return
+    if not all(given):
+        raise CLIError("--coordinator, --num-processes and --process-id go together (a multi-process study)")
+    if args.num_processes < 1 or not 0 <= args.process_id < args.num_processes:
+        raise CLIError(
+            f"--process-id must lie in 0 .. --num-processes - 1 (got {args.process_id} of {args.num_processes})"
+        )
+    host, _, port = args.coordinator.rpartition(":")
+    if not host or not port.isdigit():
+        raise CLIError(f"--coordinator: expected HOST:PORT, got {args.coordinator!r}")
+    import jax
+
+    try:  # CPU devices of several processes need a collectives backend (ignored by GPU clients)
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    except Exception:  # noqa: BLE001 - an older jax without the option: its default is used
+        pass
+    try:
+        jax.distributed.initialize(args.coordinator, num_processes=args.num_processes, process_id=args.process_id)
+    except Exception as e:  # noqa: BLE001 - e.g. no coordinator at that address
+        raise CLIError(f"--coordinator: could not join {args.coordinator} ({_first_line_of(e)})") from None
+
+
+def _first_line_of(e):
+    return (str(e).strip().splitlines() or [type(e).__name__])[0]
+
+
 def cmd_study(args):
     _start(x64=False, pin=not args.no_pin)
+    _distributed(args)
     import jax
 
     from . import study
@@ -651,6 +683,9 @@ def cmd_study(args):
         raise CLIError(
             f"interrupted: finished cells are kept in {out_dir}/cells; re-run the same command to resume"
         ) from None
+    if jax.process_index() != 0:  # process 0 reports and writes (run_study wrote only there)
+        print(f"  process {jax.process_index()} of {jax.process_count()}: done")
+        return 0
     names = list(cfg.factors)
     head = [*names, "median mm", "p90 mm", "normal deg", "success", "iters"]
     print("  " + "  ".join(f"{h:>12}" for h in head))
@@ -963,6 +998,18 @@ def build_parser():
     st.add_argument("config", metavar="CONFIG.toml", help="study config (see assets/studies/)")
     st.add_argument("--out", default=None, help="result folder (default: CONFIG_out); re-running resumes it")
     st.add_argument("--no-pin", action="store_true", help="do not pin to one CPU core (GPUs, or many host devices)")
+    st.add_argument(
+        "--coordinator",
+        default=None,
+        metavar="HOST:PORT",
+        help="multi-process study: process 0's address (jax.distributed)",
+    )
+    st.add_argument(
+        "--num-processes", type=int, default=None, metavar="N", help="multi-process study: processes in all"
+    )
+    st.add_argument(
+        "--process-id", type=int, default=None, metavar="K", help="multi-process study: this process, 0..N-1"
+    )
     st.set_defaults(func=cmd_study)
 
     de = sub.add_parser(

@@ -225,6 +225,62 @@ print(json.dumps(dict(devices=len(jax.devices()), chunk=runner.chunk, hash=cfg.h
 """
 
 
+def _free_port():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.timeout(600)
+def test_two_processes_through_jax_distributed_match_one(synth_study, tmp_path):
+    """The multi-host path, run: two `contactjax study` processes on this machine (jax.distributed
+    through --coordinator/--num-processes/--process-id, a coordinator on the loopback address, one
+    CPU device each, gloo collectives) run the same study into one folder.  The cells equal the
+    one-process CLI run's per grasp (to rounding), only process 0 writes and reports, and a second
+    two-process run resumes every cell in both processes."""
+    _, cfg, ref, _ = synth_study
+    out = str(tmp_path / "mp")
+    env = dict(os.environ, PYTHONPATH=ROOT, CONTACTJAX_NO_PIN="1")
+
+    def run_pair():
+        addr = f"127.0.0.1:{_free_port()}"
+        cmd = [sys.executable, "-m", "contactjax.cli", "study", cfg, "--out", out, "--coordinator", addr]
+        procs = [
+            subprocess.Popen(
+                [*cmd, "--num-processes", "2", "--process-id", str(i)],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+                env=env,
+            )
+            for i in range(2)
+        ]
+        res = []
+        for p in procs:
+            o, e = p.communicate(timeout=280)
+            assert p.returncode == 0, (o[-1000:], e[-2000:])
+            res.append(o)
+        return res
+
+    first = run_pair()
+    assert all("sharded over 2 cpu device(s)" in o for o in first), first
+    assert "process 1 of 2: done" in first[1] and "wrote" in first[0] and "wrote" not in first[1]
+    for name in os.listdir(os.path.join(ref, "cells")):
+        with np.load(os.path.join(ref, "cells", name)) as a, np.load(os.path.join(out, "cells", name)) as b:
+            differ = a["status"] != b["status"]
+            assert differ.sum() <= 1  # an LM at a tolerance boundary, as in the sharding test
+            assert np.abs(a["point_err"] - b["point_err"])[~differ].max() < 1e-10
+    assert sorted(os.listdir(os.path.join(out, "cells"))) == sorted(os.listdir(os.path.join(ref, "cells")))
+    rows = _rows(out)
+    assert [r["twist_noise"] for r in rows] == [r["twist_noise"] for r in _rows(ref)]
+    second = run_pair()
+    n_cells = len(os.listdir(os.path.join(out, "cells")))
+    assert second[0].count("loaded from") == n_cells and "loaded from" not in second[1]  # process 0 logs
+    assert _rows(out) == [dict(r, seconds=r["seconds"]) for r in rows]  # the same table, seconds included
+
+
 def test_sharded_over_four_host_devices_matches_one(synth_study):
     """The grasp axis sharded over 4 forced host devices (a fresh process: the flag must precede
     jax's start) gives the per-grasp results of the one-device CLI run, to rounding."""
@@ -249,3 +305,22 @@ def test_sharded_over_four_host_devices_matches_one(synth_study):
     assert np.abs(pe - ref["point_err"])[~differ].max() < 1e-10 and np.abs(pe - ref["point_err"]).max() < 1e-7
     # an LM at a tolerance boundary may take another step under a different device layout
     assert abs(np.mean(r["iterations"]) - ref["iterations"].mean()) <= 0.25
+
+
+@pytest.mark.parametrize(
+    "extra,needle",
+    [
+        (["--coordinator", "127.0.0.1:1"], "go together"),
+        (["--coordinator", "127.0.0.1:1", "--num-processes", "2", "--process-id", "2"], "--process-id must lie in"),
+        (
+            ["--coordinator", "nowhere", "--num-processes", "2", "--process-id", "0"],
+            "--coordinator: expected HOST:PORT",
+        ),
+    ],
+)
+def test_multi_process_flags_are_checked(synth_study, tmp_path, capsys, extra, needle):
+    _, cfg, _, _ = synth_study
+    assert main(["study", cfg, "--out", str(tmp_path / "x"), *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and needle in err, err
+    assert not (tmp_path / "x").exists()

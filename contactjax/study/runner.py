@@ -36,6 +36,31 @@ def _gather(x):
     return np.asarray(x)
 
 
+def _is_main() -> bool:
+    """Process 0 (or the only process) writes the study's files."""
+    import jax
+
+    return jax.process_index() == 0
+
+
+def _process_index() -> int:
+    import jax
+
+    return jax.process_index()
+
+
+def _agree(flag: bool) -> bool:
+    """Process 0's decision, the same in every process (a collective under ``jax.distributed``):
+    whether a cell is resumed must not differ between processes, or their collectives diverge."""
+    import jax
+
+    if jax.process_count() == 1:
+        return bool(flag)
+    from jax.experimental import multihost_utils
+
+    return bool(multihost_utils.broadcast_one_to_all(np.asarray(bool(flag))))
+
+
 class Runner:
     """Compiled per-chunk programs, one per static configuration, sharded over a mesh."""
 
@@ -129,6 +154,10 @@ def run_study(cfg: StudyConfig, out_dir: str, devices=None, progress=None, log=p
 
     ``progress(done_grasps, total_grasps, label)`` is called after every chunk.  Cells whose
     result file exists under ``out_dir/cells`` are loaded, not recomputed, and ``log(line)`` says so.
+
+    Under ``jax.distributed`` (several processes, one call each, the same ``cfg`` and ``out_dir``):
+    the grasp axis spans every process's devices, process 0 decides which cells are resumed (for
+    all), and only process 0 writes files; ``out_dir`` must be a folder every process sees.
     """
     from ..io import save_npz
 
@@ -143,8 +172,15 @@ def run_study(cfg: StudyConfig, out_dir: str, devices=None, progress=None, log=p
         path = os.path.join(out_dir, "cells", f"{h}.npz")
         label = f"cell {ci + 1}/{len(all_cells)}"
         res = _load_cell(path, cfg.grasps) if os.path.isfile(path) else None
-        if res is None and os.path.isfile(path):
-            log(f"  {label}: {os.path.relpath(path, out_dir)} is unreadable or incomplete; recomputing the cell")
+        if not _agree(res is not None):  # process 0 decides for all (multi-process studies)
+            if res is None and os.path.isfile(path) and _is_main():
+                log(f"  {label}: {os.path.relpath(path, out_dir)} is unreadable or incomplete; recomputing the cell")
+            res = None
+        elif res is None:
+            raise ValueError(
+                f"OUT: {path} is not readable in process {_process_index()}: a multi-process study needs an "
+                f"--out folder that every process sees"
+            )
         if res is not None:
             res, secs = res
             resumed = True
@@ -159,11 +195,14 @@ def run_study(cfg: StudyConfig, out_dir: str, devices=None, progress=None, log=p
                 else (lambda d, b, ci=ci, label=label: progress(ci * cfg.grasps + d, total, label)),
             )
             secs = time.time() - t0
-            save_npz(
-                path, dict(res, seconds=np.asarray(secs), cell=np.asarray(json.dumps(cell, default=str))), name="OUT"
-            )
+            if _is_main():
+                save_npz(
+                    path,
+                    dict(res, seconds=np.asarray(secs), cell=np.asarray(json.dumps(cell, default=str))),
+                    name="OUT",
+                )
             resumed = False
-        if resumed:
+        if resumed and _is_main():
             log(f"  {label}: loaded from {os.path.relpath(path, out_dir)} (resumed)")
             if progress is not None:
                 progress((ci + 1) * cfg.grasps, total, label + " (resumed)")
@@ -175,5 +214,6 @@ def run_study(cfg: StudyConfig, out_dir: str, devices=None, progress=None, log=p
             "seconds": secs,
         }
         rows.append(row)
-        write_csv(rows, os.path.join(out_dir, "results.csv"), cfg)
+        if _is_main():
+            write_csv(rows, os.path.join(out_dir, "results.csv"), cfg)
     return rows
