@@ -83,3 +83,24 @@ def save(args, dev, title: str, note: str, columns: list, cells: list, payload: 
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(dict(device=str(dev), jax=jax.__version__, **payload), fh, indent=1)
+
+
+def dlr3_rolling(seconds: float):
+    """The rolling-log benchmarks' set-up, after :func:`start`-style pinning and x64: the three-finger
+    hand of assets/scenes/dlr3_sphere.xml and ``sim(motion) -> dict of NumPy arrays``, the exact
+    kinematic simulator (jitted once) run for ``seconds`` from the scene's grasp keyframe."""
+    import os
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from contactjax.hands import Hand
+    from contactjax.sim.kinematic import RollingScene, simulate
+
+    path = os.path.join(os.path.dirname(__file__), "..", "assets", "scenes", "dlr3_sphere.xml")
+    hand = Hand.from_mjcf(path, "f1_tip,f2_tip,f3_tip")
+    scene = RollingScene.from_hand(hand)
+    fn = jax.jit(lambda q, mo: simulate(scene, q, mo, seconds))
+    q0 = jnp.asarray(hand.model.key_qpos[0])
+    return hand, lambda motion: jax.tree_util.tree_map(np.asarray, fn(q0, motion))

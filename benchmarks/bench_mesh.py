@@ -29,14 +29,13 @@ def main():
 
     pin_to_one_core(0)
     import jax
-    import mujoco
     import numpy as np
 
     jax.config.update("jax_enable_x64", True)
     import contactjax as cj
     from contactjax import geometry
     from contactjax.hands import Hand
-    from contactjax.sim import grasp_contacts, probing_log
+    from contactjax.sim import grasp_contacts, probing_log, tip_point_toward
 
     if a.rounding is not None:
         geometry.MESH_ROUNDING = a.rounding
@@ -46,28 +45,13 @@ def main():
     q = m.key_qpos[0]
     pts, _ = grasp_contacts(hand, q)
     N, H = np.asarray(mesh.normals, float), np.asarray(mesh.offsets, float)
-    d = mujoco.MjData(m)
-    g = int(hand.tip_geoms[2])
-    obj = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "object")
-    adr = m.jnt_qposadr[m.body_jntadr[m.geom_bodyid[obj]]]
-
-    def hull_point(direction):
-        d.qpos[:] = q
-        mujoco.mj_kinematics(m, d)
-        R, x = d.geom_xmat[g].reshape(3, 3), d.geom_xpos[g].copy()
-        d.qpos[adr : adr + 3] = x + R @ (0.05 * direction)
-        mujoco.mj_kinematics(m, d)
-        ft = np.zeros(6)
-        mujoco.mj_geomDistance(m, d, g, obj, 1.0, ft)
-        return R.T @ (ft[:3] - x)
-
     c = np.asarray(mesh.center, float)
     base = (pts[2] - c) / np.linalg.norm(pts[2] - c)
     rng = np.random.default_rng(0)
     found = collections.defaultdict(list)
     while min(len(found[k]) for k in (1, 2, 3)) < a.per_kind:
         v = base + 0.6 * rng.normal(size=3)
-        p = hull_point(v / np.linalg.norm(v))
+        p = tip_point_toward(hand, q, 2, v)
         found[min(int(np.sum(N @ p - H > -1e-7)), 3)].append(p)
     print(f"# bench_mesh  jax {jax.__version__}  {time.strftime('%Y-%m-%d %H:%M')}")
     print(

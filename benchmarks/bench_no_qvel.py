@@ -14,7 +14,6 @@ default start).  Prints the contact-point error against the truth (median and p9
 from __future__ import annotations
 
 import argparse
-import os
 import time
 
 
@@ -25,30 +24,27 @@ def main():
     ap.add_argument("--estimators", default="smooth,identify,track")
     ap.add_argument("--window", type=int, default=9, help="differentiation window (samples)")
     a = ap.parse_args()
+    from _common import dlr3_rolling
+
     from contactjax.runtime import pin_to_one_core
 
     pin_to_one_core(0)
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     jax.config.update("jax_enable_x64", True)
     from contactjax import velocity
-    from contactjax.hands import Hand
     from contactjax.logs import identify_log, smooth_log, track_log
-    from contactjax.sim.kinematic import RollingScene, rich_motion, simulate
+    from contactjax.sim.kinematic import rich_motion
 
-    root = os.path.join(os.path.dirname(__file__), "..", "assets")
-    hand = Hand.from_mjcf(os.path.join(root, "scenes", "dlr3_sphere.xml"), "f1_tip,f2_tip,f3_tip")
-    scene = RollingScene.from_hand(hand)
-    sim_fn = jax.jit(lambda q, mo: simulate(scene, q, mo, a.seconds))
+    hand, simulate_log = dlr3_rolling(a.seconds)
     est = a.estimators.split(",")
     print(f"# bench_no_qvel  jax {jax.__version__}  {time.strftime('%Y-%m-%d %H:%M')}  window {a.window}")
     print(f"{'seed':>5} {'qvel':<14}{'qvel err rad/s':>15}" + "".join(f"{e + ' med/p90 mm':>24}" for e in est))
     qs, vs = 5e-5, 2e-3
     for seed in [int(s) for s in a.seeds.split(",")]:
         mo = rich_motion(a.seconds, seed=seed)
-        sim = jax.tree_util.tree_map(np.asarray, sim_fn(jnp.asarray(hand.model.key_qpos[0]), mo))
+        sim = simulate_log(mo)
         truth, t = sim["true_point_local"], sim["time"]
         rng = np.random.default_rng(seed)
         qpos = sim["qpos"] + qs * rng.normal(size=sim["qpos"].shape)

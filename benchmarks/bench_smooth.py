@@ -16,7 +16,6 @@ after compilation).
 from __future__ import annotations
 
 import argparse
-import os
 import time
 
 NOISE = {"none": (0.0, 0.0), "encoder": (5e-5, 2e-3), "potentiometer": (5e-4, 1e-2)}
@@ -30,22 +29,19 @@ def main():
     ap.add_argument("--seed", type=int, default=3)
     ap.add_argument("--lag", type=int, default=None, help="also run the fixed-lag smoother with this lag")
     a = ap.parse_args()
+    from _common import dlr3_rolling
+
     from contactjax.runtime import pin_to_one_core
 
     pin_to_one_core(0)
     import jax
-    import jax.numpy as jnp
     import numpy as np
 
     jax.config.update("jax_enable_x64", True)
-    from contactjax.hands import Hand
     from contactjax.logs import smooth_log, track_log
-    from contactjax.sim.kinematic import RollingScene, paper_motion, rich_motion, simulate
+    from contactjax.sim.kinematic import paper_motion, rich_motion
 
-    root = os.path.join(os.path.dirname(__file__), "..", "assets")
-    hand = Hand.from_mjcf(os.path.join(root, "scenes", "dlr3_sphere.xml"), "f1_tip,f2_tip,f3_tip")
-    scene = RollingScene.from_hand(hand)
-    sim_fn = jax.jit(lambda q, mo: simulate(scene, q, mo, a.seconds))
+    hand, simulate_log = dlr3_rolling(a.seconds)
     print(f"# bench_smooth  jax {jax.__version__}  {jax.devices()[0].platform}  {time.strftime('%Y-%m-%d %H:%M')}")
     head = (
         f"{'motion':<7}{'noise':<14}{'estimator':<10}{'median mm':>11}{'p90 mm':>9}{'max mm':>9}{'cost/dof':>9}"
@@ -55,7 +51,7 @@ def main():
     timed = False
     for motion in a.motions.split(","):
         mo = paper_motion(seed=a.seed) if motion == "paper" else rich_motion(a.seconds, seed=a.seed)
-        sim = jax.tree_util.tree_map(np.asarray, sim_fn(jnp.asarray(hand.model.key_qpos[0]), mo))
+        sim = simulate_log(mo)
         truth = sim["true_point_local"]
         for level in a.noise.split(","):
             qs, vs = NOISE[level]

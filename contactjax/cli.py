@@ -637,6 +637,8 @@ def _distributed(args):
         raise CLIError(f"--coordinator: expected HOST:PORT, got {args.coordinator!r}")
     import jax
 
+    from .hands import _first_line
+
     try:  # CPU devices of several processes need a collectives backend (ignored by GPU clients)
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
     except Exception:  # noqa: BLE001 - an older jax without the option: its default is used
@@ -644,11 +646,7 @@ def _distributed(args):
     try:
         jax.distributed.initialize(args.coordinator, num_processes=args.num_processes, process_id=args.process_id)
     except Exception as e:  # noqa: BLE001 - e.g. no coordinator at that address
-        raise CLIError(f"--coordinator: could not join {args.coordinator} ({_first_line_of(e)})") from None
-
-
-def _first_line_of(e):
-    return (str(e).strip().splitlines() or [type(e).__name__])[0]
+        raise CLIError(f"--coordinator: could not join {args.coordinator} ({_first_line(e)})") from None
 
 
 def cmd_study(args):

@@ -38,6 +38,7 @@ __all__ = [
     "ConvexMesh",
     "MESH_ROUNDING",
     "MESH_CONCAVITY_TOL",
+    "hull_planes",
     "FunctionSurface",
     "frame_from_partials",
     "cast_surfaces",
@@ -363,7 +364,7 @@ MESH_ROUNDING = 5e-4
 MESH_CONCAVITY_TOL = 0.05
 
 
-def _hull_planes(vertices, faces):
+def hull_planes(vertices, faces):
     """Unique outward face planes (normals (F, 3), offsets (F,): n . x <= h inside) of triangles
     ``faces`` (K, 3) over ``vertices`` (V, 3); coplanar triangles are merged (a repeated plane would
     shift the smooth surface inward by tau log 2 there)."""
@@ -439,7 +440,7 @@ class ConvexMesh(_ConvexSurface):
             raise ValueError(f"faces: expected (K >= 4, 3) integer vertex indices, got shape {F.shape}")
         if F.min() < 0 or F.max() >= V.shape[0]:
             raise ValueError(f"faces: vertex indices must lie in [0, {V.shape[0]}), got {F.min()}..{F.max()}")
-        n, h = _hull_planes(V, F)
+        n, h = hull_planes(V, F)
         c = V.mean(0)
         size = float(np.max(np.linalg.norm(V - c, axis=1)))
         depth = np.min(h[None] - V @ n.T, axis=1) if len(n) else np.zeros(0)

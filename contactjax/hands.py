@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .geometry import MESH_CONCAVITY_TOL, Capsule, ConvexMesh, Ellipsoid, Sphere
+from .geometry import MESH_CONCAVITY_TOL, Capsule, ConvexMesh, Ellipsoid, Sphere, hull_planes
 from .runtime import chunked_vmap
 from .spatial import cross, pose
 
@@ -81,14 +81,8 @@ def mesh_hull(model, geom: int, arg: str = "tips"):
     V = vert[hull_ids]
     remap = {int(k): i for i, k in enumerate(hull_ids)}
     F = np.vectorize(remap.__getitem__)(faces)
-    surf_n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
-    keep = np.linalg.norm(surf_n, axis=1) > 0
-    nrm = surf_n[keep] / np.linalg.norm(surf_n[keep], axis=1, keepdims=True)
-    h = np.sum(nrm * V[F[keep, 0]], 1)
-    c = V.mean(0)
-    flip = h - nrm @ c < 0
-    nrm[flip], h[flip] = -nrm[flip], -h[flip]
-    size = float(np.max(np.linalg.norm(V - c, axis=1)))
+    nrm, h = hull_planes(V, F)
+    size = float(np.max(np.linalg.norm(V - V.mean(0), axis=1)))
     depth = np.min(h[None] - vert @ nrm.T, axis=1)  # each mesh vertex's distance inside the hull
     concavity = float(np.max(depth)) / size
     if concavity > MESH_CONCAVITY_TOL:

@@ -55,10 +55,11 @@ def _check(time, window, degree, T):
     return t
 
 
-def filter_weights(time, window=DEFAULT_WINDOW, degree=DEFAULT_DEGREE):
+def filter_weights(time, window=DEFAULT_WINDOW, degree=DEFAULT_DEGREE, samples=None):
     """Per sample k, the window's sample indices (T, window) and the weights (T, window) with
-    d/dt q(t_k) ~= sum_j w_kj q[idx_kj] (a degree-``degree`` least-squares polynomial fit)."""
-    t = _check(time, window, degree, np.shape(time)[0] if np.ndim(time) == 1 else -1)
+    d/dt q(t_k) ~= sum_j w_kj q[idx_kj] (a degree-``degree`` least-squares polynomial fit).
+    ``samples``: the log's T, when ``time`` must match it (else its own length)."""
+    t = _check(time, window, degree, len(np.atleast_1d(time)) if samples is None else samples)
     T = t.shape[0]
     h = window // 2
     start = np.clip(np.arange(T) - h, 0, T - window)
@@ -111,8 +112,7 @@ def differentiate(qpos, time, layout, window=DEFAULT_WINDOW, degree=DEFAULT_DEGR
     """
     q = np.asarray(qpos, float)
     T = q.shape[0]
-    t = _check(time, window, degree, T)
-    idx, w = filter_weights(t, window, degree)
+    idx, w = filter_weights(time, window, degree, samples=T)
     nv = sum({FREE: 6, BALL: 3}.get(int(k), 1) for k, _, _ in layout)
     out = np.zeros((T, nv))
     for kind, qa, da in layout:

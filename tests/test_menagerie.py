@@ -11,7 +11,7 @@ import pytest
 import contactjax as cj
 from contactjax.cli import main
 from contactjax.hands import Hand, resolve_tip
-from contactjax.sim import grasp_contacts, probing_log
+from contactjax.sim import grasp_contacts, probing_log, tip_point_toward
 
 ASSETS = os.path.join(os.path.dirname(__file__), "..", "assets")
 SCENE = os.path.join(ASSETS, "hands/menagerie3/menagerie3_sphere.xml")
@@ -68,24 +68,6 @@ def test_keepout_covers_welded_links_but_not_visual_shells(hand):
         assert float(k[0].pos[2]) < -0.01  # behind the tip, on the finger's axis
 
 
-def _hull_point(hand, q, direction):
-    """MuJoCo C's nearest point on the thumb's mesh hull to a far sphere in ``direction`` (tip
-    frame): mj_geomDistance, independent of the engine's surface code."""
-    m = hand.model
-    d = mujoco.MjData(m)
-    g = int(hand.tip_geoms[2])
-    obj = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "object")
-    adr = m.jnt_qposadr[m.body_jntadr[m.geom_bodyid[obj]]]
-    d.qpos[:] = q
-    mujoco.mj_kinematics(m, d)
-    R, x = d.geom_xmat[g].reshape(3, 3), d.geom_xpos[g].copy()
-    d.qpos[adr : adr + 3] = x + R @ (0.05 * direction)
-    mujoco.mj_kinematics(m, d)
-    ft = np.zeros(6)
-    mujoco.mj_geomDistance(m, d, g, obj, 1.0, ft)
-    return R.T @ (ft[:3] - x)
-
-
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
 def test_mesh_tip_recovered_on_mujoco_hull_faces_edges_vertices(hand, dtype):
     """Exact probing logs whose thumb contact is a point MuJoCo C found on the mesh's hull (on a face,
@@ -102,7 +84,7 @@ def test_mesh_tip_recovered_on_mujoco_hull_faces_edges_vertices(hand, dtype):
     found = {1: [], 2: [], 3: []}
     for _ in range(80):
         dvec = base + 0.5 * rng.normal(size=3)
-        p = _hull_point(hand, q, dvec / np.linalg.norm(dvec))
+        p = tip_point_toward(hand, q, 2, dvec)  # MuJoCo C: mj_geomDistance on the mesh's hull
         active = int(np.sum(N @ p - H > -1e-7))  # 1 face plane: a face; 2: an edge; 3+: a vertex
         assert active >= 1  # MuJoCo's point lies on the hull
         found[min(active, 3)].append(p)

@@ -5,7 +5,7 @@
 """
 
 from .kinematic import Motion, RollingScene, paper_motion, rich_motion, simulate
-from .probing import grasp_contacts, probing_log, twist_jacobian
+from .probing import grasp_contacts, probing_log, tip_point_toward, twist_jacobian
 
 __all__ = [
     "Motion",
@@ -15,5 +15,6 @@ __all__ = [
     "probing_log",
     "rich_motion",
     "simulate",
+    "tip_point_toward",
     "twist_jacobian",
 ]

@@ -29,6 +29,7 @@ __all__ = [
     "coupled_qpos_traced",
     "finger_dofs",
     "grasp_contacts",
+    "tip_point_toward",
     "probing_log",
     "tip_contact_frames",
     "tip_jacobians",
@@ -232,6 +233,36 @@ def grasp_contacts(hand, qpos, object_geom="object"):
         R = d.geom_xmat[g].reshape(3, 3)
         pts.append(R.T @ (ft[:3] - d.geom_xpos[g]))
     return np.stack(pts), np.asarray(dist)
+
+
+def tip_point_toward(hand, qpos, tip: int, direction, object_geom="object", distance=0.05):
+    """MuJoCo C's nearest point of fingertip ``tip`` (index into ``hand.tip_geoms``) to the object
+    geom, with the object's free body moved to ``distance`` (m) along ``direction`` (3,) (tip geom
+    frame) from the tip's origin: (3,) in the tip geom's frame (``mj_geomDistance``).  For a mesh tip
+    this is a point on MuJoCo's hull found without the engine's surface code (the tests' oracle).
+    ValueError naming ``object_geom`` if there is no such geom on a free body."""
+    import mujoco
+
+    mj = hand.model
+    obj = mujoco.mj_name2id(mj, mujoco.mjtObj.mjOBJ_GEOM, object_geom)
+    body = int(mj.geom_bodyid[obj]) if obj >= 0 else -1
+    if (
+        body < 0
+        or mj.body_jntnum[body] != 1
+        or int(mj.jnt_type[mj.body_jntadr[body]]) != int(mujoco.mjtJoint.mjJNT_FREE)
+    ):
+        raise ValueError(f"object_geom: no geom named {object_geom!r} on a free body")
+    adr = int(mj.jnt_qposadr[mj.body_jntadr[body]])
+    g = int(hand.tip_geoms[tip])
+    d = mujoco.MjData(mj)
+    d.qpos[:] = qpos
+    mujoco.mj_kinematics(mj, d)
+    R, x = d.geom_xmat[g].reshape(3, 3).copy(), d.geom_xpos[g].copy()
+    d.qpos[adr : adr + 3] = x + R @ (distance * np.asarray(direction, float) / np.linalg.norm(direction))
+    mujoco.mj_kinematics(mj, d)
+    ft = np.zeros(6)
+    mujoco.mj_geomDistance(mj, d, g, obj, 1.0, ft)
+    return R.T @ (ft[:3] - x)
 
 
 # ------------------------------------------------------------------------------------------------

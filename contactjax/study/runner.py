@@ -43,12 +43,6 @@ def _is_main() -> bool:
     return jax.process_index() == 0
 
 
-def _process_index() -> int:
-    import jax
-
-    return jax.process_index()
-
-
 def _agree(flag: bool) -> bool:
     """Process 0's decision, the same in every process (a collective under ``jax.distributed``):
     whether a cell is resumed must not differ between processes, or their collectives diverge."""
@@ -159,6 +153,8 @@ def run_study(cfg: StudyConfig, out_dir: str, devices=None, progress=None, log=p
     the grasp axis spans every process's devices, process 0 decides which cells are resumed (for
     all), and only process 0 writes files; ``out_dir`` must be a folder every process sees.
     """
+    import jax
+
     from ..io import save_npz
 
     all_cells = cells(cfg)
@@ -178,7 +174,7 @@ def run_study(cfg: StudyConfig, out_dir: str, devices=None, progress=None, log=p
             res = None
         elif res is None:
             raise ValueError(
-                f"OUT: {path} is not readable in process {_process_index()}: a multi-process study needs an "
+                f"OUT: {path} is not readable in process {jax.process_index()}: a multi-process study needs an "
                 f"--out folder that every process sees"
             )
         if res is not None:
