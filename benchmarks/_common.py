@@ -85,10 +85,11 @@ def save(args, dev, title: str, note: str, columns: list, cells: list, payload: 
             json.dump(dict(device=str(dev), jax=jax.__version__, **payload), fh, indent=1)
 
 
-def dlr3_rolling(seconds: float):
+def dlr3_rolling(seconds: float, scene: str = "dlr3_sphere"):
     """The rolling-log benchmarks' set-up, after :func:`start`-style pinning and x64: the three-finger
-    hand of assets/scenes/dlr3_sphere.xml and ``sim(motion) -> dict of NumPy arrays``, the exact
-    kinematic simulator (jitted once) run for ``seconds`` from the scene's grasp keyframe."""
+    hand of assets/scenes/<scene>.xml (a 30 mm sphere; ``dlr3_ellipsoid``: an ellipsoid) and
+    ``sim(motion) -> dict of NumPy arrays``, the exact kinematic simulator (jitted once) run for
+    ``seconds`` from the scene's grasp keyframe."""
     import os
 
     import jax
@@ -98,7 +99,7 @@ def dlr3_rolling(seconds: float):
     from contactjax.hands import Hand
     from contactjax.sim.kinematic import RollingScene, simulate
 
-    path = os.path.join(os.path.dirname(__file__), "..", "assets", "scenes", "dlr3_sphere.xml")
+    path = os.path.join(os.path.dirname(__file__), "..", "assets", "scenes", f"{scene}.xml")
     hand = Hand.from_mjcf(path, "f1_tip,f2_tip,f3_tip")
     scene = RollingScene.from_hand(hand)
     fn = jax.jit(lambda q, mo: simulate(scene, q, mo, seconds))

@@ -911,7 +911,7 @@ def build_parser():
     so.add_argument("--process-std", type=float, default=None, help="contact random walk (m/sqrt(s); default 2e-4)")
     so.add_argument("--object-curvature", type=float, default=None, help="prior object curvature (1/m; default 0)")
     so.add_argument("--curvature-std", type=float, default=None, help="its prior std (1/m; default 1000: weak)")
-    so.add_argument("--iterations", type=int, default=30, help="Levenberg-Marquardt iterations (default 30)")
+    so.add_argument("--iterations", type=int, default=60, help="Levenberg-Marquardt iterations (default 60)")
     so.add_argument(
         "--lag",
         type=int,

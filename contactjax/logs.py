@@ -204,7 +204,7 @@ def smooth_log(
     dt: float = 0.025,
     weights=None,
     dtype="float64",
-    max_iter: int = 30,
+    max_iter: int = 60,
     lag: int | None = None,
 ):
     """The whole-log smoother (:func:`contactjax.smooth.smooth`) on a joint log; with ``lag`` the

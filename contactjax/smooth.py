@@ -16,11 +16,17 @@ random walk.  State y_k = [delta_k (2n); kappa_k * size (n)], 3n numbers per sam
   residual's sensitivity to the fingertip twists and Sigma_k their noise covariance (from the
   joint-velocity noise mapped through the hand's Jacobians, :func:`twist_covariance`); then w_k
   eliminated by weighted least squares (:func:`_weighted_fit`), so the whitened cost is
-  chi-square (``Smoothed.dof``).  The whitening is evaluated at the start and held for one LM
-  run; ``_PASSES`` runs re-evaluate it at the previous run's trajectory.  meas_std is a floor
-  for what the model leaves out (pose noise, model error).  (Whitening the residual *after*
-  eliminating w, whose covariance is singular in a direction that turns with the contacts, made
-  every start a false minimum: DEVELOPMENT.md hazards.)
+  chi-square (``Smoothed.dof``).  The whitening is evaluated at the contacts being evaluated and
+  differentiated through (the Sampson form of the errors-in-variables likelihood: the twists are
+  noisy and multiply the unknown contacts); a whitening held fixed, or re-evaluated between runs,
+  is biased towards contacts where the predicted noise is larger (DEVELOPMENT.md hazards).
+  meas_std is a floor for what the model leaves out (pose noise, model error).  (Whitening the
+  residual *after* eliminating w, whose covariance is singular in a direction that turns with the
+  contacts, made every start a false minimum: DEVELOPMENT.md hazards.)
+* convexity, per sample: how far each contact lies behind the tangent plane at each other one
+  (a fraction of their spread, over ``convexity_std``); zero wherever the contacts can lie on one
+  convex object, so it is inactive at every feasible trajectory; it keeps the smoother off the
+  back of the tips, where under noise a minimum can fit the data as well as the truth;
 * process, between samples k and k+1, per finger: the contact predicted by Montana's rolling
   kinematics (:func:`contactjax.observer.rolling_displacement`, with the relative angular velocity
   of the data term's minimizer) minus the contact at k+1, in the tangent plane, over
@@ -76,6 +82,10 @@ class SmootherWeights(NamedTuple):
     curvature_std: () 1/m, its prior standard deviation at the first sample (default: weak; a
       strong prior about a flat object biases the contacts: DEVELOPMENT.md hazards).
     curvature_walk: () 1/m/sqrt(s), random walk of the curvature along the log.
+    convexity_std: () scale of the convexity residuals (a fraction of the contacts' spread): a
+      contact behind another contact's tangent plane cannot touch one convex object, and under
+      noise a minimum on the back of the tips can fit the data as well as the truth
+      (DEVELOPMENT.md hazards); zero at every feasible trajectory.
     """
 
     meas_std: float = 1e-5
@@ -85,6 +95,7 @@ class SmootherWeights(NamedTuple):
     object_curvature: float = 0.0
     curvature_std: float = 1000.0
     curvature_walk: float = 1.0
+    convexity_std: float = 0.01
 
 
 class Smoothed(NamedTuple):
@@ -113,7 +124,8 @@ class Smoothed(NamedTuple):
 
 class _Data(NamedTuple):
     """The log, centred per sample: R (T, n, 3, 3), d (T, n, 3), V (T, n, 6), omega (T, n, 3)
-    fingertip angular velocities, dt (T-1,), ell (), Linv (T, D, D) whitening of the data residual."""
+    fingertip angular velocities, dt (T-1,), ell (), Linv (T, D, D) whitening of the data residual
+    at the start trajectory, Sc (T, n, 6, 6) the twist noise covariance about the centroid."""
 
     R: jax.Array
     d: jax.Array
@@ -122,6 +134,7 @@ class _Data(NamedTuple):
     dt: jax.Array
     ell: jax.Array
     Linv: jax.Array
+    Sc: jax.Array
 
 
 def twist_covariance(hand, qpos, qvel_std, dtype=None):
@@ -193,7 +206,14 @@ def _prepare(tips, poses, twists, times, twist_cov, weights, points0):
     Sc = jnp.einsum("kab,knbc,kdc->knad", C, S, C)
     cov = jnp.einsum("kdna,knab,kenb->kde", E, Sc, E) + weights.meas_std**2 * jnp.eye(Dr, dtype=dtype)
     Linv = jax.vmap(_chol_inv)(cov)
-    return _Data(R, dl, V, twists[..., 3:], dt, ell, Linv)
+    return _Data(R, dl, V, twists[..., 3:], dt, ell, Linv, Sc)
+
+
+def _whitening(p, V, ell, Sc, meas_std):
+    """L^-1 (D, D) of the data residual's covariance at the contacts p (n, 3) of one sample."""
+    E = _residual_sensitivity(p, V, ell)
+    cov = jnp.einsum("dna,nab,enb->de", E, Sc, E) + meas_std**2 * jnp.eye(E.shape[0], dtype=p.dtype)
+    return _chol_inv(cov)
 
 
 def _shift_matrix(c):
@@ -221,11 +241,40 @@ def _points(tips, anchors, delta):
     return jnp.stack([jax.vmap(t.chart)(a, delta[:, i]) for i, (t, a) in enumerate(zip(tips, anchors))], 1)
 
 
-def _data_residual(tips, data, anchors_k, delta_k, k):
-    """Whitened data residual (D,) of sample k (anchors_k: n anchors, delta_k (n, 2))."""
-    s = jnp.stack([t.chart(a, delta_k[i]) for i, (t, a) in enumerate(zip(tips, anchors_k))])
+def _data_residual(tips, data, weights, anchors_k, delta_k, k):
+    """Whitened data residual (D,) of sample k (anchors_k: n anchors, delta_k (n, 2)), then the
+    convexity residuals (n (n - 1),)."""
+    frames = [t.chart_frame(a, delta_k[i]) for i, (t, a) in enumerate(zip(tips, anchors_k))]
+    s = jnp.stack([f[0] for f in frames])
     p = matvec(data.R[k], s) + data.d[k]
-    return _weighted_fit(p, data.V[k], data.ell, data.Linv[k])[0]
+    # whitened at the contacts being evaluated, and differentiated through: the Sampson form of
+    # the errors-in-variables likelihood.  A whitening held at the start (or re-evaluated between
+    # runs) is biased towards contacts where the predicted noise is larger, by a multiple of the
+    # noise variance: 2.1 mm at 1e-2 rad/s where this form reaches 0.28 mm (DEVELOPMENT.md hazards)
+    Linv = _whitening(p, data.V[k], data.ell, data.Sc[k], weights.meas_std)
+    r = _weighted_fit(p, data.V[k], data.ell, Linv)[0]
+    nrm = matvec(data.R[k], jnp.stack([f[1][:, 2] for f in frames]))
+    return jnp.concatenate([r, _convexity_residual(p, nrm) / weights.convexity_std])
+
+
+#: convexity violations up to this fraction of the contacts' spread are free: contacts on one face
+#: of a flat object lie exactly on each other's tangent planes, and noise puts them a few hundredths
+#: behind (a hinge active at zero would add their exact coplanarity to the information)
+CONVEX_MARGIN = 0.02
+
+
+def _convexity_residual(p, nrm):
+    """(n (n - 1),) how far each contact p_j lies behind the tangent plane at each other contact
+    p_i (outward tip normals nrm), as a fraction of the contacts' RMS spread, beyond
+    ``CONVEX_MARGIN``: zero wherever the contacts can lie on one convex object (every true grasp),
+    about 1 on the back of the tips (:func:`contactjax.solution.convexity_violation` is the
+    largest violation)."""
+    n = p.shape[0]
+    gap = jnp.einsum("ik,ijk->ij", nrm, p[None, :, :] - p[:, None, :])
+    c = jnp.mean(p, 0)
+    spread = jnp.sqrt(jnp.mean(jnp.sum((p - c) ** 2, -1)))
+    off = ~np.eye(n, dtype=bool)
+    return jnp.maximum(-gap[off] / jnp.where(spread > 0, spread, 1.0) - CONVEX_MARGIN, 0.0)
 
 
 def _rolling_half_step(tips, data, y, anchors, k, sign, exact=False):
@@ -260,17 +309,25 @@ def _process_residual(tips, data, weights, a_k, y_k, a_k1, y_k1, k, exact=False)
     """Rolling between samples k and k+1 (2n,): the two contacts moved half an interval towards each
     other by Montana's kinematics (the midpoint rule: second-order accurate in dt) must meet; the
     gap in the tangent plane, over sqrt(process_std^2 dt + (curvature_rel |displacement|)^2)."""
-    dtype = y_k.dtype
     fwd, m1 = _rolling_half_step(tips, data, y_k, a_k, k, +1, exact)
     bwd, m2 = _rolling_half_step(tips, data, y_k1, a_k1, k + 1, -1, exact)
-    dt = data.dt[k]
+    P = _process_projection(tips, data, weights, a_k1, m1 + m2, k)
+    return jnp.einsum("nij,nj->ni", P, bwd - fwd).reshape(-1)
+
+
+def _process_projection(tips, data, weights, a_k1, mags, k):
+    """(n, 2, 3) the tangent plane at each anchor of sample k+1 over the process std: the process
+    residual is P (bwd - fwd).  Neither depends on the state's step (the anchor has no tangent to
+    hold; the displacement magnitudes are held), so the residual's Jacobian is P times the half
+    steps' Jacobians, each taken alone (:func:`_linearize`)."""
+    dtype = mags.dtype
     out = []
     for i, t in enumerate(tips):
-        _, F = t.chart_frame(a_k1[i], jnp.zeros((2,), dtype))  # the anchor: no tangent to hold
-        mag = jax.lax.stop_gradient(m1[i] + m2[i])
-        sig = jnp.sqrt(weights.process_std**2 * dt + (weights.curvature_rel * mag) ** 2) + 1e-12
-        out.append(F[:, :2].T @ (bwd[i] - fwd[i]) / sig)
-    return jnp.concatenate(out)
+        _, F = t.chart_frame(a_k1[i], jnp.zeros((2,), dtype))
+        mag = jax.lax.stop_gradient(mags[i])
+        sig = jnp.sqrt(weights.process_std**2 * data.dt[k] + (weights.curvature_rel * mag) ** 2) + 1e-12
+        out.append(F[:, :2].T / sig)
+    return jnp.stack(out)
 
 
 def _curvature_terms(tips, data, weights, kappa_scaled):
@@ -299,7 +356,7 @@ def _cost(tips, data, weights, st: _State):
     kap = st.kappa
     ks = jnp.arange(T)
     anc_k = lambda k: tuple(a[k] for a in st.anchors)  # noqa: E731
-    rd = jax.vmap(lambda k: _data_residual(tips, data, anc_k(k), delta[k], k))(ks)
+    rd = jax.vmap(lambda k: _data_residual(tips, data, weights, anc_k(k), delta[k], k))(ks)
     yk = jnp.concatenate([delta.reshape(T, 2 * n), kap], 1)
     rp = jax.vmap(lambda k: _process_residual(tips, data, weights, anc_k(k), yk[k], anc_k(k + 1), yk[k + 1], k))(
         ks[:-1]
@@ -320,7 +377,7 @@ def _linearize(tips, data, weights, exact=False):
         anc_k = lambda k: tuple(a[k] for a in st.anchors)  # noqa: E731
 
         def data_k(k):
-            f = lambda dl: _data_residual(tips, data, anc_k(k), dl.reshape(n, 2), k)  # noqa: E731
+            f = lambda dl: _data_residual(tips, data, weights, anc_k(k), dl.reshape(n, 2), k)  # noqa: E731
             r = f(jnp.zeros((2 * n,), dtype))
             J = jax.jacfwd(f)(jnp.zeros((2 * n,), dtype))
             return r, J
@@ -328,14 +385,21 @@ def _linearize(tips, data, weights, exact=False):
         rd, Jd = jax.vmap(data_k)(ks)  # (T, D), (T, D, 2n)
 
         def proc_k(k):
+            # the residual P (bwd(y_k+1) - fwd(y_k)): each half step differentiated alone (3n
+            # directions each, not 6n through both)
             yk = jnp.concatenate([jnp.zeros((2 * n,), dtype), st.kappa[k]])
             yk1 = jnp.concatenate([jnp.zeros((2 * n,), dtype), st.kappa[k + 1]])
 
-            def f(y0, y1):
-                return _process_residual(tips, data, weights, anc_k(k), y0, anc_k(k + 1), y1, k, exact)
+            def half(y, j, sign):
+                pts, mags = _rolling_half_step(tips, data, y, anc_k(j), j, sign, exact)
+                return pts, (pts, mags)
 
-            r = f(yk, yk1)
-            Ja, Jb = jax.jacfwd(f, argnums=(0, 1))(yk, yk1)
+            Jf, (fwd, m1) = jax.jacfwd(lambda y: half(y, k, +1), has_aux=True)(yk)  # (n, 3, 3n)
+            Jbk, (bwd, m2) = jax.jacfwd(lambda y: half(y, k + 1, -1), has_aux=True)(yk1)
+            P = _process_projection(tips, data, weights, anc_k(k + 1), m1 + m2, k)
+            r = jnp.einsum("nij,nj->ni", P, bwd - fwd).reshape(-1)
+            Ja = -jnp.einsum("nij,njk->nik", P, Jf).reshape(2 * n, N)
+            Jb = jnp.einsum("nij,njk->nik", P, Jbk).reshape(2 * n, N)
             return r, Ja, Jb
 
         rp, Ja, Jb = jax.vmap(proc_k)(ks[:-1])  # (T-1, 2n), (T-1, 2n, 3n) twice
@@ -444,9 +508,9 @@ def _retract(tips, T, n):
 
 
 # the start (initial_trajectory) is already close: little damping; xtol 1e-6 tip sizes (~10 nm)
-_LM = lm.LMConfig(max_iter=30, xtol=1e-6, ftol=1e-10, lam0=1e-5)
-# LM runs, each re-whitening the data at the previous run's trajectory (_smooth_body)
-_PASSES = 2
+_LM = lm.LMConfig(max_iter=60, xtol=1e-6, ftol=1e-10, lam0=1e-5)
+# LM runs (_smooth_body): one, since the data residual is whitened where it is evaluated
+_PASSES = 1
 
 
 def _describe(tips, st: _State, poses, P):
@@ -511,7 +575,7 @@ def smooth(
     weights: SmootherWeights | None = None,
     twist_cov=None,
     kappa0=None,
-    max_iter: int = 30,
+    max_iter: int = 60,
     candidates: int = 3,
 ) -> Smoothed:
     """The MAP contact trajectory of a whole log (module docstring).
@@ -523,7 +587,9 @@ def smooth(
         (no guess needed).  kappa0: optional (n,) or (T, n) starting curvature (1/m).
       weights: :class:`SmootherWeights`.  twist_cov: optional (T, n, 6, 6) fingertip twist noise
         covariance (:func:`twist_covariance`); default isotropic ``weights.twist_std``.
-      max_iter: Levenberg-Marquardt iterations over the trajectory.
+      max_iter: Levenberg-Marquardt iterations over the trajectory (the loop stops at convergence:
+        10-30 from a start near the minimum; candidates the observer started millimetres off take
+        30-60 under noise).
       candidates: without ``u0``: the best ``candidates`` starts of :func:`initial_trajectory` are
         each smoothed (side by side) and the lowest MAP cost kept: under noise the objective has
         local minima, and the best observer start is not always in the best basin
@@ -573,12 +639,18 @@ def _setup(tips, poses, twists, times, u, kappa, wt, tc):
 @partial(jax.jit, static_argnums=(7, 8))
 def _smooth_global_jit(tips, poses, twists, times, kappa0, wt, tc, max_iter, candidates):
     """No start given: the candidates of :func:`initial_trajectory`, each smoothed side by side, the
-    lowest MAP cost kept (one compiled program, reused by every call of the same shapes)."""
+    lowest MAP cost kept (one compiled program, reused by every call of the same shapes).  Every
+    candidate gets the whole budget: one that the observer started millimetres off needs 30-60
+    iterations to settle, and after 15 the ranking still picked a wrong candidate on two of four
+    noisy logs (screening first, then one run on: also twice the compilation)."""
     U, K = initial_trajectory(tips, poses, twists, times, candidates=candidates)  # (C, T, n, ...)
     if kappa0 is not None:
         K = jnp.broadcast_to(kappa0, K.shape)
-    runs, nll = jax.vmap(lambda u, k: _smooth_body(tips, poses, twists, times, u, k, wt, tc, max_iter))(U, K)
-    best = jnp.argmin(jnp.where(jnp.isfinite(nll), nll, jnp.inf))
+    # compared by the MAP cost alone: with the whitening at the contacts it is the profile
+    # likelihood of the errors-in-variables model; adding log det (the cost + log det of a
+    # Gaussian with a fixed covariance) preferred a minimum 6 mm off at potentiometer noise
+    runs, cost = jax.vmap(lambda u, k: _smooth_body(tips, poses, twists, times, u, k, wt, tc, max_iter))(U, K)
+    best = jnp.argmin(jnp.where(jnp.isfinite(cost), cost, jnp.inf))
     return jax.tree_util.tree_map(lambda x: x[best], runs)
 
 
@@ -602,10 +674,10 @@ def _hold_first(lin):
 
 
 def _smooth_body(tips, poses, twists, times, u0, kappa0, wt, tc, max_iter, passes=_PASSES, hold_first=False):
-    """``passes`` LM runs, each with the data residual's whitening evaluated at the previous run's
-    trajectory (the first at the start): the noise covariance depends on the contact points, and
-    whitening once at a start 2 mm off left its bias in the result (DEVELOPMENT.md hazards).
-    One ``lax.scan`` over the passes, so the linearization is compiled once."""
+    """``passes`` LM runs (one ``lax.scan``, so the linearization is compiled once); the data
+    residual is whitened at the contacts it is evaluated at, so one run suffices; a further run only
+    re-evaluates the weights of the relative angular velocity that the rolling model uses (held at
+    the run's start).  Returns (Smoothed, cost): candidates are compared by the MAP cost."""
     T, n = poses.shape[:2]
     N = 3 * n
     dtype = poses.dtype
@@ -635,20 +707,17 @@ def _smooth_body(tips, poses, twists, times, u0, kappa0, wt, tc, max_iter, passe
         _, Si = _block_solve(D, C, jnp.zeros((T, N), dtype))
         out = _describe(tips, st, poses, _marginals(Si, C))
         cost = _cost(tips, data, wt, st)
-        # log det of the data covariance: the whitening differs between runs, and comparing the
-        # MAP costs of two runs needs the full negative log-likelihood
-        logdet = -2.0 * jnp.sum(jnp.log(jnp.abs(jnp.diagonal(data.Linv, axis1=1, axis2=2))))
         status = jnp.where(res.done, Status.CONVERGED, Status.MAX_ITERATIONS).astype(jnp.int32)
         sm = Smoothed(**out, cost=cost, iterations=iters + res.iters, status=status, dof=jnp.zeros((), dtype))
-        return (out["u"], out["curvature"], iters + res.iters, sm, cost + logdet), None
+        return (out["u"], out["curvature"], iters + res.iters, sm, cost), None
 
     template = jax.eval_shape(lambda c: one_pass(c, None)[0], (u0, kappa0, jnp.zeros((), jnp.int32), None, None))
     zeros = jax.tree_util.tree_map(lambda t: jnp.zeros(t.shape, t.dtype), template)
     carry0 = (u0, kappa0, jnp.zeros((), jnp.int32), zeros[3], zeros[4])
-    (_, _, _, sm, nll), _ = jax.lax.scan(one_pass, carry0, None, length=passes)
+    (_, _, _, sm, cost), _ = jax.lax.scan(one_pass, carry0, None, length=passes)
     # residual dimensions minus unknowns: per sample 3(n - 1) data components less the 3 of w, 2n
     # process, n curvature (walk and prior); 3n unknowns per sample
-    return sm._replace(dof=jnp.asarray(T * (3 * n - 6) - 2 * n, dtype)), nll
+    return sm._replace(dof=jnp.asarray(T * (3 * n - 6) - 2 * n, dtype)), cost
 
 
 def fixed_lag(

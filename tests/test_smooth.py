@@ -106,18 +106,113 @@ def test_noise_model_and_bound_are_consistent(rolling):
     own = SM.smooth(hand.surfaces, P, V, times, true_u, weights=w, kappa0=1 / 0.03)
     np.testing.assert_allclose(np.asarray(own.point_cov), crb, rtol=0.2, atol=1e-3 * np.abs(crb).max())
 
-    # efficiency at a small size: twist noise drawn from the model, smoothed from the truth (the
-    # smoother must leave it: it moved from 0.24 mm offsets before the whitening was fixed).  The
-    # truth rolls without slip, so the Bayesian bound (which also averages over the slip the process
-    # model admits) is an upper reference: RMSE <= 1.25 sqrt(CRB), and not far below it
-    err2 = []
-    for r in range(24):
-        nz = std * jax.random.normal(jax.random.PRNGKey(100 + r), V.shape, V.dtype)
-        est = SM.smooth(hand.surfaces, P, V + nz, times, true_u, weights=w, kappa0=1 / 0.03)
-        err2.append(np.sum((np.asarray(est.point_local) - truth) ** 2, -1))
-    rmse = np.sqrt(np.mean(err2, 0))
-    ratio = rmse / np.sqrt(np.trace(crb, axis1=-2, axis2=-1))
-    assert 0.3 < np.median(ratio) <= 1.25, np.median(ratio)
+
+@pytest.fixture(scope="module")
+def rich_log():
+    """A 4 s rich-motion log (every twist component its own frequency; motion seed 11, not one the
+    benchmarks use), exact rolling: 161 samples that determine the contacts to about 0.4 mm at
+    2e-4 rad/s twist noise (the paper slice above carries almost no information: sqrt(CRB) 15 mm)."""
+    from contactjax.sim.kinematic import RollingScene, rich_motion, simulate
+
+    hand = Hand.from_mjcf(DLR, TIPS)
+    scene = RollingScene.from_hand(hand)
+    sim = jax.jit(lambda q, mo: simulate(scene, q, mo, 4.0))(
+        jnp.asarray(hand.model.key_qpos[0]), rich_motion(4.0, seed=11)
+    )
+    P, V = hand.log_kinematics(sim["qpos"], sim["qvel"])
+    return hand, P, V, sim["time"], np.asarray(sim["true_point_local"]), sim["true_u"]
+
+
+@pytest.mark.xdist_group("smooth_rich")  # needs no demo: the other worker can run it
+@pytest.mark.timeout(600)  # the smoother and the bound compile for this log (about 2 min on one core)
+def test_efficiency_against_the_bound_at_two_noise_levels(rich_log):
+    """Twist noise drawn from the model, smoothed from the truth (the smoother must leave it), 24
+    logs: the Monte-Carlo RMSE within 1.25 sqrt(CRB), and not far below it (the truth rolls without
+    slip and the Bayesian bound averages over the slip the process model admits, so it is an upper
+    reference).  At 2e-4 and 1e-3 rad/s: a whitening held at the start and re-evaluated between
+    runs (this smoother before) read 0.89 and 5.8 there (a bias of 4.9 mm at 1e-3; DEVELOPMENT.md
+    hazards); the Sampson form reads 0.87 and 0.98."""
+    hand, P, V, times, truth, true_u = rich_log
+    for level in (2e-4, 1e-3):
+        w = SM.SmootherWeights(twist_std=level, object_curvature=1 / 0.03, curvature_std=20.0)
+        crb = np.asarray(SM.bound(hand.surfaces, P, V, true_u, times, weights=w, true_curvature=1 / 0.03))
+        err2 = []
+        for r in range(24):
+            nz = level * jax.random.normal(jax.random.PRNGKey(100 + r), V.shape, V.dtype)
+            est = SM.smooth(hand.surfaces, P, V + nz, times, true_u, weights=w, kappa0=1 / 0.03)
+            err2.append(np.sum((np.asarray(est.point_local) - truth) ** 2, -1))
+        rmse = np.sqrt(np.mean(err2, 0))
+        ratio = rmse / np.sqrt(np.trace(crb, axis1=-2, axis2=-1))
+        assert 0.5 < np.median(ratio) <= 1.25, (level, np.median(ratio))
+
+
+def test_convexity_residual_is_zero_on_one_convex_object_and_its_maximum_is_the_violation():
+    """Contacts on one sphere with the tips' outward normals into it: every residual zero (the
+    smoother's convexity term is inactive at every true grasp), and so within the margin behind;
+    the normals flipped (the back of the tips): positive, and their maximum is
+    ``solution.convexity_violation`` less the margin."""
+    from contactjax.solution import convexity_violation
+
+    rng = np.random.default_rng()
+    for n in (2, 3, 5):
+        c, R = rng.normal(size=3) * 0.05, rng.uniform(0.01, 0.1)
+        dirs = rng.normal(size=(n, 3))
+        dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+        p, inward = c + R * dirs, -dirs
+        r = np.asarray(SM._convexity_residual(jnp.asarray(p), jnp.asarray(inward)))
+        assert r.shape == (n * (n - 1),) and np.all(r == 0.0)
+        back = np.asarray(SM._convexity_residual(jnp.asarray(p), jnp.asarray(-inward)))
+        assert back.max() > 0.1
+        worst = float(convexity_violation(jnp.asarray(p), jnp.asarray(-inward)))
+        np.testing.assert_allclose(back.max(), worst - SM.CONVEX_MARGIN)
+        # coplanar contacts (one face of a box) a little behind each other's planes: free
+        q = np.zeros((n, 3))
+        q[:, :2] = rng.normal(size=(n, 2)) * 0.02
+        up = np.tile([0.0, 0.0, 1.0], (n, 1)) + rng.normal(size=(n, 3)) * 1e-3 * SM.CONVEX_MARGIN
+        assert np.all(np.asarray(SM._convexity_residual(jnp.asarray(q), jnp.asarray(up))) == 0.0)
+
+
+def test_linearization_equals_the_dense_jacobian_of_every_residual(rolling):
+    """The block-tridiagonal Gauss-Newton system (D, C, g, cost) that ``_linearize`` assembles from
+    per-sample Jacobians equals J^T J, J^T r and |r|^2 of the dense Jacobian (``jax.jacfwd``) of
+    the whole stacked residual: data (whitened where evaluated, so its whitening is differentiated),
+    convexity, process, curvature walk and prior.  On noisy twists (residuals non-zero) near the
+    truth, and half a turn away on the back of the tips (the convexity residuals active)."""
+    hand, P, V, times, truth, true_u = rolling
+    sl = slice(300, 303)  # three samples: two process links, every block of D and C
+    P, V, times, true_u = P[sl], V[sl], times[sl], jnp.asarray(true_u[sl])
+    V = V + 1e-3 * jax.random.normal(jax.random.PRNGKey(1), V.shape, V.dtype)
+    T, n = true_u.shape[:2]
+    N = 3 * n
+    wt = SM.SmootherWeights(*[jnp.asarray(x, P.dtype) for x in SM.SmootherWeights(twist_std=1e-3)])
+    tips = hand.surfaces
+
+    def stacked(x, st, data):
+        anc = lambda k: tuple(a[k] for a in st.anchors)  # noqa: E731
+        y = x.reshape(T, N)
+        delta, kap = y[:, : 2 * n].reshape(T, n, 2), st.kappa + y[:, 2 * n :]
+        yk = jnp.concatenate([delta.reshape(T, 2 * n), kap], 1)
+        rd = [SM._data_residual(tips, data, wt, anc(k), delta[k], k) for k in range(T)]
+        rp = [SM._process_residual(tips, data, wt, anc(k), yk[k], anc(k + 1), yk[k + 1], k) for k in range(T - 1)]
+        walk, prior = SM._curvature_terms(tips, data, wt, kap)
+        return jnp.concatenate([jnp.concatenate(rd), jnp.concatenate(rp), walk.reshape(-1), prior])
+
+    # one compiled program each, for both states
+    dense = jax.jit(lambda x, st, data: (stacked(x, st, data), jax.jacfwd(stacked)(x, st, data)))
+    blocks = jax.jit(lambda st, data: SM._linearize(tips, data, wt)(st))
+    for shift, active in ((0.02, False), (np.pi, True)):
+        u = true_u + jnp.asarray([shift, 0.0])
+        st, data, _ = SM._setup(tips, P, V, times, u, jnp.full((T, n), 0.4), wt, None)
+        r, J = (np.asarray(a) for a in dense(jnp.zeros((T * N,), P.dtype), st, data))
+        lin = blocks(st, data)
+        D, C = (np.asarray(a) for a in lin.A)
+        H = J.T @ J
+        np.testing.assert_allclose(_dense(D, C), H, rtol=1e-8, atol=1e-10 * np.abs(H).max())
+        np.testing.assert_allclose(np.asarray(lin.g), J.T @ r, rtol=1e-8, atol=1e-10 * np.abs(J.T @ r).max())
+        np.testing.assert_allclose(float(lin.cost), r @ r, rtol=1e-10)
+        Dr = (3 * n - 3) + n * (n - 1)  # data, then convexity components per sample
+        conv = r[: T * Dr].reshape(T, Dr)[:, 3 * n - 3 :]
+        assert bool(np.any(conv > 0)) == active, conv.max()
 
 
 @pytest.mark.parametrize(
