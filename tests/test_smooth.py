@@ -146,40 +146,15 @@ def test_efficiency_against_the_bound_at_two_noise_levels(rich_log):
         assert 0.5 < np.median(ratio) <= 1.25, (level, np.median(ratio))
 
 
-def test_convexity_residual_is_zero_on_one_convex_object_and_its_maximum_is_the_violation():
-    """Contacts on one sphere with the tips' outward normals into it: every residual zero (the
-    smoother's convexity term is inactive at every true grasp), and so within the margin behind;
-    the normals flipped (the back of the tips): positive, and their maximum is
-    ``solution.convexity_violation`` less the margin."""
-    from contactjax.solution import convexity_violation
-
-    rng = np.random.default_rng()
-    for n in (2, 3, 5):
-        c, R = rng.normal(size=3) * 0.05, rng.uniform(0.01, 0.1)
-        dirs = rng.normal(size=(n, 3))
-        dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
-        p, inward = c + R * dirs, -dirs
-        r = np.asarray(SM._convexity_residual(jnp.asarray(p), jnp.asarray(inward)))
-        assert r.shape == (n * (n - 1),) and np.all(r == 0.0)
-        back = np.asarray(SM._convexity_residual(jnp.asarray(p), jnp.asarray(-inward)))
-        assert back.max() > 0.1
-        worst = float(convexity_violation(jnp.asarray(p), jnp.asarray(-inward)))
-        np.testing.assert_allclose(back.max(), worst - SM.CONVEX_MARGIN)
-        # coplanar contacts (one face of a box) a little behind each other's planes: free
-        q = np.zeros((n, 3))
-        q[:, :2] = rng.normal(size=(n, 2)) * 0.02
-        up = np.tile([0.0, 0.0, 1.0], (n, 1)) + rng.normal(size=(n, 3)) * 1e-3 * SM.CONVEX_MARGIN
-        assert np.all(np.asarray(SM._convexity_residual(jnp.asarray(q), jnp.asarray(up))) == 0.0)
-
-
-def test_linearization_equals_the_dense_jacobian_of_every_residual(rolling):
+@pytest.mark.xdist_group("smooth_rich")  # needs no demo: the other worker can run it
+def test_linearization_equals_the_dense_jacobian_of_every_residual(rich_log):
     """The block-tridiagonal Gauss-Newton system (D, C, g, cost) that ``_linearize`` assembles from
     per-sample Jacobians equals J^T J, J^T r and |r|^2 of the dense Jacobian (``jax.jacfwd``) of
     the whole stacked residual: data (whitened where evaluated, so its whitening is differentiated),
     convexity, process, curvature walk and prior.  On noisy twists (residuals non-zero) near the
     truth, and half a turn away on the back of the tips (the convexity residuals active)."""
-    hand, P, V, times, truth, true_u = rolling
-    sl = slice(300, 303)  # three samples: two process links, every block of D and C
+    hand, P, V, times, truth, true_u = rich_log
+    sl = slice(100, 103)  # three samples: two process links, every block of D and C
     P, V, times, true_u = P[sl], V[sl], times[sl], jnp.asarray(true_u[sl])
     V = V + 1e-3 * jax.random.normal(jax.random.PRNGKey(1), V.shape, V.dtype)
     T, n = true_u.shape[:2]
@@ -213,6 +188,32 @@ def test_linearization_equals_the_dense_jacobian_of_every_residual(rolling):
         Dr = (3 * n - 3) + n * (n - 1)  # data, then convexity components per sample
         conv = r[: T * Dr].reshape(T, Dr)[:, 3 * n - 3 :]
         assert bool(np.any(conv > 0)) == active, conv.max()
+
+
+def test_convexity_residual_is_zero_on_one_convex_object_and_its_maximum_is_the_violation():
+    """Contacts on one sphere with the tips' outward normals into it: every residual zero (the
+    smoother's convexity term is inactive at every true grasp), and so within the margin behind;
+    the normals flipped (the back of the tips): positive, and their maximum is
+    ``solution.convexity_violation`` less the margin."""
+    from contactjax.solution import convexity_violation
+
+    rng = np.random.default_rng()
+    for n in (2, 3, 5):
+        c, R = rng.normal(size=3) * 0.05, rng.uniform(0.01, 0.1)
+        dirs = rng.normal(size=(n, 3))
+        dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+        p, inward = c + R * dirs, -dirs
+        r = np.asarray(SM._convexity_residual(jnp.asarray(p), jnp.asarray(inward)))
+        assert r.shape == (n * (n - 1),) and np.all(r == 0.0)
+        back = np.asarray(SM._convexity_residual(jnp.asarray(p), jnp.asarray(-inward)))
+        assert back.max() > 0.1
+        worst = float(convexity_violation(jnp.asarray(p), jnp.asarray(-inward)))
+        np.testing.assert_allclose(back.max(), worst - SM.CONVEX_MARGIN)
+        # coplanar contacts (one face of a box) a little behind each other's planes: free
+        q = np.zeros((n, 3))
+        q[:, :2] = rng.normal(size=(n, 2)) * 0.02
+        up = np.tile([0.0, 0.0, 1.0], (n, 1)) + rng.normal(size=(n, 3)) * 1e-3 * SM.CONVEX_MARGIN
+        assert np.all(np.asarray(SM._convexity_residual(jnp.asarray(q), jnp.asarray(up))) == 0.0)
 
 
 @pytest.mark.parametrize(
