@@ -195,8 +195,6 @@ def _prepare(tips, poses, twists, times, twist_cov, weights, points0):
     V = shift_twist(twists, c[:, None])
     dt = jnp.diff(times)
     p0 = matvec(R, points0) + dl
-    E = jax.vmap(lambda p, v: _residual_sensitivity(p, v, ell))(p0, V)  # (T, D, n, 6)
-    Dr = E.shape[1]
     if twist_cov is None:
         S = jnp.broadcast_to(jnp.eye(6, dtype=dtype) * weights.twist_std**2, (T, n, 6, 6))
     else:
@@ -204,8 +202,7 @@ def _prepare(tips, poses, twists, times, twist_cov, weights, points0):
     # the centring shift is a rigid change of reference point: the covariance about the centroid
     C = jax.vmap(lambda c_: _shift_matrix(c_))(c)  # (T, 6, 6): V_c = X V
     Sc = jnp.einsum("kab,knbc,kdc->knad", C, S, C)
-    cov = jnp.einsum("kdna,knab,kenb->kde", E, Sc, E) + weights.meas_std**2 * jnp.eye(Dr, dtype=dtype)
-    Linv = jax.vmap(_chol_inv)(cov)
+    Linv = jax.vmap(lambda p, v, s: _whitening(p, v, ell, s, weights.meas_std))(p0, V, Sc)
     return _Data(R, dl, V, twists[..., 3:], dt, ell, Linv, Sc)
 
 
@@ -250,7 +247,7 @@ def _data_residual(tips, data, weights, anchors_k, delta_k, k):
     # whitened at the contacts being evaluated, and differentiated through: the Sampson form of
     # the errors-in-variables likelihood.  A whitening held at the start (or re-evaluated between
     # runs) is biased towards contacts where the predicted noise is larger, by a multiple of the
-    # noise variance: 2.1 mm at 1e-2 rad/s where this form reaches 0.28 mm (DEVELOPMENT.md hazards)
+    # noise variance (DEVELOPMENT.md hazards)
     Linv = _whitening(p, data.V[k], data.ell, data.Sc[k], weights.meas_std)
     r = _weighted_fit(p, data.V[k], data.ell, Linv)[0]
     nrm = matvec(data.R[k], jnp.stack([f[1][:, 2] for f in frames]))
@@ -546,6 +543,19 @@ def _describe(tips, st: _State, poses, P):
     )
 
 
+def _check_weights(weights: SmootherWeights) -> SmootherWeights:
+    """ValueError naming the field unless every weight is a finite number >= 0 (object_curvature:
+    any finite number; convexity_std > 0: it divides the convexity residuals)."""
+    need = {"object_curvature": ("a finite number", -np.inf), "convexity_std": ("a positive finite number", 0.0)}
+    for name, v in zip(SmootherWeights._fields, weights):
+        what, low = need.get(name, ("a finite number >= 0", None))
+        x = np.asarray(v, float)
+        ok = x.shape == () and bool(np.isfinite(x)) and (x >= 0 if low is None else x > low)
+        if not ok:
+            raise ValueError(f"weights.{name}: expected {what}, got {v!r}")
+    return weights
+
+
 def _validate(tips, poses, twists, times, u0):
     tips = tuple(tips)
     if poses.ndim != 4 or poses.shape[-2:] != (4, 4):
@@ -587,9 +597,8 @@ def smooth(
         (no guess needed).  kappa0: optional (n,) or (T, n) starting curvature (1/m).
       weights: :class:`SmootherWeights`.  twist_cov: optional (T, n, 6, 6) fingertip twist noise
         covariance (:func:`twist_covariance`); default isotropic ``weights.twist_std``.
-      max_iter: Levenberg-Marquardt iterations over the trajectory (the loop stops at convergence:
-        10-30 from a start near the minimum; candidates the observer started millimetres off take
-        30-60 under noise).
+      max_iter: Levenberg-Marquardt iterations over the trajectory (the loop stops at convergence;
+        candidates the observer started far off need many more than a start near the minimum).
       candidates: without ``u0``: the best ``candidates`` starts of :func:`initial_trajectory` are
         each smoothed (side by side) and the lowest MAP cost kept: under noise the objective has
         local minima, and the best observer start is not always in the best basin
@@ -597,7 +606,7 @@ def smooth(
     Returns:
       :class:`Smoothed`.  Non-finite samples are not supported yet (ValueError).
     """
-    weights = SmootherWeights() if weights is None else weights
+    weights = _check_weights(SmootherWeights() if weights is None else weights)
     poses = jnp.asarray(poses)
     dtype = jnp.result_type(poses.dtype, float)
     poses, twists = poses.astype(dtype), jnp.asarray(twists, dtype)
@@ -640,15 +649,14 @@ def _setup(tips, poses, twists, times, u, kappa, wt, tc):
 def _smooth_global_jit(tips, poses, twists, times, kappa0, wt, tc, max_iter, candidates):
     """No start given: the candidates of :func:`initial_trajectory`, each smoothed side by side, the
     lowest MAP cost kept (one compiled program, reused by every call of the same shapes).  Every
-    candidate gets the whole budget: one that the observer started millimetres off needs 30-60
-    iterations to settle, and after 15 the ranking still picked a wrong candidate on two of four
-    noisy logs (screening first, then one run on: also twice the compilation)."""
+    candidate gets the whole budget: a candidate the observer started far off settles slowly, and
+    a ranking after a few iterations picks wrong ones (DEVELOPMENT.md hazards)."""
     U, K = initial_trajectory(tips, poses, twists, times, candidates=candidates)  # (C, T, n, ...)
     if kappa0 is not None:
         K = jnp.broadcast_to(kappa0, K.shape)
     # compared by the MAP cost alone: with the whitening at the contacts it is the profile
-    # likelihood of the errors-in-variables model; adding log det (the cost + log det of a
-    # Gaussian with a fixed covariance) preferred a minimum 6 mm off at potentiometer noise
+    # likelihood of the errors-in-variables model, which has no log det term (adding one, as for
+    # a Gaussian of fixed covariance, preferred wrong basins: DEVELOPMENT.md hazards)
     runs, cost = jax.vmap(lambda u, k: _smooth_body(tips, poses, twists, times, u, k, wt, tc, max_iter))(U, K)
     best = jnp.argmin(jnp.where(jnp.isfinite(cost), cost, jnp.inf))
     return jax.tree_util.tree_map(lambda x: x[best], runs)
@@ -757,7 +765,7 @@ def fixed_lag(
       :class:`Smoothed` with the leading axis T; ``point_cov`` is each output sample's marginal in
       its window; cost / dof / status of the last window (status MAX_ITERATIONS if any window was).
     """
-    weights = SmootherWeights() if weights is None else weights
+    weights = _check_weights(SmootherWeights() if weights is None else weights)
     poses = jnp.asarray(poses)
     dtype = jnp.result_type(poses.dtype, float)
     poses, twists = poses.astype(dtype), jnp.asarray(twists, dtype)
@@ -862,7 +870,7 @@ def bound(
     poses, twists: the noise-free log; twist_cov / weights: the noise model (as :func:`smooth`).
     ``sqrt(trace)`` of a sample's bound is the smallest RMS error any unbiased estimator (with the
     same priors) can reach there."""
-    weights = SmootherWeights() if weights is None else weights
+    weights = _check_weights(SmootherWeights() if weights is None else weights)
     poses = jnp.asarray(poses)
     dtype = jnp.result_type(poses.dtype, float)
     poses, twists = poses.astype(dtype), jnp.asarray(twists, dtype)

@@ -130,8 +130,7 @@ def test_efficiency_against_the_bound_at_two_noise_levels(rich_log):
     logs: the Monte-Carlo RMSE within 1.25 sqrt(CRB), and not far below it (the truth rolls without
     slip and the Bayesian bound averages over the slip the process model admits, so it is an upper
     reference).  At 2e-4 and 1e-3 rad/s: a whitening held at the start and re-evaluated between
-    runs (this smoother before) read 0.89 and 5.8 there (a bias of 4.9 mm at 1e-3; DEVELOPMENT.md
-    hazards); the Sampson form reads 0.87 and 0.98."""
+    runs fails the higher level by a bias of several bounds (RESULTS.md, DEVELOPMENT.md hazards)."""
     hand, P, V, times, truth, true_u = rich_log
     for level in (2e-4, 1e-3):
         w = SM.SmootherWeights(twist_std=level, object_curvature=1 / 0.03, curvature_std=20.0)
@@ -224,6 +223,8 @@ def test_convexity_residual_is_zero_on_one_convex_object_and_its_maximum_is_the_
         ("times", dict(times=np.zeros(10)), "times"),
         ("tips", dict(ntips=2), "tips"),
         ("u0", dict(u0=np.zeros((3, 3, 2))), "u0"),
+        ("weights", dict(weights=SM.SmootherWeights(convexity_std=0.0)), "weights.convexity_std"),
+        ("weights nan", dict(weights=SM.SmootherWeights(meas_std=float("nan"))), "weights.meas_std"),
     ],
 )
 def test_bad_input_is_a_clear_error(what, kw, msg):
@@ -236,7 +237,7 @@ def test_bad_input_is_a_clear_error(what, kw, msg):
         V[4, 1, 2] = np.nan
     tips = hand.surfaces[: kw.get("ntips", 3)]
     with pytest.raises(ValueError, match=msg):
-        SM.smooth(tips, P, V, kw.get("times"), kw.get("u0"))
+        SM.smooth(tips, P, V, kw.get("times"), kw.get("u0"), weights=kw.get("weights"))
 
 
 @pytest.mark.timeout(900)  # three smoother programs compile here (about 2 min each on one core)
