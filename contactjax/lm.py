@@ -88,7 +88,8 @@ class LMState(NamedTuple):
     """x: the accepted iterate (pytree, batch last).  lin: :class:`Linearization` at x (with
     ``evaluate``: at the point the last step was taken from).  lam: (*batch) damping.
     done: (*batch) bool.  iters: (*batch) int32 iterations used.  accepted: (*batch) bool, the
-    last trial was accepted.  step: (*batch) largest scaled component of the last step."""
+    last trial was accepted.  step: (*batch) largest scaled component of the last step.
+    cost: (*batch) the cost at x (with ``evaluate`` too: no evaluation after the loop needed)."""
 
     x: Any
     lin: Linearization
@@ -97,6 +98,7 @@ class LMState(NamedTuple):
     iters: jax.Array
     accepted: jax.Array
     step: jax.Array
+    cost: jax.Array
 
 
 def decision(cfg: LMConfig, first, done, cost, c_new, lam, step, floor, eps):
@@ -216,11 +218,13 @@ def minimize(
         eye = jnp.broadcast_to(jnp.eye(k, dtype=dtype).reshape((k, k) + (1,) * len(batch_shape)), template.A.shape)
         aux = jax.tree_util.tree_map(lambda t: jnp.zeros(t.shape, t.dtype), template.aux)
         lin0 = Linearization(jnp.full(batch_shape, jnp.inf, dtype), jnp.zeros(template.g.shape, dtype), eye, aux)
-        s0 = LMState(x0, lin0, lam0, no, jnp.full(batch_shape, -1, jnp.int32), no, jnp.zeros(batch_shape, dtype))
+        inf = jnp.full(batch_shape, jnp.inf, dtype)
+        s0 = LMState(x0, lin0, lam0, no, jnp.full(batch_shape, -1, jnp.int32), no, jnp.zeros(batch_shape, dtype), inf)
         length = cfg.max_iter + 1
     else:
         lin0 = jax.tree_util.tree_map(lambda t: jnp.zeros(t.shape, t.dtype), template)
-        s0 = LMState(x0, lin0, lam0, no, jnp.zeros(batch_shape, jnp.int32), no, jnp.zeros(batch_shape, dtype))
+        inf = jnp.full(batch_shape, jnp.inf, dtype)
+        s0 = LMState(x0, lin0, lam0, no, jnp.zeros(batch_shape, jnp.int32), no, jnp.zeros(batch_shape, dtype), inf)
         length = cfg.max_iter
 
     def step(s: LMState) -> LMState:
@@ -238,7 +242,11 @@ def minimize(
         x = _where(accept, trial, s.x)
         lin = _where(accept, new, s.lin) if evaluate is None else lin
         iters = s.iters + jnp.where(s.done, 0, 1).astype(jnp.int32)
-        return LMState(x, lin, lam, done, iters, jnp.where(s.done, s.accepted, accept), jnp.where(s.done, s.step, size))
+        # lin is at s.x in both modes; an accepted trial is finite
+        cost = jnp.where(accept, c_new, lin.cost)
+        return LMState(
+            x, lin, lam, done, iters, jnp.where(s.done, s.accepted, accept), jnp.where(s.done, s.step, size), cost
+        )
 
     if loop == "scan":
         s, _ = jax.lax.scan(lambda s, _: (step(s), None), s0, None, length=length)

@@ -67,7 +67,17 @@ from .residual import closed_residual
 from .solution import Status, local_covariances
 from .spatial import hat, matvec, shift_twist
 
-__all__ = ["SmootherWeights", "Smoothed", "smooth", "fixed_lag", "bound", "initial_trajectory", "twist_covariance"]
+__all__ = [
+    "SmootherWeights",
+    "Smoothed",
+    "smooth",
+    "smooth_traced",
+    "fixed_lag",
+    "bound",
+    "bound_traced",
+    "initial_trajectory",
+    "twist_covariance",
+]
 
 
 class SmootherWeights(NamedTuple):
@@ -506,8 +516,6 @@ def _retract(tips, T, n):
 
 # the start (initial_trajectory) is already close: little damping; xtol 1e-6 tip sizes (~10 nm)
 _LM = lm.LMConfig(max_iter=60, xtol=1e-6, ftol=1e-10, lam0=1e-5)
-# LM runs (_smooth_body): one, since the data residual is whitened where it is evaluated
-_PASSES = 1
 
 
 def _describe(tips, st: _State, poses, P):
@@ -634,6 +642,35 @@ def smooth(
     )
 
 
+def _traced_weights(weights, dtype):
+    return SmootherWeights(*[jnp.asarray(x, dtype) for x in (SmootherWeights() if weights is None else weights)])
+
+
+def smooth_traced(tips, poses, twists, times, twist_cov=None, weights=None, *, max_iter: int = 60, candidates: int = 3):
+    """:func:`smooth` without a start (its global stage), for use inside jit / vmap: no checks of
+    values (the caller guarantees finite samples, increasing ``times`` (T,) and valid weights;
+    :func:`smooth` checks them).  Shapes, arguments and the returned :class:`Smoothed` as
+    :func:`smooth`; ``max_iter`` and ``candidates`` are static."""
+    dtype = jnp.result_type(poses.dtype, float)
+    tips = cast_surfaces(tuple(tips), dtype)
+    tc = None if twist_cov is None else jnp.asarray(twist_cov, dtype)
+    return _smooth_global_jit(
+        tips, poses, twists, times, None, _traced_weights(weights, dtype), tc, int(max_iter), int(candidates)
+    )
+
+
+def bound_traced(tips, poses, twists, true_u, times, twist_cov=None, weights=None, true_curvature=None):
+    """:func:`bound` for use inside jit / vmap (no checks of values): (T, n, 3, 3)."""
+    dtype = jnp.result_type(poses.dtype, float)
+    tips = cast_surfaces(tuple(tips), dtype)
+    wt = _traced_weights(weights, dtype)
+    T, n = poses.shape[:2]
+    kap = wt.object_curvature if true_curvature is None else true_curvature
+    kap = jnp.broadcast_to(jnp.asarray(kap, dtype), (T, n))
+    tc = None if twist_cov is None else jnp.asarray(twist_cov, dtype)
+    return _bound_jit(tips, poses, twists, times, jnp.asarray(true_u, dtype), kap, wt, tc)
+
+
 def _setup(tips, poses, twists, times, u, kappa, wt, tc):
     """(state at the trajectory u (T, n, 2) and curvature kappa (T, n), centred data with the data
     residual's whitening there, tip sizes (n,))."""
@@ -657,7 +694,10 @@ def _smooth_global_jit(tips, poses, twists, times, kappa0, wt, tc, max_iter, can
     # compared by the MAP cost alone: with the whitening at the contacts it is the profile
     # likelihood of the errors-in-variables model, which has no log det term (adding one, as for
     # a Gaussian of fixed covariance, preferred wrong basins: DEVELOPMENT.md hazards)
-    runs, cost = jax.vmap(lambda u, k: _smooth_body(tips, poses, twists, times, u, k, wt, tc, max_iter))(U, K)
+    # one after another (lax.map), not vmapped: each run's while loop stops at its own convergence
+    # instead of running as long as the slowest candidate, and the program compiles faster
+    # (DEVELOPMENT.md hazards); a batch of logs is vmapped over by the caller
+    runs, cost = jax.lax.map(lambda uk: _smooth_body(tips, poses, twists, times, *uk, wt, tc, max_iter), (U, K))
     best = jnp.argmin(jnp.where(jnp.isfinite(cost), cost, jnp.inf))
     return jax.tree_util.tree_map(lambda x: x[best], runs)
 
@@ -681,51 +721,40 @@ def _hold_first(lin):
     return held
 
 
-def _smooth_body(tips, poses, twists, times, u0, kappa0, wt, tc, max_iter, passes=_PASSES, hold_first=False):
-    """``passes`` LM runs (one ``lax.scan``, so the linearization is compiled once); the data
-    residual is whitened at the contacts it is evaluated at, so one run suffices; a further run only
-    re-evaluates the weights of the relative angular velocity that the rolling model uses (held at
-    the run's start).  Returns (Smoothed, cost): candidates are compared by the MAP cost."""
+def _smooth_body(tips, poses, twists, times, u0, kappa0, wt, tc, max_iter, hold_first=False):
+    """One LM run over the trajectory from (u0, kappa0); the data residual is whitened at the
+    contacts it is evaluated at, so one run suffices (the weights of the relative angular velocity
+    that the rolling model uses are held at the run's start).  Returns (Smoothed, cost):
+    candidates are compared by the MAP cost."""
     T, n = poses.shape[:2]
     N = 3 * n
     dtype = poses.dtype
     cfg = _LM._replace(max_iter=max_iter)
-
-    def one_pass(carry, _):
-        u, kappa, iters = carry[0], carry[1], carry[2]
-        st0, data, size = _setup(tips, poses, twists, times, u, kappa, wt, tc)
-        lin = _linearize(tips, data, wt)
-        lin = _hold_first(lin) if hold_first else lin
-        scale = jnp.tile(jnp.concatenate([jnp.repeat(size, 2), jnp.full((n,), jnp.inf, dtype)]), T)
-        res = lm.minimize(
-            cfg,
-            lin,
-            _retract(tips, T, n),
-            st0,
-            scale,
-            evaluate=lambda st: _cost(tips, data, wt, st),
-            damped_solve=_damped_block_solve(cfg, T, N),
-            loop="while",
-        )
-        st = res.x
-        # marginal covariances from the undamped information of the last linearization (taken where
-        # the last step started: at convergence that step is below xtol; relinearizing here would
-        # compile the linearization a second time)
-        D, C = res.lin.A
-        _, Si = _block_solve(D, C, jnp.zeros((T, N), dtype))
-        out = _describe(tips, st, poses, _marginals(Si, C))
-        cost = _cost(tips, data, wt, st)
-        status = jnp.where(res.done, Status.CONVERGED, Status.MAX_ITERATIONS).astype(jnp.int32)
-        sm = Smoothed(**out, cost=cost, iterations=iters + res.iters, status=status, dof=jnp.zeros((), dtype))
-        return (out["u"], out["curvature"], iters + res.iters, sm, cost), None
-
-    template = jax.eval_shape(lambda c: one_pass(c, None)[0], (u0, kappa0, jnp.zeros((), jnp.int32), None, None))
-    zeros = jax.tree_util.tree_map(lambda t: jnp.zeros(t.shape, t.dtype), template)
-    carry0 = (u0, kappa0, jnp.zeros((), jnp.int32), zeros[3], zeros[4])
-    (_, _, _, sm, cost), _ = jax.lax.scan(one_pass, carry0, None, length=passes)
+    st0, data, size = _setup(tips, poses, twists, times, u0, kappa0, wt, tc)
+    lin = _linearize(tips, data, wt)
+    lin = _hold_first(lin) if hold_first else lin
+    scale = jnp.tile(jnp.concatenate([jnp.repeat(size, 2), jnp.full((n,), jnp.inf, dtype)]), T)
+    res = lm.minimize(
+        cfg,
+        lin,
+        _retract(tips, T, n),
+        st0,
+        scale,
+        evaluate=lambda st: _cost(tips, data, wt, st),
+        damped_solve=_damped_block_solve(cfg, T, N),
+        loop="while",
+    )
+    # marginal covariances from the undamped information of the last linearization (taken where
+    # the last step started: at convergence that step is below xtol; relinearizing here would
+    # compile the linearization a second time)
+    D, C = res.lin.A
+    _, Si = _block_solve(D, C, jnp.zeros((T, N), dtype))
+    out = _describe(tips, res.x, poses, _marginals(Si, C))
+    status = jnp.where(res.done, Status.CONVERGED, Status.MAX_ITERATIONS).astype(jnp.int32)
     # residual dimensions minus unknowns: per sample 3(n - 1) data components less the 3 of w, 2n
     # process, n curvature (walk and prior); 3n unknowns per sample
-    return sm._replace(dof=jnp.asarray(T * (3 * n - 6) - 2 * n, dtype)), cost
+    dof = jnp.asarray(T * (3 * n - 6) - 2 * n, dtype)
+    return Smoothed(**out, cost=res.cost, iterations=res.iters, status=status, dof=dof), res.cost
 
 
 def fixed_lag(
@@ -826,7 +855,6 @@ def _fixed_lag_jit(tips, poses, twists, times, wt, tc, first: Smoothed, lag, M, 
             wt,
             None if tc is None else cut(tc),
             max_iter,
-            passes=1,
             hold_first=True,
         )
         j = M - 1 - lag

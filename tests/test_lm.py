@@ -74,6 +74,14 @@ def test_classic_mode_and_non_finite_trials():
 
     s = lm.minimize(CFG, lin, lambda x, d: x + d, jnp.asarray([-1.2, 1.0]), jnp.ones(2), evaluate=cost)
     np.testing.assert_allclose(np.asarray(s.x), [1.0, 1.0], atol=1e-7)
+    # the state's cost is the cost at its x, in both modes and at any iteration count (the
+    # smoother reads it instead of evaluating again)
+    for it in (1, 2, 5, 40):
+        for ev in (cost, None):
+            si = lm.minimize(
+                CFG._replace(max_iter=it), lin, lambda x, d: x + d, jnp.asarray([-1.2, 1.0]), jnp.ones(2), evaluate=ev
+            )
+            assert float(si.cost) == pytest.approx(float(cost(si.x)), rel=1e-12, abs=1e-300), (it, ev)
 
     # a retraction that lands on NaN is rejected every time: the start is kept, damping grows to its cap
     x0 = jnp.asarray([0.3, 0.2])
