@@ -685,7 +685,9 @@ def cmd_study(args):
         print(f"  process {jax.process_index()} of {jax.process_count()}: done")
         return 0
     names = list(cfg.factors)
+    rolling = cfg.source == "rolling"  # per-log RMS errors, and the Cramér-Rao bound beside them
     head = [*names, "median mm", "p90 mm", "normal deg", "success", "iters"]
+    head += ["RMSE mm", "sqrtCRB mm", "efficiency"] if rolling else []
     print("  " + "  ".join(f"{h:>12}" for h in head))
     for r in rows:
         vals = [str(r[k]) for k in names] + [
@@ -695,6 +697,7 @@ def cmd_study(args):
             f"{r['success_rate']:.3f}",
             f"{r['mean_iterations']:.1f}",
         ]
+        vals += [f"{r[k]:.3g}" for k in ("rmse_mm", "crb_rms_mm", "efficiency")] if rolling else []
         print("  " + "  ".join(f"{v:>12}" for v in vals))
     bad = sum(r["infeasible"] for r in rows)
     if bad:

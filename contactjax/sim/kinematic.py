@@ -41,7 +41,16 @@ from ..geometry import Ellipsoid, Sphere
 from ..linalg import spd_solve
 from ..spatial import cross, hat, matvec, pose, safe_normalize, tangent_basis
 
-__all__ = ["Motion", "paper_motion", "rich_motion", "RollingScene", "simulate", "support_point", "common_normal"]
+__all__ = [
+    "Motion",
+    "paper_motion",
+    "rich_motion",
+    "random_motion",
+    "RollingScene",
+    "simulate",
+    "support_point",
+    "common_normal",
+]
 
 
 class Motion(NamedTuple):
@@ -115,6 +124,54 @@ def rich_motion(seconds, speed=0.01, omega=0.1, seed=0):
         jnp.full((6,), -1.0),
         jnp.full((6,), float(seconds) + 1.0),
     ).canonical()
+
+
+MOTIONS = ("rich", "paper")
+
+
+def random_motion(key, kind: str, seconds: float, speed, omega):
+    """A random probing motion, traced (vmap over ``key``; ``speed`` m/s and ``omega`` rad/s may be
+    traced, ``kind`` and ``seconds`` are static).
+
+    * ``"rich"``: :func:`rich_motion` with random frequencies (0.2-1 Hz) and phases: every twist
+      component its own sine over the whole run, amplitudes ``speed`` (centre velocity) and
+      ``omega`` (angular velocity).
+    * ``"paper"``: :func:`paper_motion`'s shape: four segments of ``seconds / 4``, each one sine
+      period along one random twist direction, linear part ``speed`` and angular part ``omega``
+      times a random factor in [0.5, 1] per segment.
+    """
+    dtype = jnp.result_type(speed, omega, float)
+    speed, omega = jnp.asarray(speed, dtype), jnp.asarray(omega, dtype)
+    if kind == "rich":
+        kf, kp = jax.random.split(key)
+        freq = jax.random.uniform(kf, (6,), dtype, 0.2, 1.0)
+        phase = jnp.tile(jax.random.uniform(kp, (6, 1), dtype, 0.0, 2 * jnp.pi), (1, 6))
+        amp = jnp.diag(jnp.concatenate([jnp.full((3,), speed), jnp.full((3,), omega)]))
+        t0, t1 = jnp.full((6,), -1.0, dtype), jnp.full((6,), float(seconds) + 1.0, dtype)
+        return Motion(amp, freq, phase, t0, t1, *(jnp.asarray(x, dtype) for x in (1.0, 1.0, 0.0)))
+    if kind != "paper":
+        raise ValueError(f"kind: expected one of {', '.join(MOTIONS)}, got {kind!r}")
+    S, seg = 4, float(seconds) / 4
+    kd, ka, kw = jax.random.split(key, 3)
+    d = jax.random.normal(kd, (S, 6), dtype)
+    lin = d[:, :3] / jnp.linalg.norm(d[:, :3], axis=1, keepdims=True)
+    ang = d[:, 3:] / jnp.linalg.norm(d[:, 3:], axis=1, keepdims=True)
+    amp = jnp.concatenate(
+        [
+            speed * jax.random.uniform(ka, (S, 1), dtype, 0.5, 1.0) * lin,
+            omega * jax.random.uniform(kw, (S, 1), dtype, 0.5, 1.0) * ang,
+        ],
+        1,
+    )
+    t0 = jnp.arange(S, dtype=dtype) * seg
+    return Motion(
+        amp,
+        jnp.full((S,), 1.0 / seg, dtype),
+        jnp.zeros((S, 6), dtype),
+        t0,
+        t0 + seg,
+        *(jnp.asarray(x, dtype) for x in (1.0, 1.0, 0.0)),
+    )
 
 
 class RollingScene(NamedTuple):

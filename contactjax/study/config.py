@@ -12,6 +12,8 @@ from dataclasses import dataclass, field
 
 __all__ = [
     "FACTORS",
+    "ESTIMATORS",
+    "SOURCES",
     "TIP_SHAPES",
     "SOLVERS",
     "CONTACTS",
@@ -23,15 +25,16 @@ __all__ = [
     "config_error",
 ]
 
-# name: (default, kind, sources).  kind: "int" static, "str" static, "float" traced,
-# "init" (float traced, or the string "global": multi-start global search, static).
+# name: (default, kind, sources).  kind: "int" static, "str" static, "sfloat" (a positive number,
+# static), "float" traced, "init" (float traced, or the string "global": multi-start global search,
+# static).
 FACTORS = {
     "m": (10, "int", ("synth", "hand")),
     "init_error_deg": (10.0, "init", ("synth", "hand")),
     "contact_assumed": ("rolling-twist", "str", ("synth", "hand")),
     "contact_true": ("rolling-twist", "str", ("synth", "hand")),
-    "omega": (0.5, "float", ("synth", "hand")),  # rad/s: object angular velocity scale
-    "speed": (0.02, "float", ("synth", "hand")),  # m/s: velocity of the grasp centre
+    "omega": (0.5, "float", ("synth", "hand", "rolling")),  # rad/s: object angular velocity scale
+    "speed": (0.02, "float", ("synth", "hand", "rolling")),  # m/s: velocity of the grasp centre
     # synth only
     "fingers": (3, "int", ("synth",)),
     "tip_shape": ("sphere", "str", ("synth",)),
@@ -40,12 +43,24 @@ FACTORS = {
     "twist_noise": (0.0, "float", ("synth",)),  # rad/s (linear parts scaled by speed / omega)
     "pose_noise_rad": (0.0, "float", ("synth",)),
     "pose_noise_m": (0.0, "float", ("synth",)),
-    # hand only
-    "qpos_noise": (0.0, "float", ("hand",)),  # rad: encoder noise on every chain joint
-    "qvel_noise": (0.0, "float", ("hand",)),  # rad/s
+    # hand (and rolling logs)
+    "qpos_noise": (0.0, "float", ("hand", "rolling")),  # rad: encoder noise on every chain joint
+    "qvel_noise": (0.0, "float", ("hand", "rolling")),  # rad/s
     "qpos_jitter": (0.05, "float", ("hand",)),  # rad: random grasp configurations about the keyframe
     "point_jitter_deg": (15.0, "float", ("hand",)),  # random contact points about the keyframe's
+    # rolling logs only
+    "estimator": ("smooth", "str", ("rolling",)),  # ESTIMATORS
+    "motion": ("rich", "str", ("rolling",)),  # contactjax.sim.kinematic.MOTIONS
+    "seconds": (10.0, "sfloat", ("rolling",)),  # log length (25 ms samples)
+    "window": (40, "int", ("rolling",)),  # samples: identify's windows, and track's start window
 }
+# factor defaults that differ by source (the rolling motions of benchmarks/bench_smooth.py)
+SOURCE_DEFAULTS = {"rolling": {"omega": 0.1, "speed": 0.01}}
+SOURCES = ("synth", "hand", "rolling")
+#: estimators of the rolling-log source: the whole-log smoother (no initial guess), the online
+#: observer started by identify on the first ``window`` samples (contactjax.logs.track_log's
+#: default), and identify (global search) on every ``window`` samples
+ESTIMATORS = ("smooth", "track", "identify")
 TIP_SHAPES = ("sphere", "ellipsoid", "capsule")
 # "batch": contactjax.identify picks its structure-of-arrays kernel for cells that assume rolling
 # with twist (much faster on the CPU, benchmarks/RESULTS.md "bench_study"); other contact
@@ -72,6 +87,11 @@ METRICS = (
     "n_nonfinite_result",
     "n_ambiguous",
     "n_infeasible",
+    # rolling logs: RMS contact error over every sample, finger and grasp, the RMS of the smoother
+    # model's Cramér-Rao bound (contactjax.smooth.bound) over the same, and their ratio
+    "rmse_mm",
+    "crb_rms_mm",
+    "efficiency",
 )
 
 
@@ -133,8 +153,14 @@ def _check_level(name, v):
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not 0 <= v < 90:
             raise config_error(f'{name} = {v!r}: must be an angle in [0, 90) degrees or "global"')
         v = float(v)
+    elif kind == "sfloat":
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            raise config_error(f"{name} = {v!r}: must be a positive number")
+        v = float(v)
     elif kind == "str":
-        allowed = TIP_SHAPES if name == "tip_shape" else CONTACTS
+        from ..sim.kinematic import MOTIONS
+
+        allowed = {"tip_shape": TIP_SHAPES, "estimator": ESTIMATORS, "motion": MOTIONS}.get(name, CONTACTS)
         if v not in allowed:
             raise config_error(f"{name} = {v!r}: must be one of {', '.join(allowed)}")
     if name == "fingers" and v < 2:
@@ -168,8 +194,8 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
     if set(st) - known:
         raise config_error(f"[study] unknown key(s) {sorted(set(st) - known)}")
     source = st.get("source", "synth")
-    if source not in ("synth", "hand"):
-        raise config_error(f'[study] source = {source!r}: must be "synth" or "hand"')
+    if source not in SOURCES:
+        raise config_error(f"[study] source = {source!r}: must be one of {', '.join(map(repr, SOURCES))}")
 
     def pos_int(k, d, least=1):
         v = st.get(k, d)
@@ -188,14 +214,14 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
     if isinstance(success, bool) or not isinstance(success, (int, float)) or not success > 0:
         raise config_error(f"[study] success_mm = {success!r}: must be a positive number")
     base = {k: v[0] for k, v in FACTORS.items() if source in v[2]}
+    base.update(SOURCE_DEFAULTS.get(source, {}))
     for tbl in ("base", "factors"):
         for k in raw.get(tbl, {}):
             if k not in FACTORS:
                 raise config_error(f"[{tbl}] unknown factor {k!r}; known: {', '.join(FACTORS)}")
             if source not in FACTORS[k][2]:
-                raise config_error(
-                    f"[{tbl}] factor {k!r} applies to source {FACTORS[k][2][0]!r} only (this study: {source!r})"
-                )
+                which = " or ".join(repr(x) for x in FACTORS[k][2])
+                raise config_error(f"[{tbl}] factor {k!r} applies to source {which} only (this study: {source!r})")
     for k, v in raw.get("base", {}).items():
         base[k] = _check_level(k, v)
     factors = {}
@@ -210,7 +236,7 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
         if any(float(o) == 0 for o in om) and any(float(v) == 0 for v in sp):
             raise config_error("omega = speed = 0 in some cell: its grasps would not move (no information, NaN errors)")
     hand_model, tips, keyframe, obj = None, (), "grasp", "object"
-    if source == "hand":
+    if source in ("hand", "rolling"):
         h = dict(raw.get("hand", {}))
         if set(h) - {"model", "tips", "keyframe", "object"}:
             raise config_error(f"[hand] unknown key(s) {sorted(set(h) - {'model', 'tips', 'keyframe', 'object'})}")
@@ -235,12 +261,14 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
         tips = tuple(h["tips"].split(",") if isinstance(h["tips"], str) else h["tips"])
         keyframe = h.get("keyframe", "grasp")
         obj = h.get("object", "object")
-        for k in ("contact_true",):
+        for k in ("contact_true",) if source == "hand" else ():
             levels = factors.get(k, [base[k]])
             if any(v != "rolling-twist" for v in levels):
                 raise config_error(f"{k}: the hand source generates rolling-with-twist motions only")
     elif raw.get("hand"):
-        raise config_error('[hand] is only used with source = "hand"')
+        raise config_error('[hand] is only used with source = "hand" or "rolling"')
+    if source == "rolling":
+        _check_rolling_lengths(base, factors)
     return StudyConfig(
         name=str(st.get("name", os.path.splitext(os.path.basename(path))[0] or "study")),
         source=source,
@@ -248,7 +276,7 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
         chunk=pos_int("chunk", 1024),
         seed=pos_int("seed", 0, least=0),
         dtype=dtype,
-        max_iter=pos_int("max_iter", 20),
+        max_iter=pos_int("max_iter", 60 if source == "rolling" else 20),  # rolling: the smoother's default
         n_starts=pos_int("n_starts", 32),
         success_mm=float(success),
         base=base,
@@ -260,6 +288,18 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
         solver=solver,
         path=path,
     )
+
+
+def _check_rolling_lengths(base, factors):
+    """Every cell's log must hold at least one window (of at least 4 samples: identify's minimum for
+    three rolling fingers is fewer, but a window that short says little) and 3 samples to smooth."""
+    for sec in factors.get("seconds", [base["seconds"]]):
+        T = int(round(sec / 0.025)) + 1
+        for w in factors.get("window", [base["window"]]):
+            if w < 4 or w > T:
+                raise config_error(
+                    f"window = {w}: must be between 4 samples and the log's {T} samples (seconds = {sec:g}, 25 ms)"
+                )
 
 
 def cells(cfg: StudyConfig) -> list[dict]:

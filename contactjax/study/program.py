@@ -10,8 +10,8 @@ __all__ = ["Program", "static_key", "traced"]
 
 
 def static_key(cell):
-    return tuple((k, cell[k]) for k in sorted(cell) if FACTORS[k][1] in ("int", "str")) + (
-        ("global", cell["init_error_deg"] == "global"),
+    return tuple((k, cell[k]) for k in sorted(cell) if FACTORS[k][1] in ("int", "str", "sfloat")) + (
+        ("global", cell.get("init_error_deg") == "global"),
     )
 
 

@@ -28,6 +28,13 @@ def summarize(res: dict, success_mm: float) -> dict:
     def pct(x, q):
         return float(np.percentile(x, q)) if x.size else float("nan")
 
+    out = {}
+    if "crb" in res:  # rolling logs: RMS error over every sample, finger and grasp, against the bound
+        good = np.isfinite(pe).all(1) & ~np.asarray(res["infeasible"])
+        crb = np.asarray(res["crb"], float)[good] * 1e6  # mm^2
+        rmse = float(np.sqrt(np.mean(pe[good] ** 2))) if good.any() else float("nan")
+        rcrb = float(np.sqrt(np.mean(crb))) if good.any() else float("nan")
+        out = dict(rmse_mm=rmse, crb_rms_mm=rcrb, efficiency=rmse / rcrb if rcrb > 0 else float("nan"))
     return dict(
         point_err_median_mm=pct(fin, 50),
         point_err_p90_mm=pct(fin, 90),
@@ -38,6 +45,7 @@ def summarize(res: dict, success_mm: float) -> dict:
         mean_iterations=float(np.mean(res["iterations"])),
         infeasible=int(np.sum(res["infeasible"])),
         **{f"n_{s.name.lower()}": int(np.sum(st == s)) for s in Status if s != Status.CONVERGED},
+        **out,
     )
 
 
@@ -56,7 +64,8 @@ def write_csv(rows, path, cfg: StudyConfig):
 
 
 def plots(rows, cfg: StudyConfig, out_dir: str) -> list[str]:
-    """PNG per swept factor: median (line) and p90 (dashed) contact-point error against the factor,
+    """PNG per swept factor: median (line) and p90 (dashed) contact-point error against the factor
+    (rolling logs: the RMS error over every sample (line) and the RMS Cramér-Rao bound (dotted)),
     one line per level of the next swept factor (others pooled by their median); and the success
     rate against every noise factor."""
     import matplotlib
@@ -65,6 +74,7 @@ def plots(rows, cfg: StudyConfig, out_dir: str) -> list[str]:
     import matplotlib.pyplot as plt
 
     names = [k for k in cfg.factors if len(cfg.factors[k]) > 1]
+    rolling = cfg.source == "rolling"
     written = []
 
     def xs_of(f):
@@ -79,13 +89,19 @@ def plots(rows, cfg: StudyConfig, out_dir: str) -> list[str]:
         fig, axes = plt.subplots(1, 2, figsize=(10, 4))
         for glevel in cfg.factors[g] if g else [None]:
             sel = [r for r in rows if g is None or r[g] == glevel]
-            med = [np.median([r["point_err_median_mm"] for r in sel if r[f] == v]) for v in lv]
-            p90 = [np.median([r["point_err_p90_mm"] for r in sel if r[f] == v]) for v in lv]
+            # rolling logs: the RMS error (line) against the RMS Cramér-Rao bound (dotted)
+            lo, hi = ("rmse_mm", "crb_rms_mm") if rolling else ("point_err_median_mm", "point_err_p90_mm")
+            med = [np.median([r[lo] for r in sel if r[f] == v]) for v in lv]
+            p90 = [np.median([r[hi] for r in sel if r[f] == v]) for v in lv]
             succ = [np.median([r["success_rate"] for r in sel if r[f] == v]) for v in lv]
             x = lv if num else np.arange(len(lv))
             lab = f"{g} = {glevel}" if g else "median"
             (line,) = axes[0].plot(x, med, "o-", label=lab)
-            axes[0].plot(x, p90, "--", color=line.get_color(), alpha=0.6)
+            if rolling and g == "estimator":  # the estimators' cells share their logs: one bound
+                if glevel == cfg.factors[g][0]:
+                    axes[0].plot(x, p90, "k:", label="sqrt(CRB)")
+            else:
+                axes[0].plot(x, p90, ":" if rolling else "--", color=line.get_color(), alpha=0.6)
             axes[1].plot(x, succ, "o-", color=line.get_color(), label=lab)
         for ax in axes:
             if not num:
@@ -96,7 +112,11 @@ def plots(rows, cfg: StudyConfig, out_dir: str) -> list[str]:
             ax.grid(alpha=0.3)
         if all(r["point_err_median_mm"] > 0 for r in rows):
             axes[0].set_yscale("log")
-        axes[0].set_ylabel("contact-point error [mm] (median: line, p90: dashed)")
+        axes[0].set_ylabel(
+            "contact-point RMS error [mm] (line), sqrt(CRB) (dotted)"
+            if rolling
+            else "contact-point error [mm] (median: line, p90: dashed)"
+        )
         axes[1].set_ylabel(f"success rate (converged, error < {cfg.success_mm:g} mm)")
         axes[1].set_ylim(-0.02, 1.02)
         axes[0].legend(fontsize=8)

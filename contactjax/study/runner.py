@@ -70,8 +70,17 @@ class Runner:
         self.chunk = nd * min(cfg.chunk, int(math.ceil(cfg.grasps / nd)))
         self.dtype = jnp.dtype(cfg.dtype)
         self._progs = {}
-        self.hand = self.setup = self.s0 = None
-        if cfg.source == "hand":
+        self.hand = self.setup = self.s0 = self.rolling = None
+        if cfg.source == "rolling":
+            from .rolling import load_rolling_scene
+
+            try:
+                self.hand, *self.rolling = load_rolling_scene(
+                    cfg.hand_model, cfg.hand_tips, cfg.hand_keyframe, cfg.hand_object
+                )
+            except ValueError as e:
+                raise config_error(f"[hand] {e}") from None
+        elif cfg.source == "hand":
             try:
                 self.hand, self.setup, self.s0 = load_hand_grasp(
                     cfg.hand_model, cfg.hand_tips, cfg.hand_keyframe, cfg.hand_object
@@ -82,7 +91,27 @@ class Runner:
     def program(self, cell):
         """The chunk program of this cell's static configuration: ``shard_map`` of the batch
         program (:class:`.program.Program`) over the mesh (each device runs it on its own shard of grasp
-        indices; no communication), compiled once for all devices."""
+        indices; no communication), compiled once for all devices.  Rolling logs: the logs'
+        program, then the estimator's (:class:`.rolling.RollingProgram`)."""
+        key = static_key(cell)
+        if key in self._progs:
+            return self._progs[key]
+        if self.cfg.source == "rolling":  # the logs' program is shared by cells of every estimator
+            from .rolling import LOG_FACTORS, RollingProgram
+
+            prog = RollingProgram(self.cfg, cell, self.hand, *self.rolling)
+            lkey = ("logs",) + tuple((k, v) for k, v in key if k in LOG_FACTORS)
+            if lkey not in self._progs:
+                self._progs[lkey] = self._sharded(prog.logs)
+            logs, est = self._progs[lkey], self._sharded(prog.estimate)
+            self._progs[key] = lambda prm, idx: est(prm, logs(prm, idx))
+        else:
+            self._progs[key] = self._sharded(Program(self.cfg, cell, self.hand, self.setup, self.s0))
+        return self._progs[key]
+
+    def _sharded(self, fn):
+        """jit of ``shard_map(fn)`` over the mesh: params replicated, the second argument (grasp
+        indices, or a pytree of per-grasp arrays) and the outputs split along the grasp axis."""
         import jax
         from jax.sharding import PartitionSpec
 
@@ -91,18 +120,14 @@ class Runner:
         except ImportError:  # older jax
             from jax.experimental.shard_map import shard_map
 
-        key = static_key(cell)
-        if key not in self._progs:
-            prog = Program(self.cfg, cell, self.hand, self.setup, self.s0)
-            kw = dict(
-                mesh=self.mesh, in_specs=(PartitionSpec(), PartitionSpec("grasps")), out_specs=PartitionSpec("grasps")
-            )
-            try:  # the solver's scan carries start replicated and become per-device: skip the check
-                sm = shard_map(prog, **kw, check_vma=False)
-            except TypeError:  # older jax: check_rep
-                sm = shard_map(prog, **kw, check_rep=False)
-            self._progs[key] = jax.jit(sm)
-        return self._progs[key]
+        kw = dict(
+            mesh=self.mesh, in_specs=(PartitionSpec(), PartitionSpec("grasps")), out_specs=PartitionSpec("grasps")
+        )
+        try:  # the solver's scan carries start replicated and become per-device: skip the check
+            sm = shard_map(fn, **kw, check_vma=False)
+        except TypeError:  # older jax: check_rep
+            sm = shard_map(fn, **kw, check_rep=False)
+        return jax.jit(sm)
 
     def run_cell(self, cell, on_chunk=None) -> dict:
         """Per-grasp results of one cell (NumPy arrays with leading axis ``grasps``).
@@ -128,10 +153,10 @@ class Runner:
         return {k: np.concatenate([o[k] for o in outs], 0) for k in outs[0]}
 
 
-def _load_cell(path, grasps):
+def _load_cell(path, grasps, source):
     """(results, seconds) of a finished cell file, or None if it is unreadable (a run stopped while
     writing, a disk error) or does not hold ``grasps`` results: then the cell is recomputed."""
-    keys = ("point_err", "normal_err", "status", "iterations", "infeasible")
+    keys = ("point_err", "normal_err", "status", "iterations", "infeasible") + (("crb",) if source == "rolling" else ())
     try:
         with np.load(path) as z:
             res = {k: z[k] for k in keys}
@@ -159,7 +184,7 @@ def run_study(cfg: StudyConfig, out_dir: str, devices=None, progress=None, log=p
 
     all_cells = cells(cfg)
     # the hand is loaded (and checked) before anything is written: a bad [hand] leaves no folder
-    runner = Runner(cfg, devices) if cfg.source == "hand" else None
+    runner = Runner(cfg, devices) if cfg.source in ("hand", "rolling") else None
     os.makedirs(os.path.join(out_dir, "cells"), exist_ok=True)
     rows = []
     total = len(all_cells) * cfg.grasps
@@ -167,7 +192,7 @@ def run_study(cfg: StudyConfig, out_dir: str, devices=None, progress=None, log=p
         h = cfg.hash_of(cell)
         path = os.path.join(out_dir, "cells", f"{h}.npz")
         label = f"cell {ci + 1}/{len(all_cells)}"
-        res = _load_cell(path, cfg.grasps) if os.path.isfile(path) else None
+        res = _load_cell(path, cfg.grasps, cfg.source) if os.path.isfile(path) else None
         if not _agree(res is not None):  # process 0 decides for all (multi-process studies)
             if res is None and os.path.isfile(path) and _is_main():
                 log(f"  {label}: {os.path.relpath(path, out_dir)} is unreadable or incomplete; recomputing the cell")

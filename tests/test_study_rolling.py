@@ -1,0 +1,139 @@
+"""The rolling-log study source: random motions, config, and a study of the three estimators with
+the Cramér-Rao bound beside them."""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from contactjax import study
+from contactjax.sim.kinematic import random_motion, rich_motion
+from contactjax.solution import Status
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCENE = os.path.join(ROOT, "assets", "scenes", "dlr3_sphere.xml")
+TIPS = ["f1_tip", "f2_tip", "f3_tip"]
+SCALE = int(os.environ.get("CONTACTJAX_TEST_SCALE", "1"))
+
+
+def rolling_raw(**factors):
+    return {
+        "study": {"source": "rolling", "grasps": 2, "chunk": 2, "seed": 0},
+        "hand": {"model": SCENE, "tips": TIPS},
+        "base": {"seconds": 2.0},
+        "factors": factors,
+    }
+
+
+@pytest.mark.parametrize("kind", ["rich", "paper"])
+def test_random_motion_is_traced_and_within_its_amplitudes(kind):
+    seconds, speed, omega = 8.0, 0.01, 0.2
+    keys = jax.random.split(jax.random.PRNGKey(1), 16)
+    ts = jnp.linspace(0.0, seconds, 161)
+
+    @jax.jit
+    def twists(keys, speed, omega):  # speed and omega traced
+        return jax.vmap(lambda k: jax.vmap(random_motion(k, kind, seconds, speed, omega))(ts))(keys)
+
+    V = np.asarray(twists(keys, speed, omega))  # (16, 161, 6)
+    assert V.shape == (16, 161, 6) and np.isfinite(V).all()
+    lin, ang = np.linalg.norm(V[..., :3], axis=-1), np.linalg.norm(V[..., 3:], axis=-1)
+    cap = np.sqrt(3) if kind == "rich" else 1.0  # rich: each component up to the amplitude
+    assert lin.max() <= cap * speed * (1 + 1e-9) and ang.max() <= cap * omega * (1 + 1e-9)
+    assert lin.max() > 0.4 * speed and ang.max() > 0.4 * omega
+    assert np.abs(V[0] - V[1]).max() > 1e-3 * speed  # every key its own motion
+    if kind == "paper":  # four segments, one sine period each: at rest at every segment's ends
+        ends = np.asarray([0, 40, 80, 120, 160])
+        assert np.abs(V[:, ends[:-1]]).max() < 1e-9 * omega
+        # one twist direction per segment: the segment's twists are parallel
+        seg = V[:, 5:35]
+        u = seg / np.linalg.norm(seg, axis=-1, keepdims=True)
+        assert np.abs(np.abs(np.einsum("bti,bi->bt", u, u[:, 10])) - 1).max() < 1e-9
+    # the same family as rich_motion: one component's sine at its own frequency and phase
+    if kind == "rich":
+        mo = rich_motion(seconds, speed, omega, seed=0)
+        assert mo.amp.shape == random_motion(keys[0], kind, seconds, speed, omega).amp.shape
+
+
+def test_random_motion_rejects_an_unknown_kind():
+    with pytest.raises(ValueError, match="kind"):
+        random_motion(jax.random.PRNGKey(0), "circle", 4.0, 0.01, 0.1)
+
+
+@pytest.mark.parametrize(
+    "raw, needle",
+    [
+        (rolling_raw(estimator=["kalman"]), "estimator"),
+        (rolling_raw(motion=["circle"]), "motion"),
+        (rolling_raw(seconds=[0.0]), "seconds"),
+        (rolling_raw(window=[200]), "window"),  # longer than the 2 s log
+        (rolling_raw(window=[2]), "window"),
+        (rolling_raw(m=[10]), "'m'"),  # a factor of the other sources
+        (rolling_raw(tip_radius=[0.01]), "tip_radius"),
+        ({"study": {"source": "rolling"}}, "[hand]"),
+        ({"study": {"source": "synth"}, "factors": {"estimator": ["track"]}}, "estimator"),
+    ],
+)
+def test_bad_rolling_config_names_the_key(raw, needle):
+    with pytest.raises(ValueError, match="CONFIG") as e:
+        study.parse_config(raw, "x.toml")
+    assert needle in str(e.value)
+
+
+def test_rolling_defaults_are_the_rolling_benchmarks_motion():
+    cfg = study.parse_config(rolling_raw(), "x.toml")
+    assert cfg.base["omega"] == 0.1 and cfg.base["speed"] == 0.01 and cfg.base["estimator"] == "smooth"
+    assert set(cfg.base) >= {"qpos_noise", "qvel_noise", "motion", "seconds", "window"}
+
+
+@pytest.mark.xdist_group("study_rolling")
+@pytest.mark.timeout(1500)
+def test_rolling_study_estimators_against_the_bound(tmp_path):
+    """One study: estimator x joint-velocity noise on 2 s rich logs of the three-finger hand.
+
+    Exact data: the smoother (no initial guess) within 0.01 mm of the simulator's truth (median
+    grasp), and every grasp within the bound of its assumed noise floor.  Noise (2e-3 rad/s): the
+    smoother within 2x of the bound (RMS over the cell's samples), and at CONTACTJAX_TEST_SCALE >= 2
+    at least 3x better than the observer and windowed identify.  The bound is positive, finite and
+    the same in every estimator's cell (the cells share their logs); the CSV carries the bound
+    columns, and a second run resumes every cell.  CI runs the smoother's cells only: each
+    estimator compiles its own program (the smoother's about 3 min on one core, the observer's and
+    identify's about 1 min each)."""
+    estimators = ["smooth", "track", "identify"] if SCALE >= 2 else ["smooth"]
+    raw = rolling_raw(estimator=estimators, qvel_noise=[0.0, 2e-3])
+    raw["study"]["grasps"] = raw["study"]["chunk"] = 2 * SCALE
+    cfg = study.parse_config(raw, "x.toml")
+    out = str(tmp_path / "out")
+    rows = study.run_study(cfg, out, log=lambda s: None)
+    by = {(r["estimator"], r["qvel_noise"]): r for r in rows}
+    cells = {}
+    for c in study.cells(cfg):
+        with np.load(os.path.join(out, "cells", cfg.hash_of(c) + ".npz")) as z:
+            cells[(c["estimator"], c["qvel_noise"])] = {k: z[k] for k in z.files}
+    exact = cells[("smooth", 0.0)]
+    assert not exact["infeasible"].any()
+    assert (exact["status"] == Status.CONVERGED).all()
+    worst = exact["point_err"].max(1)  # per grasp, the worst finger's RMS over the log
+    assert np.median(worst) < 1e-5, exact["point_err"]
+    # a 2 s log can hold a local minimum near the truth (DEVELOPMENT.md hazards): never beyond the
+    # bound of the noise floor the smoother assumes (1e-4 rad/s)
+    assert (exact["point_err"] < np.sqrt(exact["crb"])).all(), (exact["point_err"], np.sqrt(exact["crb"]))
+    for noise in (0.0, 2e-3):
+        crb = cells[("smooth", noise)]["crb"]
+        assert np.isfinite(crb).all() and (crb > 0).all()
+        for e in estimators:
+            np.testing.assert_array_equal(cells[(e, noise)]["crb"], crb)
+    assert (cells[("smooth", 2e-3)]["crb"] > cells[("smooth", 0.0)]["crb"]).all()  # more noise, larger bound
+    noisy = by[("smooth", 2e-3)]
+    assert 0.2 < noisy["efficiency"] < 2.0, noisy
+    assert noisy["efficiency"] == pytest.approx(noisy["rmse_mm"] / noisy["crb_rms_mm"])
+    for e in estimators[1:]:
+        assert by[(e, 2e-3)]["rmse_mm"] > 3 * noisy["rmse_mm"], (e, by[(e, 2e-3)], noisy)
+    head = open(os.path.join(out, "results.csv")).readline().strip().split(",")
+    assert {"estimator", "qvel_noise", "rmse_mm", "crb_rms_mm", "efficiency"} <= set(head)
+    said = []
+    again = study.run_study(cfg, out, log=said.append)
+    assert len(said) == len(rows) and all("resumed" in s for s in said)
+    assert [r["rmse_mm"] for r in again] == [r["rmse_mm"] for r in rows]
