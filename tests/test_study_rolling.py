@@ -93,15 +93,17 @@ def test_rolling_defaults_are_the_rolling_benchmarks_motion():
 def test_rolling_study_estimators_against_the_bound(tmp_path):
     """One study: estimator x joint-velocity noise on 2 s rich logs of the three-finger hand.
 
-    Exact data: the smoother (no initial guess) within 0.01 mm of the simulator's truth (median
-    grasp), and every grasp within the bound of its assumed noise floor.  Noise (2e-3 rad/s): the
-    smoother within 2x of the bound (RMS over the cell's samples), and at CONTACTJAX_TEST_SCALE >= 2
-    at least 3x better than the observer and windowed identify.  The bound is positive, finite and
-    the same in every estimator's cell (the cells share their logs); the CSV carries the bound
-    columns, and a second run resumes every cell.  CI runs the smoother's cells only: each
-    estimator compiles its own program (the smoother's about 3 min on one core, the observer's and
-    identify's about 1 min each)."""
-    estimators = ["smooth", "track", "identify"] if SCALE >= 2 else ["smooth"]
+    The bound is positive, finite, larger at more noise and the same in every estimator's cell
+    (the cells share their logs); efficiency = RMSE / sqrt(CRB); windowed identify is far above
+    the bound (the contact moves within a window); the CSV carries the bound columns, and a second
+    run resumes every cell.  At CONTACTJAX_TEST_SCALE >= 2 (4 grasps) also the smoother and the
+    observer: on exact data the smoother (no initial guess) within 0.01 mm of the truth (median
+    grasp) and every grasp within the bound of its assumed noise floor; at 2e-3 rad/s within 2x of
+    the bound and at least 3x better than the other two.  CI runs identify's cells only (CI-time
+    budget): each estimator compiles its own program (the smoother's about 3 min on one core);
+    tests/test_smooth.py checks the smoother itself."""
+    full = SCALE >= 2
+    estimators = ["identify", "smooth", "track"] if full else ["identify"]
     raw = rolling_raw(estimator=estimators, qvel_noise=[0.0, 2e-3])
     raw["study"]["grasps"] = raw["study"]["chunk"] = 2 * SCALE
     cfg = study.parse_config(raw, "x.toml")
@@ -112,25 +114,29 @@ def test_rolling_study_estimators_against_the_bound(tmp_path):
     for c in study.cells(cfg):
         with np.load(os.path.join(out, "cells", cfg.hash_of(c) + ".npz")) as z:
             cells[(c["estimator"], c["qvel_noise"])] = {k: z[k] for k in z.files}
-    exact = cells[("smooth", 0.0)]
-    assert not exact["infeasible"].any()
-    assert (exact["status"] == Status.CONVERGED).all()
-    worst = exact["point_err"].max(1)  # per grasp, the worst finger's RMS over the log
-    assert np.median(worst) < 1e-5, exact["point_err"]
-    # a 2 s log can hold a local minimum near the truth (DEVELOPMENT.md hazards): never beyond the
-    # bound of the noise floor the smoother assumes (1e-4 rad/s)
-    assert (exact["point_err"] < np.sqrt(exact["crb"])).all(), (exact["point_err"], np.sqrt(exact["crb"]))
     for noise in (0.0, 2e-3):
-        crb = cells[("smooth", noise)]["crb"]
+        crb = cells[("identify", noise)]["crb"]
         assert np.isfinite(crb).all() and (crb > 0).all()
+        assert not cells[("identify", noise)]["infeasible"].any()
         for e in estimators:
             np.testing.assert_array_equal(cells[(e, noise)]["crb"], crb)
-    assert (cells[("smooth", 2e-3)]["crb"] > cells[("smooth", 0.0)]["crb"]).all()  # more noise, larger bound
-    noisy = by[("smooth", 2e-3)]
-    assert 0.2 < noisy["efficiency"] < 2.0, noisy
-    assert noisy["efficiency"] == pytest.approx(noisy["rmse_mm"] / noisy["crb_rms_mm"])
-    for e in estimators[1:]:
-        assert by[(e, 2e-3)]["rmse_mm"] > 3 * noisy["rmse_mm"], (e, by[(e, 2e-3)], noisy)
+        for e in estimators:
+            r = by[(e, noise)]
+            assert r["efficiency"] == pytest.approx(r["rmse_mm"] / r["crb_rms_mm"])
+        assert by[("identify", noise)]["efficiency"] > 2.0, by[("identify", noise)]
+    assert (cells[("identify", 2e-3)]["crb"] > cells[("identify", 0.0)]["crb"]).all()  # more noise, larger bound
+    if full:
+        exact = cells[("smooth", 0.0)]
+        assert (exact["status"] == Status.CONVERGED).all()
+        worst = exact["point_err"].max(1)  # per grasp, the worst finger's RMS over the log
+        assert np.median(worst) < 1e-5, exact["point_err"]
+        # a 2 s log can hold a local minimum near the truth (DEVELOPMENT.md hazards): never beyond
+        # the bound of the noise floor the smoother assumes (1e-4 rad/s)
+        assert (exact["point_err"] < np.sqrt(exact["crb"])).all(), (exact["point_err"], np.sqrt(exact["crb"]))
+        noisy = by[("smooth", 2e-3)]
+        assert 0.2 < noisy["efficiency"] < 2.0, noisy
+        for e in ("track", "identify"):
+            assert by[(e, 2e-3)]["rmse_mm"] > 3 * noisy["rmse_mm"], (e, by[(e, 2e-3)], noisy)
     head = open(os.path.join(out, "results.csv")).readline().strip().split(",")
     assert {"estimator", "qvel_noise", "rmse_mm", "crb_rms_mm", "efficiency"} <= set(head)
     said = []

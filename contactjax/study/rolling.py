@@ -110,6 +110,7 @@ class RollingProgram:
         import jax
         import jax.numpy as jnp
 
+        from ..geometry import cast_surfaces
         from ..sim.kinematic import random_motion, simulate
 
         dtype = prm["omega"].dtype
@@ -132,8 +133,6 @@ class RollingProgram:
         noisy_v = qvel + prm["qvel_noise"] * jax.random.normal(kv, qvel.shape, dtype)
         poses, twists = jax.vmap(hand.tip_kinematics)(noisy_q, noisy_v)
         poses0, twists0 = jax.vmap(hand.tip_kinematics)(qpos, qvel)
-        from ..geometry import cast_surfaces
-
         obj = cast_surfaces((self.scene.obj,), dtype)[0]
         kappa = jax.vmap(jax.vmap(lambda y: _mean_curvature(obj, y)))(sim["true_point_object"])
         s = jnp.where(ok, sim["true_point_local"], sim["true_point_local"][0])
@@ -154,17 +153,11 @@ class RollingProgram:
     def _twist_cov(self, prm, qpos):
         """(T, n, 6, 6) twist covariance of the cell's joint-velocity noise (floored at 1e-4 rad/s:
         the smoother's whitening needs a positive noise model, as bench_smooth's)."""
-        import jax
         import jax.numpy as jnp
 
-        hand = self.hand
-        s2 = jnp.maximum(prm["qvel_noise"], 1e-4) ** 2 * jnp.ones((hand.nv,), qpos.dtype)
+        from ..smooth import twist_covariance
 
-        def one(q):
-            J = jax.jacfwd(lambda v: hand.tip_kinematics(q, v)[1])(jnp.zeros((hand.nv,), q.dtype))
-            return jnp.einsum("nav,v,nbv->nab", J, s2, J)
-
-        return jax.vmap(one)(qpos)
+        return twist_covariance(self.hand, qpos, jnp.maximum(prm["qvel_noise"], 1e-4))
 
     def _bound(self, prm, log):
         """(T, n) trace of the Cramér-Rao bound of each sample's contact point (m^2)."""
