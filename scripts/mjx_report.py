@@ -1,12 +1,18 @@
 """MJX physics rollouts: throughput, slip, flags, and the estimators against MJX ground truth.
 
-    python scripts/mjx_report.py [--grasps 64] [--seconds 10] [--observe 8]
+    python scripts/mjx_report.py [--grasps 64] [--seconds 10] [--observe 8] [--impratio R]
+        [--solimp A,B,C,D,E] [--smooth K] [--qpos-noise RAD] [--qvel-noise RAD/S]
 
 Rolls out ``--grasps`` random grasps of ``assets/scenes/dlr3_sphere_hold.xml`` (squeeze, random
 wrench, random object size; contactjax.sim.physics), prints grasp-steps/s (25 ms log steps of 10
 physics steps, compilation timed separately), the slip at the contacts, the flags, and for the
 first ``--observe`` valid grasps the contact-point error of (a) the online observer started 10
-deg off in finger 2's latitude and (b) identify (init=None) on the first 1 s window.
+deg off in finger 2's latitude, (b) identify (init=None) on the first 1 s window and, with
+``--smooth K``, (c) the whole-log smoother (no initial guess, joint-velocity noise floor 1e-4 rad/s)
+on the first K.  ``--impratio`` / ``--solimp`` override the contacts' softness
+(``PhysicsScene.from_hand``'s defaults; benchmarks/bench_slip.py measures their slip);
+``--qpos-noise`` / ``--qvel-noise`` add encoder noise to the logged joints (not the object's
+free joint) before the estimators run.
 """
 
 from __future__ import annotations
@@ -24,7 +30,13 @@ def main():
     ap.add_argument("--grasps", type=int, default=64)
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--observe", type=int, default=8)
+    ap.add_argument("--impratio", type=float, default=None)
+    ap.add_argument("--solimp", default=None, help="five comma-separated numbers")
+    ap.add_argument("--smooth", type=int, default=0)
+    ap.add_argument("--qpos-noise", type=float, default=0.0, help="rad, on the logged hand joints")
+    ap.add_argument("--qvel-noise", type=float, default=0.0, help="rad/s, on the logged joint velocities")
     args = ap.parse_args()
+    solimp = None if args.solimp is None else tuple(float(x) for x in args.solimp.split(","))
     from contactjax.runtime import enable_compilation_cache, pin_to_one_core
 
     pin_to_one_core(0)
@@ -42,7 +54,9 @@ def main():
 
     root = os.path.join(os.path.dirname(__file__), "..", "assets")
     hand = Hand.from_mjcf(os.path.join(root, "scenes", "dlr3_sphere_hold.xml"), "f1_tip,f2_tip,f3_tip")
-    scene = PhysicsScene.from_hand(hand)
+    kw = {} if args.impratio is None else {"impratio": args.impratio}
+    kw.update({} if solimp is None else {"solimp": solimp})
+    scene = PhysicsScene.from_hand(hand, **kw)
     B = args.grasps
     dist = jax.vmap(random_disturbance)(jax.random.split(jax.random.PRNGKey(0), B))
     f = jax.jit(jax.vmap(lambda d: rollout(scene, d, args.seconds)))
@@ -65,11 +79,17 @@ def main():
     sl = out["slip"][v]
     sp = np.linalg.norm(np.diff(out["true_point_local"][v], axis=1), axis=-1) / 0.025
     print(
-        f"slip (valid grasps): median {np.median(sl) * 1e3:.2f} mm/s, 95th pct {np.percentile(sl, 95) * 1e3:.2f}, max "
-        f"{sl.max() * 1e3:.2f}; "
+        f"slip (valid grasps): median {np.median(sl) * 1e3:.3f} mm/s, 95th pct {np.percentile(sl, 95) * 1e3:.3f}, max "
+        f"{sl.max() * 1e3:.3f}; "
         f"contact speed on the tips: median {np.median(sp) * 1e3:.2f} mm/s; penetration median "
         f"{-np.median(out['dist'][v]) * 1e3:.3f} mm"
     )
+    rng = np.random.default_rng(1)
+    hj = np.ones(out["qpos"].shape[-1], bool)
+    if scene.obj_qpos >= 0:  # the object's free joint is not an encoder
+        hj[scene.obj_qpos : scene.obj_qpos + 7] = False
+    out["qpos"] = out["qpos"] + args.qpos_noise * rng.normal(size=out["qpos"].shape) * hj
+    out["qvel"] = out["qvel"] + args.qvel_noise * rng.normal(size=out["qvel"].shape)
     eo, ei = [], []
     for b in np.flatnonzero(v)[: args.observe]:
         P, V = hand.log_kinematics(jnp.asarray(out["qpos"][b]), jnp.asarray(out["qvel"][b]))
@@ -88,6 +108,23 @@ def main():
         f"identify on the first 1 s (init=None, worst finger), {len(ei)} grasps: median {np.median(ei) * 1e3:.2f} mm, "
         f"max {np.max(ei) * 1e3:.2f} mm"
     )
+    if args.smooth:
+        from contactjax.smooth import smooth, twist_covariance
+
+        es = []
+        for b in np.flatnonzero(v)[: args.smooth]:
+            q = jnp.asarray(out["qpos"][b])
+            P, V = hand.log_kinematics(q, jnp.asarray(out["qvel"][b]))
+            cov = twist_covariance(hand, q, max(args.qvel_noise, 1e-4))
+            sm = smooth(hand.surfaces, P, V, jnp.asarray(out["time"][b]), twist_cov=cov)
+            pe = np.linalg.norm(np.asarray(sm.point_local) - out["true_point_local"][b], axis=-1)
+            es.append((np.median(pe), np.percentile(pe, 90)))
+        es = np.asarray(es) * 1e3
+        print(
+            f"smoother (whole log, no guess, every sample and finger), {len(es)} grasps: median of the medians "
+            f"{np.median(es[:, 0]):.3f} mm (per grasp {np.round(es[:, 0], 3).tolist()}), "
+            f"p90 up to {es[:, 1].max():.3f} mm"
+        )
 
 
 if __name__ == "__main__":

@@ -15,7 +15,7 @@ from contactjax.sim.physics import PhysicsScene, random_disturbance, rollout
 ASSETS = os.path.join(os.path.dirname(__file__), "..", "assets")
 HOLD = os.path.join(ASSETS, "scenes/dlr3_sphere_hold.xml")
 TIPS = "f1_tip,f2_tip,f3_tip"
-SECONDS = 0.5
+SECONDS = 2.0  # the wrench ramps in over the first second: the object rolls in the second
 pytestmark = pytest.mark.xdist_group("physics")  # one compiled rollout (B = 2) shared by the tests
 
 
@@ -42,6 +42,18 @@ def test_flags_and_shapes(run):
     assert bool(out["lost_contact"][1] | out["dropped"][1])
     assert np.all(out["dist"][0] < 0) and np.all(out["dist"][0] > -1e-3)  # touching, soft penetration < 1 mm
     assert np.all(np.isfinite(out["slip"][0])) and out["max_slip"][0] < 5e-3  # m/s
+
+
+def test_contacts_roll_without_slipping(run):
+    """Slip (the tips' material points against the object's, tangential) at most 5 % of the speed
+    at which the contacts move over the tips (issue 21's target; the MJCF's impratio 10 and
+    MuJoCo's solimp read 30 %: benchmarks/RESULTS.md, "Slip per contact setting")."""
+    _, _, out, _ = run
+    slip = out["slip"][0, 1:]
+    rolling = np.linalg.norm(np.diff(out["true_point_local"][0], axis=0), axis=-1) / 0.025
+    assert np.median(rolling) > 2e-4, np.median(rolling)  # m/s: the contacts do roll
+    assert np.median(slip) < 0.05 * np.median(rolling), (np.median(slip), np.median(rolling))
+    assert np.percentile(slip, 95) < 0.05 * np.median(rolling)
 
 
 def test_ground_truth_against_mujoco_c(run):

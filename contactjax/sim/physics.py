@@ -4,11 +4,15 @@ Ground truth from MJX's own contacts; the log format is the kinematic simulator'
 
 Physics and contact settings (documented choices, measured in ``benchmarks/RESULTS.md``):
 
-* The scene's MJCF is used as is: the embedded hands have ``cone="elliptic"``, ``impratio="10"``
-  and condim 3 tip geoms (sliding friction 1, no torsional or rolling friction), i.e. the
-  contacts may roll and twist freely but resist sliding -- rolling with twist, the paper's
-  model.  Slip is not zero in a soft-constraint simulator; it is measured (``slip``: tangential
-  speed of the tip's material point relative to the object's at the contact) and reported.
+* The scene's MJCF, with stiffer contacts: the embedded hands have ``cone="elliptic"`` and
+  condim 3 tip geoms (sliding friction 1, no torsional or rolling friction), i.e. the contacts may
+  roll and twist freely but resist sliding -- rolling with twist, the paper's model.  Slip is not
+  zero in a soft-constraint simulator: it is the constraints' regularization (not friction running
+  out), so :meth:`PhysicsScene.from_hand` sets the tips' and the object's solref (5 ms), solimp
+  (:data:`SOLIMP`) and ``impratio`` (:data:`IMPRATIO`), which bring it from about 30 % of the
+  rolling speed (the MJCF's impratio 10 and MuJoCo's solimp) to about 0.4 %.  It is measured
+  (``slip``: tangential speed of the tip's material point relative to the object's at the
+  contact) and reported.
 * Control: every position actuator holds its joint's keyframe angle plus ``squeeze`` (rad) in
   the closing direction, so that the fingers press on the object (joint impedance kp of the MJCF).
 * Disturbance: an external wrench on the object body (``xfrc_applied``), a sum of sines per
@@ -37,7 +41,7 @@ import numpy as np
 
 from ..spatial import matvec
 
-__all__ = ["PhysicsScene", "Disturbance", "random_disturbance", "rollout"]
+__all__ = ["PhysicsScene", "Disturbance", "random_disturbance", "rollout", "IMPRATIO", "SOLIMP"]
 
 
 class Disturbance(NamedTuple):
@@ -67,6 +71,14 @@ def random_disturbance(key, force=0.5, torque=0.04, squeeze=(0.08, 0.15), size_s
     return Disturbance(amp, freq, phase, sq, sc)
 
 
+#: friction rows' impedance over the normal row's (MuJoCo ``opt.impratio``): the soft contacts'
+#: slip while rolling falls with it (10, the embedded MJCFs' value: slip 30 % of the rolling speed)
+IMPRATIO = 100.0
+#: the tips' and the object's ``solimp``: a hard impedance (MuJoCo's default 0.9-0.95 lets the
+#: contacts slip and penetrate ten times more)
+SOLIMP = (0.99, 0.999, 0.001, 0.5, 2.0)
+
+
 class PhysicsScene(NamedTuple):
     """Static description of an MJX rollout (built by :meth:`from_hand`)."""
 
@@ -83,11 +95,16 @@ class PhysicsScene(NamedTuple):
     model: object  # the MjModel actually simulated (timestep and contact softness applied)
 
     @staticmethod
-    def from_hand(hand, object_geom="object", timestep=0.0025, solref=(0.005, 1.0)):
+    def from_hand(hand, object_geom="object", timestep=0.0025, solref=(0.005, 1.0), impratio=IMPRATIO, solimp=SOLIMP):
         """``hand``: a :class:`contactjax.hands.Hand` of a scene (hand + free object + keyframe 0
         grasp).  ``timestep``: physics step (s), a divisor of the log interval.  ``solref``: contact
         (time constant s, damping ratio) of the tips and the object -- stiffer than MuJoCo's
-        default 0.02 s, which lets a squeezed grasp creep (measured: 0.5 mm/s of slip at rest)."""
+        default 0.02 s, which lets a squeezed grasp creep (measured: 0.5 mm/s of slip at rest).
+        ``impratio`` (the friction rows' impedance over the normal's; None: the MJCF's) and
+        ``solimp`` (5 numbers, tips and object; None: the MJCF's) set how far the soft contacts
+        slip while they roll: the defaults (:data:`IMPRATIO`, :data:`SOLIMP`) keep the slip at
+        about 0.4 % of the rolling speed, the MJCF's (impratio 10, MuJoCo's solimp) at about 30 %
+        (benchmarks/RESULTS.md, "Slip per contact setting"; MuJoCo C agrees)."""
         import copy
 
         import mujoco
@@ -110,6 +127,11 @@ class PhysicsScene(NamedTuple):
         if solref is not None:
             for gg in list(hand.tip_geoms) + [g]:
                 m2.geom_solref[int(gg)] = solref
+        if solimp is not None:
+            for gg in list(hand.tip_geoms) + [g]:
+                m2.geom_solimp[int(gg)] = solimp
+        if impratio is not None:
+            m2.opt.impratio = impratio
         mx = mjx.put_model(m2)
         d = mjx.make_data(mx).replace(qpos=jnp.asarray(m.key_qpos[0]))
         d = jax.jit(mjx.forward)(mx, d)
