@@ -1,6 +1,7 @@
 """Slip of MJX physics contacts against their rolling speed, per contact setting (issue 21).
 
     python benchmarks/bench_slip.py [--grasps 16] [--seconds 5] [--settings base,solref2ms,...]
+        [--scene dlr3_sphere_hold] [--mujoco-c K]
 
 Rolls out ``--grasps`` random grasps of ``assets/scenes/dlr3_sphere_hold.xml`` (squeeze, random
 wrench, random object size: ``contactjax.sim.physics``) under each setting and prints, over the
@@ -103,6 +104,7 @@ def main():
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--settings", default=",".join(SETTINGS))
     ap.add_argument("--mujoco-c", type=int, default=0, help="also roll out the first K grasps in MuJoCo C")
+    ap.add_argument("--scene", default="dlr3_sphere_hold", help="assets/scenes/<scene>.xml")
     args = ap.parse_args()
     jax, dev = start(args, "bench_slip")
     import os
@@ -112,7 +114,7 @@ def main():
     from contactjax.hands import Hand
     from contactjax.sim.physics import PhysicsScene, random_disturbance, rollout
 
-    path = os.path.join(os.path.dirname(__file__), "..", "assets", "scenes", "dlr3_sphere_hold.xml")
+    path = os.path.join(os.path.dirname(__file__), "..", "assets", "scenes", f"{args.scene}.xml")
     hand = Hand.from_mjcf(path, "f1_tip,f2_tip,f3_tip")
     keys = jax.random.split(jax.random.PRNGKey(0), args.grasps)
     cols = [
@@ -184,7 +186,7 @@ def main():
             cells.append(f"{r['c_ratio']:.3f}")
         rows.append(cells)
         print("  ".join(f"{c:>18}" for c in cells), flush=True)
-    save(args, dev, "bench_slip", f"{args.grasps} grasps x {args.seconds:g} s, dlr3_sphere_hold", cols, rows, payload)
+    save(args, dev, "bench_slip", f"{args.grasps} grasps x {args.seconds:g} s, {args.scene}", cols, rows, payload)
 
 
 if __name__ == "__main__":

@@ -92,6 +92,19 @@ SCENES = {
         (0, 0, 0),
         [{"f1_mcp": 20, "f1_pip": 90}, {"f2_mcp": 20, "f2_pip": 90}, {"f3_mcp": 20, "f3_pip": 90}],
     ),
+    # the same for the tilted ellipsoid (physics rollouts on a non-spherical object)
+    "dlr3_ellipsoid_hold": (
+        "dlr3.xml",
+        ["f1_tip", "f2_tip", "f3_tip"],
+        "ellipsoid",
+        (0, 0.004, 0.1),
+        (10, 0, 20),
+        [
+            {"f1_mcp": 20, "f1_pip": 90, "f1_abd": 8},
+            {"f2_mcp": 20, "f2_pip": 90},
+            {"f3_mcp": 20, "f3_pip": 90, "f3_abd": -5},
+        ],
+    ),
     # the Menagerie-style hand: tips by body name, the scene beside the hand (its meshdir is relative
     # to the main file, as in the Menagerie's scene.xml files)
     "menagerie3_sphere": (
