@@ -53,6 +53,8 @@ def c_slip(scene, dist, seconds, dt_log=0.025, settle=0.5):
     import mujoco
     import numpy as np
 
+    from contactjax.sim.physics import rolling_speed
+
     m = copy.deepcopy(scene.model)
     hand, g, b = scene.hand, scene.obj_geom, scene.obj_body
     amp, freq, phase, squeeze, scale = (np.asarray(x, float) for x in dist)
@@ -94,8 +96,7 @@ def c_slip(scene, dist, seconds, dt_log=0.025, settle=0.5):
             d.xfrc_applied[:] = 0.0
             d.xfrc_applied[b] = w + np.concatenate([weight, np.zeros(3)])
             mujoco.mj_step(m, d)
-    locs = np.asarray(locs)
-    return np.asarray(slips)[1:], np.linalg.norm(np.diff(locs, axis=0), axis=-1) / dt_log
+    return np.asarray(slips)[1:], rolling_speed(locs, dt_log)
 
 
 def main():
@@ -112,7 +113,7 @@ def main():
     import numpy as np
 
     from contactjax.hands import Hand
-    from contactjax.sim.physics import PhysicsScene, random_disturbance, rollout
+    from contactjax.sim.physics import PhysicsScene, random_disturbance, rolling_speed, rollout
 
     path = os.path.join(os.path.dirname(__file__), "..", "assets", "scenes", f"{args.scene}.xml")
     hand = Hand.from_mjcf(path, "f1_tip,f2_tip,f3_tip")
@@ -153,7 +154,7 @@ def main():
             print(f"{name:>18}  no valid grasp")
             continue
         sl = out["slip"][v][:, 1:]  # (B, T-1, n): the samples whose rolling speed is defined
-        sp = np.linalg.norm(np.diff(out["true_point_local"][v], axis=1), axis=-1) / 0.025
+        sp = rolling_speed(out["true_point_local"][v])
         r = dict(
             valid=f"{int(v.sum())}/{len(v)}",
             slip_med=float(np.median(sl)) * 1e3,

@@ -608,7 +608,7 @@ def smooth(
       max_iter: Levenberg-Marquardt iterations over the trajectory (the loop stops at convergence;
         candidates the observer started far off need many more than a start near the minimum).
       candidates: without ``u0``: the best ``candidates`` starts of :func:`initial_trajectory` are
-        each smoothed (side by side) and the lowest MAP cost kept: under noise the objective has
+        each smoothed (one after another) and the lowest MAP cost kept: under noise the objective has
         local minima, and the best observer start is not always in the best basin
         (docs/smoother.md, DEVELOPMENT.md hazards).
     Returns:
@@ -631,7 +631,7 @@ def smooth(
         raise ValueError(f"max_iter: expected a positive integer, got {max_iter}")
     if not (np.isfinite(dt) and dt > 0):
         raise ValueError(f"dt: expected a positive number of seconds, got {dt}")
-    wt = SmootherWeights(*[jnp.asarray(x, dtype) for x in weights])
+    wt = _traced_weights(weights, dtype)
     tc = None if twist_cov is None else jnp.asarray(twist_cov, dtype)
     if u0 is None:
         k0 = None if kappa0 is None else jnp.broadcast_to(jnp.asarray(kappa0, dtype), (T, n))
@@ -684,7 +684,7 @@ def _setup(tips, poses, twists, times, u, kappa, wt, tc):
 
 @partial(jax.jit, static_argnums=(7, 8))
 def _smooth_global_jit(tips, poses, twists, times, kappa0, wt, tc, max_iter, candidates):
-    """No start given: the candidates of :func:`initial_trajectory`, each smoothed side by side, the
+    """No start given: the candidates of :func:`initial_trajectory`, each smoothed in turn, the
     lowest MAP cost kept (one compiled program, reused by every call of the same shapes).  Every
     candidate gets the whole budget: a candidate the observer started far off settles slowly, and
     a ranking after a few iterations picks wrong ones (DEVELOPMENT.md hazards)."""
@@ -829,7 +829,7 @@ def fixed_lag(
     if W0 == T:
         return first
     tips = cast_surfaces(tips, dtype)
-    wt = SmootherWeights(*[jnp.asarray(x, dtype) for x in weights])
+    wt = _traced_weights(weights, dtype)
     tc = None if twist_cov is None else jnp.asarray(twist_cov, dtype)
     return _fixed_lag_jit(tips, poses, twists, times, wt, tc, first, int(lag), M, int(max_iter))
 
@@ -904,12 +904,7 @@ def bound(
     poses, twists = poses.astype(dtype), jnp.asarray(twists, dtype)
     tips, T, n = _validate(tips, poses, twists, times, true_u)
     times = jnp.arange(T, dtype=dtype) * dt if times is None else jnp.asarray(times, dtype)
-    tips = cast_surfaces(tips, dtype)
-    wt = SmootherWeights(*[jnp.asarray(x, dtype) for x in weights])
-    kap = wt.object_curvature if true_curvature is None else true_curvature
-    kap = jnp.broadcast_to(jnp.asarray(kap, dtype), (T, n))
-    tc = None if twist_cov is None else jnp.asarray(twist_cov, dtype)
-    return _bound_jit(tips, poses, twists, times, jnp.asarray(true_u, dtype), kap, wt, tc)
+    return bound_traced(tips, poses, twists, true_u, times, twist_cov, weights, true_curvature)
 
 
 @jax.jit

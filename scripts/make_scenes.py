@@ -81,30 +81,6 @@ SCENES = {
             {"thumb_pip": 60, "thumb_dip": 50, "thumb_rot": 10},
         ],
     ),
-    # for physics rollouts (contactjax.sim.physics): the object sits higher, so that the contacts
-    # lie near its equator and a squeeze holds it by friction (in "dlr3_sphere" the tips touch
-    # 44 deg above the equator, at the edge of the friction cone: squeezing expels the object)
-    "dlr3_sphere_hold": (
-        "dlr3.xml",
-        ["f1_tip", "f2_tip", "f3_tip"],
-        "sphere",
-        (0, 0, 0.098),
-        (0, 0, 0),
-        [{"f1_mcp": 20, "f1_pip": 90}, {"f2_mcp": 20, "f2_pip": 90}, {"f3_mcp": 20, "f3_pip": 90}],
-    ),
-    # the same for the tilted ellipsoid (physics rollouts on a non-spherical object)
-    "dlr3_ellipsoid_hold": (
-        "dlr3.xml",
-        ["f1_tip", "f2_tip", "f3_tip"],
-        "ellipsoid",
-        (0, 0.004, 0.1),
-        (10, 0, 20),
-        [
-            {"f1_mcp": 20, "f1_pip": 90, "f1_abd": 8},
-            {"f2_mcp": 20, "f2_pip": 90},
-            {"f3_mcp": 20, "f3_pip": 90, "f3_abd": -5},
-        ],
-    ),
     # the Menagerie-style hand: tips by body name, the scene beside the hand (its meshdir is relative
     # to the main file, as in the Menagerie's scene.xml files)
     "menagerie3_sphere": (
@@ -129,6 +105,19 @@ SCENES = {
         [{"f1_mcp": 20, "f1_pip": 90}, {"f2_mcp": 20, "f2_pip": 90}, {"f3_mcp": 20, "f3_pip": 90}],
     ),
 }
+
+
+def _held(scene, z):
+    """``scene`` with its object raised to height ``z`` (m), the same hand, tips and closing
+    directions: for physics rollouts (contactjax.sim.physics) the contacts must lie near the
+    object's equator, so that a squeeze holds it by friction (in "dlr3_sphere" the tips touch 44 deg
+    above the equator, at the edge of the friction cone: squeezing expels the object)."""
+    hand, tips, obj, pos, euler, directions = SCENES[scene]
+    return hand, tips, obj, (pos[0], pos[1], z), euler, directions
+
+
+SCENES["dlr3_sphere_hold"] = _held("dlr3_sphere", 0.098)
+SCENES["dlr3_ellipsoid_hold"] = _held("dlr3_ellipsoid", 0.1)  # physics on a non-spherical object
 
 
 def object_xml(name, pos=(0, 0, 0), euler=(0, 0, 0)):

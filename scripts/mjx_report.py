@@ -36,7 +36,23 @@ def main():
     ap.add_argument("--qpos-noise", type=float, default=0.0, help="rad, on the logged hand joints")
     ap.add_argument("--qvel-noise", type=float, default=0.0, help="rad/s, on the logged joint velocities")
     args = ap.parse_args()
-    solimp = None if args.solimp is None else tuple(float(x) for x in args.solimp.split(","))
+    import math
+
+    solimp = None
+    if args.solimp is not None:
+        try:
+            solimp = tuple(float(x) for x in args.solimp.split(","))
+        except ValueError:
+            solimp = ()
+        if len(solimp) != 5 or not all(math.isfinite(x) for x in solimp):
+            ap.error(f"--solimp: expected five comma-separated finite numbers, got {args.solimp!r}")
+    if args.impratio is not None and not (math.isfinite(args.impratio) and args.impratio > 0):
+        ap.error(f"--impratio: expected a positive number, got {args.impratio}")
+    for name in ("qpos_noise", "qvel_noise"):
+        if not (math.isfinite(getattr(args, name)) and getattr(args, name) >= 0):
+            ap.error(f"--{name.replace('_', '-')}: expected a finite number >= 0, got {getattr(args, name)}")
+    if args.smooth < 0:
+        ap.error(f"--smooth: expected a number of grasps >= 0, got {args.smooth}")
     from contactjax.runtime import enable_compilation_cache, pin_to_one_core
 
     pin_to_one_core(0)
@@ -50,7 +66,7 @@ def main():
     from contactjax import identify
     from contactjax.hands import Hand
     from contactjax.observer import track
-    from contactjax.sim.physics import PhysicsScene, random_disturbance, rollout
+    from contactjax.sim.physics import PhysicsScene, random_disturbance, rolling_speed, rollout
 
     root = os.path.join(os.path.dirname(__file__), "..", "assets")
     hand = Hand.from_mjcf(os.path.join(root, "scenes", "dlr3_sphere_hold.xml"), "f1_tip,f2_tip,f3_tip")
@@ -77,7 +93,7 @@ def main():
         f"{int(out['dropped'].sum())}, non-finite {int(out['nonfinite'].sum())}"
     )
     sl = out["slip"][v]
-    sp = np.linalg.norm(np.diff(out["true_point_local"][v], axis=1), axis=-1) / 0.025
+    sp = rolling_speed(out["true_point_local"][v])
     print(
         f"slip (valid grasps): median {np.median(sl) * 1e3:.3f} mm/s, 95th pct {np.percentile(sl, 95) * 1e3:.3f}, max "
         f"{sl.max() * 1e3:.3f}; "

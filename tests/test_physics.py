@@ -10,7 +10,7 @@ import pytest
 
 from contactjax.cli import main
 from contactjax.hands import Hand
-from contactjax.sim.physics import PhysicsScene, random_disturbance, rollout
+from contactjax.sim.physics import PhysicsScene, random_disturbance, rolling_speed, rollout
 
 ASSETS = os.path.join(os.path.dirname(__file__), "..", "assets")
 HOLD = os.path.join(ASSETS, "scenes/dlr3_sphere_hold.xml")
@@ -50,7 +50,7 @@ def test_contacts_roll_without_slipping(run):
     MuJoCo's solimp read 30 %: benchmarks/RESULTS.md, "Slip per contact setting")."""
     _, _, out, _ = run
     slip = out["slip"][0, 1:]
-    rolling = np.linalg.norm(np.diff(out["true_point_local"][0], axis=0), axis=-1) / 0.025
+    rolling = rolling_speed(out["true_point_local"][0])
     assert np.median(rolling) > 2e-4, np.median(rolling)  # m/s: the contacts do roll
     assert np.median(slip) < 0.05 * np.median(rolling), (np.median(slip), np.median(rolling))
     assert np.percentile(slip, 95) < 0.05 * np.median(rolling)

@@ -41,7 +41,7 @@ import numpy as np
 
 from ..spatial import matvec
 
-__all__ = ["PhysicsScene", "Disturbance", "random_disturbance", "rollout", "IMPRATIO", "SOLIMP"]
+__all__ = ["PhysicsScene", "Disturbance", "random_disturbance", "rollout", "rolling_speed", "IMPRATIO", "SOLIMP"]
 
 
 class Disturbance(NamedTuple):
@@ -293,3 +293,11 @@ def rollout(scene: PhysicsScene, dist: Disturbance, seconds: float, *, dt_log: f
         object_travel=moved,
     )
     return out
+
+
+def rolling_speed(true_point_local, dt_log=0.025):
+    """(..., T-1, n) speed (m/s) at which each contact moves over its tip between logged samples,
+    from ``true_point_local`` (..., T, n, 3) (m, tip frames): the rolling speed that ``slip``
+    (whose samples 1.. belong to the same intervals) is compared with."""
+    x = np.asarray(true_point_local)
+    return np.linalg.norm(np.diff(x, axis=-3), axis=-1) / dt_log
