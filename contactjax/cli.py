@@ -63,14 +63,16 @@ class _Progress:
             self.bar = None
 
 
-def _start(x64: bool, pin: bool = True):
+def _start(x64: bool, pin: bool = True, core: int = 0):
     """The process preamble of every command: pin to one core (the known XLA-CPU stall hazard on
     small machines, DEVELOPMENT.md) before XLA starts its thread pools, the persistent compilation
-    cache, and float64 where asked (never switched off here: a host program may need it)."""
+    cache, and float64 where asked (never switched off here: a host program may need it).
+    ``core``: which of the allowed cores (modulo their number): a multi-process study pins process
+    K to core K, so that N processes on one machine use N cores, each pinned."""
     from .runtime import enable_compilation_cache, pin_to_one_core
 
     if pin:
-        pin_to_one_core(0)
+        pin_to_one_core(core)
     import jax
 
     enable_compilation_cache()
@@ -650,7 +652,7 @@ def _distributed(args):
 
 
 def cmd_study(args):
-    _start(x64=False, pin=not args.no_pin)
+    _start(x64=False, pin=not args.no_pin, core=args.process_id if isinstance(args.process_id, int) else 0)
     _distributed(args)
     import jax
 
@@ -685,9 +687,11 @@ def cmd_study(args):
         print(f"  process {jax.process_index()} of {jax.process_count()}: done")
         return 0
     names = list(cfg.factors)
-    rolling = cfg.source == "rolling"  # per-log RMS errors, and the Cramér-Rao bound beside them
+    rolling = cfg.source in ("rolling", "physics")  # per-log RMS errors, and the Cramér-Rao bound beside them
+    physics = cfg.source == "physics"  # and how far the physics is from rolling, and its lost grasps
     head = [*names, "median mm", "p90 mm", "normal deg", "success", "iters"]
     head += ["RMSE mm", "sqrtCRB mm", "efficiency"] if rolling else []
+    head += ["slip %", "lost", "dropped"] if physics else []
     print("  " + "  ".join(f"{h:>12}" for h in head))
     for r in rows:
         vals = [str(r[k]) for k in names] + [
@@ -698,9 +702,15 @@ def cmd_study(args):
             f"{r['mean_iterations']:.1f}",
         ]
         vals += [f"{r[k]:.3g}" for k in ("rmse_mm", "crb_rms_mm", "efficiency")] if rolling else []
+        vals += [f"{r['slip_pct']:.3g}", str(r["n_lost_contact"]), str(r["n_dropped"])] if physics else []
         print("  " + "  ".join(f"{v:>12}" for v in vals))
     bad = sum(r["infeasible"] for r in rows)
-    if bad:
+    if bad and physics:
+        print(
+            f"  note: {bad} grasp(s) lost a contact, dropped the object or went non-finite (counted as failures, "
+            f"left out of the errors)"
+        )
+    elif bad:
         print(f"  note: {bad} grasp(s) could not follow their motion (counted as failures)")
     figs = study.plots(rows, cfg, out_dir)
     print(

@@ -93,9 +93,18 @@ class PhysicsScene(NamedTuple):
     mass: float
     timestep: float
     model: object  # the MjModel actually simulated (timestep and contact softness applied)
+    key: int = 0  # the keyframe the rollouts start from (the grasp)
 
     @staticmethod
-    def from_hand(hand, object_geom="object", timestep=0.0025, solref=(0.005, 1.0), impratio=IMPRATIO, solimp=SOLIMP):
+    def from_hand(
+        hand,
+        object_geom="object",
+        timestep=0.0025,
+        solref=(0.005, 1.0),
+        impratio=IMPRATIO,
+        solimp=SOLIMP,
+        keyframe=0,
+    ):
         """``hand``: a :class:`contactjax.hands.Hand` of a scene (hand + free object + keyframe 0
         grasp).  ``timestep``: physics step (s), a divisor of the log interval.  ``solref``: contact
         (time constant s, damping ratio) of the tips and the object -- stiffer than MuJoCo's
@@ -104,7 +113,8 @@ class PhysicsScene(NamedTuple):
         ``solimp`` (5 numbers, tips and object; None: the MJCF's) set how far the soft contacts
         slip while they roll: the defaults (:data:`IMPRATIO`, :data:`SOLIMP`) keep the slip at
         about 0.4 % of the rolling speed, the MJCF's (impratio 10, MuJoCo's solimp) at about 30 %
-        (benchmarks/RESULTS.md, "Slip per contact setting"; MuJoCo C agrees)."""
+        (benchmarks/RESULTS.md, "Slip per contact setting"; MuJoCo C agrees).  ``keyframe``: the
+        grasp the rollouts start from (index or name; ValueError naming it when missing)."""
         import copy
 
         import mujoco
@@ -121,7 +131,15 @@ class PhysicsScene(NamedTuple):
         if not (m.body_jntnum[b] == 1 and int(m.jnt_type[jadr]) == int(mujoco.mjtJoint.mjJNT_FREE)):
             raise ValueError(f"object_geom: {object_geom!r} must sit on a body with a free joint")
         if m.nu < 1 or m.nkey < 1:
-            raise ValueError("hand: the scene needs position actuators and a keyframe 0 (the grasp)")
+            raise ValueError("hand: the scene needs position actuators and a keyframe (the grasp)")
+        if isinstance(keyframe, str):
+            key = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_KEY, keyframe)
+            if key < 0:
+                raise ValueError(f"keyframe: no keyframe named {keyframe!r}")
+        else:
+            key = int(keyframe)
+            if not 0 <= key < m.nkey:
+                raise ValueError(f"keyframe: {keyframe} is not a keyframe index (the scene has {m.nkey})")
         m2 = copy.deepcopy(m)  # the hand's model stays untouched
         m2.opt.timestep = timestep
         if solref is not None:
@@ -133,7 +151,7 @@ class PhysicsScene(NamedTuple):
         if impratio is not None:
             m2.opt.impratio = impratio
         mx = mjx.put_model(m2)
-        d = mjx.make_data(mx).replace(qpos=jnp.asarray(m.key_qpos[0]))
+        d = mjx.make_data(mx).replace(qpos=jnp.asarray(m.key_qpos[key]))
         d = jax.jit(mjx.forward)(mx, d)
         geom = np.asarray(d._impl.contact.geom)
         idx, first = [], []
@@ -148,7 +166,7 @@ class PhysicsScene(NamedTuple):
             first.append(bool(geom[hit[0], 0] == int(tg)))
         # closing direction of each actuated joint: the one that moves its tip toward the object
         dd = mujoco.MjData(m)
-        dd.qpos[:] = m.key_qpos[0]
+        dd.qpos[:] = m.key_qpos[key]
         mujoco.mj_forward(m, dd)
         act_q, sign = [], []
         for a in range(m.nu):
@@ -179,14 +197,30 @@ class PhysicsScene(NamedTuple):
             mass,
             float(timestep),
             m2,
+            int(key),
         )
 
 
-def rollout(scene: PhysicsScene, dist: Disturbance, seconds: float, *, dt_log: float = 0.025, settle: float = 0.5):
-    """One MJX rollout; jit/vmap-able over ``dist``.
+def rollout(
+    scene: PhysicsScene,
+    dist: Disturbance,
+    seconds: float,
+    *,
+    dt_log: float = 0.025,
+    settle: float = 0.5,
+    friction=None,
+    solref=None,
+    impratio=None,
+):
+    """One MJX rollout; jit/vmap-able over ``dist`` and the contact overrides.
+
+    ``friction`` (sliding coefficient), ``solref`` (contact time constant, s; MuJoCo clamps it to
+    at least two physics steps) of the tips and the object, and ``impratio``: optional scalars
+    (traced: a sweep over them compiles once) that replace the scene's.
 
     Returns a dict with leading axis T = round(seconds / dt_log) + 1: ``qpos``, ``qvel``,
     ``time``, ``true_point``, ``true_normal``, ``true_point_local``, ``true_u`` (n, ...),
+    ``object_point_local`` (T, n, 3: the contact in the object geom's frame, as scaled),
     ``dist`` (T, n), ``slip`` (T, n), ``object_pose`` (T, 4, 4); and per-grasp flags
     ``lost_contact``, ``dropped``, ``nonfinite``, ``valid``, ``max_slip`` (m/s).
     """
@@ -205,7 +239,14 @@ def rollout(scene: PhysicsScene, dist: Disturbance, seconds: float, *, dt_log: f
     # per-grasp object size (the model is a pytree: its geom_size is traced here)
     size = mx.geom_size.at[scene.obj_geom].multiply(dist.size_scale)
     mx = mx.replace(geom_size=size, geom_rbound=mx.geom_rbound.at[scene.obj_geom].multiply(dist.size_scale))
-    q0 = jnp.asarray(m.key_qpos[0], dtype)
+    touching = jnp.asarray(list(hand.tip_geoms) + [scene.obj_geom])
+    if friction is not None:
+        mx = mx.replace(geom_friction=mx.geom_friction.at[touching, 0].set(friction))
+    if solref is not None:
+        mx = mx.replace(geom_solref=mx.geom_solref.at[touching, 0].set(solref))
+    if impratio is not None:
+        mx = mx.replace(opt=mx.opt.replace(impratio=jnp.asarray(impratio, mx.opt.impratio.dtype)))
+    q0 = jnp.asarray(m.key_qpos[scene.key], dtype)
     ctrl = q0[jnp.asarray(scene.act_qpos)] + dist.squeeze * jnp.asarray(scene.act_sign, dtype)
     lo, hi = jnp.asarray(m.actuator_ctrlrange[:, 0]), jnp.asarray(m.actuator_ctrlrange[:, 1])
     ctrl = jnp.clip(ctrl, lo, hi)
@@ -235,7 +276,8 @@ def rollout(scene: PhysicsScene, dist: Disturbance, seconds: float, *, dt_log: f
         # one forward pass makes them those of the logged (qpos, qvel)
         d = mjx.forward(mx, d)
         c = d._impl.contact
-        pts, nrm, loc, us, dists, slips = [], [], [], [], [], []
+        pts, nrm, loc, us, dists, slips, opts = [], [], [], [], [], [], []
+        Ro, xo = d.geom_xmat[scene.obj_geom], d.geom_xpos[scene.obj_geom]
         for i, tip in enumerate(hand.surfaces):
             k = scene.contact_index[i]
             pos = c.pos[k]
@@ -248,6 +290,7 @@ def rollout(scene: PhysicsScene, dist: Disturbance, seconds: float, *, dt_log: f
             dv = (jt - jo).T @ d.qvel
             tang = dv - jnp.sum(dv * nw) * nw
             pts.append(pos)
+            opts.append(matvec(Ro.T, pos - xo))
             nrm.append(nw)
             loc.append(sl)
             us.append(tip.to_u(sl))
@@ -262,6 +305,7 @@ def rollout(scene: PhysicsScene, dist: Disturbance, seconds: float, *, dt_log: f
             true_normal=jnp.stack(nrm),
             true_point_local=jnp.stack(loc),
             true_u=jnp.stack(us),
+            object_point_local=jnp.stack(opts),
             dist=jnp.stack(dists),
             slip=jnp.stack(slips),
             object_pose=Tobj,

@@ -26,8 +26,8 @@ __all__ = [
 ]
 
 # name: (default, kind, sources).  kind: "int" static, "str" static, "sfloat" (a positive number,
-# static), "float" traced, "init" (float traced, or the string "global": multi-start global search,
-# static).
+# static), "float" traced (>= 0), "pfloat" traced (> 0), "init" (float traced, or the string
+# "global": multi-start global search, static).
 FACTORS = {
     "m": (10, "int", ("synth", "hand")),
     "init_error_deg": (10.0, "init", ("synth", "hand")),
@@ -44,19 +44,25 @@ FACTORS = {
     "pose_noise_rad": (0.0, "float", ("synth",)),
     "pose_noise_m": (0.0, "float", ("synth",)),
     # hand (and rolling logs)
-    "qpos_noise": (0.0, "float", ("hand", "rolling")),  # rad: encoder noise on every chain joint
-    "qvel_noise": (0.0, "float", ("hand", "rolling")),  # rad/s
+    "qpos_noise": (0.0, "float", ("hand", "rolling", "physics")),  # rad: encoder noise on every chain joint
+    "qvel_noise": (0.0, "float", ("hand", "rolling", "physics")),  # rad/s
     "qpos_jitter": (0.05, "float", ("hand",)),  # rad: random grasp configurations about the keyframe
     "point_jitter_deg": (15.0, "float", ("hand",)),  # random contact points about the keyframe's
-    # rolling logs only
-    "estimator": ("smooth", "str", ("rolling",)),  # ESTIMATORS
+    # whole logs (rolling and physics)
+    "estimator": ("smooth", "str", ("rolling", "physics")),  # ESTIMATORS
+    "seconds": (10.0, "sfloat", ("rolling", "physics")),  # log length (25 ms samples)
+    "window": (40, "int", ("rolling", "physics")),  # samples: identify's windows, and track's start window
     "motion": ("rich", "str", ("rolling",)),  # contactjax.sim.kinematic.MOTIONS
-    "seconds": (10.0, "sfloat", ("rolling",)),  # log length (25 ms samples)
-    "window": (40, "int", ("rolling",)),  # samples: identify's windows, and track's start window
+    # physics logs only (contactjax.sim.physics: the fingers squeeze, a random wrench moves the object)
+    "squeeze": (0.115, "float", ("physics",)),  # rad added to every actuated joint's target, closing
+    "wrench": (1.0, "float", ("physics",)),  # scale of the random wrench (1: up to 0.5 N, 0.04 N m)
+    "friction": (1.0, "pfloat", ("physics",)),  # sliding friction of the tips and the object
+    "solref": (0.005, "pfloat", ("physics",)),  # s: contact time constant (clamped to 2 physics steps)
+    "impratio": (100.0, "pfloat", ("physics",)),  # friction rows' impedance over the normal's
 }
 # factor defaults that differ by source (the rolling motions of benchmarks/bench_smooth.py)
 SOURCE_DEFAULTS = {"rolling": {"omega": 0.1, "speed": 0.01}}
-SOURCES = ("synth", "hand", "rolling")
+SOURCES = ("synth", "hand", "rolling", "physics")
 #: estimators of the rolling-log source: the whole-log smoother (no initial guess), the online
 #: observer started by identify on the first ``window`` samples (contactjax.logs.track_log's
 #: default), and identify (global search) on every ``window`` samples
@@ -92,6 +98,11 @@ METRICS = (
     "rmse_mm",
     "crb_rms_mm",
     "efficiency",
+    # physics logs: grasps that lost a contact or dropped the object (both in ``infeasible`` and left
+    # out of the errors), and the contacts' slip as a percentage of their speed over the tips
+    "n_lost_contact",
+    "n_dropped",
+    "slip_pct",
 )
 
 
@@ -152,6 +163,10 @@ def _check_level(name, v):
             return v
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not 0 <= v < 90:
             raise config_error(f'{name} = {v!r}: must be an angle in [0, 90) degrees or "global"')
+        v = float(v)
+    elif kind == "pfloat":
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+            raise config_error(f"{name} = {v!r}: must be a positive number")
         v = float(v)
     elif kind == "sfloat":
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
@@ -236,7 +251,7 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
         if any(float(o) == 0 for o in om) and any(float(v) == 0 for v in sp):
             raise config_error("omega = speed = 0 in some cell: its grasps would not move (no information, NaN errors)")
     hand_model, tips, keyframe, obj = None, (), "grasp", "object"
-    if source in ("hand", "rolling"):
+    if source in ("hand", "rolling", "physics"):
         h = dict(raw.get("hand", {}))
         if set(h) - {"model", "tips", "keyframe", "object"}:
             raise config_error(f"[hand] unknown key(s) {sorted(set(h) - {'model', 'tips', 'keyframe', 'object'})}")
@@ -266,17 +281,18 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
             if any(v != "rolling-twist" for v in levels):
                 raise config_error(f"{k}: the hand source generates rolling-with-twist motions only")
     elif raw.get("hand"):
-        raise config_error('[hand] is only used with source = "hand" or "rolling"')
-    if source == "rolling":
+        raise config_error('[hand] is only used with source = "hand", "rolling" or "physics"')
+    if source in ("rolling", "physics"):
         _check_rolling_lengths(base, factors)
     return StudyConfig(
         name=str(st.get("name", os.path.splitext(os.path.basename(path))[0] or "study")),
         source=source,
         grasps=pos_int("grasps", 1024),
-        chunk=pos_int("chunk", 1024),
+        # physics: MJX rollouts run fastest in small batches (benchmarks/RESULTS.md, "MJX physics rollouts")
+        chunk=pos_int("chunk", 32 if source == "physics" else 1024),
         seed=pos_int("seed", 0, least=0),
         dtype=dtype,
-        max_iter=pos_int("max_iter", 60 if source == "rolling" else 20),  # rolling: the smoother's default
+        max_iter=pos_int("max_iter", 60 if source in ("rolling", "physics") else 20),  # the smoother's default
         n_starts=pos_int("n_starts", 32),
         success_mm=float(success),
         base=base,

@@ -21,7 +21,7 @@ def traced(cell, dtype):
     return {
         k: jnp.asarray(0.0 if v == "global" else v, dtype)
         for k, v in cell.items()
-        if FACTORS[k][1] in ("float", "init")
+        if FACTORS[k][1] in ("float", "pfloat", "init")
     }
 
 

@@ -15,15 +15,19 @@ def summarize(res: dict, success_mm: float) -> dict:
     """One cell's metrics from its per-grasp arrays (NaN-safe: a non-finite error counts as a
     failure and is left out of the percentiles, never silently dropped from the success rate).
     ``infeasible`` counts grasps whose simulated truth was invalid; ``n_<status>`` the grasps the
-    solver gave each status other than converged (``n_infeasible``: a contact inside its link)."""
+    solver gave each status other than converged (``n_infeasible``: a contact inside its link).
+    Infeasible grasps are left out of the error percentiles (and counted).  Physics logs also
+    count the grasps that lost contact or dropped the object, and ``slip_pct`` is 100 x the median
+    slip over the median speed of the contacts over the tips (valid grasps)."""
     from ..solution import Status
 
     pe = np.asarray(res["point_err"], float) * 1e3  # (B, n) mm
     ne = np.rad2deg(np.asarray(res["normal_err"], float))
     st = np.asarray(res["status"])
-    ok = np.isfinite(pe).all(1) & (st == Status.CONVERGED) & (pe.max(1) < success_mm) & ~np.asarray(res["infeasible"])
-    fin = pe[np.isfinite(pe)]
-    nfin = ne[np.isfinite(ne)]
+    feasible = ~np.asarray(res["infeasible"], bool)
+    ok = np.isfinite(pe).all(1) & (st == Status.CONVERGED) & (pe.max(1) < success_mm) & feasible
+    fin = pe[feasible][np.isfinite(pe[feasible])]
+    nfin = ne[feasible][np.isfinite(ne[feasible])]
 
     def pct(x, q):
         return float(np.percentile(x, q)) if x.size else float("nan")
@@ -35,6 +39,15 @@ def summarize(res: dict, success_mm: float) -> dict:
         rmse = float(np.sqrt(np.mean(pe[good] ** 2))) if good.any() else float("nan")
         rcrb = float(np.sqrt(np.mean(crb))) if good.any() else float("nan")
         out = dict(rmse_mm=rmse, crb_rms_mm=rcrb, efficiency=rmse / rcrb if rcrb > 0 else float("nan"))
+    if "slip" in res:  # physics logs: the flags, and how far the contacts are from rolling
+        roll = np.asarray(res["roll_speed"], float)[feasible]
+        slip = np.asarray(res["slip"], float)[feasible]
+        moving = roll.size and np.median(roll) > 0
+        out.update(
+            n_lost_contact=int(np.sum(res["lost_contact"])),
+            n_dropped=int(np.sum(res["dropped"])),
+            slip_pct=float(100 * np.median(slip) / np.median(roll)) if moving else float("nan"),
+        )
     return dict(
         point_err_median_mm=pct(fin, 50),
         point_err_p90_mm=pct(fin, 90),
@@ -74,7 +87,7 @@ def plots(rows, cfg: StudyConfig, out_dir: str) -> list[str]:
     import matplotlib.pyplot as plt
 
     names = [k for k in cfg.factors if len(cfg.factors[k]) > 1]
-    rolling = cfg.source == "rolling"
+    rolling = cfg.source in ("rolling", "physics")
     written = []
 
     def xs_of(f):

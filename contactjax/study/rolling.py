@@ -69,6 +69,9 @@ class RollingProgram:
     in the estimator share its compilation), and :meth:`estimate` (params, logs) -> the per-grasp
     arrays of :class:`contactjax.study.program.Program`'s contract."""
 
+    #: per-grasp arrays of the logs that the results carry as they are (the physics source's flags)
+    EXTRA = ()
+
     def __init__(self, cfg, cell, hand, scene, q0, chain_qpos):
         self.cfg, self.cell, self.hand, self.scene = cfg, cell, hand, scene
         self.q0, self.chain_qpos = q0, chain_qpos
@@ -98,12 +101,13 @@ class RollingProgram:
             status=est["status"],
             iterations=est["iterations"],
             infeasible=log["infeasible"],
+            **{k: log[k] for k in self.EXTRA},
         )
 
     def _tips(self, prm):
         from ..geometry import cast_surfaces
 
-        return cast_surfaces(self.hand.surfaces, prm["omega"].dtype)
+        return cast_surfaces(self.hand.surfaces, prm["qvel_noise"].dtype)
 
     def _log(self, prm, idx):
         """One grasp's log: noisy and exact tip poses/twists (T, n, ...), the truth, its validity."""
@@ -113,7 +117,7 @@ class RollingProgram:
         from ..geometry import cast_surfaces
         from ..sim.kinematic import random_motion, simulate
 
-        dtype = prm["omega"].dtype
+        dtype = prm["qvel_noise"].dtype
         c, hand = self.cell, self.hand
         key = jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed), idx)
         km, kq, kv = jax.random.split(key, 3)

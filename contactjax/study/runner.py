@@ -71,13 +71,13 @@ class Runner:
         self.dtype = jnp.dtype(cfg.dtype)
         self._progs = {}
         self.hand = self.setup = self.s0 = self.rolling = None
-        if cfg.source == "rolling":
-            from .rolling import load_rolling_scene
-
+        if cfg.source in ("rolling", "physics"):
+            if cfg.source == "rolling":
+                from .rolling import load_rolling_scene as load
+            else:
+                from .physics import load_physics_scene as load
             try:
-                self.hand, *self.rolling = load_rolling_scene(
-                    cfg.hand_model, cfg.hand_tips, cfg.hand_keyframe, cfg.hand_object
-                )
+                self.hand, *self.rolling = load(cfg.hand_model, cfg.hand_tips, cfg.hand_keyframe, cfg.hand_object)
             except ValueError as e:
                 raise config_error(f"[hand] {e}") from None
         elif cfg.source == "hand":
@@ -91,16 +91,22 @@ class Runner:
     def program(self, cell):
         """The chunk program of this cell's static configuration: ``shard_map`` of the batch
         program (:class:`.program.Program`) over the mesh (each device runs it on its own shard of grasp
-        indices; no communication), compiled once for all devices.  Rolling logs: the logs'
-        program, then the estimator's (:class:`.rolling.RollingProgram`)."""
+        indices; no communication), compiled once for all devices.  Rolling and physics logs: the
+        logs' program, then the estimator's (:class:`.rolling.RollingProgram`,
+        :class:`.physics.PhysicsProgram`)."""
         key = static_key(cell)
         if key in self._progs:
             return self._progs[key]
-        if self.cfg.source == "rolling":  # the logs' program is shared by cells of every estimator
-            from .rolling import LOG_FACTORS, RollingProgram
+        if self.cfg.source in ("rolling", "physics"):  # the logs' program is shared by every estimator's cells
+            if self.cfg.source == "rolling":
+                from . import rolling as source
 
-            prog = RollingProgram(self.cfg, cell, self.hand, *self.rolling)
-            lkey = ("logs",) + tuple((k, v) for k, v in key if k in LOG_FACTORS)
+                prog = source.RollingProgram(self.cfg, cell, self.hand, *self.rolling)
+            else:
+                from . import physics as source
+
+                prog = source.PhysicsProgram(self.cfg, cell, self.hand, *self.rolling)
+            lkey = ("logs",) + tuple((k, v) for k, v in key if k in source.LOG_FACTORS)
             if lkey not in self._progs:
                 self._progs[lkey] = self._sharded(prog.logs)
             logs, est = self._progs[lkey], self._sharded(prog.estimate)
@@ -156,7 +162,8 @@ class Runner:
 def _load_cell(path, grasps, source):
     """(results, seconds) of a finished cell file, or None if it is unreadable (a run stopped while
     writing, a disk error) or does not hold ``grasps`` results: then the cell is recomputed."""
-    keys = ("point_err", "normal_err", "status", "iterations", "infeasible") + (("crb",) if source == "rolling" else ())
+    keys = ("point_err", "normal_err", "status", "iterations", "infeasible")
+    keys += {"rolling": ("crb",), "physics": ("crb", "lost_contact", "dropped", "slip", "roll_speed")}.get(source, ())
     try:
         with np.load(path) as z:
             res = {k: z[k] for k in keys}
@@ -184,7 +191,7 @@ def run_study(cfg: StudyConfig, out_dir: str, devices=None, progress=None, log=p
 
     all_cells = cells(cfg)
     # the hand is loaded (and checked) before anything is written: a bad [hand] leaves no folder
-    runner = Runner(cfg, devices) if cfg.source in ("hand", "rolling") else None
+    runner = Runner(cfg, devices) if cfg.source in ("hand", "rolling", "physics") else None
     os.makedirs(os.path.join(out_dir, "cells"), exist_ok=True)
     rows = []
     total = len(all_cells) * cfg.grasps
