@@ -93,21 +93,74 @@ def retract(tips):
     )
 
 
-def minimize(cfg: lm.LMConfig, tips, data: SoAData, floor, anchors, rcond_tol) -> lm.LMState:
+#: blocks of at least this many grasps compact their slow members (:func:`minimize`)
+COMPACT_MIN = 1024
+#: loop steps the whole block runs before its unfinished members are compacted (the start's
+#: linearization and 5 iterations: most grasps converge in 3-5; benchmarks/bench_tail.py)
+COMPACT_AFTER = 6
+#: the compacted rounds run blocks of B / COMPACT_DIV grasps
+COMPACT_DIV = 8
+
+
+def minimize(cfg: lm.LMConfig, tips, data: SoAData, floor, anchors, rcond_tol, compact=None) -> lm.LMState:
     """The Levenberg-Marquardt loop on the whole batch: anchors batch last; floor (B,) the cost at
-    which a grasp's residual is rounding noise.  Stops once every grasp is done."""
+    which a grasp's residual is rounding noise.  Stops once every grasp is done.
+
+    ``compact`` (default: for blocks of at least :data:`COMPACT_MIN` grasps): a while loop over
+    the block runs as long as its slowest member, so a block whose median grasp converges in 4
+    iterations and whose 1 % tail runs to the limit costs the limit for every grasp.  With
+    compaction the block runs :data:`COMPACT_AFTER` loop steps, then its unfinished grasps are
+    gathered into blocks of B / :data:`COMPACT_DIV` (rounds, until none is left), each of which
+    runs to the end of the budget and is scattered back.  Each grasp takes the same steps as
+    without compaction (the LM of one member does not depend on the others)."""
     dtype = data.d.dtype
     scale = jnp.repeat(jnp.stack([t.size() for t in tips]).astype(dtype), 2)
-    return lm.minimize(
-        cfg,
-        linearize(tips, data, rcond_tol),
-        retract(tips),
-        anchors,
-        scale,
-        batch_shape=data.ell.shape,
-        floor=floor,
-        loop="while",
-    )
+    B = data.ell.shape[-1]
+    floor = jnp.broadcast_to(jnp.asarray(floor, dtype), (B,))
+
+    def run(d, fl, x0, state=None, steps=None):
+        return lm.minimize(
+            cfg,
+            linearize(tips, d, rcond_tol),
+            retract(tips),
+            x0,
+            scale,
+            batch_shape=d.ell.shape,
+            floor=fl,
+            loop="while",
+            state=state,
+            steps=steps,
+        )
+
+    total = cfg.max_iter + 1  # loop steps: the start's linearization, then max_iter iterations
+    if compact is None:
+        compact = B >= COMPACT_MIN
+    if not compact or total <= COMPACT_AFTER:
+        return run(data, floor, anchors)
+    s = run(data, floor, anchors, steps=COMPACT_AFTER)
+    C = max(B // COMPACT_DIV, 1)
+
+    def gather(tree, idx):
+        return jax.tree_util.tree_map(lambda a: a[..., idx], tree)
+
+    def one_round(carry):
+        s, finished = carry
+        todo = ~s.done & ~finished
+        # a permutation with the unfinished grasps first: C distinct columns, the first few todo
+        idx = jnp.argsort(jnp.where(todo, 0, 1), stable=True)[:C]
+        valid = todo[idx]
+        sub = gather(s, idx)
+        sub = sub._replace(done=sub.done | ~valid)  # columns beyond the unfinished ones stay put
+        t = run(gather(data, idx), floor[idx], sub.x, state=sub, steps=total - COMPACT_AFTER)
+        s = jax.tree_util.tree_map(lambda a, b: a.at[..., idx].set(jnp.where(valid, b, a[..., idx])), s, t)
+        return s, finished.at[idx].set(finished[idx] | valid)
+
+    def more(carry):
+        s, finished = carry
+        return jnp.any(~s.done & ~finished)
+
+    s, _ = jax.lax.while_loop(more, one_round, (s, jnp.zeros((B,), bool)))
+    return s
 
 
 def closed_outputs(tips, anchors, delta, data: SoAData, center, rcond_tol):

@@ -177,6 +177,8 @@ def minimize(
     solve=None,
     damped_solve=None,
     loop: str = "scan",
+    state: LMState | None = None,
+    steps: int | None = None,
 ) -> LMState:
     """Minimize a sum of squares from ``x0`` by at most ``cfg.max_iter`` damped Gauss-Newton steps.
 
@@ -196,6 +198,10 @@ def minimize(
         (``damped_solve``) needs ``evaluate``.
       loop: ``"scan"`` (fixed count with masks; use under vmap) or ``"while"`` (stops when every
         member is done; per-member results equal the scan's).
+      state: continue from this state (a previous call's result, or a subset of its members)
+        instead of starting at ``x0`` (which then only gives the structure).
+      steps: loop steps to run (default the whole budget: ``max_iter``, plus the start's
+        linearization step without ``evaluate``); with ``state``, the budget's remainder.
     Returns:
       the final :class:`LMState`.
     """
@@ -226,6 +232,11 @@ def minimize(
         inf = jnp.full(batch_shape, jnp.inf, dtype)
         s0 = LMState(x0, lin0, lam0, no, jnp.zeros(batch_shape, jnp.int32), no, jnp.zeros(batch_shape, dtype), inf)
         length = cfg.max_iter
+
+    if state is not None:
+        s0 = state
+    if steps is not None:
+        length = int(steps)
 
     def step(s: LMState) -> LMState:
         first = s.iters < 0

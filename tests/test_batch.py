@@ -178,3 +178,45 @@ def test_batch_kernel_is_differentiable_like_the_per_grasp_path():
     h = 1e-6
     fd = (loss(g.twists + h * d, "batch") - loss(g.twists - h * d, "batch")) / (2 * h)
     np.testing.assert_allclose(float(jnp.sum(gb * d)), float(fd), rtol=1e-4)
+
+
+def test_compaction_gives_every_grasp_the_same_steps():
+    """A block's slow grasps compacted into smaller blocks (batch.minimize(compact=True)) take the
+    same LM steps as in the whole block: states equal per grasp.  The batch has a tail: 36 exact
+    grasps started 0.1 rad off (a few iterations) and 12 noisy ones started 0.8 rad off (many), so
+    more grasps are unfinished after COMPACT_AFTER steps than one compacted round holds
+    (48 / COMPACT_DIV = 3 columns): several rounds run, and some grasps end at the limit."""
+    from contactjax.solve import _floor
+
+    tips = [cj.Sphere.create(0.012) for _ in range(3)]
+    seed = int(np.random.default_rng().integers(1 << 30))
+    ex, no = _grasps(tips, 36, seed), _grasps(tips, 12, seed + 1, twist_noise=0.05)
+    g = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), ex, no)
+    u0 = g.true_u + jnp.concatenate([jnp.full((36, 3, 2), 0.1), jnp.full((12, 3, 2), 0.8)])
+    cfg = cj.lm.LMConfig(max_iter=10)  # below the slow grasps' needs (7-15 iterations seen): some end at the limit
+
+    @jax.jit
+    def both(poses, twists, u0):
+        meas = jax.vmap(R.prepare)(poses, twists)
+        data, floor = B.soa(meas), jax.vmap(_floor)(meas)
+        anchors = tuple(jnp.moveaxis(jax.vmap(t.anchor_from_u)(u0[:, i]), 0, -1) for i, t in enumerate(tips))
+        return [B.minimize(cfg, tips, data, floor, anchors, 1e-5, compact=c) for c in (False, True)]
+
+    whole, compacted = both(g.poses, g.twists, u0)
+    it = np.asarray(whole.iters)
+    assert (it > B.COMPACT_AFTER).sum() > 48 // B.COMPACT_DIV, it  # several compacted rounds
+    assert (~np.asarray(whole.done)).any(), it  # and the rounds end for grasps that never finish
+    done = np.asarray(whole.done)
+    np.testing.assert_array_equal(np.asarray(compacted.iters), it)
+    np.testing.assert_array_equal(np.asarray(compacted.done), done)
+    np.testing.assert_array_equal(np.asarray(compacted.accepted), np.asarray(whole.accepted))
+    # the same arithmetic on blocks of other widths rounds differently in the last bits
+    close = lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9 * np.abs(b).max())  # noqa: E731
+    for a, b in zip(
+        jax.tree_util.tree_leaves((compacted.x, compacted.lin, compacted.cost)),
+        jax.tree_util.tree_leaves((whole.x, whole.lin, whole.cost)),
+    ):
+        close(np.asarray(a, float), np.asarray(b, float))
+    # a finished grasp's damping is not part of its result (it keeps changing while the block
+    # runs on); an unfinished one's is
+    close(np.asarray(compacted.lam)[~done], np.asarray(whole.lam)[~done])
