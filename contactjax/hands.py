@@ -185,6 +185,15 @@ def geom_surface(model, geom: int, arg: str = "tips"):
     )
 
 
+def mjx_device():
+    """The device MJX data are made on: this process's first device.  MJX's own default is the first
+    *global* device, which under ``jax.distributed`` belongs to process 0 (another process then
+    cannot read or close over the arrays)."""
+    import jax
+
+    return jax.local_devices()[0]
+
+
 def mjx_module():
     """``mujoco.mjx``, imported with its stdout chatter silenced (it prints 'Failed to import
     warp' when the optional GPU backend is absent, which we never use: impl='jax')."""
@@ -385,7 +394,7 @@ class Hand:
             m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
             try:
                 with jax.ensure_compile_time_eval():
-                    mx = mjx.put_model(m, impl="jax")
+                    mx = mjx.put_model(m, impl="jax", device=mjx_device())
             except NotImplementedError as e:  # e.g. an explicit <pair> of an unsupported kind
                 raise ValueError(f"MODEL: MJX cannot load this model for kinematics: {_first_line(e)}") from None
             with jax.ensure_compile_time_eval():
@@ -412,7 +421,7 @@ class Hand:
         qpos = jnp.asarray(qpos)
         dtype = jnp.result_type(qpos.dtype, jnp.asarray(qvel).dtype, float)
         mx = self.mjx_model(dtype)
-        d = mjx.make_data(mx)
+        d = mjx.make_data(mx, device=mjx_device())
         d = d.replace(qpos=qpos.astype(dtype), qvel=jnp.asarray(qvel, dtype))
         d = mjx.kinematics(mx, d)
         d = mjx.com_pos(mx, d)

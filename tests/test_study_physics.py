@@ -168,3 +168,52 @@ def test_physics_study_sharded_over_two_host_devices_matches_one():
     np.testing.assert_allclose(one["point_err"], two["point_err"], atol=1e-10)
     np.testing.assert_allclose(one["slip"], two["slip"], rtol=1e-9)
     assert one["dropped"] == two["dropped"]
+
+
+def _free_port():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.xdist_group("study_physics")
+@pytest.mark.timeout(1500)
+@pytest.mark.skipif(SCALE < 2, reason="CONTACTJAX_TEST_SCALE >= 2: three compilations of the physics program")
+def test_physics_study_in_two_processes_matches_one(tmp_path):
+    """The physics source through jax.distributed: two CLI processes (one core each) write the
+    one-process study's cells, per grasp to rounding.  (MJX's default device is the first global
+    one, which process 1 cannot address: every put_model / make_data names this process's own.)"""
+    cfgp = tmp_path / "p.toml"
+    cfgp.write_text(
+        f'[study]\nsource = "physics"\ngrasps = 4\nchunk = 2\n[hand]\nmodel = "{SCENE}"\ntips = {json.dumps(TIPS)}\n'
+        '[base]\nseconds = 1.0\nestimator = "identify"\n'
+    )
+    env = dict(os.environ, PYTHONPATH=ROOT)
+    env.pop("CONTACTJAX_NO_PIN", None)
+    base = [sys.executable, "-m", "contactjax.cli", "study", str(cfgp)]
+    one = subprocess.run([*base, "--out", str(tmp_path / "one")], capture_output=True, text=True, env=env, timeout=900)
+    assert one.returncode == 0, one.stderr[-2000:]
+    addr = f"127.0.0.1:{_free_port()}"
+    procs = [
+        subprocess.Popen(
+            [*base, "--out", str(tmp_path / "two"), "--coordinator", addr, "--num-processes", "2"]
+            + ["--process-id", str(k)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        for k in range(2)
+    ]
+    for p in procs:
+        o, e = p.communicate(timeout=900)
+        assert p.returncode == 0, (o[-1000:], e[-2000:])
+    names = sorted(os.listdir(tmp_path / "one" / "cells"))
+    assert names == sorted(os.listdir(tmp_path / "two" / "cells"))
+    for name in names:
+        with np.load(tmp_path / "one" / "cells" / name) as a, np.load(tmp_path / "two" / "cells" / name) as b:
+            np.testing.assert_array_equal(a["status"], b["status"])
+            np.testing.assert_allclose(a["point_err"], b["point_err"], atol=1e-10)
+            np.testing.assert_allclose(a["slip"], b["slip"], rtol=1e-9)

@@ -334,10 +334,10 @@ def _twist_jac(mjx, mx, d, c, body):
 def _velocity(scene, mx, qpos, Ro, po, t, motion, tau):
     """qvel (nv,), object twist pieces (v_c, w), contacts, at one state.  ``tau=None``: no
     stabilization term (the exact constraint velocity, as logged)."""
-    from ..hands import mjx_module
+    from ..hands import mjx_device, mjx_module
 
     mjx = mjx_module()
-    d = mjx.make_data(mx).replace(qpos=qpos)
+    d = mjx.make_data(mx, device=mjx_device()).replace(qpos=qpos)
     d = mjx.kinematics(mx, d)
     d = mjx.com_pos(mx, d)
     obj = scene.obj
@@ -529,7 +529,7 @@ def resize_grasp(scene: RollingScene, qpos0, obj, iterations: int = 12):
     The object keeps its pose from ``qpos0`` (a free joint is needed).  Returns (qpos (nq,),
     gaps (n,) in m, ~1e-15 when every finger reached it).
     """
-    from ..hands import mjx_module
+    from ..hands import mjx_device, mjx_module
     from .probing import coupled_qpos_traced
 
     if scene.obj_qpos < 0:
@@ -543,7 +543,7 @@ def resize_grasp(scene: RollingScene, qpos0, obj, iterations: int = 12):
     sc = scene._replace(obj=obj)
 
     def gaps(q):
-        d = mjx.kinematics(mx, mjx.make_data(mx).replace(qpos=q))
+        d = mjx.kinematics(mx, mjx.make_data(mx, device=mjx_device()).replace(qpos=q))
         return jnp.stack([c[2] for c in _contacts(sc, d, Ro, po, obj)])
 
     free_qpos = [int(m.jnt_qposadr[m.dof_jntid[int(scene.free[k])]]) for k in range(len(scene.free))]

@@ -119,7 +119,7 @@ class PhysicsScene(NamedTuple):
 
         import mujoco
 
-        from ..hands import mjx_module
+        from ..hands import mjx_device, mjx_module
 
         mjx = mjx_module()
         m = hand.model
@@ -150,8 +150,9 @@ class PhysicsScene(NamedTuple):
                 m2.geom_solimp[int(gg)] = solimp
         if impratio is not None:
             m2.opt.impratio = impratio
-        mx = mjx.put_model(m2)
-        d = mjx.make_data(mx).replace(qpos=jnp.asarray(m.key_qpos[key]))
+        dev = mjx_device()
+        mx = mjx.put_model(m2, device=dev)
+        d = mjx.make_data(mx, device=dev).replace(qpos=jax.device_put(m.key_qpos[key], dev))
         d = jax.jit(mjx.forward)(mx, d)
         geom = np.asarray(d._impl.contact.geom)
         idx, first = [], []
@@ -224,12 +225,12 @@ def rollout(
     ``dist`` (T, n), ``slip`` (T, n), ``object_pose`` (T, 4, 4); and per-grasp flags
     ``lost_contact``, ``dropped``, ``nonfinite``, ``valid``, ``max_slip`` (m/s).
     """
-    from ..hands import mjx_module
+    from ..hands import mjx_device, mjx_module
 
     mjx = mjx_module()
     hand = scene.hand
     m = scene.model
-    mx = mjx.put_model(m)
+    mx = mjx.put_model(m, device=mjx_device())
     sub = int(round(dt_log / scene.timestep))
     if abs(sub * scene.timestep - dt_log) > 1e-12:
         raise ValueError(f"dt_log: {dt_log} s is not a multiple of the physics timestep {scene.timestep} s")
@@ -267,7 +268,7 @@ def rollout(
         xfrc = jnp.zeros((m.nbody, 6), dtype).at[scene.obj_body, :3].set(weight)
         return mjx.step(mx, d.replace(ctrl=ctrl, xfrc_applied=xfrc)), None
 
-    d0 = mjx.make_data(mx).replace(qpos=q0, ctrl=ctrl)
+    d0 = mjx.make_data(mx, device=mjx_device()).replace(qpos=q0, ctrl=ctrl)
     d0, _ = jax.lax.scan(settle_step, d0, None, length=n_settle)
     p_start = d0.xpos[scene.obj_body]
 
