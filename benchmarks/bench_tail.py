@@ -7,7 +7,7 @@ limit; :func:`contactjax.batch.minimize` compacts the unfinished grasps after a 
 converged count, and the largest difference to the uncompacted solution (points, statuses).
 
     CONTACTJAX_NO_PIN=1 taskset -c 0 python benchmarks/bench_tail.py [--batch 8192] [--noise 0.0]
-        [--dtype float32] [--max-iter 20] [--init global|offset] [--after K] [--div D]
+        [--dtype float32] [--max-iter 20] [--init global|offset] [--after K] [--div D] [--chunk C] [--min M]
 
 ``--init offset``: every start 0.1 rad from the truth in (lat, lon) (bench_identify's problem, on
 random grasps); ``global``: no initial guess (identify's multi-start search).
@@ -33,6 +33,8 @@ def main():
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--after", type=int, default=None, help="override batch.COMPACT_AFTER (loop steps)")
     ap.add_argument("--div", type=int, default=None, help="override batch.COMPACT_DIV")
+    ap.add_argument("--chunk", type=int, default=-1, help="identify's block size (-1: its default)")
+    ap.add_argument("--min", type=int, default=None, help="override batch.COMPACT_MIN (grasps)")
     ap.add_argument("--no-pin", action="store_true")
     a = ap.parse_args()
     from contactjax.runtime import pin_to_one_core
@@ -53,6 +55,8 @@ def main():
         batch.COMPACT_AFTER = a.after
     if a.div is not None:
         batch.COMPACT_DIV = a.div
+    if a.min is not None:
+        batch.COMPACT_MIN = a.min
     tips = [cj.Sphere.create(0.012) for _ in range(3)]
     keys = jax.random.split(jax.random.PRNGKey(0), a.batch)
     g = jax.vmap(lambda k: random_grasp(k, tips, 10, twist_noise=a.noise))(keys)
@@ -73,7 +77,7 @@ def main():
     for name, cmin in (("no compact", 1 << 40), ("compact", batch.COMPACT_MIN)):
         batch.COMPACT_MIN = cmin  # read when the program is traced: no cached trace may be reused
         jax.clear_caches()
-        f = jax.jit(lambda p, v, u: cj.identify(tips_d, p, v, init=u, max_iter=a.max_iter))
+        f = jax.jit(lambda p, v, u: cj.identify(tips_d, p, v, init=u, max_iter=a.max_iter, chunk=a.chunk))
         t = time.process_time()
         c = f.lower(P, V, U).compile() if U is not None else jax.jit(lambda p, v: f(p, v, None)).lower(P, V).compile()
         tc = time.process_time() - t

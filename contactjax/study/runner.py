@@ -70,14 +70,15 @@ class Runner:
         self.chunk = nd * min(cfg.chunk, int(math.ceil(cfg.grasps / nd)))
         self.dtype = jnp.dtype(cfg.dtype)
         self._progs = {}
-        self.hand = self.setup = self.s0 = self.rolling = None
+        # log_scene: the rolling or physics source's scene (after the hand), for its program
+        self.hand = self.setup = self.s0 = self.log_scene = None
         if cfg.source in ("rolling", "physics"):
             if cfg.source == "rolling":
                 from .rolling import load_rolling_scene as load
             else:
                 from .physics import load_physics_scene as load
             try:
-                self.hand, *self.rolling = load(cfg.hand_model, cfg.hand_tips, cfg.hand_keyframe, cfg.hand_object)
+                self.hand, *self.log_scene = load(cfg.hand_model, cfg.hand_tips, cfg.hand_keyframe, cfg.hand_object)
             except ValueError as e:
                 raise config_error(f"[hand] {e}") from None
         elif cfg.source == "hand":
@@ -101,11 +102,11 @@ class Runner:
             if self.cfg.source == "rolling":
                 from . import rolling as source
 
-                prog = source.RollingProgram(self.cfg, cell, self.hand, *self.rolling)
+                prog = source.RollingProgram(self.cfg, cell, self.hand, *self.log_scene)
             else:
                 from . import physics as source
 
-                prog = source.PhysicsProgram(self.cfg, cell, self.hand, *self.rolling)
+                prog = source.PhysicsProgram(self.cfg, cell, self.hand, *self.log_scene)
             lkey = ("logs",) + tuple((k, v) for k, v in key if k in source.LOG_FACTORS)
             if lkey not in self._progs:
                 self._progs[lkey] = self._sharded(prog.logs)
