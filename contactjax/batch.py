@@ -15,14 +15,15 @@ surface) is vmapped.  The orchestration (starts, finishing, gradients) lives in
 
 from __future__ import annotations
 
+import os
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
-from . import closed, lm
+from . import closed, fused, lm
 
-__all__ = ["SoAData", "soa", "linearize", "minimize", "closed_outputs", "identify_batch"]
+__all__ = ["SoAData", "soa", "linearize", "minimize", "kernel_for", "closed_outputs", "identify_batch"]
 
 
 class SoAData(NamedTuple):
@@ -93,6 +94,26 @@ def retract(tips):
     )
 
 
+#: the loop's implementation: "auto" (the fused Pallas kernel of :mod:`contactjax.fused` on a GPU
+#: where it covers the tips, else XLA), "xla", "pallas" (the kernel on any backend that lowers it)
+#: or "interpret" (the kernel in Pallas' interpreter: the CPU tests).  The environment variable
+#: CONTACTJAX_KERNEL overrides it; read when a program is traced.
+KERNEL = "auto"
+_KERNELS = ("auto", "xla", "pallas", "interpret")
+
+
+def kernel_for(tips) -> str:
+    """ "xla", "pallas" or "interpret": the loop implementation :func:`minimize` uses for ``tips``."""
+    mode = os.environ.get("CONTACTJAX_KERNEL") or KERNEL
+    if mode not in _KERNELS:
+        raise ValueError(f"CONTACTJAX_KERNEL / batch.KERNEL: expected one of {_KERNELS}, got {mode!r}")
+    if mode == "xla" or not fused.supported(tips):
+        return "xla"
+    if mode == "auto":
+        return "pallas" if jax.default_backend() == "gpu" else "xla"
+    return mode
+
+
 #: blocks of at least this many grasps compact their slow members (:func:`minimize`)
 COMPACT_MIN = 1024
 #: loop steps the whole block runs before its unfinished members are compacted (the start's
@@ -118,7 +139,13 @@ def minimize(cfg: lm.LMConfig, tips, data: SoAData, floor, anchors, rcond_tol, c
     B = data.ell.shape[-1]
     floor = jnp.broadcast_to(jnp.asarray(floor, dtype), (B,))
 
+    kernel = kernel_for(tips)
+
     def run(d, fl, x0, state=None, steps=None):
+        if kernel != "xla":
+            return fused.minimize(
+                cfg, tips, d, fl, x0, rcond_tol, state=state, steps=steps, interpret=kernel == "interpret"
+            )
         return lm.minimize(
             cfg,
             linearize(tips, d, rcond_tol),

@@ -1,0 +1,382 @@
+"""The batch Levenberg-Marquardt loop as one fused Pallas kernel (GPU; interpret mode on the CPU).
+
+Why.  On a GPU the XLA program of :func:`contactjax.batch.minimize` materializes on the order of
+a hundred (m, B) intermediates per iteration, each one a kernel launch and a round trip through
+HBM, so the solver runs far below both the memory and the arithmetic floor of the card.  Here one
+kernel instance owns ``block`` grasps (one per GPU thread) and runs the *whole* loop -- the
+analytic linearization (:func:`contactjax.closed.system`), the damped 2n x 2n solve, the step,
+the accept/reject test -- in registers; HBM sees the measurements (re-read from cache every
+iteration) and the final state.  A block stops when its own members are done, so a slow grasp
+holds back ``block`` grasps, not the batch (and :func:`contactjax.batch.minimize` still compacts
+the stragglers between two launches).
+
+Layout.  Triton, which lowers this kernel on the GPU, cannot slice a register tensor and wants
+power-of-two shapes, so every scalar of the math is its own ``(M, block)`` tile (samples x
+grasps) or ``(block,)`` vector, every vector a tuple of them (the component-wise form that
+:mod:`contactjax.closed` is written in already), and the samples are padded to ``M``, a power of
+two, with all-zero measurements: a zero pose and twist contributes exactly zero to the cost, the
+gradient and the Gauss-Newton matrix, and its (singular) 3 x 3 system is masked out of the
+DEGENERATE test.
+
+Scope.  Sphere fingertips (the chart and its tangent columns in closed form below); any other
+geometry uses the XLA path.  The result is the :class:`contactjax.lm.LMState` of
+:func:`contactjax.lm.minimize` for the same problem (same iterations and statuses; numbers equal
+to rounding), so everything downstream of the loop is shared.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from . import closed, lm
+from .geometry import Sphere
+from .linalg import back_substitution, cholesky, forward_substitution
+
+__all__ = ["supported", "minimize", "BLOCK"]
+
+#: grasps per kernel instance (one per GPU thread of 4 warps)
+BLOCK = 128
+
+
+def supported(tips) -> bool:
+    """The fused kernel covers these fingertips (all spheres)."""
+    return all(type(t) is Sphere for t in tips)
+
+
+def _pow2(k: int) -> int:
+    return 1 << max(0, int(k) - 1).bit_length()
+
+
+# --- the sphere's chart, component-wise (matches Sphere.chart / spatial.tangent_basis) ---------
+def _normalize(u):
+    """(u / |u|, |u|) for a component-wise 3-vector; 0 where u = 0 (spatial.safe_normalize)."""
+    sq = u[0] * u[0] + u[1] * u[1] + u[2] * u[2]
+    pos = sq > 0
+    n = jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+    inv = 1.0 / jnp.where(n > 0, n, 1.0)
+    return (u[0] * inv, u[1] * inv, u[2] * inv), n
+
+
+def _tangent_basis(n):
+    """Duff et al.'s branch-free orthonormal (t1, t2), t1 x t2 = n (spatial.tangent_basis)."""
+    sign = jnp.where(n[2] >= 0, 1.0, -1.0).astype(n[2].dtype)
+    a = -1.0 / (sign + n[2])
+    b = n[0] * n[1] * a
+    return (1.0 + sign * n[0] * n[0] * a, sign * b, -sign * n[0]), (b, sign + n[1] * n[1] * a, -n[1])
+
+
+def _sphere_frame(c, r, anchor):
+    """Tangent pair of the chart about ``anchor`` (Sphere.normal_at, then tangent_basis)."""
+    n, _ = _normalize(tuple(anchor[k] - c[k] for k in range(3)))
+    return _tangent_basis(n)
+
+
+def _sphere_lin(c, r, anchor):
+    """Chart point s = chart(anchor, 0) and its tangent columns T_k = d chart / d delta_k at 0:
+    project(x) = c + r u / |u|, u = x - c, so T_k = r (t_k / |u| - u (u . t_k) / |u|^3)."""
+    t1, t2 = _sphere_frame(c, r, anchor)
+    u = tuple(anchor[k] - c[k] for k in range(3))
+    nu, L = _normalize(u)
+    s = tuple(c[k] + r * nu[k] for k in range(3))
+    il = 1.0 / jnp.where(L > 0, L, 1.0)
+    cols = []
+    for t in (t1, t2):
+        ut = (u[0] * t[0] + u[1] * t[1] + u[2] * t[2]) * il * il * il
+        cols.append(tuple(r * (t[k] * il - u[k] * ut) for k in range(3)))
+    return s, cols
+
+
+def _sphere_retract(c, r, anchor, d1, d2):
+    """chart(anchor, (d1, d2)) = project(anchor + d1 t1 + d2 t2) (Sphere.recenter)."""
+    t1, t2 = _sphere_frame(c, r, anchor)
+    x = tuple(anchor[k] + d1 * t1[k] + d2 * t2[k] - c[k] for k in range(3))
+    nx, _ = _normalize(x)
+    return tuple(c[k] + r * nx[k] for k in range(3))
+
+
+# --- the loop, on tuples of (block,) vectors -----------------------------------------------------
+def _damped_step(cfg: lm.LMConfig, g, A, lam, scale):
+    """lm.damped_step (Marquardt scaling, unrolled Cholesky, step bound) on nested lists."""
+    k = len(g)
+    D = [A[j][j] for j in range(k)]
+    dmax = D[0]
+    for j in range(1, k):
+        dmax = jnp.maximum(dmax, D[j])
+    tiny = jnp.finfo(g[0].dtype).tiny
+    Dm = [jnp.maximum(D[j], dmax * cfg.diag_floor + tiny) for j in range(k)]
+    M = [[A[i][j] + lam * Dm[i] if i == j else A[i][j] for j in range(k)] for i in range(k)]
+    big = M[0][0]
+    for j in range(1, k):
+        big = jnp.maximum(big, M[j][j])
+    big = jnp.where(big > 0, big, 1.0)
+    L, _ = cholesky(M, jnp.finfo(g[0].dtype).eps * big)
+    delta = back_substitution(L, forward_substitution(L, [-x for x in g]))
+    shrink = None
+    for j in range(k):
+        q = jnp.abs(delta[j]) / (cfg.max_step * scale[j])
+        shrink = q if shrink is None else jnp.maximum(shrink, q)
+    shrink = jnp.maximum(1.0, shrink)
+    delta = [x / shrink for x in delta]
+    size = None
+    for j in range(k):
+        q = jnp.abs(delta[j]) / scale[j]
+        size = q if size is None else jnp.maximum(size, q)
+    return delta, size
+
+
+def _kernel(cfg: lm.LMConfig, n: int, m: int, length: int, rcond_tol: float):
+    k2 = 2 * n
+
+    def kernel(
+        R_ref,
+        d_ref,
+        V_ref,
+        ell_ref,
+        floor_ref,
+        sph_ref,
+        x_ref,
+        lc_ref,
+        g_ref,
+        A_ref,
+        df_ref,
+        lam_ref,
+        done_ref,
+        it_ref,
+        acc_ref,
+        st_ref,
+        cost_ref,
+        ox_ref,
+        olc_ref,
+        og_ref,
+        oA_ref,
+        odf_ref,
+        olam_ref,
+        odone_ref,
+        oit_ref,
+        oacc_ref,
+        ost_ref,
+        ocost_ref,
+    ):
+        ell = ell_ref[...]
+        floor = floor_ref[...]
+        dtype = ell.dtype
+        eps = jnp.finfo(dtype).eps
+        c = [tuple(sph_ref[i, j] for j in range(3)) for i in range(n)]
+        r = [sph_ref[i, 3] for i in range(n)]
+        scale = [r[j // 2] for j in range(k2)]
+        M = R_ref.shape[-2]
+        valid = jax.lax.broadcasted_iota(jnp.int32, (M, ell.shape[0]), 0) < m
+
+        def linearize(x):
+            p, G, V = [], [], []
+            for i in range(n):
+                s, T = _sphere_lin(c[i], r[i], x[i])
+                Ri = [[R_ref[i, a, b] for b in range(3)] for a in range(3)]
+                di = [d_ref[i, a] for a in range(3)]
+                p.append(tuple(Ri[a][0] * s[0] + Ri[a][1] * s[1] + Ri[a][2] * s[2] + di[a] for a in range(3)))
+                G.append(tuple(tuple(Ri[a][0] * t[0] + Ri[a][1] * t[1] + Ri[a][2] * t[2] for a in range(3)) for t in T))
+                V.append((tuple(V_ref[i, a] for a in range(3)), tuple(V_ref[i, 3 + a] for a in range(3))))
+            cost, g, A, deficient, _, _ = closed.system(p, G, V, ell, rcond_tol, valid=valid)
+            cost = jnp.where(jnp.isfinite(cost), cost, jnp.inf)
+            return cost, tuple(g), tuple(tuple(row) for row in A), deficient
+
+        def where(cnd, a, b):
+            return jax.tree_util.tree_map(lambda u, v: jnp.where(cnd, u, v), a, b)
+
+        def step(s):
+            x, lin, lam, done, iters, accepted, size_old, _ = s
+            first = iters < 0
+            delta, size = _damped_step(cfg, lin[1], lin[2], lam, scale)
+            trial = tuple(_sphere_retract(c[i], r[i], x[i], delta[2 * i], delta[2 * i + 1]) for i in range(n))
+            trial = where(first, x, trial)
+            new = linearize(trial)
+            c_new = new[0]
+            accept, done_new, lam = lm.decision(cfg, first, done, lin[0], c_new, lam, size, floor, eps)
+            x = where(accept, trial, x)
+            lin = where(accept, new, lin)
+            iters_new = iters + jnp.where(done, 0, 1).astype(jnp.int32)
+            cost = jnp.where(accept, c_new, lin[0])
+            return (
+                x,
+                lin,
+                lam,
+                done_new,
+                iters_new,
+                jnp.where(done, accepted, accept),
+                jnp.where(done, size_old, size),
+                cost,
+            )
+
+        s0 = (
+            tuple(tuple(x_ref[i, j] for j in range(3)) for i in range(n)),
+            (
+                lc_ref[...],
+                tuple(g_ref[j] for j in range(k2)),
+                tuple(tuple(A_ref[i, j] for j in range(k2)) for i in range(k2)),
+                df_ref[...] != 0,
+            ),
+            lam_ref[...],
+            done_ref[...] != 0,
+            it_ref[...],
+            acc_ref[...] != 0,
+            st_ref[...],
+            cost_ref[...],
+        )
+
+        def cond(carry):
+            # jnp.all lowers to a reduction Triton lacks; a sum of the unfinished members does not
+            return (carry[0] < length) & (jnp.sum(jnp.where(carry[1][3], 0, 1)) > 0)
+
+        _, s = jax.lax.while_loop(cond, lambda cr: (cr[0] + 1, step(cr[1])), (jnp.int32(0), s0))
+        x, lin, lam, done, iters, accepted, size, cost = s
+        for i in range(n):
+            for j in range(3):
+                ox_ref[i, j] = x[i][j]
+        olc_ref[...] = lin[0]
+        for j in range(k2):
+            og_ref[j] = lin[1][j]
+            for jj in range(k2):
+                oA_ref[j, jj] = lin[2][j][jj]
+        odf_ref[...] = lin[3].astype(jnp.int32)
+        olam_ref[...] = lam
+        odone_ref[...] = done.astype(jnp.int32)
+        oit_ref[...] = iters
+        oacc_ref[...] = accepted.astype(jnp.int32)
+        ost_ref[...] = size
+        ocost_ref[...] = cost
+
+    return kernel
+
+
+def initial_state(tips, anchors, batch_shape, lam0, dtype) -> lm.LMState:
+    """lm.minimize's start state (iters = -1: the first loop step only linearizes)."""
+    k = 2 * len(tips)
+    B = batch_shape[0]
+    no = jnp.zeros((B,), bool)
+    inf = jnp.full((B,), jnp.inf, dtype)
+    eye = jnp.broadcast_to(jnp.eye(k, dtype=dtype)[:, :, None], (k, k, B))
+    lin0 = lm.Linearization(inf, jnp.zeros((k, B), dtype), eye, no)
+    return lm.LMState(
+        anchors, lin0, jnp.full((B,), lam0, dtype), no, jnp.full((B,), -1, jnp.int32), no, jnp.zeros((B,), dtype), inf
+    )
+
+
+def minimize(
+    cfg: lm.LMConfig,
+    tips,
+    data,
+    floor,
+    anchors,
+    rcond_tol,
+    *,
+    state: lm.LMState | None = None,
+    steps: int | None = None,
+    block: int | None = None,
+    interpret: bool = False,
+) -> lm.LMState:
+    """:func:`contactjax.lm.minimize` of the closed-form system (``loop="while"``) for sphere
+    tips, as one Pallas kernel per ``block`` grasps.
+
+    Args:
+      cfg: :class:`contactjax.lm.LMConfig` (static).  tips: n :class:`Sphere` (traced sizes).
+      data: :class:`contactjax.batch.SoAData`, batch last (R (n, 3, 3, m, B), ...).
+      floor: (B,) cost of rounding noise.  anchors: n (3, B) chart anchors, batch last.
+      rcond_tol: rank threshold of the 3 x 3 system for w.
+      state, steps: continue from ``state`` for ``steps`` loop steps (default: a fresh start and the
+        whole budget, max_iter + 1 steps including the start's linearization).
+      block: grasps per kernel instance (a power of two, default :data:`BLOCK`).
+      interpret: run the kernel in Pallas' interpreter (any backend; the CPU tests).
+    Returns:
+      the final :class:`contactjax.lm.LMState`, batch last.
+    """
+    from jax.experimental import pallas as pl
+
+    if not supported(tips):
+        raise ValueError("tips: the fused kernel covers sphere fingertips only")
+    n = len(tips)
+    k2 = 2 * n
+    dtype = data.d.dtype
+    B = data.ell.shape[-1]
+    m = data.d.shape[-2]
+    blk = int(block or BLOCK)
+    if blk & (blk - 1):
+        raise ValueError(f"block: expected a power of two, got {blk}")
+    blk = min(blk, _pow2(B))
+    Bp = -(-B // blk) * blk
+    Mp = _pow2(m)
+    if state is None:
+        state = initial_state(tips, anchors, (B,), cfg.lam0, dtype)
+    length = cfg.max_iter + 1 if steps is None else int(steps)
+
+    def pad_b(x):  # the last grasp repeated: padded columns are a valid problem, discarded after
+        return jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, Bp - B)], mode="edge") if Bp > B else x
+
+    def pad_m(x):  # all-zero samples (module docstring)
+        return jnp.pad(x, [(0, 0)] * (x.ndim - 2) + [(0, Mp - m), (0, 0)]) if Mp > m else x
+
+    sph = jnp.stack([jnp.concatenate([jnp.reshape(t.center, (3,)), jnp.reshape(t.radius, (1,))]) for t in tips])
+    sph = jnp.broadcast_to(sph.astype(dtype)[:, :, None], (n, 4, B))
+    i32 = jnp.int32
+    ins = [
+        pad_b(pad_m(data.R.astype(dtype))),
+        pad_b(pad_m(data.d)),
+        pad_b(pad_m(data.V.astype(dtype))),
+        pad_b(jnp.broadcast_to(data.ell.astype(dtype), (B,))),
+        pad_b(jnp.broadcast_to(jnp.asarray(floor, dtype), (B,))),
+        pad_b(sph),
+        pad_b(jnp.stack([jnp.asarray(a, dtype) for a in state.x])),
+        pad_b(state.lin.cost.astype(dtype)),
+        pad_b(state.lin.g.astype(dtype)),
+        pad_b(state.lin.A.astype(dtype)),
+        pad_b(state.lin.aux.astype(i32)),
+        pad_b(state.lam.astype(dtype)),
+        pad_b(state.done.astype(i32)),
+        pad_b(state.iters.astype(i32)),
+        pad_b(state.accepted.astype(i32)),
+        pad_b(state.step.astype(dtype)),
+        pad_b(state.cost.astype(dtype)),
+    ]
+    outs = [
+        ((n, 3), dtype),
+        ((), dtype),
+        ((k2,), dtype),
+        ((k2, k2), dtype),
+        ((), i32),
+        ((), dtype),
+        ((), i32),
+        ((), i32),
+        ((), i32),
+        ((), dtype),
+        ((), dtype),
+    ]
+
+    def spec(lead):
+        nd = len(lead)
+        return pl.BlockSpec(tuple(lead) + (blk,), lambda b, nd=nd: (0,) * nd + (b,))
+
+    kw = {}
+    if not interpret:
+        from jax.experimental.pallas import triton as pltriton
+
+        kw["compiler_params"] = pltriton.CompilerParams(num_warps=max(1, blk // 32), num_stages=1)
+    res = pl.pallas_call(
+        _kernel(cfg, n, m, length, float(rcond_tol)),
+        out_shape=[jax.ShapeDtypeStruct(lead + (Bp,), dt) for lead, dt in outs],
+        grid=(Bp // blk,),
+        in_specs=[spec(x.shape[:-1]) for x in ins],
+        out_specs=[spec(lead) for lead, _ in outs],
+        interpret=interpret,
+        **kw,
+    )(*ins)
+    x, lc, g, A, df, lam, done, it, acc, st, cost = (y[..., :B] for y in res)
+    return lm.LMState(
+        tuple(x[i] for i in range(n)),
+        lm.Linearization(lc, g, A, df != 0),
+        lam,
+        done != 0,
+        it,
+        acc != 0,
+        st,
+        cost,
+    )
