@@ -13,7 +13,8 @@ The roofline lines: ``read floor`` is the rate of a program that only reads the 
 once (R, d, V: the bytes every grasp must bring in); ``flop floor`` is the card's peak
 arithmetic rate divided by the loop's flops per grasp (XLA's cost analysis of one linearization
 times the mean loop steps; peaks of the H100/H200 SXM: 67 TFLOP/s float32, 34 float64,
-non-tensor-core).  The binding floor is the lower one.
+non-tensor-core; elsewhere the measured rate of a 1024 x 1024 matrix product stands in).  The
+binding floor is the lower one.
 
     python benchmarks/bench_fused.py [--batches 65536,1048576] [--dtypes float32,float64]
         [--kernels xla,pallas] [--block 128] [--no-pin] [--markdown benchmarks/RESULTS.md]
@@ -52,6 +53,7 @@ def main(argv=None):
     ap.add_argument("--kernels", default="xla,pallas", help="xla, pallas, interpret")
     ap.add_argument("--block", type=int, default=None, help="grasps per kernel instance (fused.BLOCK)")
     ap.add_argument("--max-iter", type=int, default=10)
+    ap.add_argument("--no-identify", action="store_true", help="time the loop only (one compile per kernel)")
     a = ap.parse_args(argv)
     jax, dev = start(a, "bench_fused")
     import jax.numpy as jnp
@@ -67,6 +69,13 @@ def main(argv=None):
     g, tile = synth_batch(n, m, max(batches))
     kind = dev.device_kind
     peaks = next((v for k, v in PEAKS.items() if k in kind), None)
+    if peaks is None:  # no data sheet (the CPU): the rate of a large matrix product stands in
+        peaks = {}
+        for dtype in a.dtypes.split(","):
+            x = jnp.ones((1024, 1024), dtype)
+            t = best_time(jax.jit(lambda u: u @ u), x)
+            peaks[dtype] = 2 * 1024**3 / t
+            print(f"# {dtype} peak stand-in (1024^2 matrix product): {peaks[dtype] / 1e9:.1f} GFLOP/s")
     rows = []
     print(
         f"{'dtype':<8}{'batch':>9} {'kernel':<10}{'loop /s':>14}{'identify /s':>14}{'x xla':>7}{'loop steps':>11}"
@@ -113,10 +122,13 @@ def main(argv=None):
                 st = jax.block_until_ready(loop(data, floor, anc))
                 tc = time.perf_counter() - t0
                 t_loop = best_time(loop, data, floor, anc)
-                ident = lambda p, v, u: cj.identify_batch(tips, p, v, u, max_iter=a.max_iter)  # noqa: E731
-                sol = jax.block_until_ready(ident(P, V, U))
-                t_id = best_time(ident, P, V, U)
-                pts, stat = np.asarray(sol.point_local, float), np.asarray(sol.status)
+                if a.no_identify:  # the loop's own points and statuses stand in for the Solution's
+                    pts, stat, t_id = np.stack([np.asarray(x, float) for x in st.x]), np.asarray(st.done), np.nan
+                else:
+                    ident = lambda p, v, u: cj.identify_batch(tips, p, v, u, max_iter=a.max_iter)  # noqa: E731
+                    sol = jax.block_until_ready(ident(P, V, U))
+                    t_id = best_time(ident, P, V, U)
+                    pts, stat = np.asarray(sol.point_local, float), np.asarray(sol.status)
                 if ref is None:
                     ref = (pts, stat, B / t_loop)
                 steps = float(np.mean(np.asarray(st.iters))) + 1.0

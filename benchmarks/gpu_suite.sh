@@ -17,7 +17,7 @@ export PYTHONUNBUFFERED=1
 nvidia-smi -L
 python3 -c 'import jax, mujoco, mujoco.mjx; print("jax", jax.__version__, jax.devices(), "mujoco", mujoco.__version__)'
 # STEPS="tail physics" runs only the named steps (one device call is limited to 10 minutes)
-STEPS=${STEPS:-"identify peers observer study tail physics"}
+STEPS=${STEPS:-"fused fused64 identify peers observer study tail physics"}
 if [ "${SCALING:-0}" = 1 ]; then STEPS="$STEPS scaling"; fi
 step() {  # step NAME CMD...: run, keep its log, report its exit status and wall time
   local name=$1; shift
@@ -28,6 +28,15 @@ step() {  # step NAME CMD...: run, keep its log, report its exit status and wall
   tail -n 25 "$OUT/$name.log"
 }
 # each step has its own time limit, so that one stuck step still leaves the others' numbers
+# issue 22: the fused Pallas kernel against the XLA loop, with the roofline (same run): float32,
+# then float64, at 10^6 grasps (each ~240 s on an H200: the kernel compiles for ~90 s, twice);
+# then the kernel's block size
+step fused timeout ${FUSED_S:-280} python3 benchmarks/bench_fused.py --no-pin --batches 1048576 \
+  --dtypes float32 --json "$OUT/gpu_fused.json" --markdown "$OUT/gpu.md"
+step fused64 timeout ${FUSED_S:-280} python3 benchmarks/bench_fused.py --no-pin --batches 1048576 \
+  --dtypes float64 --json "$OUT/gpu_fused64.json" --markdown "$OUT/gpu.md"
+step fused_block timeout 400 bash -c 'for b in 32 64 256; do python3 benchmarks/bench_fused.py --no-pin \
+  --batches 1048576 --dtypes float32 --kernels pallas --no-identify --block $b | grep -v "^#"; done'
 step identify timeout 200 python3 benchmarks/bench_identify.py --no-pin --methods batch,closed \
   --batches 65536,1048576 --max-batch 1048576 --dtypes float32 --json "$OUT/gpu_identify.json" --markdown "$OUT/gpu.md"
 step peers timeout 200 python3 benchmarks/bench_peers.py --no-pin --batches 65536 \
@@ -39,7 +48,7 @@ cp /tmp/study_gpu/results.csv "$OUT/gpu_study.csv" 2>/dev/null
 # issue 22: the slowest grasp of a block, with and without compaction (same batch, same call)
 step tail timeout 200 python3 benchmarks/bench_tail.py --no-pin --batch 262144 --noise 0.02 --dtype float32
 # issue 21: a physics study cell of 1024 MJX rollouts (5 s logs) on the GPU, one chunk
-step physics timeout 400 python3 -m contactjax.cli study benchmarks/study_physics_gpu.toml --no-pin \
+step physics timeout ${PHYSICS_S:-400} python3 -m contactjax.cli study benchmarks/study_physics_gpu.toml --no-pin \
   --out /tmp/study_physics_gpu
 cp /tmp/study_physics_gpu/results.csv "$OUT/gpu_study_physics.csv" 2>/dev/null
 # issue 18: the smoother vmapped over logs (not in the default steps: STEPS="... smooth")

@@ -115,7 +115,7 @@ def kernel_for(tips) -> str:
 
 
 #: blocks of at least this many grasps compact their slow members (:func:`minimize`)
-COMPACT_MIN = 1024
+COMPACT_MIN = 512
 #: loop steps the whole block runs before its unfinished members are compacted (the start's
 #: linearization and 5 iterations: most grasps converge in 3-5; benchmarks/bench_tail.py)
 COMPACT_AFTER = 6

@@ -138,7 +138,7 @@ def residuals(p, V, ell, rcond_tol, w=None):
     return e, w, deficient
 
 
-def system(p, G, V, ell, rcond_tol, axis=0, valid=None):
+def system(p, G, V, ell, rcond_tol, axis=0):
     """Cost, half gradient and Gauss-Newton matrix of the closed form, summed over samples.
 
     Args:
@@ -146,8 +146,6 @@ def system(p, G, V, ell, rcond_tol, axis=0, valid=None):
       G: n pairs of component-wise 3-vectors: the world tangent columns R_i T_i of each finger's
         chart (entries of shape S).
       axis: the samples' axis of S (summed over).
-      valid: optional (S) bool: samples that count in the DEGENERATE test (padding samples of
-        all-zero data, :mod:`contactjax.fused`, add nothing else but are singular).
     Returns:
       cost (L of eq. 9); g: 2n arrays, J^T e (half the gradient); A: 2n x 2n nested list, the
       Gauss-Newton matrix (Kaufman's variable-projection form); deficient (any sample deficient);
@@ -224,8 +222,6 @@ def system(p, G, V, ell, rcond_tol, axis=0, valid=None):
             A[j][jj] = A[jj][j] = jnp.sum(v, axis=axis)
     cost = jnp.sum(cost, axis=axis)
     g = [jnp.sum(x, axis=axis) for x in g]
-    if valid is not None:
-        deficient = deficient & valid
     # a max over 0/1 instead of jnp.any: the same, and it lowers in Triton (contactjax.fused)
     deficient = jnp.max(jnp.where(deficient, 1, 0), axis=axis) > 0
     return cost, g, A, deficient, w, p[0]

@@ -11,12 +11,11 @@ holds back ``block`` grasps, not the batch (and :func:`contactjax.batch.minimize
 the stragglers between two launches).
 
 Layout.  Triton, which lowers this kernel on the GPU, cannot slice a register tensor and wants
-power-of-two shapes, so every scalar of the math is its own ``(M, block)`` tile (samples x
-grasps) or ``(block,)`` vector, every vector a tuple of them (the component-wise form that
-:mod:`contactjax.closed` is written in already), and the samples are padded to ``M``, a power of
-two, with all-zero measurements: a zero pose and twist contributes exactly zero to the cost, the
-gradient and the Gauss-Newton matrix, and its (singular) 3 x 3 system is masked out of the
-DEGENERATE test.
+power-of-two shapes, so every scalar of the math is its own ``(1, block)`` tile (one sample of
+``block`` grasps) or ``(block,)`` vector, every vector a tuple of them (the component-wise form
+that :mod:`contactjax.closed` is written in already).  The linearization visits the samples one
+after another and sums their Gauss-Newton terms (the lower triangle of the 2n x 2n matrix), so a
+thread holds one sample's working set, not m of them, and any m works without padding.
 
 Scope.  Sphere fingertips (the chart and its tangent columns in closed form below); any other
 geometry uses the XLA path.  The result is the :class:`contactjax.lm.LMState` of
@@ -126,6 +125,8 @@ def _damped_step(cfg: lm.LMConfig, g, A, lam, scale):
 
 
 def _kernel(cfg: lm.LMConfig, n: int, m: int, length: int, rcond_tol: float):
+    from jax.experimental import pallas as pl
+
     k2 = 2 * n
 
     def kernel(
@@ -165,19 +166,46 @@ def _kernel(cfg: lm.LMConfig, n: int, m: int, length: int, rcond_tol: float):
         c = [tuple(sph_ref[i, j] for j in range(3)) for i in range(n)]
         r = [sph_ref[i, 3] for i in range(n)]
         scale = [r[j // 2] for j in range(k2)]
-        M = R_ref.shape[-2]
-        valid = jax.lax.broadcasted_iota(jnp.int32, (M, ell.shape[0]), 0) < m
 
         def linearize(x):
-            p, G, V = [], [], []
-            for i in range(n):
-                s, T = _sphere_lin(c[i], r[i], x[i])
-                Ri = [[R_ref[i, a, b] for b in range(3)] for a in range(3)]
-                di = [d_ref[i, a] for a in range(3)]
-                p.append(tuple(Ri[a][0] * s[0] + Ri[a][1] * s[1] + Ri[a][2] * s[2] + di[a] for a in range(3)))
-                G.append(tuple(tuple(Ri[a][0] * t[0] + Ri[a][1] * t[1] + Ri[a][2] * t[2] for a in range(3)) for t in T))
-                V.append((tuple(V_ref[i, a] for a in range(3)), tuple(V_ref[i, 3 + a] for a in range(3))))
-            cost, g, A, deficient, _, _ = closed.system(p, G, V, ell, rcond_tol, valid=valid)
+            # the chart once per point; the samples one after another (fori_loop), each a
+            # (1, block) tile: a GPU thread keeps one sample's working set in registers and sums
+            charts = [_sphere_lin(c[i], r[i], x[i]) for i in range(n)]
+            el = ell[None, :]
+
+            def sample(k, acc):
+                p, G, V = [], [], []
+                for i in range(n):
+                    s, T = charts[i]
+                    Ri = [[R_ref[i, a, b, pl.ds(k, 1)] for b in range(3)] for a in range(3)]
+                    di = [d_ref[i, a, pl.ds(k, 1)] for a in range(3)]
+                    p.append(tuple(Ri[a][0] * s[0] + Ri[a][1] * s[1] + Ri[a][2] * s[2] + di[a] for a in range(3)))
+                    G.append(
+                        tuple(tuple(Ri[a][0] * t[0] + Ri[a][1] * t[1] + Ri[a][2] * t[2] for a in range(3)) for t in T)
+                    )
+                    V.append(
+                        (
+                            tuple(V_ref[i, a, pl.ds(k, 1)] for a in range(3)),
+                            tuple(V_ref[i, 3 + a, pl.ds(k, 1)] for a in range(3)),
+                        )
+                    )
+                cost, g, A, deficient, _, _ = closed.system(p, G, V, el, rcond_tol)
+                low = tuple(A[j][jj] for j in range(k2) for jj in range(j + 1))
+                return (
+                    acc[0] + cost,
+                    tuple(u + v for u, v in zip(acc[1], g)),
+                    tuple(u + v for u, v in zip(acc[2], low)),
+                    acc[3] | deficient,
+                )
+
+            z = jnp.zeros_like(ell)
+            acc0 = (z, (z,) * k2, (z,) * (k2 * (k2 + 1) // 2), jnp.zeros(ell.shape, bool))
+            cost, g, low, deficient = jax.lax.fori_loop(0, m, sample, acc0)
+            A = [[None] * k2 for _ in range(k2)]
+            it = iter(low)
+            for j in range(k2):
+                for jj in range(j + 1):
+                    A[j][jj] = A[jj][j] = next(it)
             cost = jnp.where(jnp.isfinite(cost), cost, jnp.inf)
             return cost, tuple(g), tuple(tuple(row) for row in A), deficient
 
@@ -304,7 +332,6 @@ def minimize(
         raise ValueError(f"block: expected a power of two, got {blk}")
     blk = min(blk, _pow2(B))
     Bp = -(-B // blk) * blk
-    Mp = _pow2(m)
     if state is None:
         state = initial_state(tips, anchors, (B,), cfg.lam0, dtype)
     length = cfg.max_iter + 1 if steps is None else int(steps)
@@ -312,16 +339,13 @@ def minimize(
     def pad_b(x):  # the last grasp repeated: padded columns are a valid problem, discarded after
         return jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, Bp - B)], mode="edge") if Bp > B else x
 
-    def pad_m(x):  # all-zero samples (module docstring)
-        return jnp.pad(x, [(0, 0)] * (x.ndim - 2) + [(0, Mp - m), (0, 0)]) if Mp > m else x
-
     sph = jnp.stack([jnp.concatenate([jnp.reshape(t.center, (3,)), jnp.reshape(t.radius, (1,))]) for t in tips])
     sph = jnp.broadcast_to(sph.astype(dtype)[:, :, None], (n, 4, B))
     i32 = jnp.int32
     ins = [
-        pad_b(pad_m(data.R.astype(dtype))),
-        pad_b(pad_m(data.d)),
-        pad_b(pad_m(data.V.astype(dtype))),
+        pad_b(data.R.astype(dtype)),
+        pad_b(data.d),
+        pad_b(data.V.astype(dtype)),
         pad_b(jnp.broadcast_to(data.ell.astype(dtype), (B,))),
         pad_b(jnp.broadcast_to(jnp.asarray(floor, dtype), (B,))),
         pad_b(sph),

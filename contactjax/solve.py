@@ -521,7 +521,7 @@ def identify(
         and agree to rounding (an LM at a tolerance knife-edge may take another iteration).
         Ignored for one grasp.
       chunk: grasps per block for a batch (blocks run one after another); ``None``: one block;
-        default: on the CPU 4096 for the kernel (4096 // n_starts with init=None), 256 for vmap;
+        default: on the CPU 512 for the kernel (4096 // n_starts with init=None), 256 for vmap;
         one block on accelerators.
       keepout: optional, per tip a sequence of :class:`contactjax.keepout.Primitive` (tip frame)
         where no contact can lie, e.g. ``hand.keepout`` (the solid geoms on each tip's own link,
@@ -584,7 +584,8 @@ def identify(
         if jax.default_backend() != "cpu":
             chunk = None
         elif path == "soa":
-            chunk = 4096 if init is not None else max(1, 4096 // cfg.n_starts)
+            # 512: the fastest block on one core, compacted or not (benchmarks/RESULTS.md, "block size")
+            chunk = 512 if init is not None else max(1, 4096 // cfg.n_starts)
         else:
             chunk = 256
     elif chunk is not None and int(chunk) < 1:

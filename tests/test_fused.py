@@ -3,9 +3,9 @@
 Oracle: the XLA path of identify (contactjax.lm.minimize as XLA ops), field by field on the
 Solution, with the kernel run in Pallas' interpreter on the CPU (the GPU runs the same kernel
 lowered by Triton: benchmarks/bench_fused.py compares the two at 10^6 grasps there).  Batches
-that are not a multiple of the block and sample counts that are not a power of two exercise
-the padding; a non-finite grasp, the global search's start problems and a compacted run (the
-kernel continued from a state) the rest of the interface.  The Triton lowering itself is
+that are not a multiple of the block exercise the padding, sample counts that are not a power of
+two the sample loop; a non-finite grasp, the global search's start problems and a compacted run
+(the kernel continued from a state) the rest of the interface.  The Triton lowering itself is
 checked by exporting the kernel for CUDA (no GPU needed).
 """
 
@@ -56,7 +56,7 @@ def _assert_same_solution(a, b, tol, iterations=True):
 
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
 def test_kernel_matches_the_xla_loop_given_a_start(monkeypatch, dtype):
-    """200 grasps (two blocks of 128, the second padded), m = 10 (padded to 16), noisy data, one
+    """200 grasps (two blocks of 128, the second padded), m = 10, noisy data, one
     non-finite grasp: same statuses, the numbers to rounding, and in float64 the same iterations
     but for a few grasps at their rounding floor.  (In float32 the grasps converge to a noise
     floor where the accept and stall tests compare costs equal to rounding: up to a few steps
@@ -77,7 +77,7 @@ def test_kernel_matches_the_xla_loop_given_a_start(monkeypatch, dtype):
 
 def test_kernel_matches_the_xla_loop_in_the_global_search(monkeypatch):
     """No start: 24 grasps x 32 start problems, then the winner/runner-up pairs, all through the
-    kernel; m = 6 (padded to 8)."""
+    kernel; m = 6."""
     seed = int(np.random.default_rng().integers(1 << 30))
     tips, g = _grasps(24, 6, seed, 0.0)
     a, b = _both(monkeypatch, lambda: cj.identify(tips, g.poses, g.twists, chunk=None))
