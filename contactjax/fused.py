@@ -361,6 +361,9 @@ def minimize(
         pad_b(state.step.astype(dtype)),
         pad_b(state.cost.astype(dtype)),
     ]
+    # the loop's result has no derivative of its own: identify differentiates the solution by the
+    # implicit function theorem, so no tangent may reach pallas_call (it has no JVP of this kernel)
+    ins = [jax.lax.stop_gradient(x) for x in ins]
     outs = [
         ((n, 3), dtype),
         ((), dtype),
