@@ -89,13 +89,13 @@ def main(argv=None):
         for B in batches:
             P, V, U = (tile(x, B).astype(dt) for x in (g.poses, g.twists, g.true_u))
             U = U + 0.1
-            prep = jax.jit(
-                lambda p, v, u: (
-                    batch.soa(jax.vmap(lambda p1, v1: solve._prepare(tips, p1, v1, None)[3])(p, v)),
-                    jax.vmap(solve._floor)(jax.vmap(lambda p1, v1: solve._prepare(tips, p1, v1, None)[3])(p, v)),
-                    tuple(solve._vmap_last_u(t)(u[:, i]) for i, t in enumerate(tips)),
-                )
-            )
+
+            def prep(p, v, u):
+                meas = jax.vmap(lambda p1, v1: solve._prepare(tips, p1, v1, None)[3])(p, v)
+                anchors = tuple(solve._vmap_last_u(t)(u[:, i]) for i, t in enumerate(tips))
+                return batch.soa(meas), jax.vmap(solve._floor)(meas), anchors
+
+            prep = jax.jit(prep)
             data, floor, anc = jax.block_until_ready(prep(P, V, U))
             # roofline: the bytes of the loop's inputs, read once
             read = jax.jit(

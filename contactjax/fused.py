@@ -30,7 +30,7 @@ import jax.numpy as jnp
 
 from . import closed, lm
 from .geometry import Sphere
-from .linalg import back_substitution, cholesky, forward_substitution
+from .spatial import dot3, tangent_basis3
 
 __all__ = ["supported", "minimize", "BLOCK"]
 
@@ -50,78 +50,34 @@ def _pow2(k: int) -> int:
 # --- the sphere's chart, component-wise (matches Sphere.chart / spatial.tangent_basis) ---------
 def _normalize(u):
     """(u / |u|, |u|) for a component-wise 3-vector; 0 where u = 0 (spatial.safe_normalize)."""
-    sq = u[0] * u[0] + u[1] * u[1] + u[2] * u[2]
+    sq = dot3(u, u)
     pos = sq > 0
     n = jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
     inv = 1.0 / jnp.where(n > 0, n, 1.0)
     return (u[0] * inv, u[1] * inv, u[2] * inv), n
 
 
-def _tangent_basis(n):
-    """Duff et al.'s branch-free orthonormal (t1, t2), t1 x t2 = n (spatial.tangent_basis)."""
-    sign = jnp.where(n[2] >= 0, 1.0, -1.0).astype(n[2].dtype)
-    a = -1.0 / (sign + n[2])
-    b = n[0] * n[1] * a
-    return (1.0 + sign * n[0] * n[0] * a, sign * b, -sign * n[0]), (b, sign + n[1] * n[1] * a, -n[1])
-
-
-def _sphere_frame(c, r, anchor):
-    """Tangent pair of the chart about ``anchor`` (Sphere.normal_at, then tangent_basis)."""
-    n, _ = _normalize(tuple(anchor[k] - c[k] for k in range(3)))
-    return _tangent_basis(n)
-
-
 def _sphere_lin(c, r, anchor):
     """Chart point s = chart(anchor, 0) and its tangent columns T_k = d chart / d delta_k at 0:
     project(x) = c + r u / |u|, u = x - c, so T_k = r (t_k / |u| - u (u . t_k) / |u|^3)."""
-    t1, t2 = _sphere_frame(c, r, anchor)
     u = tuple(anchor[k] - c[k] for k in range(3))
     nu, L = _normalize(u)
+    t1, t2 = tangent_basis3(nu)  # the tangent pair at the normal nu (Sphere.normal_at)
     s = tuple(c[k] + r * nu[k] for k in range(3))
     il = 1.0 / jnp.where(L > 0, L, 1.0)
     cols = []
     for t in (t1, t2):
-        ut = (u[0] * t[0] + u[1] * t[1] + u[2] * t[2]) * il * il * il
+        ut = dot3(u, t) * il * il * il
         cols.append(tuple(r * (t[k] * il - u[k] * ut) for k in range(3)))
     return s, cols
 
 
 def _sphere_retract(c, r, anchor, d1, d2):
     """chart(anchor, (d1, d2)) = project(anchor + d1 t1 + d2 t2) (Sphere.recenter)."""
-    t1, t2 = _sphere_frame(c, r, anchor)
+    t1, t2 = tangent_basis3(_normalize(tuple(anchor[k] - c[k] for k in range(3)))[0])
     x = tuple(anchor[k] + d1 * t1[k] + d2 * t2[k] - c[k] for k in range(3))
     nx, _ = _normalize(x)
     return tuple(c[k] + r * nx[k] for k in range(3))
-
-
-# --- the loop, on tuples of (block,) vectors -----------------------------------------------------
-def _damped_step(cfg: lm.LMConfig, g, A, lam, scale):
-    """lm.damped_step (Marquardt scaling, unrolled Cholesky, step bound) on nested lists."""
-    k = len(g)
-    D = [A[j][j] for j in range(k)]
-    dmax = D[0]
-    for j in range(1, k):
-        dmax = jnp.maximum(dmax, D[j])
-    tiny = jnp.finfo(g[0].dtype).tiny
-    Dm = [jnp.maximum(D[j], dmax * cfg.diag_floor + tiny) for j in range(k)]
-    M = [[A[i][j] + lam * Dm[i] if i == j else A[i][j] for j in range(k)] for i in range(k)]
-    big = M[0][0]
-    for j in range(1, k):
-        big = jnp.maximum(big, M[j][j])
-    big = jnp.where(big > 0, big, 1.0)
-    L, _ = cholesky(M, jnp.finfo(g[0].dtype).eps * big)
-    delta = back_substitution(L, forward_substitution(L, [-x for x in g]))
-    shrink = None
-    for j in range(k):
-        q = jnp.abs(delta[j]) / (cfg.max_step * scale[j])
-        shrink = q if shrink is None else jnp.maximum(shrink, q)
-    shrink = jnp.maximum(1.0, shrink)
-    delta = [x / shrink for x in delta]
-    size = None
-    for j in range(k):
-        q = jnp.abs(delta[j]) / scale[j]
-        size = q if size is None else jnp.maximum(size, q)
-    return delta, size
 
 
 def _kernel(cfg: lm.LMConfig, n: int, m: int, length: int, rcond_tol: float):
@@ -215,7 +171,7 @@ def _kernel(cfg: lm.LMConfig, n: int, m: int, length: int, rcond_tol: float):
         def step(s):
             x, lin, lam, done, iters, accepted, size_old, _ = s
             first = iters < 0
-            delta, size = _damped_step(cfg, lin[1], lin[2], lam, scale)
+            delta, size = lm.damped_step_nested(cfg, lin[1], lin[2], lam, scale)
             trial = tuple(_sphere_retract(c[i], r[i], x[i], delta[2 * i], delta[2 * i + 1]) for i in range(n))
             trial = where(first, x, trial)
             new = linearize(trial)
@@ -277,19 +233,6 @@ def _kernel(cfg: lm.LMConfig, n: int, m: int, length: int, rcond_tol: float):
     return kernel
 
 
-def initial_state(tips, anchors, batch_shape, lam0, dtype) -> lm.LMState:
-    """lm.minimize's start state (iters = -1: the first loop step only linearizes)."""
-    k = 2 * len(tips)
-    B = batch_shape[0]
-    no = jnp.zeros((B,), bool)
-    inf = jnp.full((B,), jnp.inf, dtype)
-    eye = jnp.broadcast_to(jnp.eye(k, dtype=dtype)[:, :, None], (k, k, B))
-    lin0 = lm.Linearization(inf, jnp.zeros((k, B), dtype), eye, no)
-    return lm.LMState(
-        anchors, lin0, jnp.full((B,), lam0, dtype), no, jnp.full((B,), -1, jnp.int32), no, jnp.zeros((B,), dtype), inf
-    )
-
-
 def minimize(
     cfg: lm.LMConfig,
     tips,
@@ -333,7 +276,9 @@ def minimize(
     blk = min(blk, _pow2(B))
     Bp = -(-B // blk) * blk
     if state is None:
-        state = initial_state(tips, anchors, (B,), cfg.lam0, dtype)
+        S = jax.ShapeDtypeStruct
+        template = lm.Linearization(S((B,), dtype), S((k2, B), dtype), S((k2, k2, B), dtype), S((B,), bool))
+        state = lm.trial_start(anchors, template, jnp.full((B,), cfg.lam0, dtype))
     length = cfg.max_iter + 1 if steps is None else int(steps)
 
     def pad_b(x):  # the last grasp repeated: padded columns are a valid problem, discarded after

@@ -30,7 +30,17 @@ import jax.numpy as jnp
 
 from .linalg import back_substitution, cholesky, forward_substitution
 
-__all__ = ["LMConfig", "Linearization", "LMState", "decision", "damped_step", "marquardt_diagonal", "minimize"]
+__all__ = [
+    "LMConfig",
+    "Linearization",
+    "LMState",
+    "decision",
+    "damped_step",
+    "damped_step_nested",
+    "marquardt_diagonal",
+    "trial_start",
+    "minimize",
+]
 
 
 class LMConfig(NamedTuple):
@@ -117,17 +127,34 @@ def decision(cfg: LMConfig, first, done, cost, c_new, lam, step, floor, eps):
     return accept, done, jnp.where(first, lam, lam_next)
 
 
-def _unrolled_solve(M, b):
-    """(k, k, *batch) M, (k, *batch) b -> M^-1 b by the unrolled Cholesky (vectorizes across a
-    batch; pivots floored at eps times the largest diagonal entry)."""
-    k = b.shape[0]
-    rows = [[M[i, j] for j in range(k)] for i in range(k)]
-    big = rows[0][0]
+def damped_step_nested(cfg: LMConfig, g, A, lam, scale):
+    """:func:`damped_step` with the default solver on nested lists: g k entries, A k x k rows of
+    entries, scale k entries (arrays of one broadcastable shape each; no stacking, so it also
+    runs inside a Pallas kernel, :mod:`contactjax.fused`).  Marquardt's scaling, the unrolled
+    Cholesky (pivots floored at eps times the largest diagonal entry of the damped matrix), the
+    step bound.  Returns (delta, k entries; step)."""
+    k = len(g)
+    D = [A[j][j] for j in range(k)]
+    dmax = D[0]
     for j in range(1, k):
-        big = jnp.maximum(big, rows[j][j])
+        dmax = jnp.maximum(dmax, D[j])
+    Dm = [jnp.maximum(D[j], dmax * cfg.diag_floor + jnp.finfo(g[0].dtype).tiny) for j in range(k)]
+    M = [[A[i][j] + lam * Dm[i] if i == j else A[i][j] for j in range(k)] for i in range(k)]
+    big = M[0][0]
+    for j in range(1, k):
+        big = jnp.maximum(big, M[j][j])
     big = jnp.where(big > 0, big, 1.0)
-    L, _ = cholesky(rows, jnp.finfo(b.dtype).eps * big)
-    return jnp.stack(back_substitution(L, forward_substitution(L, [b[j] for j in range(k)])))
+    L, _ = cholesky(M, jnp.finfo(g[0].dtype).eps * big)
+    delta = back_substitution(L, forward_substitution(L, [-x for x in g]))
+    shrink = jnp.abs(delta[0]) / (cfg.max_step * scale[0])
+    for j in range(1, k):
+        shrink = jnp.maximum(shrink, jnp.abs(delta[j]) / (cfg.max_step * scale[j]))
+    shrink = jnp.maximum(1.0, shrink)
+    delta = [x / shrink for x in delta]
+    size = jnp.abs(delta[0]) / scale[0]
+    for j in range(1, k):
+        size = jnp.maximum(size, jnp.abs(delta[j]) / scale[j])
+    return delta, size
 
 
 def damped_step(cfg: LMConfig, lin: Linearization, lam, scale, solve=None, damped_solve=None):
@@ -139,17 +166,22 @@ def damped_step(cfg: LMConfig, lin: Linearization, lam, scale, solve=None, dampe
     of the xtol test).  solve: ``(M, b) -> x`` for M (k, k, *batch); default: unrolled Cholesky.
     damped_solve: ``(A, g, lam) -> delta`` for a structured A (any pytree, e.g. the block-tridiagonal
     system of :mod:`contactjax.smooth`); it applies the damping itself (``marquardt_diagonal``).
+    With neither, :func:`damped_step_nested` on the entries.
     """
     A, g = lin.A, lin.g
     k = g.shape[0]
     extra = (1,) * (g.ndim - 1)
+    sc = jnp.asarray(scale, g.dtype).reshape((k,) + extra)
+    if damped_solve is None and solve is None:
+        rows = [[A[i, j] for j in range(k)] for i in range(k)]
+        delta, size = damped_step_nested(cfg, [g[j] for j in range(k)], rows, lam, [sc[j] for j in range(k)])
+        return jnp.stack(delta), size
     if damped_solve is not None:
         delta = damped_solve(A, g, lam)
     else:
         D = jnp.stack([A[j, j] for j in range(k)])  # (k, *batch)
         M = A + jnp.eye(k, dtype=g.dtype).reshape((k, k) + extra) * (lam * marquardt_diagonal(cfg, D))[None]
-        delta = (solve or _unrolled_solve)(M, -g)
-    sc = jnp.asarray(scale, g.dtype).reshape((k,) + extra)
+        delta = solve(M, -g)
     delta = delta / jnp.maximum(1.0, jnp.max(jnp.abs(delta) / (cfg.max_step * sc), axis=0))
     return delta, jnp.max(jnp.abs(delta) / sc, axis=0)
 
@@ -157,6 +189,20 @@ def damped_step(cfg: LMConfig, lin: Linearization, lam, scale, solve=None, dampe
 def marquardt_diagonal(cfg: LMConfig, D, axis=0):
     """Marquardt's scaling D_j = max(A_jj, diag_floor * max_j A_jj + tiny) of the diagonal D."""
     return jnp.maximum(D, jnp.max(D, axis=axis, keepdims=True) * cfg.diag_floor + jnp.finfo(D.dtype).tiny)
+
+
+def trial_start(x0, template: Linearization, lam0) -> LMState:
+    """The start state of :func:`minimize` without ``evaluate``: iters = -1, so the first loop
+    step only linearizes (g = 0 and A = I solve to delta = 0: its trial is x0).  template: the
+    shapes and dtypes of a Linearization (``jax.eval_shape``); lam0: (*batch) initial damping."""
+    batch_shape, dtype = template.cost.shape, template.cost.dtype
+    k = template.g.shape[0]
+    eye = jnp.broadcast_to(jnp.eye(k, dtype=dtype).reshape((k, k) + (1,) * len(batch_shape)), template.A.shape)
+    aux = jax.tree_util.tree_map(lambda t: jnp.zeros(t.shape, t.dtype), template.aux)
+    lin0 = Linearization(jnp.full(batch_shape, jnp.inf, dtype), jnp.zeros(template.g.shape, dtype), eye, aux)
+    inf = jnp.full(batch_shape, jnp.inf, dtype)
+    no = jnp.zeros(batch_shape, bool)
+    return LMState(x0, lin0, lam0, no, jnp.full(batch_shape, -1, jnp.int32), no, jnp.zeros(batch_shape, dtype), inf)
 
 
 def _where(c, x, y):
@@ -219,13 +265,7 @@ def minimize(
     no = jnp.zeros(batch_shape, bool)
 
     if evaluate is None:
-        # the start state's g = 0, A = I solve to delta = 0: the first step's trial is x0
-        k = template.g.shape[0]
-        eye = jnp.broadcast_to(jnp.eye(k, dtype=dtype).reshape((k, k) + (1,) * len(batch_shape)), template.A.shape)
-        aux = jax.tree_util.tree_map(lambda t: jnp.zeros(t.shape, t.dtype), template.aux)
-        lin0 = Linearization(jnp.full(batch_shape, jnp.inf, dtype), jnp.zeros(template.g.shape, dtype), eye, aux)
-        inf = jnp.full(batch_shape, jnp.inf, dtype)
-        s0 = LMState(x0, lin0, lam0, no, jnp.full(batch_shape, -1, jnp.int32), no, jnp.zeros(batch_shape, dtype), inf)
+        s0 = trial_start(x0, template, lam0)
         length = cfg.max_iter + 1
     else:
         lin0 = jax.tree_util.tree_map(lambda t: jnp.zeros(t.shape, t.dtype), template)

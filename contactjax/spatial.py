@@ -138,9 +138,13 @@ def tangent_basis(n):
     Branch-free construction of Duff et al. (2017, "Building an orthonormal basis, revisited"):
     defined for every n, including the poles, with no division by a small number.
     """
-    sign = jnp.where(n[2] >= 0, 1.0, -1.0).astype(n.dtype)
+    t1, t2 = tangent_basis3((n[0], n[1], n[2]))
+    return jnp.stack(t1), jnp.stack(t2)
+
+
+def tangent_basis3(n):
+    """:func:`tangent_basis` for a component-wise unit 3-vector (tuples of 3 arrays in, out)."""
+    sign = jnp.where(n[2] >= 0, 1.0, -1.0).astype(n[2].dtype)
     a = -1.0 / (sign + n[2])
     b = n[0] * n[1] * a
-    t1 = jnp.stack([1.0 + sign * n[0] * n[0] * a, sign * b, -sign * n[0]])
-    t2 = jnp.stack([b, sign + n[1] * n[1] * a, -n[1]])
-    return t1, t2
+    return (1.0 + sign * n[0] * n[0] * a, sign * b, -sign * n[0]), (b, sign + n[1] * n[1] * a, -n[1])

@@ -230,7 +230,8 @@ def rollout(
     mjx = mjx_module()
     hand = scene.hand
     m = scene.model
-    mx = mjx.put_model(m, device=mjx_device())
+    dev = mjx_device()
+    mx = mjx.put_model(m, device=dev)
     sub = int(round(dt_log / scene.timestep))
     if abs(sub * scene.timestep - dt_log) > 1e-12:
         raise ValueError(f"dt_log: {dt_log} s is not a multiple of the physics timestep {scene.timestep} s")
@@ -268,7 +269,7 @@ def rollout(
         xfrc = jnp.zeros((m.nbody, 6), dtype).at[scene.obj_body, :3].set(weight)
         return mjx.step(mx, d.replace(ctrl=ctrl, xfrc_applied=xfrc)), None
 
-    d0 = mjx.make_data(mx, device=mjx_device()).replace(qpos=q0, ctrl=ctrl)
+    d0 = mjx.make_data(mx, device=dev).replace(qpos=q0, ctrl=ctrl)
     d0, _ = jax.lax.scan(settle_step, d0, None, length=n_settle)
     p_start = d0.xpos[scene.obj_body]
 
