@@ -247,7 +247,8 @@ def minimize(
     interpret: bool = False,
 ) -> lm.LMState:
     """:func:`contactjax.lm.minimize` of the closed-form system (``loop="while"``) for sphere
-    tips, as one Pallas kernel per ``block`` grasps.
+    tips, as one Pallas kernel per ``block`` grasps: min over the contacts of L (eq. 9), the
+    rolling-with-twist residual of eq. 7-8 with w eliminated (:func:`contactjax.closed.system`).
 
     Args:
       cfg: :class:`contactjax.lm.LMConfig` (static).  tips: n :class:`Sphere` (traced sizes).
