@@ -35,8 +35,11 @@ step fused timeout ${FUSED_S:-280} python3 benchmarks/bench_fused.py --no-pin --
   --dtypes float32 --json "$OUT/gpu_fused.json" --markdown "$OUT/gpu.md"
 step fused64 timeout ${FUSED_S:-280} python3 benchmarks/bench_fused.py --no-pin --batches 1048576 \
   --dtypes float64 --json "$OUT/gpu_fused64.json" --markdown "$OUT/gpu.md"
-step fused_block timeout 400 bash -c 'for b in 32 64 256; do python3 benchmarks/bench_fused.py --no-pin \
+step fused_block timeout ${BLOCK_S:-400} bash -c 'for b in ${BLOCKS:-32 64 256}; do python3 benchmarks/bench_fused.py --no-pin \
   --batches 1048576 --dtypes float32 --kernels pallas --no-identify --block $b | grep -v "^#"; done'
+# issue 22: where a whole identify's time goes, stage by stage (XLA loop; then the fused kernel)
+step stages timeout 150 python3 benchmarks/profile_stages.py --no-pin --batch 1048576 --kernel xla
+step stages_fused timeout 280 python3 benchmarks/profile_stages.py --no-pin --batch 1048576 --kernel pallas
 step identify timeout 200 python3 benchmarks/bench_identify.py --no-pin --methods batch,closed \
   --batches 65536,1048576 --max-batch 1048576 --dtypes float32 --json "$OUT/gpu_identify.json" --markdown "$OUT/gpu.md"
 step peers timeout 200 python3 benchmarks/bench_peers.py --no-pin --batches 65536 \
