@@ -41,6 +41,7 @@ def main(argv=None):
     ap.add_argument("--max-iter", type=int, default=10)
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--vmap-finish", action="store_true", help="the per-grasp finish vmapped (the reference)")
     a = ap.parse_args(argv)
     os.environ["CONTACTJAX_KERNEL"] = a.kernel
     jax, dev = start(a, "profile_stages", f"  kernel {a.kernel}")
@@ -77,7 +78,10 @@ def main(argv=None):
         return delta, soa.closed_outputs(tips, state.x, delta, soa.soa(meas), meas.center, cfg.rcond_tol)
 
     def finish(pc, vc, finite, meas, state, delta, ps):
-        return jax.vmap(lambda *x: S._finish(cfg, tips, *x))(pc, vc, finite, meas, state, delta, ps)
+        if a.vmap_finish:  # the per-grasp finish, vmapped (the reference)
+            return jax.vmap(lambda *x: S._finish(cfg, tips, *x))(pc, vc, finite, meas, state, delta, ps)
+        st = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), state)
+        return S._finish_batch(cfg, tips, pc, vc, finite, meas, st, delta, ps)
 
     def runner_up(sol, state, p0):
         return jax.vmap(lambda s1, st1, p: S._with_runner_up(cfg, tips, s1, st1, None, None, p, keep))(sol, state, p0)

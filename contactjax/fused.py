@@ -29,8 +29,7 @@ import jax
 import jax.numpy as jnp
 
 from . import closed, lm
-from .geometry import Sphere
-from .spatial import dot3, tangent_basis3
+from .geometry import Sphere, sphere_chart3, sphere_tangents3
 
 __all__ = ["supported", "minimize", "BLOCK"]
 
@@ -45,39 +44,6 @@ def supported(tips) -> bool:
 
 def _pow2(k: int) -> int:
     return 1 << max(0, int(k) - 1).bit_length()
-
-
-# --- the sphere's chart, component-wise (matches Sphere.chart / spatial.tangent_basis) ---------
-def _normalize(u):
-    """(u / |u|, |u|) for a component-wise 3-vector; 0 where u = 0 (spatial.safe_normalize)."""
-    sq = dot3(u, u)
-    pos = sq > 0
-    n = jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
-    inv = 1.0 / jnp.where(n > 0, n, 1.0)
-    return (u[0] * inv, u[1] * inv, u[2] * inv), n
-
-
-def _sphere_lin(c, r, anchor):
-    """Chart point s = chart(anchor, 0) and its tangent columns T_k = d chart / d delta_k at 0:
-    project(x) = c + r u / |u|, u = x - c, so T_k = r (t_k / |u| - u (u . t_k) / |u|^3)."""
-    u = tuple(anchor[k] - c[k] for k in range(3))
-    nu, L = _normalize(u)
-    t1, t2 = tangent_basis3(nu)  # the tangent pair at the normal nu (Sphere.normal_at)
-    s = tuple(c[k] + r * nu[k] for k in range(3))
-    il = 1.0 / jnp.where(L > 0, L, 1.0)
-    cols = []
-    for t in (t1, t2):
-        ut = dot3(u, t) * il * il * il
-        cols.append(tuple(r * (t[k] * il - u[k] * ut) for k in range(3)))
-    return s, cols
-
-
-def _sphere_retract(c, r, anchor, d1, d2):
-    """chart(anchor, (d1, d2)) = project(anchor + d1 t1 + d2 t2) (Sphere.recenter)."""
-    t1, t2 = tangent_basis3(_normalize(tuple(anchor[k] - c[k] for k in range(3)))[0])
-    x = tuple(anchor[k] + d1 * t1[k] + d2 * t2[k] - c[k] for k in range(3))
-    nx, _ = _normalize(x)
-    return tuple(c[k] + r * nx[k] for k in range(3))
 
 
 def _kernel(cfg: lm.LMConfig, n: int, m: int, length: int, rcond_tol: float):
@@ -126,7 +92,7 @@ def _kernel(cfg: lm.LMConfig, n: int, m: int, length: int, rcond_tol: float):
         def linearize(x):
             # the chart once per point; the samples one after another (fori_loop), each a
             # (1, block) tile: a GPU thread keeps one sample's working set in registers and sums
-            charts = [_sphere_lin(c[i], r[i], x[i]) for i in range(n)]
+            charts = [sphere_tangents3(c[i], r[i], x[i]) for i in range(n)]
             el = ell[None, :]
 
             def sample(k, acc):
@@ -172,7 +138,7 @@ def _kernel(cfg: lm.LMConfig, n: int, m: int, length: int, rcond_tol: float):
             x, lin, lam, done, iters, accepted, size_old, _ = s
             first = iters < 0
             delta, size = lm.damped_step_nested(cfg, lin[1], lin[2], lam, scale)
-            trial = tuple(_sphere_retract(c[i], r[i], x[i], delta[2 * i], delta[2 * i + 1]) for i in range(n))
+            trial = tuple(sphere_chart3(c[i], r[i], x[i], delta[2 * i], delta[2 * i + 1]) for i in range(n))
             trial = where(first, x, trial)
             new = linearize(trial)
             c_new = new[0]

@@ -29,7 +29,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .spatial import cross, matvec, safe_norm, safe_normalize, tangent_basis
+from .spatial import cross, cross3, dot3, matvec, safe_norm, safe_normalize, tangent_basis, tangent_basis3
 
 __all__ = [
     "Sphere",
@@ -91,6 +91,68 @@ def _dir_lonlat(d):
     lon = jnp.arctan2(d[1], jnp.where(rho > 0, d[0], 1.0))
     lat = jnp.arctan2(d[2], rho)
     return jnp.stack([lon, lat])
+
+
+# --- the sphere, component-wise (a 3-vector is a tuple of 3 equally shaped arrays: a batch) ----
+# The structure-of-arrays code (the fused loop, the batch's Solution) evaluates sphere tips with
+# these instead of a vmap of the methods below: they match Sphere.chart / Sphere.to_u /
+# frame_from_partials to rounding.
+
+
+def normalize3(u):
+    """(u / |u|, |u|) for a component-wise 3-vector; 0 where u = 0 (double-where, as
+    :func:`contactjax.spatial.safe_normalize`)."""
+    sq = dot3(u, u)
+    pos = sq > 0
+    n = jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+    inv = 1.0 / jnp.where(n > 0, n, 1.0)
+    return (u[0] * inv, u[1] * inv, u[2] * inv), n
+
+
+def sphere_tangents3(c, r, anchor):
+    """A sphere's (centre c, radius r) chart point s = chart(anchor, 0) and its tangent columns
+    T_k = d chart / d delta_k at 0: project(x) = c + r u / |u|, u = x - c, so
+    T_k = r (t_k / |u| - u (u . t_k) / |u|^3)."""
+    u = tuple(anchor[k] - c[k] for k in range(3))
+    nu, L = normalize3(u)
+    t1, t2 = tangent_basis3(nu)  # the tangent pair at the normal nu (Sphere.normal_at)
+    s = tuple(c[k] + r * nu[k] for k in range(3))
+    il = 1.0 / jnp.where(L > 0, L, 1.0)
+    cols = []
+    for t in (t1, t2):
+        ut = dot3(u, t) * il * il * il
+        cols.append(tuple(r * (t[k] * il - u[k] * ut) for k in range(3)))
+    return s, cols
+
+
+def sphere_chart3(c, r, anchor, d1, d2):
+    """Sphere.chart(anchor, (d1, d2)) = project(anchor + d1 t1 + d2 t2) (also Sphere.recenter)."""
+    t1, t2 = tangent_basis3(normalize3(tuple(anchor[k] - c[k] for k in range(3)))[0])
+    x = tuple(anchor[k] + d1 * t1[k] + d2 * t2[k] - c[k] for k in range(3))
+    nx, _ = normalize3(x)
+    return tuple(c[k] + r * nx[k] for k in range(3))
+
+
+def sphere_lonlat3(c, p):
+    """Sphere.to_u(p) (longitude, latitude) for a component-wise point p (as :func:`_dir_lonlat`)."""
+    d = tuple(p[k] - c[k] for k in range(3))
+    sq = d[0] * d[0] + d[1] * d[1]
+    pos = sq > 0
+    rho = jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+    return jnp.arctan2(d[1], jnp.where(rho > 0, d[0], 1.0)), jnp.arctan2(d[2], rho)
+
+
+def sphere_partials3(r, lon, lat):
+    """d Sphere.point / d u at u = (lon, lat): two component-wise columns (eq. 1's f_u1, f_u2)."""
+    cl, sl, co, so = jnp.cos(lat), jnp.sin(lat), jnp.cos(lon), jnp.sin(lon)
+    return (-r * cl * so, r * cl * co, jnp.zeros_like(lat)), (-r * sl * co, -r * sl * so, r * cl)
+
+
+def frame3(fu1, fu2):
+    """:func:`frame_from_partials` for component-wise partials: columns (x, y, z)."""
+    x = normalize3(fu1)[0]
+    z = normalize3(cross3(fu1, fu2))[0]
+    return x, cross3(z, x), z
 
 
 def _fibonacci_dirs(k):

@@ -134,15 +134,19 @@ def project_out(basis, x):
 
 
 def spd_inverse(A, rel_floor, ref=0.0):
-    """(A^{-1}, rcond) of a small symmetric positive (semi)definite A (k, k) by the unrolled
-    :func:`cholesky`: pivots floored at ``rel_floor * scale``, scale = max(max diag A, ref);
-    rcond = min pivot / scale (<= 0: numerically singular)."""
-    k = A.shape[-1]
-    scale = jnp.maximum(jnp.max(jnp.diagonal(A)), ref)
+    """(A^{-1}, rcond) of a small symmetric positive (semi)definite A (k, k, *batch) by the
+    unrolled :func:`cholesky`: pivots floored at ``rel_floor * scale``, scale = max(max diag A,
+    ref); rcond = min pivot / scale (<= 0: numerically singular).  Trailing batch axes (ref
+    broadcast against them) are element-wise: the structure-of-arrays layout."""
+    k = A.shape[0]
+    scale = A[0, 0]
+    for j in range(1, k):
+        scale = jnp.maximum(scale, A[j, j])
+    scale = jnp.maximum(scale, ref)
     scale = jnp.where(scale > 0, scale, 1.0)
     L, min_piv = cholesky(A, rel_floor * scale)
     eye = jnp.eye(k, dtype=A.dtype)
-    return jnp.stack([cho_solve(L, eye[:, j]) for j in range(k)], -1), min_piv / scale
+    return jnp.stack([cho_solve(L, eye[:, j]) for j in range(k)], 1), min_piv / scale
 
 
 def _lapack_solve(A, b, rel_floor):

@@ -14,14 +14,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .geometry import Sphere, frame3, sphere_chart3, sphere_lonlat3, sphere_partials3, sphere_tangents3
 from .linalg import spd_inverse
-from .residual import contact_geometry
-from .spatial import matvec
 
 __all__ = [
     "Status",
     "Solution",
     "finish",
+    "finish_batch",
     "local_covariances",
     "information_inverse",
     "convexity_violation",
@@ -101,7 +101,8 @@ class Solution(NamedTuple):
 
 
 def convexity_violation(point, normal):
-    """() How far n contacts are from lying on one convex object, for one grasp.
+    """How far n contacts are from lying on one convex object: () for one grasp, (*batch) for
+    arrays with trailing batch axes.
 
     A convex object lies on the positive side of the tangent plane at each of its contacts: with
     n_i the outward fingertip normal at contact p_i, (p_j - p_i) . n_i >= 0 for every other contact
@@ -110,12 +111,19 @@ def convexity_violation(point, normal):
     grasp) gives about 1; noise of a few per cent of the grasp size gives a few hundredths.
 
     Args:
-      point: (n, 3) contact points.  normal: (n, 3) outward fingertip normals (same frame).
+      point: (n, 3, *batch) contact points.  normal: (n, 3, *batch) outward fingertip normals
+        (same frame).
     """
-    gap = jnp.einsum("ik,ijk->ij", normal, point[None, :, :] - point[:, None, :])  # (p_j - p_i) . n_i
-    c = jnp.mean(point, 0)
-    spread = jnp.sqrt(jnp.mean(jnp.sum((point - c) ** 2, -1)))
-    worst = jnp.max(jnp.maximum(-gap, 0.0))
+    # component by component, no reductions over the short axes (element-wise across a batch)
+    n = point.shape[0]
+    dot = lambda a, b: a[0] * b[0] + a[1] * b[1] + a[2] * b[2]  # noqa: E731
+    worst = jnp.zeros_like(point[0, 0])
+    for i in range(n):
+        for j in range(n):
+            if i != j:  # gap = (p_j - p_i) . n_i
+                worst = jnp.maximum(worst, -dot(normal[i], point[j] - point[i]))
+    c = _sum0(point) / n
+    spread = jnp.sqrt(_sum0(jnp.stack([dot(point[i] - c, point[i] - c) for i in range(n)])) / n)
     return worst / jnp.where(spread > 0, spread, 1.0)
 
 
@@ -137,26 +145,111 @@ def point_region(dof, p=0.9973):
 
 
 def information_inverse(A, ref):
-    """(A^{-1}, rcond) for a small symmetric positive semidefinite A: one unrolled Cholesky
-    factorization, k solves (no LAPACK under vmap).  rcond = min pivot / max(max diagonal, ref)."""
+    """(A^{-1}, rcond) for a small symmetric positive semidefinite A (k, k, *batch): one unrolled
+    Cholesky factorization, k solves (no LAPACK under vmap).  rcond = min pivot / max(max diagonal,
+    ref)."""
     return spd_inverse(A, float(jnp.finfo(A.dtype).eps), ref)
+
+
+def _mm(a, b):
+    """Matrix product of (r, k, *batch) and (k, c, *batch), entry by entry: element-wise across
+    the trailing batch.  (On the CPU a batched dot of 3 x 3 blocks runs one tiny product at a
+    time, and a sum over a short non-minor axis runs as a slow reduction loop.)"""
+    rows = []
+    for i in range(a.shape[0]):
+        row = []
+        for j in range(b.shape[1]):
+            t = a[i, 0] * b[0, j]
+            for k in range(1, a.shape[1]):
+                t = t + a[i, k] * b[k, j]
+            row.append(t)
+        rows.append(jnp.stack(row))
+    return jnp.stack(rows)
+
+
+def _sum0(x):
+    """Sum over a short leading axis as explicit additions (element-wise; see :func:`_mm`)."""
+    t = x[0]
+    for k in range(1, x.shape[0]):
+        t = t + x[k]
+    return t
+
+
+def _t(a):
+    return jnp.swapaxes(a, 0, 1)
+
+
+def _over_batch(f, nb):
+    """f of one grasp mapped over ``nb`` trailing batch axes of every argument and result."""
+    for _ in range(nb):
+        f = jax.vmap(f, in_axes=-1, out_axes=-1)
+    return f
 
 
 def local_covariances(tip, anchor, u, C, R, reg_tol):
     """(point covariance (3, 3) in world coordinates, u covariance (2, 2)) of one finger from
     the covariance C (2, 2) of its chart coordinates about ``anchor``; R (3, 3) the fingertip
     rotation, u (2,) its global parameters.  u_cov is +inf where the global parameterization is
-    singular (det of its metric below ``reg_tol`` times trace^2: the poles of a sphere)."""
-    dtype = C.dtype
-    Ti = jax.jacfwd(lambda d: tip.chart(anchor, d))(jnp.zeros((2,), dtype))  # (3, 2) ds/d delta
-    point_cov = R @ (Ti @ C @ Ti.T) @ R.T
-    Fu = jax.jacfwd(tip.point)(jax.lax.stop_gradient(u))  # (3, 2)
-    G = Fu.T @ Fu
+    singular (det of its metric below ``reg_tol`` times trace^2: the poles of a sphere).  Every
+    argument and result may carry the same trailing batch axes (anchor (a, *batch), C (2, 2, *batch)
+    ...)."""
+    nb = C.ndim - 2
+    z = jnp.zeros((2,), C.dtype)
+    Ti = _over_batch(lambda a: jax.jacfwd(lambda d: tip.chart(a, d))(z), nb)(anchor)  # (3, 2) ds/d delta
+    Fu = _over_batch(jax.jacfwd(tip.point), nb)(jax.lax.stop_gradient(u))  # (3, 2) df/du
+    return _covariances(Ti, Fu, C, R, reg_tol)
+
+
+def _covariances(Ti, Fu, C, R, reg_tol):
+    """:func:`local_covariances` from the chart's tangent columns Ti (3, 2, *batch) and the global
+    parameterization's partials Fu (3, 2, *batch)."""
+    M = _mm(R, Ti)
+    point_cov = _mm(_mm(M, C), _t(M))
+    G = _mm(_t(Fu), Fu)
     det = G[0, 0] * G[1, 1] - G[0, 1] * G[1, 0]
-    regular = det > reg_tol * (jnp.trace(G) ** 2 + jnp.finfo(dtype).tiny)
-    Ginv = jnp.array([[G[1, 1], -G[0, 1]], [-G[1, 0], G[0, 0]]]) / jnp.where(regular, det, 1.0)
-    Du = Ginv @ Fu.T @ Ti
-    return point_cov, jnp.where(regular, Du @ C @ Du.T, jnp.inf)
+    regular = det > reg_tol * ((G[0, 0] + G[1, 1]) ** 2 + jnp.finfo(C.dtype).tiny)
+    Ginv = jnp.stack([jnp.stack([G[1, 1], -G[0, 1]]), jnp.stack([-G[1, 0], G[0, 0]])]) / jnp.where(regular, det, 1.0)
+    Du = _mm(_mm(Ginv, _t(Fu)), Ti)
+    return point_cov, jnp.where(regular, _mm(_mm(Du, C), _t(Du)), jnp.inf)
+
+
+def _geometry(tips, anchors, delta, nb):
+    """The contacts' chart quantities at the solution, trailing batch axes (``nb`` of them):
+    s (n, 3, *b) points and F (n, 3, 3, *b) frames (differentiable through delta and the tips),
+    u (n, 2, *b), and for the covariances (no derivatives) the chart's tangent columns Ti
+    (n, 3, 2, *b) and the global parameterization's partials Fu (n, 3, 2, *b).  Sphere tips in
+    closed form, component-wise (geometry.sphere_*3); any other surface by its own methods,
+    mapped over the batch."""
+    nd_tips, nd_anchors = jax.lax.stop_gradient((tuple(tips), anchors))
+    if all(type(t) is Sphere for t in tips) and nb:
+        out = []
+        for t, a, d, nt, na in zip(tips, anchors, delta, nd_tips, nd_anchors):
+            c, r = [t.center[k] for k in range(3)], t.radius
+            a3 = tuple(a[k] for k in range(3))
+            one = jnp.ones_like(d[0])
+
+            def chart(d1, d2, c=c, r=r, a3=a3):
+                return sphere_chart3(c, r, a3, d1, d2)
+
+            sp, J1 = jax.jvp(lambda d1: chart(d1, d[1]), (d[0],), (one,))
+            J2 = jax.jvp(lambda d2: chart(d[0], d2), (d[1],), (one,))[1]
+            x, y, zc = frame3(J1, J2)
+            lon, lat = sphere_lonlat3(c, sp)
+            _, T = sphere_tangents3([nt.center[k] for k in range(3)], nt.radius, tuple(na[k] for k in range(3)))
+            Fu = sphere_partials3(nt.radius, *jax.lax.stop_gradient((lon, lat)))
+            cols = lambda *vs: jnp.stack([jnp.stack(v) for v in vs], 1)  # noqa: E731  (3, k, *b) from k columns
+            out.append((jnp.stack(sp), cols(x, y, zc), jnp.stack([lon, lat]), cols(*T), cols(*Fu)))
+    else:
+        over = lambda f: _over_batch(f, nb)  # noqa: E731
+        z = jnp.zeros((2,), delta.dtype)
+        out = []
+        for t, a, d, nt, na in zip(tips, anchors, delta, nd_tips, nd_anchors):
+            sp, F = over(t.chart_frame)(a, d)
+            u = over(t.to_u)(sp)
+            Ti = over(lambda a_, nt=nt: jax.jacfwd(lambda x: nt.chart(a_, x))(z))(na)
+            Fu = over(jax.jacfwd(nt.point))(jax.lax.stop_gradient(u))
+            out.append((sp, F, u, Ti, Fu))
+    return tuple(jnp.stack(x) for x in zip(*out))
 
 
 def finish(
@@ -178,71 +271,137 @@ def finish(
     rcond_tol: float,
     underdetermined: bool,
 ) -> Solution:
-    """One grasp's :class:`Solution` from the solver's final state.
+    """One grasp's :class:`Solution` from the solver's final state (:func:`finish_batch` without
+    batch axes).
 
     Args:
       tips: n surfaces.  anchors: their final chart anchors.  delta: (n, 2) chart coordinates of the
         solution about the anchors: zeros whose derivatives carry the implicit-function theorem
         (``solve._ift_delta``), so the Solution is differentiable in the data.
       poses, twists: (m, n, 4, 4), (m, n, 6) the grasp's data (stand-ins where not ``finite``).
-      A: (2n, 2n) Gauss-Newton information at the solution.  deficient: () bool, some sample's J~
-        is rank deficient.  converged: () bool.  iterations: () int.  cost: () L of eq. 9.
-      object_twist: (m, 6) world convention.
+      A: (2n, 2n) Gauss-Newton information at the solution.  deficient: bool, some sample's J~
+        is rank deficient (any entry).  converged: () bool.  iterations: () int.  cost: () L of
+        eq. 9.  object_twist: (m, 6) world convention.
+      dof, info_scale, rcond_tol, underdetermined: as :func:`finish_batch`.
+    """
+    return finish_batch(
+        tips,
+        anchors,
+        delta,
+        poses[0],
+        twists,
+        finite,
+        A,
+        jnp.any(deficient),
+        converged,
+        iterations,
+        cost,
+        object_twist,
+        dof=dof,
+        info_scale=info_scale,
+        rcond_tol=rcond_tol,
+        underdetermined=underdetermined,
+    )
+
+
+def finish_batch(
+    tips,
+    anchors,
+    delta,
+    pose0,
+    twists,
+    finite,
+    A,
+    deficient,
+    converged,
+    iterations,
+    cost,
+    object_twist,
+    *,
+    dof: int,
+    info_scale,
+    rcond_tol: float,
+    underdetermined: bool,
+) -> Solution:
+    """A batch of B grasps' :class:`Solution` (batch first, as returned) from the solver's final
+    state given batch last: every operation is element-wise across the batch (structure of
+    arrays; no batched tiny matrix products).  Without batch axes (cost of shape ()) it is one
+    grasp's (:func:`finish`).  The contacts' points and normals
+    (eq. 10), their covariances sigma^2 (J^T J)^-1 (eq. 9's Gauss-Newton information) and the
+    status tests.
+
+    Args:
+      tips: n surfaces.  anchors: n final chart anchors, (a, B) each.  delta: (n, 2, B) chart
+        coordinates of the solution about the anchors: zeros whose derivatives carry the
+        implicit-function theorem (``solve._ift_delta``), so the Solution is differentiable.
+      pose0: (n, 4, 4, B) the fingertip poses at sample 0.
+      twists: (B, m, n, 6) the data's twists (batch first, like the Solution's per-sample fields).
+      finite: (B,) bool, the input was finite (else every float is NaN).  A: (2n, 2n, B)
+        Gauss-Newton information at the solution.  deficient: (B,) bool, some sample's J~ is rank
+        deficient.  converged: (B,) bool.  iterations: (B,) int.  cost: (B,) L of eq. 9.
+      object_twist: (B, m, 6) world convention (batch first).
       dof: residual degrees of freedom (rank * m - 2n, at least 1): sigma^2 = cost / dof.
-      info_scale: () the information that a perfectly informative motion would give (data energy
-        over the squared tip size): an information matrix that vanishes reads as singular.
+      info_scale: (B,) the information that a perfectly informative motion would give (data
+        energy over the squared tip size): an information matrix that vanishes reads as singular.
       rcond_tol: below it the grasp is DEGENERATE.  underdetermined: Table 1 case 3 (static).
     """
-    dtype = poses.dtype
+    dtype = pose0.dtype
     eps = float(jnp.finfo(dtype).eps)
-    s, F = contact_geometry(tips, anchors, delta, True)  # (n, 3), (n, 3, 3)
+    n = len(tips)
+    nb = jnp.ndim(cost)  # 0: one grasp, 1: a batch (last axis)
+    s, F, u, Ti, Fu = _geometry(tips, anchors, delta, nb)  # (n, 3, B), (n, 3, 3, B), ...
     Ainv, rcond = information_inverse(A, info_scale)
     cov = jax.lax.stop_gradient(cost) / dof * Ainv
 
-    R0, d0 = poses[0, :, :3, :3], poses[0, :, :3, 3]
-    frame = jnp.einsum("nij,njk->nik", R0, F)
-    u = jnp.stack([t.to_u(s[i]) for i, t in enumerate(tips)])
-    nd_tips, nd_anchors = jax.lax.stop_gradient((tips, anchors))
-    covs = [
-        local_covariances(t, a, u[i], cov[2 * i : 2 * i + 2, 2 * i : 2 * i + 2], R0[i], 1e3 * eps)
-        for i, (t, a) in enumerate(zip(nd_tips, nd_anchors))
-    ]
+    R0, d0 = pose0[:, :3, :3], pose0[:, :3, 3]
+    frame = jnp.stack([_mm(R0[i], F[i]) for i in range(n)])  # (n, 3, 3, B): R0_i F_i
+    covs = [_covariances(Ti[i], Fu[i], cov[2 * i : 2 * i + 2, 2 * i : 2 * i + 2], R0[i], 1e3 * eps) for i in range(n)]
 
-    point, normal = matvec(R0, s) + d0, frame[:, :, 2]
+    point = jnp.stack([_mm(R0[i], s[i][:, None])[:, 0] for i in range(n)]) + d0
+    normal = frame[:, :, 2]
     status = jnp.where(converged, Status.CONVERGED, Status.MAX_ITERATIONS)
     status = jnp.where(convexity_violation(point, normal) > CONVEX_TOL, Status.INCONSISTENT, status)
-    status = jnp.where(jnp.any(deficient) | (rcond < rcond_tol), Status.DEGENERATE, status)
+    status = jnp.where(deficient | (rcond < rcond_tol), Status.DEGENERATE, status)
     if underdetermined:
         status = jnp.full_like(status, Status.UNDERDETERMINED)
-    overflow = ~(jnp.isfinite(cost) & jnp.all(jnp.isfinite(s)) & jnp.all(jnp.isfinite(object_twist)))
+    overflow = ~(
+        jnp.isfinite(cost)
+        & jnp.all(jnp.isfinite(s), axis=(0, 1))
+        & jnp.all(jnp.isfinite(object_twist), axis=(nb, nb + 1))
+    )
     status = jnp.where(overflow, Status.NONFINITE_RESULT, status)
     status = jnp.where(finite, status, Status.NONFINITE_INPUT).astype(jnp.int32)
     valid = finite & ~overflow
-
-    sol = Solution(
+    # a degenerate or underdetermined grasp has no error bar: its covariances are +inf, not the
+    # sigma^2 (J^T J)^-1 of a singular J^T J (which reads 0 for a log without motion)
+    unknown = (status == Status.DEGENERATE) | (status == Status.UNDERDETERMINED)
+    nan_pts = jnp.full((n, 3) + cost.shape, jnp.nan, dtype)
+    last = dict(  # batch last
         u=u,
         point_local=s,
         normal_local=F[:, :, 2],
         point=point,
         normal=normal,
         frame=frame,
-        object_twist=object_twist,
-        contact_velocity=object_twist[:, None, :] - twists,
         cost=cost,
         iterations=iterations,
         status=status,
         rcond=rcond,
-        cov=cov,
-        point_cov=jnp.stack([c[0] for c in covs]),
-        u_cov=jnp.stack([c[1] for c in covs]),
-        runner_up_point_local=jnp.full((len(tips), 3), jnp.nan, dtype),
-        runner_up_point=jnp.full((len(tips), 3), jnp.nan, dtype),
-        runner_up_cost=jnp.array(jnp.inf, dtype),
+        cov=jnp.where(unknown, jnp.inf, cov),
+        point_cov=jnp.where(unknown, jnp.inf, jnp.stack([c[0] for c in covs])),
+        u_cov=jnp.where(unknown, jnp.inf, jnp.stack([c[1] for c in covs])),
+        runner_up_point_local=nan_pts,
+        runner_up_point=nan_pts,
+        runner_up_cost=jnp.full(cost.shape, jnp.inf, dtype),
     )
-    # a degenerate or underdetermined grasp has no error bar: its covariances are +inf, not the
-    # sigma^2 (J^T J)^-1 of a singular J^T J (which reads 0 for a log without motion)
-    unknown = (status == Status.DEGENERATE) | (status == Status.UNDERDETERMINED)
-    sol = sol._replace(**{k: jnp.where(unknown, jnp.inf, getattr(sol, k)) for k in ("cov", "point_cov", "u_cov")})
+
     # never a silent number: every float of a grasp with non-finite input or result is NaN
-    floats = {k: jnp.where(valid, v, jnp.nan) for k, v in sol._asdict().items() if k not in ("iterations", "status")}
-    return sol._replace(**floats)
+    def returned(k, v):
+        v = v if k in ("iterations", "status") else jnp.where(valid, v, jnp.nan)
+        return jnp.moveaxis(v, -1, 0) if nb else v  # batch first
+
+    out = {k: returned(k, v) for k, v in last.items()}
+    first = jnp.reshape(valid, valid.shape + (1, 1))  # batch first
+    out["object_twist"] = jnp.where(first, object_twist, jnp.nan)
+    out["contact_velocity"] = jnp.where(first[..., None], object_twist[..., :, None, :] - twists, jnp.nan)
+    return Solution(**out)

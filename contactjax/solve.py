@@ -41,7 +41,7 @@ from .geometry import cast_surfaces
 from .keepout import KEEPOUT_TOL, Primitive, depth
 from .linalg import spd_solve
 from .residual import closed_residual, contact_geometry, object_twist, prepare, residual, residual_dim
-from .solution import CONVEX_TOL, Solution, Status, convexity_violation, finish
+from .solution import CONVEX_TOL, Solution, Status, convexity_violation, finish, finish_batch
 from .spatial import cross, matvec, safe_normalize
 
 __all__ = ["Status", "Solution", "identify", "min_samples"]
@@ -207,6 +207,7 @@ def _per_sample(cfg: _Config, tips, anchors, delta, meas):
 
 
 def _finish(cfg: _Config, tips, poses_c, twists_c, finite, meas, state: lm.LMState, delta, per_sample) -> Solution:
+    """One grasp's Solution (:func:`contactjax.solution.finish`)."""
     m, n = poses_c.shape[:2]
     _, rank = residual_dim(cfg.model, n, cfg.method)
     nd_tips, nd_meas = jax.lax.stop_gradient((tips, meas))
@@ -227,6 +228,35 @@ def _finish(cfg: _Config, tips, poses_c, twists_c, finite, meas, state: lm.LMSta
         Vo,
         dof=max(m * rank - 2 * n, 1),
         info_scale=info_scale,
+        rcond_tol=information_rcond_tol(poses_c.dtype),
+        underdetermined=solvability(n, cfg.model, refined=True) == 3,
+    )
+
+
+def _finish_batch(cfg: _Config, tips, poses_c, twists_c, finite, meas, state: lm.LMState, delta, per_sample):
+    """A block's Solution, structure of arrays (:func:`contactjax.solution.finish_batch`): the
+    state batch last, delta (B, n, 2), the rest batch first."""
+    B, m, n = poses_c.shape[:3]
+    _, rank = residual_dim(cfg.model, n, cfg.method)
+    nd_tips, nd_meas = jax.lax.stop_gradient((tips, meas))
+    size = jnp.min(jnp.stack([t.size() for t in nd_tips]))
+    cost, Vo = per_sample
+    last = lambda x: jnp.moveaxis(x, 0, -1)  # noqa: E731
+    return finish_batch(
+        tips,
+        jax.lax.stop_gradient(state.x),
+        last(delta),
+        last(poses_c[:, 0]),
+        twists_c,
+        finite,
+        state.lin.A,
+        state.lin.aux,
+        state.done,
+        state.iters,
+        cost,
+        Vo,
+        dof=max(m * rank - 2 * n, 1),
+        info_scale=jax.vmap(_data_energy)(nd_meas) / size**2,
         rcond_tol=information_rcond_tol(poses_c.dtype),
         underdetermined=solvability(n, cfg.model, refined=True) == 3,
     )
@@ -305,14 +335,15 @@ def _solve_soa(cfg: _Config, tips, poses, twists, init, length_scale, keepout) -
             lambda x: jnp.swapaxes(jnp.moveaxis(x, -1, 0).reshape((2, B) + x.shape[:-1]), 0, 1), st
         )
         state, alt_state = jax.vmap(lambda s2, h, p: _order_pair(nd_tips, s2, h, p, keepout))(both, has_alt, p0)
+        st = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), state)  # batch last
     else:
         anchors = tuple(_vmap_last_u(t)(init[:, i]) for i, t in enumerate(nd_tips))
         st = soa.minimize(cfg.lm, nd_tips, data, floor, anchors, cfg.rcond_tol)
-        state = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), st)  # back to batch first
+        state = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), st)  # batch first
         alt_state = has_alt = None
     delta = jax.vmap(lambda t_meas, anc: _ift_delta(cfg.model, cfg.method, tips, t_meas, anc))(meas, state.x)
     per_sample = soa.closed_outputs(nd_tips, state.x, delta, soa.soa(meas), meas.center, cfg.rcond_tol)
-    sol = jax.vmap(lambda *a: _finish(cfg, tips, *a))(poses_c, twists_c, finite, meas, state, delta, per_sample)
+    sol = _finish_batch(cfg, tips, poses_c, twists_c, finite, meas, st, delta, per_sample)
     if init is not None:
         return jax.vmap(lambda s1, st1, p: _with_runner_up(cfg, nd_tips, s1, st1, None, None, p, keepout))(
             sol, state, p0
@@ -721,9 +752,13 @@ def _check_rigid(poses):
 @jax.jit
 def _rigidity(poses):
     p = poses.astype(jnp.result_type(poses.dtype, jnp.float32))
-    R = p[..., :3, :3]
-    eye = jnp.eye(3, dtype=p.dtype)
-    orth = jnp.max(jnp.abs(jnp.einsum("...ki,...kj->...ij", R, R) - eye))
+    # (R^T R)_ij = sum_k R_ki R_kj entry by entry: element-wise over the batch (a batched 3 x 3 dot
+    # runs one tiny product at a time)
+    orth = 0.0
+    for i in range(3):
+        for j in range(i + 1):
+            g = p[..., 0, i] * p[..., 0, j] + p[..., 1, i] * p[..., 1, j] + p[..., 2, i] * p[..., 2, j]
+            orth = jnp.maximum(orth, jnp.max(jnp.abs(g - (1.0 if i == j else 0.0))))
     last = jnp.max(jnp.abs(p[..., 3, :] - jnp.array([0, 0, 0, 1], p.dtype)))
     return jnp.maximum(orth, last)
 
