@@ -39,6 +39,7 @@ step fused_block timeout ${BLOCK_S:-400} bash -c 'for b in ${BLOCKS:-32 64 256};
   --batches 1048576 --dtypes float32 --kernels pallas --no-identify --block $b | grep -v "^#"; done'
 # issue 22: where a whole identify's time goes, stage by stage (XLA loop; then the fused kernel)
 step stages timeout 150 python3 benchmarks/profile_stages.py --no-pin --batch 1048576 --kernel xla
+step stages_vmap timeout 150 python3 benchmarks/profile_stages.py --no-pin --batch 1048576 --kernel xla --vmap-finish
 step stages_fused timeout 280 python3 benchmarks/profile_stages.py --no-pin --batch 1048576 --kernel pallas
 step identify timeout 200 python3 benchmarks/bench_identify.py --no-pin --methods batch,closed \
   --batches 65536,1048576 --max-batch 1048576 --dtypes float32 --json "$OUT/gpu_identify.json" --markdown "$OUT/gpu.md"
