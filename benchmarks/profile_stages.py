@@ -81,7 +81,7 @@ def main(argv=None):
         if a.vmap_finish:  # the per-grasp finish, vmapped (the reference)
             return jax.vmap(lambda *x: S._finish(cfg, tips, *x))(pc, vc, finite, meas, state, delta, ps)
         st = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), state)
-        return S._finish_batch(cfg, tips, pc, vc, finite, meas, st, delta, ps)
+        return S._finish(cfg, tips, pc, vc, finite, meas, st, delta, ps, batch=True)
 
     def runner_up(sol, state, p0):
         return jax.vmap(lambda s1, st1, p: S._with_runner_up(cfg, tips, s1, st1, None, None, p, keep))(sol, state, p0)

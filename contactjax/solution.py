@@ -252,56 +252,13 @@ def _geometry(tips, anchors, delta, nb):
     return tuple(jnp.stack(x) for x in zip(*out))
 
 
-def finish(
-    tips,
-    anchors,
-    delta,
-    poses,
-    twists,
-    finite,
-    A,
-    deficient,
-    converged,
-    iterations,
-    cost,
-    object_twist,
-    *,
-    dof: int,
-    info_scale,
-    rcond_tol: float,
-    underdetermined: bool,
-) -> Solution:
-    """One grasp's :class:`Solution` from the solver's final state (:func:`finish_batch` without
-    batch axes).
-
-    Args:
-      tips: n surfaces.  anchors: their final chart anchors.  delta: (n, 2) chart coordinates of the
-        solution about the anchors: zeros whose derivatives carry the implicit-function theorem
-        (``solve._ift_delta``), so the Solution is differentiable in the data.
-      poses, twists: (m, n, 4, 4), (m, n, 6) the grasp's data (stand-ins where not ``finite``).
-      A: (2n, 2n) Gauss-Newton information at the solution.  deficient: bool, some sample's J~
-        is rank deficient (any entry).  converged: () bool.  iterations: () int.  cost: () L of
-        eq. 9.  object_twist: (m, 6) world convention.
-      dof, info_scale, rcond_tol, underdetermined: as :func:`finish_batch`.
-    """
-    return finish_batch(
-        tips,
-        anchors,
-        delta,
-        poses[0],
-        twists,
-        finite,
-        A,
-        jnp.any(deficient),
-        converged,
-        iterations,
-        cost,
-        object_twist,
-        dof=dof,
-        info_scale=info_scale,
-        rcond_tol=rcond_tol,
-        underdetermined=underdetermined,
-    )
+def finish(tips, anchors, delta, poses, twists, finite, A, deficient, *state, **kw) -> Solution:
+    """One grasp's :class:`Solution` from the solver's final state: :func:`finish_batch` without
+    batch axes, given the grasp's poses (m, n, 4, 4) (sample 0 is used) and ``deficient`` of any
+    shape (any entry: some sample's J~ is rank deficient).  The other arguments as
+    :func:`finish_batch`, unbatched: anchors (a,) each, delta (n, 2), twists (m, n, 6), A (2n, 2n),
+    converged, iterations, cost () and object_twist (m, 6)."""
+    return finish_batch(tips, anchors, delta, poses[0], twists, finite, A, jnp.any(deficient), *state, **kw)
 
 
 def finish_batch(

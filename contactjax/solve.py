@@ -41,7 +41,7 @@ from .geometry import cast_surfaces
 from .keepout import KEEPOUT_TOL, Primitive, depth
 from .linalg import spd_solve
 from .residual import closed_residual, contact_geometry, object_twist, prepare, residual, residual_dim
-from .solution import CONVEX_TOL, Solution, Status, convexity_violation, finish, finish_batch
+from .solution import CONVEX_TOL, Solution, Status, convexity_violation, finish_batch
 from .spatial import cross, matvec, safe_normalize
 
 __all__ = ["Status", "Solution", "identify", "min_samples"]
@@ -206,57 +206,34 @@ def _per_sample(cfg: _Config, tips, anchors, delta, meas):
     return jnp.sum(e * e), object_twist(cfg.model, tips, anchors, delta, meas)
 
 
-def _finish(cfg: _Config, tips, poses_c, twists_c, finite, meas, state: lm.LMState, delta, per_sample) -> Solution:
-    """One grasp's Solution (:func:`contactjax.solution.finish`)."""
-    m, n = poses_c.shape[:2]
-    _, rank = residual_dim(cfg.model, n, cfg.method)
-    nd_tips, nd_meas = jax.lax.stop_gradient((tips, meas))
-    info_scale = _data_energy(nd_meas) / jnp.min(jnp.stack([t.size() for t in nd_tips])) ** 2
-    cost, Vo = per_sample
-    return finish(
-        tips,
-        jax.lax.stop_gradient(state.x),
-        delta,
-        poses_c,
-        twists_c,
-        finite,
-        state.lin.A,
-        state.lin.aux,
-        state.done,
-        state.iters,
-        cost,
-        Vo,
-        dof=max(m * rank - 2 * n, 1),
-        info_scale=info_scale,
-        rcond_tol=information_rcond_tol(poses_c.dtype),
-        underdetermined=solvability(n, cfg.model, refined=True) == 3,
-    )
-
-
-def _finish_batch(cfg: _Config, tips, poses_c, twists_c, finite, meas, state: lm.LMState, delta, per_sample):
-    """A block's Solution, structure of arrays (:func:`contactjax.solution.finish_batch`): the
-    state batch last, delta (B, n, 2), the rest batch first."""
-    B, m, n = poses_c.shape[:3]
+def _finish(
+    cfg: _Config, tips, poses_c, twists_c, finite, meas, state: lm.LMState, delta, per_sample, batch=False
+) -> Solution:
+    """One grasp's Solution, or with ``batch`` a block's, structure of arrays
+    (:func:`contactjax.solution.finish_batch`): then the state is batch last, delta (B, n, 2) and
+    the rest batch first."""
+    m, n = poses_c.shape[-4:-2]
     _, rank = residual_dim(cfg.model, n, cfg.method)
     nd_tips, nd_meas = jax.lax.stop_gradient((tips, meas))
     size = jnp.min(jnp.stack([t.size() for t in nd_tips]))
+    energy = jax.vmap(_data_energy)(nd_meas) if batch else _data_energy(nd_meas)
+    last = (lambda x: jnp.moveaxis(x, 0, -1)) if batch else (lambda x: x)
     cost, Vo = per_sample
-    last = lambda x: jnp.moveaxis(x, 0, -1)  # noqa: E731
     return finish_batch(
         tips,
         jax.lax.stop_gradient(state.x),
         last(delta),
-        last(poses_c[:, 0]),
+        last(poses_c[..., 0, :, :, :]),
         twists_c,
         finite,
         state.lin.A,
-        state.lin.aux,
+        state.lin.aux if batch else jnp.any(state.lin.aux),
         state.done,
         state.iters,
         cost,
         Vo,
         dof=max(m * rank - 2 * n, 1),
-        info_scale=jax.vmap(_data_energy)(nd_meas) / size**2,
+        info_scale=energy / size**2,
         rcond_tol=information_rcond_tol(poses_c.dtype),
         underdetermined=solvability(n, cfg.model, refined=True) == 3,
     )
@@ -343,7 +320,7 @@ def _solve_soa(cfg: _Config, tips, poses, twists, init, length_scale, keepout) -
         alt_state = has_alt = None
     delta = jax.vmap(lambda t_meas, anc: _ift_delta(cfg.model, cfg.method, tips, t_meas, anc))(meas, state.x)
     per_sample = soa.closed_outputs(nd_tips, state.x, delta, soa.soa(meas), meas.center, cfg.rcond_tol)
-    sol = _finish_batch(cfg, tips, poses_c, twists_c, finite, meas, st, delta, per_sample)
+    sol = _finish(cfg, tips, poses_c, twists_c, finite, meas, st, delta, per_sample, batch=True)
     if init is not None:
         return jax.vmap(lambda s1, st1, p: _with_runner_up(cfg, nd_tips, s1, st1, None, None, p, keepout))(
             sol, state, p0
