@@ -191,13 +191,18 @@ def marquardt_diagonal(cfg: LMConfig, D, axis=0):
     return jnp.maximum(D, jnp.max(D, axis=axis, keepdims=True) * cfg.diag_floor + jnp.finfo(D.dtype).tiny)
 
 
-def trial_start(x0, template: Linearization, lam0) -> LMState:
+def trial_start(x0, template: Linearization, lam0, start_A=None) -> LMState:
     """The start state of :func:`minimize` without ``evaluate``: iters = -1, so the first loop
     step only linearizes (g = 0 and A = I solve to delta = 0: its trial is x0).  template: the
-    shapes and dtypes of a Linearization (``jax.eval_shape``); lam0: (*batch) initial damping."""
+    shapes and dtypes of a Linearization (``jax.eval_shape``); lam0: (*batch) initial damping;
+    start_A: the placeholder A of that zero step where A is structured (any A whose damped solve
+    is finite: g = 0 there), default the identity (k, k, *batch)."""
     batch_shape, dtype = template.cost.shape, template.cost.dtype
     k = template.g.shape[0]
-    eye = jnp.broadcast_to(jnp.eye(k, dtype=dtype).reshape((k, k) + (1,) * len(batch_shape)), template.A.shape)
+    if start_A is not None:
+        eye = start_A
+    else:
+        eye = jnp.broadcast_to(jnp.eye(k, dtype=dtype).reshape((k, k) + (1,) * len(batch_shape)), template.A.shape)
     aux = jax.tree_util.tree_map(lambda t: jnp.zeros(t.shape, t.dtype), template.aux)
     lin0 = Linearization(jnp.full(batch_shape, jnp.inf, dtype), jnp.zeros(template.g.shape, dtype), eye, aux)
     inf = jnp.full(batch_shape, jnp.inf, dtype)
@@ -222,6 +227,7 @@ def minimize(
     evaluate: Callable[[Any], jax.Array] | None = None,
     solve=None,
     damped_solve=None,
+    start_A=None,
     loop: str = "scan",
     state: LMState | None = None,
     steps: int | None = None,
@@ -240,8 +246,9 @@ def minimize(
       evaluate: ``x -> cost``; if given, each step linearizes at the current point and only
         evaluates the trial's cost (no start step; ``lin`` of the result is at the point the last
         step was taken from).  Default: trial linearization (module docstring).
-      solve, damped_solve: the damped system's solver (see :func:`damped_step`); a structured A
-        (``damped_solve``) needs ``evaluate``.
+      solve, damped_solve: the damped system's solver (see :func:`damped_step`).
+      start_A: with a structured A (``damped_solve``) and no ``evaluate``: the placeholder A of
+        the start's zero step (see :func:`trial_start`; e.g. identity blocks).
       loop: ``"scan"`` (fixed count with masks; use under vmap) or ``"while"`` (stops when every
         member is done; per-member results equal the scan's).
       state: continue from this state (a previous call's result, or a subset of its members)
@@ -252,12 +259,15 @@ def minimize(
       the final :class:`LMState`.
     """
 
+    # jitted so that it is traced once: eval_shape below and the loop body share the trace (the
+    # linearization is most of every solver's program, and tracing it is a large part of compiling)
+    @jax.jit
     def lin_at(x):
         out = linearize(x)
         return out._replace(cost=jnp.where(jnp.isfinite(out.cost), out.cost, jnp.inf))
 
-    if damped_solve is not None and evaluate is None:
-        raise ValueError("damped_solve: a structured Gauss-Newton matrix needs evaluate= (classic mode)")
+    if damped_solve is not None and evaluate is None and start_A is None:
+        raise ValueError("damped_solve without evaluate: a structured Gauss-Newton matrix needs start_A")
     template = jax.eval_shape(lin_at, x0)
     dtype = template.cost.dtype
     eps = jnp.finfo(dtype).eps
@@ -265,7 +275,7 @@ def minimize(
     no = jnp.zeros(batch_shape, bool)
 
     if evaluate is None:
-        s0 = trial_start(x0, template, lam0)
+        s0 = trial_start(x0, template, lam0, start_A)
         length = cfg.max_iter + 1
     else:
         lin0 = jax.tree_util.tree_map(lambda t: jnp.zeros(t.shape, t.dtype), template)

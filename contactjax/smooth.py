@@ -356,22 +356,6 @@ def _split(x_flat, T, n):
     return y[:, : 2 * n].reshape(T, n, 2), y[:, 2 * n :]
 
 
-def _cost(tips, data, weights, st: _State):
-    """The MAP objective at the state (its anchors, delta = 0): the trial evaluation."""
-    T, n = st.kappa.shape
-    delta = jnp.zeros((T, n, 2), st.kappa.dtype)
-    kap = st.kappa
-    ks = jnp.arange(T)
-    anc_k = lambda k: tuple(a[k] for a in st.anchors)  # noqa: E731
-    rd = jax.vmap(lambda k: _data_residual(tips, data, weights, anc_k(k), delta[k], k))(ks)
-    yk = jnp.concatenate([delta.reshape(T, 2 * n), kap], 1)
-    rp = jax.vmap(lambda k: _process_residual(tips, data, weights, anc_k(k), yk[k], anc_k(k + 1), yk[k + 1], k))(
-        ks[:-1]
-    )
-    walk, prior = _curvature_terms(tips, data, weights, kap)
-    return jnp.sum(rd * rd) + jnp.sum(rp * rp) + jnp.sum(walk * walk) + jnp.sum(prior * prior)
-
-
 def _linearize(tips, data, weights, exact=False):
     """``state -> lm.Linearization`` with A = (D (T, 3n, 3n), C (T-1, 3n, 3n)) block tridiagonal.
     ``exact``: the exact Jacobian of the process residuals (else the tip's shape is held fixed)."""
@@ -384,9 +368,11 @@ def _linearize(tips, data, weights, exact=False):
         anc_k = lambda k: tuple(a[k] for a in st.anchors)  # noqa: E731
 
         def data_k(k):
-            f = lambda dl: _data_residual(tips, data, weights, anc_k(k), dl.reshape(n, 2), k)  # noqa: E731
-            r = f(jnp.zeros((2 * n,), dtype))
-            J = jax.jacfwd(f)(jnp.zeros((2 * n,), dtype))
+            def f(dl):
+                r = _data_residual(tips, data, weights, anc_k(k), dl.reshape(n, 2), k)
+                return r, r
+
+            J, r = jax.jacfwd(f, has_aux=True)(jnp.zeros((2 * n,), dtype))  # one trace: r is the primal
             return r, J
 
         rd, Jd = jax.vmap(data_k)(ks)  # (T, D), (T, D, 2n)
@@ -740,13 +726,14 @@ def _smooth_body(tips, poses, twists, times, u0, kappa0, wt, tc, max_iter, hold_
         _retract(tips, T, n),
         st0,
         scale,
-        evaluate=lambda st: _cost(tips, data, wt, st),
+        # trial linearization (lm's default mode): each step linearizes at its trial, which an
+        # accepted step reuses, so the program holds one linearization and no separate cost (a
+        # cost evaluation per step as well made the program a third larger and each step dearer)
         damped_solve=_damped_block_solve(cfg, T, N),
+        start_A=(jnp.broadcast_to(jnp.eye(N, dtype=dtype), (T, N, N)), jnp.zeros((T - 1, N, N), dtype)),
         loop="while",
     )
-    # marginal covariances from the undamped information of the last linearization (taken where
-    # the last step started: at convergence that step is below xtol; relinearizing here would
-    # compile the linearization a second time)
+    # marginal covariances from the undamped information of the linearization at the result
     D, C = res.lin.A
     _, Si = _block_solve(D, C, jnp.zeros((T, N), dtype))
     out = _describe(tips, res.x, poses, _marginals(Si, C))
@@ -934,9 +921,11 @@ def initial_trajectory(tips, poses, twists, times, n_starts: int = 32, candidate
     T, n = poses.shape[:2]
     starts = _start_anchors(tips, n_starts, poses[0])
     U = jnp.stack([jax.vmap(t.to_u)(jax.vmap(t.anchor_point)(starts[i])) for i, t in enumerate(tips)], 1)
-    fwd = jax.vmap(lambda u: track(tips, poses, twists, u, times))(U)  # leading axis: starts
+    # jitted: both passes share one trace of the observer (tracing it is much of the compile time)
+    run = jax.jit(lambda P, V, u, t: track(tips, P, V, u, t))
+    fwd = jax.vmap(lambda u: run(poses, twists, u, times))(U)  # leading axis: starts
     score = jnp.median(fwd.cost[:, T // 2 :], axis=1)
     keep = jnp.argsort(jnp.where(jnp.isfinite(score), score, jnp.inf))[: min(candidates, n_starts)]
     # backward: reversed samples, negated twists, mirrored times
-    bwd = jax.vmap(lambda u: track(tips, poses[::-1], -twists[::-1], u, -times[::-1]))(fwd.u[keep, -1])
+    bwd = jax.vmap(lambda u: run(poses[::-1], -twists[::-1], u, -times[::-1]))(fwd.u[keep, -1])
     return bwd.u[:, ::-1], bwd.curvature[:, ::-1]
