@@ -259,9 +259,6 @@ def minimize(
       the final :class:`LMState`.
     """
 
-    # jitted so that it is traced once: eval_shape below and the loop body share the trace (the
-    # linearization is most of every solver's program, and tracing it is a large part of compiling)
-    @jax.jit
     def lin_at(x):
         out = linearize(x)
         return out._replace(cost=jnp.where(jnp.isfinite(out.cost), out.cost, jnp.inf))

@@ -44,10 +44,11 @@ def _assert_same_solution(a, b, tol, iterations=True, seed=None):
     if iterations:
         # a grasp that reaches its rounding floor may stop a step or a few earlier or later (the
         # accept and stall tests compare costs equal to rounding, and the two loops round
-        # differently; one grasp of 200 once took 4 more, about one in 10^4): the fields below
-        # must still agree
+        # differently; one grasp of 200, and one of 24, once took 4 more: rare, 32 seeds x 200 grasps
+        # reproduced none): the fields below must still agree
         di = np.abs(np.asarray(a.iterations) - np.asarray(b.iterations))
-        assert np.mean(di == 0) >= 0.95 and np.mean(di > 2) <= 0.01, (seed, np.flatnonzero(di), di[di > 0])
+        far = int(np.sum(di > 2))
+        assert np.mean(di == 0) >= 0.95 and far <= max(1, di.size // 100), (seed, np.flatnonzero(di), di[di > 0])
     for f in ("point_local", "point", "normal", "cost", "object_twist", "runner_up_point", "rcond"):
         x, y = np.asarray(getattr(a, f), float), np.asarray(getattr(b, f), float)
         np.testing.assert_array_equal(np.isfinite(x), np.isfinite(y), err_msg=f)
