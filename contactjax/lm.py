@@ -199,10 +199,15 @@ def trial_start(x0, template: Linearization, lam0, start_A=None) -> LMState:
     is finite: g = 0 there), default the identity (k, k, *batch)."""
     batch_shape, dtype = template.cost.shape, template.cost.dtype
     k = template.g.shape[0]
-    if start_A is not None:
-        eye = start_A
-    else:
+    if start_A is None:
         eye = jnp.broadcast_to(jnp.eye(k, dtype=dtype).reshape((k, k) + (1,) * len(batch_shape)), template.A.shape)
+    else:
+        eye = start_A
+        same = jax.tree_util.tree_structure(eye) == jax.tree_util.tree_structure(template.A) and all(
+            a.shape == t.shape for a, t in zip(jax.tree_util.tree_leaves(eye), jax.tree_util.tree_leaves(template.A))
+        )
+        if not same:
+            raise ValueError("start_A: must have the structure and shapes of the linearization's A")
     aux = jax.tree_util.tree_map(lambda t: jnp.zeros(t.shape, t.dtype), template.aux)
     lin0 = Linearization(jnp.full(batch_shape, jnp.inf, dtype), jnp.zeros(template.g.shape, dtype), eye, aux)
     inf = jnp.full(batch_shape, jnp.inf, dtype)

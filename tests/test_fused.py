@@ -44,8 +44,7 @@ def _assert_same_solution(a, b, tol, iterations=True, seed=None):
     if iterations:
         # a grasp that reaches its rounding floor may stop a step or a few earlier or later (the
         # accept and stall tests compare costs equal to rounding, and the two loops round
-        # differently; one grasp of 200, and one of 24, once took 4 more: rare, 32 seeds x 200 grasps
-        # reproduced none): the fields below must still agree
+        # differently; DEVELOPMENT.md hazards): rare, and the fields below must still agree
         di = np.abs(np.asarray(a.iterations) - np.asarray(b.iterations))
         far = int(np.sum(di > 2))
         assert np.mean(di == 0) >= 0.95 and far <= max(1, di.size // 100), (seed, np.flatnonzero(di), di[di > 0])
