@@ -268,6 +268,10 @@ def minimize(
         out = linearize(x)
         return out._replace(cost=jnp.where(jnp.isfinite(out.cost), out.cost, jnp.inf))
 
+    # traced once: eval_shape below fills the jit's trace cache and the loop body reuses the
+    # jaxpr; inline=True splices it in, so the program is the one without the wrapper (same HLO,
+    # same numerics), only cheaper to trace (DEVELOPMENT.md, "Tracing is a third ...")
+    lin_at = jax.jit(lin_at, inline=True)
     if damped_solve is not None and evaluate is None and start_A is None:
         raise ValueError("damped_solve without evaluate: a structured Gauss-Newton matrix needs start_A")
     template = jax.eval_shape(lin_at, x0)

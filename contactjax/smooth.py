@@ -284,9 +284,10 @@ def _convexity_residual(p, nrm):
     return jnp.maximum(-gap[off] / jnp.where(spread > 0, spread, 1.0) - CONVEX_MARGIN, 0.0)
 
 
-def _rolling_half_step(tips, data, y, anchors, k, sign, exact=False):
-    """Each finger's contact at sample k moved by half a sample interval of Montana's rolling
-    (forward for sign = +1 over dt_k, backward for sign = -1 over dt_{k-1}): (n, 3) tip points.
+def _rolling_half_step(tips, data, y, anchors, k, h, exact=False):
+    """Each finger's contact at sample k moved by h of Montana's rolling: (n, 3) tip points, and
+    the displacements' magnitudes (n,).  h is traced and signed (+dt_k / 2 forward from sample k,
+    -dt_{k-1} / 2 backward from k), so one trace serves both directions.
     ``exact``: differentiate the tip's shape operator and tangent basis too (the bound)."""
     hold = (lambda x: x) if exact else jax.lax.stop_gradient
     n = len(tips)
@@ -298,7 +299,6 @@ def _rolling_half_step(tips, data, y, anchors, k, sign, exact=False):
     p = matvec(data.R[k], s) + data.d[k]
     _, w = _weighted_fit(p, data.V[k], data.ell, data.Linv[k])
     omega_o = data.omega[k, 0] + w
-    h = 0.5 * sign * (data.dt[k] if sign > 0 else data.dt[k - 1])
     out, mags = [], []
     for i, t in enumerate(tips):
         anchor = t.recenter(anchors[i], delta[i])
@@ -316,8 +316,8 @@ def _process_residual(tips, data, weights, a_k, y_k, a_k1, y_k1, k, exact=False)
     """Rolling between samples k and k+1 (2n,): the two contacts moved half an interval towards each
     other by Montana's kinematics (the midpoint rule: second-order accurate in dt) must meet; the
     gap in the tangent plane, over sqrt(process_std^2 dt + (curvature_rel |displacement|)^2)."""
-    fwd, m1 = _rolling_half_step(tips, data, y_k, a_k, k, +1, exact)
-    bwd, m2 = _rolling_half_step(tips, data, y_k1, a_k1, k + 1, -1, exact)
+    fwd, m1 = _rolling_half_step(tips, data, y_k, a_k, k, 0.5 * data.dt[k], exact)
+    bwd, m2 = _rolling_half_step(tips, data, y_k1, a_k1, k + 1, -0.5 * data.dt[k], exact)
     P = _process_projection(tips, data, weights, a_k1, m1 + m2, k)
     return jnp.einsum("nij,nj->ni", P, bwd - fwd).reshape(-1)
 
@@ -377,25 +377,31 @@ def _linearize(tips, data, weights, exact=False):
 
         rd, Jd = jax.vmap(data_k)(ks)  # (T, D), (T, D, 2n)
 
-        def proc_k(k):
-            # the residual P (bwd(y_k+1) - fwd(y_k)): each half step differentiated alone (3n
-            # directions each, not 6n through both)
-            yk = jnp.concatenate([jnp.zeros((2 * n,), dtype), st.kappa[k]])
-            yk1 = jnp.concatenate([jnp.zeros((2 * n,), dtype), st.kappa[k + 1]])
+        # the process residual P (bwd(y_k+1) - fwd(y_k)) of each interval k: each half step
+        # differentiated alone (3n directions each, not 6n through both), and the forward and
+        # backward halves of every interval in one vmap (one trace of the rolling kinematics)
+        def half(j, h):
+            y = jnp.concatenate([jnp.zeros((2 * n,), dtype), st.kappa[j]])
 
-            def half(y, j, sign):
-                pts, mags = _rolling_half_step(tips, data, y, anc_k(j), j, sign, exact)
+            def f(y):
+                pts, mags = _rolling_half_step(tips, data, y, anc_k(j), j, h, exact)
                 return pts, (pts, mags)
 
-            Jf, (fwd, m1) = jax.jacfwd(lambda y: half(y, k, +1), has_aux=True)(yk)  # (n, 3, 3n)
-            Jbk, (bwd, m2) = jax.jacfwd(lambda y: half(y, k + 1, -1), has_aux=True)(yk1)
-            P = _process_projection(tips, data, weights, anc_k(k + 1), m1 + m2, k)
+            return jax.jacfwd(f, has_aux=True)(y)  # (n, 3, 3n), ((n, 3), (n,))
+
+        kk = ks[:-1]
+        Jh, (pts, mags) = jax.vmap(half)(jnp.concatenate([kk, kk + 1]), jnp.concatenate([data.dt, -data.dt]) / 2)
+        Jf, Jbk, fwd, bwd = Jh[: T - 1], Jh[T - 1 :], pts[: T - 1], pts[T - 1 :]
+
+        def proc_k(k, Jf, Jbk, fwd, bwd, mags):
+            P = _process_projection(tips, data, weights, anc_k(k + 1), mags, k)
             r = jnp.einsum("nij,nj->ni", P, bwd - fwd).reshape(-1)
             Ja = -jnp.einsum("nij,njk->nik", P, Jf).reshape(2 * n, N)
             Jb = jnp.einsum("nij,njk->nik", P, Jbk).reshape(2 * n, N)
             return r, Ja, Jb
 
-        rp, Ja, Jb = jax.vmap(proc_k)(ks[:-1])  # (T-1, 2n), (T-1, 2n, 3n) twice
+        # (T-1, 2n), (T-1, 2n, 3n) twice
+        rp, Ja, Jb = jax.vmap(proc_k)(kk, Jf, Jbk, fwd, bwd, mags[: T - 1] + mags[T - 1 :])
         walk, prior = _curvature_terms(tips, data, weights, st.kappa)
         size = jnp.stack([t.size() for t in tips]).astype(dtype)
         # curvature residuals are linear in the scaled curvature q = kappa * size
