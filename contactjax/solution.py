@@ -152,19 +152,16 @@ def information_inverse(A, ref):
 
 
 def _mm(a, b):
-    """Matrix product of (r, k, *batch) and (k, c, *batch), entry by entry: element-wise across
-    the trailing batch.  (On the CPU a batched dot of 3 x 3 blocks runs one tiny product at a
-    time, and a sum over a short non-minor axis runs as a slow reduction loop.)"""
-    rows = []
-    for i in range(a.shape[0]):
-        row = []
-        for j in range(b.shape[1]):
-            t = a[i, 0] * b[0, j]
-            for k in range(1, a.shape[1]):
-                t = t + a[i, k] * b[k, j]
-            row.append(t)
-        rows.append(jnp.stack(row))
-    return jnp.stack(rows)
+    """Matrix product of (r, k, *batch) and (k, c, *batch) as k element-wise products of the
+    (r, c, *batch) outer slices, summed in order k = 0, 1, ...: element-wise across the trailing
+    batch.  (On the CPU a batched dot of 3 x 3 blocks runs one tiny product at a time, and a sum
+    over a short non-minor axis runs as a slow reduction loop.)  Each entry is the same sum, in
+    the same order, as an entry-by-entry loop, in 2k - 1 array operations instead of r c (2k - 1)
+    (fewer to trace and compile)."""
+    t = a[:, 0, None] * b[None, 0]
+    for k in range(1, a.shape[1]):
+        t = t + a[:, k, None] * b[None, k]
+    return t
 
 
 def _sum0(x):
