@@ -260,14 +260,18 @@ def rollout(
         w = ramp * dist.amp * jnp.sin(2 * jnp.pi * dist.freq * t + dist.phase)
         return w.at[:3].add(weight)
 
+    # one trace of MJX's step for both loops (settling and logging): the second call reuses the
+    # first's jaxpr, spliced in (inline: the same program as two separate traces)
+    mjx_step = jax.jit(mjx.step, inline=True)
+
     def step(d, t):
         xfrc = jnp.zeros((m.nbody, 6), dtype).at[scene.obj_body].set(wrench(t))
         d = d.replace(ctrl=ctrl, xfrc_applied=xfrc)
-        return mjx.step(mx, d)
+        return mjx_step(mx, d)
 
     def settle_step(d, _):
         xfrc = jnp.zeros((m.nbody, 6), dtype).at[scene.obj_body, :3].set(weight)
-        return mjx.step(mx, d.replace(ctrl=ctrl, xfrc_applied=xfrc)), None
+        return mjx_step(mx, d.replace(ctrl=ctrl, xfrc_applied=xfrc)), None
 
     d0 = mjx.make_data(mx, device=dev).replace(qpos=q0, ctrl=ctrl)
     d0, _ = jax.lax.scan(settle_step, d0, None, length=n_settle)
@@ -323,9 +327,9 @@ def rollout(
         d, _ = jax.lax.scan(inner, d, jnp.arange(sub))
         return d, rec
 
-    dT, recs = jax.lax.scan(log_step, d0, jnp.arange(T - 1))
-    last = record(dT, jnp.asarray((T - 1) * dt_log, dtype))
-    out = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b[None]], 0), recs, last)
+    # T records from one scan (one trace of record and its MJX forward pass); the last sample's
+    # physics steps run and are discarded (1 / (T - 1) more steps, a smaller program)
+    _, out = jax.lax.scan(log_step, d0, jnp.arange(T))
     moved = jnp.max(jnp.linalg.norm(out["object_pose"][:, :3, 3] - p_start, axis=-1))
     nonfinite = ~(jnp.all(jnp.isfinite(out["qpos"])) & jnp.all(jnp.isfinite(out["qvel"])))
     lost = jnp.any(out["dist"] > 5e-4)
