@@ -543,11 +543,22 @@ class ConvexMesh(_ConvexSurface):
         rel = self.offsets - matvec_rows(self.normals, self.center)  # > 0: the centre is inside
         pos = nd > 1e-9
         t = jnp.min(jnp.where(pos, rel / jnp.where(pos, nd, 1.0), jnp.inf))  # the hull's radial distance
-        for _ in range(iterations):  # g is convex along the ray and >= 0 at the hull: monotone Newton
-            x = self.center + t * d
-            slope = jnp.sum(self._grad(x) * d)
-            t = t - self.g(x) / jnp.where(slope > 0, slope, 1.0)
-        return t
+
+        def newton(_, t):
+            # along the ray the face planes are affine in t: z = (t nd - rel) / tau, so one
+            # exponential gives g and its slope d.grad g (softmax weights . nd)
+            z = (t * nd - rel) / self.tau
+            zmax = jax.lax.stop_gradient(jnp.max(z))
+            e = jnp.exp(z - zmax)
+            s = jnp.sum(e)
+            g = self.tau * (zmax + jnp.log(s))
+            slope = jnp.sum(e * nd) / s
+            return t - g / jnp.where(slope > 0, slope, 1.0)
+
+        # g is convex along the ray and >= 0 at the hull: monotone Newton.  A rolled loop: the
+        # surface is evaluated inside every chart, its derivatives and vmaps, and six unrolled
+        # copies made up most of a mesh-tipped hand's identify program (compile time)
+        return jax.lax.fori_loop(0, iterations, newton, t)
 
     def point(self, u):
         return self.center + self._radial(_lonlat_dir(u)) * _lonlat_dir(u)
