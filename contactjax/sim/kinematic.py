@@ -547,22 +547,31 @@ def resize_grasp(scene: RollingScene, qpos0, obj, iterations: int = 12):
         return jnp.stack([c[2] for c in _contacts(sc, d, Ro, po, obj)])
 
     free_qpos = [int(m.jnt_qposadr[m.dof_jntid[int(scene.free[k])]]) for k in range(len(scene.free))]
-    q = q0
-    for i, cols in enumerate(scene.own):
-        idx = jnp.asarray([free_qpos[k] for k in cols])
+    idxs = [jnp.asarray([free_qpos[k] for k in cols]) for cols in scene.own]
+    x0 = tuple(q0[idx] for idx in idxs)
 
-        def gap_i(x, i=i, idx=idx):
-            return gaps(coupled_qpos_traced(hand, q0.at[idx].set(x)))[i]
+    def q_of(xs):
+        q = q0
+        for idx, x in zip(idxs, xs):
+            q = q.at[idx].set(x)
+        return coupled_qpos_traced(hand, q)
 
-        g = jax.grad(gap_i)(q0[idx])
-        direction = -g / jnp.linalg.norm(g)
+    # a finger's own joints move its tip alone, so finger i's gap depends on its joints only: one
+    # Jacobian of all the gaps gives every finger's direction (the diagonal blocks), and one Newton
+    # iteration on the n step lengths together is n independent ones (diagonal derivative).  One
+    # traced kinematics per pass instead of one per finger (the same numbers, a third of the compile)
+    J = jax.jacrev(lambda xs: gaps(q_of(xs)))(x0)  # per finger: (n, k_i)
+    dirs = tuple(-J[i][i] / jnp.linalg.norm(J[i][i]) for i in range(len(idxs)))
 
-        def newton(_, s, idx=idx, direction=direction, gap_i=gap_i):  # a loop, not unrolled: one compiled body
-            f, df = jax.jvp(lambda s: gap_i(q0[idx] + s * direction), (s,), (jnp.ones((), dtype),))
-            return s - f / jnp.where(jnp.abs(df) > 1e-12, df, 1e-12)
+    def q_s(s):
+        return q_of(tuple(x + s[i] * d for i, (x, d) in enumerate(zip(x0, dirs))))
 
-        s = jax.lax.fori_loop(0, iterations, newton, jnp.zeros((), dtype))
-        q = coupled_qpos_traced(hand, q.at[idx].set(q0[idx] + s * direction))
+    def newton(_, s):  # a loop, not unrolled: one compiled body
+        f, df = jax.jvp(lambda s: gaps(q_s(s)), (s,), (jnp.ones_like(s),))
+        return s - f / jnp.where(jnp.abs(df) > 1e-12, df, 1e-12)
+
+    s = jax.lax.fori_loop(0, iterations, newton, jnp.zeros((len(idxs),), dtype))
+    q = q_s(s)
     return q, gaps(q)
 
 
