@@ -174,6 +174,9 @@ def test_convex_mesh_hugs_its_hull():
     P = np.asarray(jax.vmap(s.project)(jnp.asarray(np.asarray(s.center) + rng.normal(size=(4000, 3)))))
     depth = np.min(H[None] - P @ N.T, axis=1)  # distance inside the hull's boundary
     assert depth.min() > -1e-12 and depth.max() <= bound * (1 + 1e-9)
+    # on the level set g = 0 itself (g evaluated from the face planes, apart from the radial
+    # Newton iteration that found the points)
+    assert np.abs(np.asarray(jax.vmap(s.g)(jnp.asarray(P)))).max() < 1e-12 * float(s.size())
     assert 0 < float(s.deviation()) <= bound
     # face centroids: on the hull to rounding error, normal = the face normal
     tri = np.asarray(V)[F]
