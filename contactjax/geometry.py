@@ -556,8 +556,8 @@ class ConvexMesh(_ConvexSurface):
             return t - g / jnp.where(slope > 0, slope, 1.0)
 
         # g is convex along the ray and >= 0 at the hull: monotone Newton.  A rolled loop: the
-        # surface is evaluated inside every chart, its derivatives and vmaps, and six unrolled
-        # copies made up most of a mesh-tipped hand's identify program (compile time)
+        # surface is evaluated inside every chart, its derivatives and vmaps, which multiply any
+        # unrolled copy of the step (compile time: benchmarks/RESULTS.md, "Mesh tips")
         return jax.lax.fori_loop(0, iterations, newton, t)
 
     def point(self, u):

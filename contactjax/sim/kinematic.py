@@ -559,7 +559,7 @@ def resize_grasp(scene: RollingScene, qpos0, obj, iterations: int = 12):
     # a finger's own joints move its tip alone, so finger i's gap depends on its joints only: one
     # Jacobian of all the gaps gives every finger's direction (the diagonal blocks), and one Newton
     # iteration on the n step lengths together is n independent ones (diagonal derivative).  One
-    # traced kinematics per pass instead of one per finger (the same numbers, a third of the compile)
+    # traced kinematics per pass instead of one per finger (the same numbers, a smaller program)
     J = jax.jacrev(lambda xs: gaps(q_of(xs)))(x0)  # per finger: (n, k_i)
     dirs = tuple(-J[i][i] / jnp.linalg.norm(J[i][i]) for i in range(len(idxs)))
 
