@@ -525,11 +525,17 @@ class ConvexMesh(_ConvexSurface):
             jnp.asarray(n), jnp.asarray(h), jnp.asarray(c), jnp.asarray(tau), jnp.asarray(V), jnp.asarray(tri)
         )
 
+    def _lse(self, z):
+        """(tau log sum_f exp(z_f), the unnormalized weights exp(z_f - max z), their sum) for the
+        face-plane terms z (F,) = (n_f . x - h_f) / tau."""
+        zmax = jax.lax.stop_gradient(jnp.max(z))
+        e = jnp.exp(z - zmax)
+        s = jnp.sum(e)
+        return self.tau * (zmax + jnp.log(s)), e, s
+
     def g(self, x):
         """The smooth convex function whose zero level set is the surface (metres)."""
-        z = (matvec_rows(self.normals, x) - self.offsets) / self.tau
-        zmax = jax.lax.stop_gradient(jnp.max(z))
-        return self.tau * (zmax + jnp.log(jnp.sum(jnp.exp(z - zmax))))
+        return self._lse((matvec_rows(self.normals, x) - self.offsets) / self.tau)[0]
 
     def _grad(self, x):
         z = (matvec_rows(self.normals, x) - self.offsets) / self.tau
@@ -547,11 +553,7 @@ class ConvexMesh(_ConvexSurface):
         def newton(_, t):
             # along the ray the face planes are affine in t: z = (t nd - rel) / tau, so one
             # exponential gives g and its slope d.grad g (softmax weights . nd)
-            z = (t * nd - rel) / self.tau
-            zmax = jax.lax.stop_gradient(jnp.max(z))
-            e = jnp.exp(z - zmax)
-            s = jnp.sum(e)
-            g = self.tau * (zmax + jnp.log(s))
+            g, e, s = self._lse((t * nd - rel) / self.tau)
             slope = jnp.sum(e * nd) / s
             return t - g / jnp.where(slope > 0, slope, 1.0)
 

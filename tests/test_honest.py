@@ -12,6 +12,11 @@ S = cj.Status
 ASSETS = "assets"
 
 
+# the README-log tests that compile the same identify program: one worker, so it is compiled once
+# (parametrized over data, they would otherwise start on both workers at once)
+probe_identify = pytest.mark.xdist_group("probe_identify")
+
+
 @pytest.fixture(scope="module")
 def probe():
     hand = Hand.from_mjcf(f"{ASSETS}/scenes/dlr3_sphere.xml", "f1_tip,f2_tip,f3_tip")
@@ -35,7 +40,7 @@ def test_convexity_violation_of_a_grasp_and_of_the_back_of_a_tip():
     assert np.isclose(v, v2)
 
 
-@pytest.mark.xdist_group("probe_identify")  # one compiled identify per program for these tests (one worker)
+@probe_identify
 @pytest.mark.parametrize("seed", [0, 1])
 def test_noise_does_not_move_the_readme_log_to_the_back_of_the_tips(probe, seed):
     """1e-4 rad/s joint-velocity noise on the README's example log: the global search used to
@@ -64,7 +69,7 @@ def test_a_minimum_on_the_back_of_the_tips_is_reported_inconsistent(probe):
     assert err.max() < 1e-6 or int(sol.status) == S.INCONSISTENT, (err, int(sol.status))
 
 
-@pytest.mark.xdist_group("probe_identify")  # one compiled identify per program for these tests (one worker)
+@probe_identify
 @pytest.mark.parametrize("scale,what", [(1e200, "twists"), (1e300, "twists"), (1e200, "translation")])
 def test_overflowing_finite_input_is_not_converged(probe, scale, what):
     """Finite input whose arithmetic overflows float64: status NONFINITE_RESULT and NaN, never
@@ -130,7 +135,7 @@ def test_degenerate_threshold_keeps_degenerate_grasps_and_spares_good_ones(dtype
     assert np.isin(np.asarray(s.status), [S.CONVERGED, S.MAX_ITERATIONS]).all()
 
 
-@pytest.mark.xdist_group("probe_identify")  # one compiled identify per program for these tests (one worker)
+@probe_identify
 @pytest.mark.parametrize("qvel_std", [1e-4, 1e-3, 1e-2])
 def test_reported_3_sigma_covers_the_true_point(probe, qvel_std):
     """Monte Carlo of the README log with joint noise (qvel_std rad/s, qpos 2.5 % of it in rad):
@@ -200,7 +205,7 @@ def test_runner_up_and_ambiguous_follow_their_rule():
     assert np.all(near[st == S.AMBIGUOUS])
 
 
-@pytest.mark.xdist_group("probe_identify")  # one compiled identify per program for these tests (one worker)
+@probe_identify
 def test_exact_readme_log_has_no_ambiguity(probe):
     """On exact data the second minimum (the back of the tips) is infeasible: no runner-up, CONVERGED."""
     hand, d = probe
