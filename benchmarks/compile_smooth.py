@@ -8,7 +8,10 @@ the package.  For each program: tracing to a jaxpr (and its equation count, sub-
 lowering to StableHLO, XLA's compilation, and one run, on the three-finger rolling log of
 assets/scenes/dlr3_sphere.xml (``--seconds`` of the rich motion, 25 ms samples; 1.5 s = 61
 samples).  ``smooth``: the smoother given a start trajectory; ``global``: without one (the
-candidate starts); ``bound``: the Cramer-Rao bound.  The baseline, in the same run: identify's
+candidate starts); ``bound``: the Cramer-Rao bound.  Two more of the package's large programs:
+``mesh``: identify on the mesh-tipped menagerie3 hand (a 16-sample exact probing log, global
+search, max_iter 60, keep-out); ``resize``: ``resize_grasp`` (the CLI's ``--object-scale``) vmapped
+over 3 object scales of the dlr3 scene.  The baseline, in the same run: identify's
 global search on 8 grasps (n = 3 spheres, m = 10).  ``--test-flags`` sets the test suite's compile
 options first (tests/conftest.py: JAX_DISABLE_MOST_OPTIMIZATIONS, no fusion emitters).
 """
@@ -91,8 +94,30 @@ def main():
     }
     wanted = ["identify (baseline)"] + [p for p in args.programs.split(",") if p]
     for p in wanted:
-        if p not in programs:
-            ap.error(f"--programs: unknown program {p!r}; choose from smooth, global, bound")
+        if p not in programs and p not in ("mesh", "resize"):
+            ap.error(f"--programs: unknown program {p!r}; choose from smooth, global, bound, mesh, resize")
+    if "mesh" in wanted:
+        import numpy as np
+
+        from contactjax.hands import Hand
+        from contactjax.sim import grasp_contacts, probing_log
+
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        mh = Hand.from_mjcf(os.path.join(root, "assets/hands/menagerie3/menagerie3_sphere.xml"), "ff_tip,mf_tip,th_tip")
+        q0 = mh.model.key_qpos[0]
+        log = probing_log(mh, q0, grasp_contacts(mh, q0)[0], 16, seed=2, project=False)
+        mP, mV = mh.log_kinematics(np.asarray(log["qpos"]), np.asarray(log["qvel"]))
+        mesh_id = jax.jit(lambda P, V: cj.identify(mh.surfaces, P, V, keepout=mh.keepout, max_iter=60))
+        programs["mesh"] = (mesh_id, (mP, mV), ())
+    if "resize" in wanted:
+        import numpy as np
+
+        from contactjax.sim.kinematic import RollingScene, resize_grasp, scaled_object
+
+        sc = RollingScene.from_hand(hand)
+        rq0 = np.asarray(hand.model.key_qpos[0])
+        resize = jax.jit(jax.vmap(lambda k: resize_grasp(sc, rq0, scaled_object(sc.obj, k))))
+        programs["resize"] = (resize, (jnp.asarray([0.8, 1.2, 1.05]),), ())
     rows, payload = [], {"samples": T}
     base = None
     for name in wanted:
