@@ -114,6 +114,33 @@ def kernel_for(tips) -> str:
     return mode
 
 
+def padded_width(B: int, itemsize: int) -> int:
+    """The width the XLA loop runs a block of ``B`` grasps at on the CPU: the smallest ``W >= B``
+    whose rows span an odd number of 64-byte cache lines (blocks of fewer than 64 grasps as they are).
+
+    Why: every scalar of the loop is a row of B grasps, and an element-wise fusion reads a dozen of
+    them at the same index.  Where B * itemsize is a multiple of 4 096 bytes (or of a large power of
+    two, as at B = 512 in float32) those rows start at the same offset modulo the L1 cache's way
+    size, compete for the same cache sets and evict each other: the loop ran 1.8-2.3x slower per
+    grasp at B = 256, 512, 1 024, 2 048 than at B + 16 (benchmarks/RESULTS.md, "cache-set
+    aliasing").  An odd number of lines per row spreads the rows over every set."""
+    if B < 64:
+        return B
+    line = max(64 // itemsize, 1)  # elements per cache line
+    w = -(-B // line)
+    return (w + (w % 2 == 0)) * line
+
+
+def _pad_last(tree, W):
+    """Every leaf padded on its last (batch) axis to W with copies of its last column."""
+
+    def pad(x):
+        extra = W - x.shape[-1]
+        return jnp.concatenate([x, jnp.repeat(x[..., -1:], extra, -1)], -1) if extra else x
+
+    return jax.tree_util.tree_map(pad, tree)
+
+
 #: blocks of at least this many grasps compact their slow members (:func:`minimize`)
 COMPACT_MIN = 512
 #: loop steps the whole block runs before its unfinished members are compacted (the start's
@@ -133,13 +160,26 @@ def minimize(cfg: lm.LMConfig, tips, data: SoAData, floor, anchors, rcond_tol, c
     compaction the block runs :data:`COMPACT_AFTER` loop steps, then its unfinished grasps are
     gathered into blocks of B / :data:`COMPACT_DIV` (rounds, until none is left), each of which
     runs to the end of the budget and is scattered back.  Each grasp takes the same steps as
-    without compaction (the LM of one member does not depend on the others)."""
+    without compaction (the LM of one member does not depend on the others).
+
+    On the CPU the XLA loop runs the block padded to :func:`padded_width` (copies of the last grasp;
+    the padding is dropped from the result)."""
+    dtype = data.d.dtype
+    B = data.ell.shape[-1]
+    floor = jnp.broadcast_to(jnp.asarray(floor, dtype), (B,))
+    kernel = kernel_for(tips)
+    W = padded_width(B, jnp.dtype(dtype).itemsize) if kernel == "xla" and jax.default_backend() == "cpu" else B
+    if W != B:
+        data, floor, anchors = _pad_last((data, floor, anchors), W)
+        s = _minimize(cfg, tips, data, floor, anchors, rcond_tol, compact, kernel)
+        return jax.tree_util.tree_map(lambda x: x[..., :B], s)
+    return _minimize(cfg, tips, data, floor, anchors, rcond_tol, compact, kernel)
+
+
+def _minimize(cfg, tips, data, floor, anchors, rcond_tol, compact, kernel):
     dtype = data.d.dtype
     scale = jnp.repeat(jnp.stack([t.size() for t in tips]).astype(dtype), 2)
     B = data.ell.shape[-1]
-    floor = jnp.broadcast_to(jnp.asarray(floor, dtype), (B,))
-
-    kernel = kernel_for(tips)
 
     def run(d, fl, x0, state=None, steps=None):
         if kernel != "xla":
@@ -166,6 +206,8 @@ def minimize(cfg: lm.LMConfig, tips, data: SoAData, floor, anchors, rcond_tol, c
         return run(data, floor, anchors)
     s = run(data, floor, anchors, steps=COMPACT_AFTER)
     C = max(B // COMPACT_DIV, 1)
+    if kernel == "xla" and jax.default_backend() == "cpu":
+        C = min(padded_width(C, jnp.dtype(dtype).itemsize), B)
 
     def gather(tree, idx):
         return jax.tree_util.tree_map(lambda a: a[..., idx], tree)

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 
 from .linalg import back_substitution, cholesky, forward_substitution
@@ -138,6 +139,29 @@ def residuals(p, V, ell, rcond_tol, w=None):
     return e, w, deficient
 
 
+def _sum_samples(xs, axis):
+    """``[jnp.sum(x, axis) for x in xs]``; on the CPU, for (m, W) arrays of a mid-sized block
+    (64 <= W, m * W < :data:`GEMV_BELOW` elements), as products with a vector of ones instead.
+
+    Why: XLA's CPU backend hands a reduction over the leading axis of a large enough array to a
+    vectorized library kernel (YNNPACK), but below that size it emits the reduction itself, one
+    scalar loop per output over m strided elements, and the Levenberg-Marquardt loop of a block
+    of 80-400 grasps ran 2-3x slower per grasp than one of 528.  A matrix-vector product runs
+    vectorized at every size; above the threshold the library's reduction is faster still
+    (benchmarks/RESULTS.md, "cache-set aliasing")."""
+    x0 = xs[0]
+    if axis == 0 and jnp.ndim(x0) == 2 and jax.default_backend() == "cpu":
+        m, W = x0.shape
+        if m > 1 and W >= 64 and m * W < GEMV_BELOW:
+            ones = jnp.ones((m,), x0.dtype)
+            return [jnp.tensordot(ones, x, axes=(0, 0)) for x in xs]
+    return [jnp.sum(x, axis=axis) for x in xs]
+
+
+#: (m, W) sums of fewer elements than this are matrix-vector products on the CPU (:func:`_sum_samples`)
+GEMV_BELOW = 4096
+
+
 def system(p, G, V, ell, rcond_tol, axis=0):
     """Cost, half gradient and Gauss-Newton matrix of the closed form, summed over samples.
 
@@ -219,9 +243,12 @@ def system(p, G, V, ell, rcond_tol, axis=0):
                 if a_ is not None and b_ is not None:
                     s = s + dot3(a_, b_)
             v = s - (Y[j][0] * Y[jj][0] + Y[j][1] * Y[jj][1] + Y[j][2] * Y[jj][2])
-            A[j][jj] = A[jj][j] = jnp.sum(v, axis=axis)
-    cost = jnp.sum(cost, axis=axis)
-    g = [jnp.sum(x, axis=axis) for x in g]
+            A[j][jj] = v
+    lower = [(j, jj) for j in range(k2) for jj in range(j + 1)]
+    sums = _sum_samples([cost] + g + [A[j][jj] for j, jj in lower], axis)
+    cost, g = sums[0], sums[1 : 1 + k2]
+    for (j, jj), v in zip(lower, sums[1 + k2 :]):
+        A[j][jj] = A[jj][j] = v
     # a max over 0/1 instead of jnp.any: the same, and it lowers in Triton (contactjax.fused)
     deficient = jnp.max(jnp.where(deficient, 1, 0), axis=axis) > 0
     return cost, g, A, deficient, w, p[0]

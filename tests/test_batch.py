@@ -220,3 +220,64 @@ def test_compaction_gives_every_grasp_the_same_steps():
     # a finished grasp's damping is not part of its result (it keeps changing while the block
     # runs on); an unfinished one's is
     close(np.asarray(compacted.lam)[~done], np.asarray(whole.lam)[~done])
+
+
+@pytest.mark.parametrize("itemsize", [4, 8])
+def test_padded_width_spreads_rows_over_the_cache_sets(itemsize):
+    """padded_width: at least B, every row an odd number of 64-byte lines (so rows of equal width
+    start at different offsets modulo any power of two above a line), the smallest such width,
+    and blocks below 64 grasps unpadded."""
+    line = 64 // itemsize
+    for b in list(range(1, 200)) + [256, 500, 512, 528, 1000, 1024, 4096, 4097, 8192]:
+        w = B.padded_width(b, itemsize)
+        if b < 64:
+            assert w == b
+            continue
+        assert w >= b and w % line == 0 and (w // line) % 2 == 1, (b, w)
+        smaller = [v for v in range(b, w) if v % line == 0 and (v // line) % 2 == 1]
+        assert not smaller, (b, w, smaller)
+    assert B.padded_width(512, 4) == 528 and B.padded_width(512, 8) == 520
+
+
+def test_padding_and_matrix_vector_sums_change_nothing_but_rounding():
+    """The CPU's two layout choices, each against the plain program in one trace (float64, a
+    block of 70 noisy grasps: padded to 72, and sums of 8 x 72 elements as matrix-vector
+    products): the linearization and the whole LM loop agree to rounding, the iteration counts
+    exactly, and the padding is gone from every leaf of the result."""
+    from contactjax import closed
+    from contactjax.solve import _floor
+
+    tips = [cj.Sphere.create(0.012) for _ in range(3)]
+    seed = int(np.random.default_rng().integers(1 << 30))
+    g = _grasps(tips, 70, seed, twist_noise=0.02)
+    assert B.padded_width(70, 8) == 72
+    cfg = cj.lm.LMConfig(max_iter=10)
+
+    @jax.jit
+    def variants(poses, twists, u0):
+        meas = jax.vmap(R.prepare)(poses, twists)
+        data, floor = B.soa(meas), jax.vmap(_floor)(meas)
+        anchors = tuple(jnp.moveaxis(jax.vmap(t.anchor_from_u)(u0[:, i]), 0, -1) for i, t in enumerate(tips))
+        out = {}
+        for name, pad, gemv in (("chosen", True, True), ("plain", False, False)):
+            saved = B.padded_width, closed.GEMV_BELOW
+            try:  # both read when traced
+                if not pad:
+                    B.padded_width = lambda b, itemsize: b
+                if not gemv:
+                    closed.GEMV_BELOW = 0
+                out[name] = (B.linearize(tips, data, 1e-5)(anchors), B.minimize(cfg, tips, data, floor, anchors, 1e-5))
+            finally:
+                B.padded_width, closed.GEMV_BELOW = saved
+        return out
+
+    out = variants(g.poses, g.twists, g.true_u + 0.1)
+    (lin, st), (lin0, st0) = out["chosen"], out["plain"]
+    for a, b in zip(jax.tree_util.tree_leaves((lin, st)), jax.tree_util.tree_leaves((lin0, st0))):
+        assert a.shape == b.shape and a.shape[-1] == 70, (a.shape, b.shape)
+    np.testing.assert_array_equal(np.asarray(st.iters), np.asarray(st0.iters))
+    np.testing.assert_array_equal(np.asarray(st.done), np.asarray(st0.done))
+    for a, b in zip((lin.cost, lin.g, lin.A), (lin0.cost, lin0.g, lin0.A)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12 * float(np.abs(b).max()))
+    for a, b in zip(jax.tree_util.tree_leaves((st.x, st.cost)), jax.tree_util.tree_leaves((st0.x, st0.cost))):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-9 * float(np.abs(b).max()))
