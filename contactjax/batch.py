@@ -22,6 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from . import closed, fused, lm
+from .runtime import padded_width
 
 __all__ = ["SoAData", "soa", "linearize", "minimize", "kernel_for", "closed_outputs", "identify_batch"]
 
@@ -114,23 +115,6 @@ def kernel_for(tips) -> str:
     return mode
 
 
-def padded_width(B: int, itemsize: int) -> int:
-    """The width the XLA loop runs a block of ``B`` grasps at on the CPU: the smallest ``W >= B``
-    whose rows span an odd number of 64-byte cache lines (blocks of fewer than 64 grasps as they are).
-
-    Why: every scalar of the loop is a row of B grasps, and an element-wise fusion reads a dozen of
-    them at the same index.  Where B * itemsize is a multiple of 4 096 bytes (or of a large power of
-    two, as at B = 512 in float32) those rows start at the same offset modulo the L1 cache's way
-    size, compete for the same cache sets and evict each other: the loop ran 1.8-2.3x slower per
-    grasp at B = 256, 512, 1 024, 2 048 than at B + 16 (benchmarks/RESULTS.md, "cache-set
-    aliasing").  An odd number of lines per row spreads the rows over every set."""
-    if B < 64:
-        return B
-    line = max(64 // itemsize, 1)  # elements per cache line
-    w = -(-B // line)
-    return (w + (w % 2 == 0)) * line
-
-
 def _pad_last(tree, W):
     """Every leaf padded on its last (batch) axis to W with copies of its last column."""
 
@@ -162,8 +146,8 @@ def minimize(cfg: lm.LMConfig, tips, data: SoAData, floor, anchors, rcond_tol, c
     runs to the end of the budget and is scattered back.  Each grasp takes the same steps as
     without compaction (the LM of one member does not depend on the others).
 
-    On the CPU the XLA loop runs the block padded to :func:`padded_width` (copies of the last grasp;
-    the padding is dropped from the result)."""
+    On the CPU the XLA loop runs the block padded to :func:`contactjax.runtime.padded_width`
+    (copies of the last grasp; the padding is dropped from the result)."""
     dtype = data.d.dtype
     B = data.ell.shape[-1]
     floor = jnp.broadcast_to(jnp.asarray(floor, dtype), (B,))

@@ -15,7 +15,34 @@ import os
 import jax
 import jax.numpy as jnp
 
-__all__ = ["pin_to_one_core", "chunked_vmap", "enable_compilation_cache"]
+__all__ = ["pin_to_one_core", "chunked_vmap", "enable_compilation_cache", "padded_width"]
+
+
+def padded_width(B: int, itemsize: int) -> int:
+    """The width a CPU program runs a block of ``B`` grasps at: the smallest ``W >= B`` whose rows
+    of ``itemsize``-byte numbers span an odd number of 64-byte cache lines (blocks of fewer than
+    64 grasps as they are).
+
+    Why: a batched program keeps each scalar of the math as a row of B grasps, and an element-wise
+    loop reads a dozen rows at the same index.  Where B * itemsize is a multiple of a large power
+    of two (B = 256, 512, 1 024 in float32) the rows start at the same offset modulo the L1 cache's
+    way size, compete for the same cache sets and evict each other: identify's LM loop ran
+    1.8-2.3x and the vmapped observer 1.2-1.3x slower per grasp than at B + 16
+    (benchmarks/RESULTS.md, "cache-set aliasing").  An odd number of lines per row spreads the
+    rows over every set."""
+    if B < 64:
+        return B
+    line = max(64 // itemsize, 1)  # numbers per cache line
+    w = -(-B // line)
+    return (w + (w % 2 == 0)) * line
+
+
+def _itemsize(tree) -> int:
+    """The widest itemsize among the floating-point leaves (4 where there is none)."""
+    sizes = [
+        jnp.dtype(x.dtype).itemsize for x in jax.tree_util.tree_leaves(tree) if jnp.issubdtype(x.dtype, jnp.floating)
+    ]
+    return max(sizes, default=4)
 
 
 def pin_to_one_core(index: int = 0) -> int | None:
@@ -59,17 +86,20 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
 def chunked_vmap(fn, chunk: int = 1024, on_chunk=None):
     """``vmap(fn)`` over the leading axis of every argument, evaluated ``chunk`` grasps at a
     time (a jitted vmap per chunk, results concatenated), so that memory and XLA's working set
-    stay bounded for any batch size.  The last chunk is padded by repeating its final element
-    (and trimmed), so one compiled program serves every chunk.  ``on_chunk(done, total)`` is
-    called after each chunk (progress bars)."""
+    stay bounded for any batch size.  Every chunk is padded by repeating its final element (and
+    trimmed): to ``chunk`` grasps, so that one compiled program serves every chunk, and on the
+    CPU further to :func:`padded_width`.  ``on_chunk(done, total)`` is called after each chunk
+    (progress bars)."""
     vf = jax.jit(jax.vmap(fn))
 
     def run(*args):
         B = jax.tree_util.tree_leaves(args)[0].shape[0]
+        c = min(chunk, B)
+        W = padded_width(c, _itemsize(args)) if jax.default_backend() == "cpu" else c
         outs = []
-        for start in range(0, B, chunk):
-            stop = min(start + chunk, B)
-            pad = chunk - (stop - start) if B > chunk else 0
+        for start in range(0, B, c):
+            stop = min(start + c, B)
+            pad = W - (stop - start)
 
             def take(x, start=start, stop=stop, pad=pad):
                 x = x[start:stop]

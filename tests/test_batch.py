@@ -16,6 +16,7 @@ import pytest
 import contactjax as cj
 from contactjax import batch as B
 from contactjax import residual as R
+from contactjax.runtime import padded_width
 from contactjax.synth import random_grasp
 
 pytestmark = pytest.mark.xdist_group("batch")
@@ -222,23 +223,6 @@ def test_compaction_gives_every_grasp_the_same_steps():
     close(np.asarray(compacted.lam)[~done], np.asarray(whole.lam)[~done])
 
 
-@pytest.mark.parametrize("itemsize", [4, 8])
-def test_padded_width_spreads_rows_over_the_cache_sets(itemsize):
-    """padded_width: at least B, every row an odd number of 64-byte lines (so rows of equal width
-    start at different offsets modulo any power of two above a line), the smallest such width,
-    and blocks below 64 grasps unpadded."""
-    line = 64 // itemsize
-    for b in list(range(1, 200)) + [256, 500, 512, 528, 1000, 1024, 4096, 4097, 8192]:
-        w = B.padded_width(b, itemsize)
-        if b < 64:
-            assert w == b
-            continue
-        assert w >= b and w % line == 0 and (w // line) % 2 == 1, (b, w)
-        smaller = [v for v in range(b, w) if v % line == 0 and (v // line) % 2 == 1]
-        assert not smaller, (b, w, smaller)
-    assert B.padded_width(512, 4) == 528 and B.padded_width(512, 8) == 520
-
-
 def test_padding_and_matrix_vector_sums_change_nothing_but_rounding():
     """The CPU's two layout choices, each against the plain program in one trace (float64, a
     block of 70 noisy grasps: padded to 72, and sums of 8 x 72 elements as matrix-vector
@@ -250,7 +234,7 @@ def test_padding_and_matrix_vector_sums_change_nothing_but_rounding():
     tips = [cj.Sphere.create(0.012) for _ in range(3)]
     seed = int(np.random.default_rng().integers(1 << 30))
     g = _grasps(tips, 70, seed, twist_noise=0.02)
-    assert B.padded_width(70, 8) == 72
+    assert padded_width(70, 8) == 72
     cfg = cj.lm.LMConfig(max_iter=10)
 
     @jax.jit

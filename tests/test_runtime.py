@@ -1,0 +1,47 @@
+"""contactjax.runtime: chunked evaluation and the CPU block widths (pure Python and small programs)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from contactjax.runtime import chunked_vmap, padded_width
+
+
+@pytest.mark.parametrize("itemsize", [4, 8])
+def test_padded_width_spreads_rows_over_the_cache_sets(itemsize):
+    """padded_width: at least B, every row an odd number of 64-byte lines (so rows of equal width
+    start at different offsets modulo any power of two above a line), the smallest such width,
+    and blocks below 64 grasps unpadded."""
+    line = 64 // itemsize
+    for b in list(range(1, 200)) + [256, 500, 512, 528, 1000, 1024, 4096, 4097, 8192]:
+        w = padded_width(b, itemsize)
+        if b < 64:
+            assert w == b
+            continue
+        assert w >= b and w % line == 0 and (w // line) % 2 == 1, (b, w)
+        smaller = [v for v in range(b, w) if v % line == 0 and (v // line) % 2 == 1]
+        assert not smaller, (b, w, smaller)
+    assert padded_width(512, 4) == 528 and padded_width(512, 8) == 520
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("B,chunk", [(5, 64), (70, 64), (150, 64), (150, 200), (130, 130)])
+def test_chunked_vmap_equals_vmap(B, chunk, dtype):
+    """chunked_vmap gives vmap's result for any batch and chunk (the last chunk and, on the CPU,
+    every chunk padded with copies of its final grasp and trimmed), and reports every chunk."""
+    rng = np.random.default_rng()
+    x = jnp.asarray(rng.normal(size=(B, 3)), dtype)
+    y = jnp.asarray(rng.normal(size=(B,)), dtype)
+
+    def fn(a, b):
+        return {"s": jnp.sum(a * a) + b, "v": a * b}
+
+    seen = []
+    out = chunked_vmap(fn, chunk=chunk, on_chunk=lambda done, total: seen.append((done, total)))(x, y)
+    ref = jax.vmap(fn)(x, y)
+    for k in ref:
+        assert out[k].shape == ref[k].shape and out[k].dtype == ref[k].dtype
+        np.testing.assert_allclose(np.asarray(out[k]), np.asarray(ref[k]), rtol=1e-6)
+    c = min(chunk, B)
+    assert seen == [(min(s + c, B), B) for s in range(0, B, c)]
