@@ -711,7 +711,7 @@ def _check_rigid(poses):
     """ValueError naming ``poses`` where a pose is not a rigid transform (rotation block not
     orthonormal, or last row not [0 0 0 1]): the residual assumes rigid fingertip frames, and a
     scaled or rounded pose gives a confident answer to another problem.  Skipped under tracing;
-    NaN entries are left to the NONFINITE_INPUT status."""
+    poses with NaN or inf entries are left to the NONFINITE_INPUT status (and checked no further)."""
     if isinstance(poses, jax.core.Tracer) or poses.size == 0:
         return
     tol = 1e-3 if poses.dtype == jnp.float64 else 1e-2
@@ -719,7 +719,7 @@ def _check_rigid(poses):
         err = float(_rigidity(poses))
     except jax.errors.ConcretizationTypeError:  # constant poses inside a caller's jit: skipped
         return
-    if err > tol:  # NaN compares False
+    if err > tol:
         raise ValueError(
             f"poses: not rigid transforms (max |R^T R - I| or last-row error {err:.3g} > {tol:g}): each pose "
             "must be a rotation and a translation, [[R, d], [0 0 0 1]]"
@@ -728,16 +728,21 @@ def _check_rigid(poses):
 
 @jax.jit
 def _rigidity(poses):
-    p = poses.astype(jnp.result_type(poses.dtype, jnp.float32))
-    # (R^T R)_ij = sum_k R_ki R_kj entry by entry: element-wise over the batch (a batched 3 x 3 dot
-    # runs one tiny product at a time)
-    orth = 0.0
+    """() the largest rigidity error over all finite poses (NaN and inf entries count as 0)."""
+    p = poses.astype(jnp.result_type(poses.dtype, jnp.float32)).reshape(-1, 16).T  # (16, N)
+    # one row per matrix entry, (R^T R)_ij = sum_k R_ki R_kj row by row: vectorized over the
+    # poses (on the (..., 4, 4) layout each entry is a strided read and the check took 3 us per
+    # grasp, a quarter of identify's time)
+    e = lambda r, c: p[4 * r + c]  # noqa: E731
+    err = jnp.zeros_like(p[0])
     for i in range(3):
         for j in range(i + 1):
-            g = p[..., 0, i] * p[..., 0, j] + p[..., 1, i] * p[..., 1, j] + p[..., 2, i] * p[..., 2, j]
-            orth = jnp.maximum(orth, jnp.max(jnp.abs(g - (1.0 if i == j else 0.0))))
-    last = jnp.max(jnp.abs(p[..., 3, :] - jnp.array([0, 0, 0, 1], p.dtype)))
-    return jnp.maximum(orth, last)
+            g = e(0, i) * e(0, j) + e(1, i) * e(1, j) + e(2, i) * e(2, j)
+            err = jnp.maximum(err, jnp.abs(g - (1.0 if i == j else 0.0)))
+    for c in range(4):
+        err = jnp.maximum(err, jnp.abs(e(3, c) - (1.0 if c == 3 else 0.0)))
+    # a non-finite pose is the NONFINITE_INPUT status, and must not hide a bad pose elsewhere
+    return jnp.max(jnp.where(jnp.isfinite(err), err, 0.0), initial=0.0)
 
 
 def _validate(tips, poses, twists, model, init):

@@ -135,6 +135,30 @@ def test_identify_batch_float32():
     assert (np.asarray(sol.status)[err < 1e-6] == cj.Status.CONVERGED).all()
 
 
+def _one_nan_one_scaled():
+    """Identity poses but for one NaN entry (grasp 0) and one pose scaled by 1.1 (grasp 3)."""
+    p = np.array(np.broadcast_to(np.eye(4), (4, 8, 3, 4, 4)))
+    p[0, 2, 1, 0, 3] = np.nan
+    p[3, 5, 2, :3, :3] *= 1.1
+    return p
+
+
+def test_rigidity_skips_non_finite_poses():
+    """The rigidity check's error ignores NaN/inf poses (their grasps get the NONFINITE_INPUT
+    status) but still sees every other pose; float32 and float64, any leading shape."""
+    from contactjax.solve import _rigidity
+
+    for dt in (np.float32, np.float64):
+        p = np.array(np.broadcast_to(np.eye(4), (5, 7, 2, 4, 4)), dt)
+        p[1, 3, 0, 1, 2] = np.nan
+        p[2, 0, 1, 0, 0] = np.inf
+        assert float(_rigidity(p)) == 0.0
+        p[4, 6, 1, 3, 1] = 0.25  # last row not [0 0 0 1]
+        assert abs(float(_rigidity(p)) - 0.25) < 1e-6
+        q = np.array(_one_nan_one_scaled(), dt).reshape(-1, 4, 4)
+        assert abs(float(_rigidity(q)) - 0.21) < 1e-5  # 1.1^2 - 1
+
+
 @pytest.mark.parametrize(
     "what,kw,msg",
     [
@@ -145,6 +169,7 @@ def test_identify_batch_float32():
         ("empty batch", dict(poses=np.zeros((0, 8, 3, 4, 4)), twists=np.zeros((0, 8, 3, 6)), init=None), "empty"),
         ("complex", dict(poses=np.broadcast_to(np.eye(4), (4, 8, 3, 4, 4)).astype(complex)), "real numbers"),
         ("not rigid", dict(poses=2.0 * np.broadcast_to(np.eye(4), (4, 8, 3, 4, 4))), "not rigid"),
+        ("not rigid beside a NaN pose", dict(poses=_one_nan_one_scaled()), "not rigid"),
     ],
 )
 def test_identify_batch_bad_input_names_the_argument(what, kw, msg):
