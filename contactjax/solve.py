@@ -464,22 +464,25 @@ def _blocked(block, chunk, poses, twists, init):
     """``block`` over blocks of ``chunk`` grasps one after another (``lax.map``): the working set of
     a block stays in cache (on one CPU core a structure-of-arrays block of 32 768 grasps ran ~3x
     slower per grasp than one of 4 096) and XLA's CPU runtime sees bounded batches (the stall
-    hazard, DEVELOPMENT.md).  The batch is padded with copies of its last grasp."""
+    hazard, DEVELOPMENT.md).  The fewest blocks of at most ``chunk`` grasps, all of one size (one
+    program), the batch padded with copies of its last grasp: 600 grasps in blocks of 512 run as
+    two blocks of 300, not of 512."""
     B = poses.shape[0]
     if chunk is None or B <= chunk:
         return block(poses, twists, init)
     nb = -(-B // chunk)
-    pad = nb * chunk - B
+    size = -(-B // nb)
+    pad = nb * size - B
 
     def blocks(x):
         x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)], 0) if pad else x
-        return x.reshape((nb, chunk) + x.shape[1:])
+        return x.reshape((nb, size) + x.shape[1:])
 
     if init is None:
         out = jax.lax.map(lambda a: block(*a, None), (blocks(poses), blocks(twists)))
     else:
         out = jax.lax.map(lambda a: block(*a), (blocks(poses), blocks(twists), blocks(init)))
-    return jax.tree_util.tree_map(lambda x: x.reshape((nb * chunk,) + x.shape[2:])[:B], out)
+    return jax.tree_util.tree_map(lambda x: x.reshape((nb * size,) + x.shape[2:])[:B], out)
 
 
 SOLVERS = ("auto", "batch", "vmap")

@@ -82,7 +82,7 @@ def mixed_batch():
     cat = jax.tree_util.tree_map(lambda a, b, c: jnp.concatenate([a, b, c]), ex, no, co)
     twists = cat.twists.at[10, 3, 1, 4].set(jnp.nan)  # grasp 10: non-finite input
     init = cat.true_u + 0.1
-    sb = cj.identify_batch(tips, cat.poses, twists, init, max_iter=12, chunk=5)  # 3 blocks, padded
+    sb = cj.identify_batch(tips, cat.poses, twists, init, max_iter=12, chunk=5)  # 3 blocks of 4
     sv = jax.jit(jax.vmap(lambda p, v, u: cj.identify(tips, p, v, init=u, method="closed", max_iter=12)))(
         cat.poses, twists, init
     )
@@ -133,6 +133,31 @@ def test_identify_batch_float32():
     err = np.abs(np.asarray(sol.point_local - g.true_point_local)).max((-1, -2))
     assert (err < 1e-6).sum() >= 15, err
     assert (np.asarray(sol.status)[err < 1e-6] == cj.Status.CONVERGED).all()
+
+
+@pytest.mark.parametrize("B,chunk", [(12, 5), (7, 3), (600, 512), (1024, 512), (5, 8), (9, None)])
+def test_blocks_are_balanced_and_padded(B, chunk):
+    """solve._blocked: the fewest blocks of at most ``chunk`` grasps, all of one size, the last
+    padded with copies of the final grasp and trimmed; the result is the block function's on the
+    whole batch, in order."""
+    from contactjax.solve import _blocked
+
+    sizes = []
+
+    def block(p, v, i):
+        sizes.append(p.shape[0])
+        return {"a": p.sum((1, 2)) + v[:, 0], "b": p[:, :1] * 2.0 if i is None else p[:, :1] + i[:, None, None]}
+
+    rng = np.random.default_rng()
+    p, v, i = (jnp.asarray(rng.normal(size=s)) for s in ((B, 2, 3), (B, 4), (B,)))
+    for init in (None, i):
+        sizes.clear()
+        out = _blocked(block, chunk, p, v, init)
+        ref = block(p, v, init)
+        for k in ref:
+            np.testing.assert_allclose(np.asarray(out[k]), np.asarray(ref[k]), rtol=1e-12, atol=1e-12)
+        nb = 1 if chunk is None or B <= chunk else -(-B // chunk)
+        assert sizes[0] == -(-B // nb) and (chunk is None or sizes[0] <= chunk), sizes
 
 
 def _one_nan_one_scaled():
