@@ -145,10 +145,10 @@ def _sum_samples(xs, axis):
 
     Why: XLA's CPU backend hands a reduction over the leading axis of a large enough array to a
     vectorized library kernel (YNNPACK), but below that size it emits the reduction itself, one
-    scalar loop per output over m strided elements, and the Levenberg-Marquardt loop of a block
-    of 80-400 grasps ran 2-3x slower per grasp than one of 528.  A matrix-vector product runs
-    vectorized at every size; above the threshold the library's reduction is faster still
-    (benchmarks/RESULTS.md, "cache-set aliasing")."""
+    scalar loop per output over m strided elements, so the Levenberg-Marquardt loop of a block of
+    a few hundred grasps ran several times slower per grasp than a larger one.  A matrix-vector
+    product runs vectorized at every size; above the threshold the library's reduction is faster
+    still (benchmarks/RESULTS.md, "cache-set aliasing")."""
     x0 = xs[0]
     if axis == 0 and jnp.ndim(x0) == 2 and jax.default_backend() == "cpu":
         m, W = x0.shape

@@ -26,10 +26,9 @@ def padded_width(B: int, itemsize: int) -> int:
     Why: a batched program keeps each scalar of the math as a row of B grasps, and an element-wise
     loop reads a dozen rows at the same index.  Where B * itemsize is a multiple of a large power
     of two (B = 256, 512, 1 024 in float32) the rows start at the same offset modulo the L1 cache's
-    way size, compete for the same cache sets and evict each other: identify's LM loop ran
-    1.8-2.3x and the vmapped observer 1.2-1.3x slower per grasp than at B + 16
-    (benchmarks/RESULTS.md, "cache-set aliasing").  An odd number of lines per row spreads the
-    rows over every set."""
+    way size, compete for the same cache sets and evict each other: identify's LM loop and the
+    vmapped observer ran markedly slower per grasp than at B + 16 (benchmarks/RESULTS.md,
+    "cache-set aliasing").  An odd number of lines per row spreads the rows over every set."""
     if B < 64:
         return B
     line = max(64 // itemsize, 1)  # numbers per cache line

@@ -734,8 +734,8 @@ def _rigidity(poses):
     """() the largest rigidity error over all finite poses (NaN and inf entries count as 0)."""
     p = poses.astype(jnp.result_type(poses.dtype, jnp.float32)).reshape(-1, 16).T  # (16, N)
     # one row per matrix entry, (R^T R)_ij = sum_k R_ki R_kj row by row: vectorized over the
-    # poses (on the (..., 4, 4) layout each entry is a strided read and the check took 3 us per
-    # grasp, a quarter of identify's time)
+    # poses (on the (..., 4, 4) layout each entry is a strided, scalar read, and this check cost
+    # a large share of a batch identify's time)
     e = lambda r, c: p[4 * r + c]  # noqa: E731
     err = jnp.zeros_like(p[0])
     for i in range(3):
