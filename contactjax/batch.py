@@ -147,20 +147,24 @@ def minimize(cfg: lm.LMConfig, tips, data: SoAData, floor, anchors, rcond_tol, c
     without compaction (the LM of one member does not depend on the others).
 
     On the CPU the XLA loop runs the block padded to :func:`contactjax.runtime.padded_width`
-    (copies of the last grasp; the padding is dropped from the result)."""
+    (copies of the last grasp with an infinite floor, so that they are done after the start's
+    linearization and never hold up the block or take a compacted round's place; the padding is
+    dropped from the result)."""
     dtype = data.d.dtype
     B = data.ell.shape[-1]
     floor = jnp.broadcast_to(jnp.asarray(floor, dtype), (B,))
     kernel = kernel_for(tips)
     W = padded_width(B, jnp.dtype(dtype).itemsize) if kernel == "xla" and jax.default_backend() == "cpu" else B
     if W != B:
-        data, floor, anchors = _pad_last((data, floor, anchors), W)
-        s = _minimize(cfg, tips, data, floor, anchors, rcond_tol, compact, kernel)
+        data, anchors = _pad_last((data, anchors), W)
+        floor = jnp.concatenate([floor, jnp.full((W - B,), jnp.inf, dtype)])
+        s = _minimize(cfg, tips, data, floor, anchors, rcond_tol, compact, kernel, B)
         return jax.tree_util.tree_map(lambda x: x[..., :B], s)
-    return _minimize(cfg, tips, data, floor, anchors, rcond_tol, compact, kernel)
+    return _minimize(cfg, tips, data, floor, anchors, rcond_tol, compact, kernel, B)
 
 
-def _minimize(cfg, tips, data, floor, anchors, rcond_tol, compact, kernel):
+def _minimize(cfg, tips, data, floor, anchors, rcond_tol, compact, kernel, B0):
+    """:func:`minimize` on a block of B >= B0 columns of which the first B0 are the batch's."""
     dtype = data.d.dtype
     scale = jnp.repeat(jnp.stack([t.size() for t in tips]).astype(dtype), 2)
     B = data.ell.shape[-1]
@@ -185,11 +189,11 @@ def _minimize(cfg, tips, data, floor, anchors, rcond_tol, compact, kernel):
 
     total = cfg.max_iter + 1  # loop steps: the start's linearization, then max_iter iterations
     if compact is None:
-        compact = B >= COMPACT_MIN
+        compact = B0 >= COMPACT_MIN
     if not compact or total <= COMPACT_AFTER:
         return run(data, floor, anchors)
     s = run(data, floor, anchors, steps=COMPACT_AFTER)
-    C = max(B // COMPACT_DIV, 1)
+    C = max(B0 // COMPACT_DIV, 1)
     if kernel == "xla" and jax.default_backend() == "cpu":
         C = min(padded_width(C, jnp.dtype(dtype).itemsize), B)
 

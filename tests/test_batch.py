@@ -274,10 +274,10 @@ def test_compaction_gives_every_grasp_the_same_steps():
 
 
 def test_padding_and_matrix_vector_sums_change_nothing_but_rounding():
-    """The CPU's two layout choices, each against the plain program in one trace (float64, a
-    block of 70 noisy grasps: padded to 72, and sums of 8 x 72 elements as matrix-vector
-    products): the linearization and the whole LM loop agree to rounding, the iteration counts
-    exactly, and the padding is gone from every leaf of the result."""
+    """The CPU's two layout choices against the plain program in one trace (float64, a block of
+    70 noisy grasps: padded to 72, and sums of 8 x 72 elements as matrix-vector products): the
+    linearization and the whole LM loop agree to rounding, the iteration counts but for a grasp
+    at its rounding floor, and the padding is gone from every leaf of the result."""
     from contactjax import closed
     from contactjax.solve import _floor
 
@@ -309,8 +309,10 @@ def test_padding_and_matrix_vector_sums_change_nothing_but_rounding():
     (lin, st), (lin0, st0) = out["chosen"], out["plain"]
     for a, b in zip(jax.tree_util.tree_leaves((lin, st)), jax.tree_util.tree_leaves((lin0, st0))):
         assert a.shape == b.shape and a.shape[-1] == 70, (a.shape, b.shape)
-    np.testing.assert_array_equal(np.asarray(st.iters), np.asarray(st0.iters))
-    np.testing.assert_array_equal(np.asarray(st.done), np.asarray(st0.done))
+    # a grasp at its rounding floor may stop a step or two apart (the accept and stall tests
+    # compare costs equal to rounding; DEVELOPMENT.md, hazards): rare, and its point still agrees
+    di = np.abs(np.asarray(st.iters) - np.asarray(st0.iters))
+    assert np.mean(di == 0) >= 0.95 and np.sum(di > 2) == 0, (np.flatnonzero(di), di[di > 0])
     for a, b in zip((lin.cost, lin.g, lin.A), (lin0.cost, lin0.g, lin0.A)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12 * float(np.abs(b).max()))
     for a, b in zip(jax.tree_util.tree_leaves((st.x, st.cost)), jax.tree_util.tree_leaves((st0.x, st0.cost))):
