@@ -39,21 +39,33 @@ def _both(monkeypatch, fn):
     return out
 
 
-def _assert_same_solution(a, b, tol, iterations=True, seed=None):
+def _assert_same_solution(a, b, tol, iterations=True, seed=None, point_atol=None):
+    """Statuses equal; every field to tol.  A grasp whose two runs stop after different numbers of
+    steps (it reached its rounding floor, where the accept and stall tests compare costs equal to
+    rounding, and the two loops round differently: DEVELOPMENT.md hazards) is compared to
+    sqrt(ftol) instead: an ftol stop leaves a last step of about that relative size.  point_atol:
+    (same, moved), absolute bounds on the world points of the grasps that took the same and a
+    different number of steps."""
     np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status), err_msg=f"seed {seed}")
+    di = np.abs(np.asarray(a.iterations) - np.asarray(b.iterations))
     if iterations:
-        # a grasp that reaches its rounding floor may stop a step or a few earlier or later (the
-        # accept and stall tests compare costs equal to rounding, and the two loops round
-        # differently; DEVELOPMENT.md hazards): rare, and the fields below must still agree
-        di = np.abs(np.asarray(a.iterations) - np.asarray(b.iterations))
+        # rare, and never far apart
         far = int(np.sum(di > 2))
         assert np.mean(di == 0) >= 0.95 and far <= max(1, di.size // 100), (seed, np.flatnonzero(di), di[di > 0])
+    loose = max(tol, float(np.sqrt(lm.LMConfig().ftol)))
     for f in ("point_local", "point", "normal", "cost", "object_twist", "runner_up_point", "rcond"):
         x, y = np.asarray(getattr(a, f), float), np.asarray(getattr(b, f), float)
         np.testing.assert_array_equal(np.isfinite(x), np.isfinite(y), err_msg=f)
         fin = np.isfinite(x)
         scale = max(1.0, float(np.max(np.abs(x[fin])))) if fin.any() else 1.0
-        np.testing.assert_allclose(x[fin], y[fin], rtol=tol, atol=tol * scale, err_msg=f"{f}, seed {seed}")
+        for same, t in ((di == 0, tol), (di != 0, loose)):
+            xs, ys, fs = x[same], y[same], fin[same]
+            np.testing.assert_allclose(xs[fs], ys[fs], rtol=t, atol=t * scale, err_msg=f"{f}, seed {seed}")
+    if point_atol is not None:
+        for same, t in zip((di == 0, di != 0), point_atol):
+            np.testing.assert_allclose(
+                np.asarray(a.point)[same], np.asarray(b.point)[same], atol=t, err_msg=f"seed {seed}"
+            )
 
 
 @pytest.mark.parametrize("dtype", ["float64", "float32"])
@@ -73,9 +85,9 @@ def test_kernel_matches_the_xla_loop_given_a_start(monkeypatch, dtype):
     a, b = _both(monkeypatch, lambda: cj.identify(tips_d, jnp.asarray(P), jnp.asarray(V), init=U, chunk=None))
     assert int(a.status[7]) == int(cj.Status.NONFINITE_INPUT)
     assert np.sum(np.asarray(a.status) == cj.Status.CONVERGED) > 150
-    _assert_same_solution(a, b, 1e-9 if dtype == "float64" else 2e-4, iterations=dtype == "float64", seed=seed)
-    np.testing.assert_allclose(
-        np.asarray(a.point), np.asarray(b.point), atol=1e-12 if dtype == "float64" else 5e-6, err_msg=f"seed {seed}"
+    f64 = dtype == "float64"
+    _assert_same_solution(
+        a, b, 1e-9 if f64 else 2e-4, iterations=f64, seed=seed, point_atol=(1e-12, 1e-8) if f64 else (5e-6, 5e-6)
     )
 
 
