@@ -22,7 +22,7 @@ import jax
 import jax.numpy as jnp
 
 from . import closed, fused, lm
-from .runtime import padded_width
+from .runtime import pad_with_last, padded_width
 
 __all__ = ["SoAData", "soa", "linearize", "minimize", "kernel_for", "closed_outputs", "identify_batch"]
 
@@ -115,16 +115,6 @@ def kernel_for(tips) -> str:
     return mode
 
 
-def _pad_last(tree, W):
-    """Every leaf padded on its last (batch) axis to W with copies of its last column."""
-
-    def pad(x):
-        extra = W - x.shape[-1]
-        return jnp.concatenate([x, jnp.repeat(x[..., -1:], extra, -1)], -1) if extra else x
-
-    return jax.tree_util.tree_map(pad, tree)
-
-
 #: blocks of at least this many grasps compact their slow members (:func:`minimize`)
 COMPACT_MIN = 512
 #: loop steps the whole block runs before its unfinished members are compacted (the start's
@@ -154,17 +144,19 @@ def minimize(cfg: lm.LMConfig, tips, data: SoAData, floor, anchors, rcond_tol, c
     B = data.ell.shape[-1]
     floor = jnp.broadcast_to(jnp.asarray(floor, dtype), (B,))
     kernel = kernel_for(tips)
-    W = padded_width(B, jnp.dtype(dtype).itemsize) if kernel == "xla" and jax.default_backend() == "cpu" else B
+    pad = kernel == "xla" and jax.default_backend() == "cpu"
+    W = padded_width(B, jnp.dtype(dtype).itemsize) if pad else B
     if W != B:
-        data, anchors = _pad_last((data, anchors), W)
+        data, anchors = pad_with_last((data, anchors), W, axis=-1)
         floor = jnp.concatenate([floor, jnp.full((W - B,), jnp.inf, dtype)])
-        s = _minimize(cfg, tips, data, floor, anchors, rcond_tol, compact, kernel, B)
+        s = _minimize(cfg, tips, data, floor, anchors, rcond_tol, compact, kernel, B, pad)
         return jax.tree_util.tree_map(lambda x: x[..., :B], s)
-    return _minimize(cfg, tips, data, floor, anchors, rcond_tol, compact, kernel, B)
+    return _minimize(cfg, tips, data, floor, anchors, rcond_tol, compact, kernel, B, pad)
 
 
-def _minimize(cfg, tips, data, floor, anchors, rcond_tol, compact, kernel, B0):
-    """:func:`minimize` on a block of B >= B0 columns of which the first B0 are the batch's."""
+def _minimize(cfg, tips, data, floor, anchors, rcond_tol, compact, kernel, B0, pad):
+    """:func:`minimize` on a block of B >= B0 columns of which the first B0 are the batch's; pad:
+    whether compacted rounds are padded to :func:`contactjax.runtime.padded_width` too."""
     dtype = data.d.dtype
     scale = jnp.repeat(jnp.stack([t.size() for t in tips]).astype(dtype), 2)
     B = data.ell.shape[-1]
@@ -194,7 +186,7 @@ def _minimize(cfg, tips, data, floor, anchors, rcond_tol, compact, kernel, B0):
         return run(data, floor, anchors)
     s = run(data, floor, anchors, steps=COMPACT_AFTER)
     C = max(B0 // COMPACT_DIV, 1)
-    if kernel == "xla" and jax.default_backend() == "cpu":
+    if pad:
         C = min(padded_width(C, jnp.dtype(dtype).itemsize), B)
 
     def gather(tree, idx):

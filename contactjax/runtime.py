@@ -15,7 +15,7 @@ import os
 import jax
 import jax.numpy as jnp
 
-__all__ = ["pin_to_one_core", "chunked_vmap", "enable_compilation_cache", "padded_width"]
+__all__ = ["pin_to_one_core", "chunked_vmap", "enable_compilation_cache", "padded_width", "pad_with_last"]
 
 
 def padded_width(B: int, itemsize: int) -> int:
@@ -34,6 +34,21 @@ def padded_width(B: int, itemsize: int) -> int:
     line = max(64 // itemsize, 1)  # numbers per cache line
     w = -(-B // line)
     return (w + (w % 2 == 0)) * line
+
+
+def pad_with_last(tree, W: int, axis: int = 0):
+    """Every leaf of ``tree`` padded along ``axis`` (the batch axis) to length ``W`` with copies of
+    its last entry there: padded grasps are real, finite grasps, so they add no NaN and no
+    degenerate work, and the caller drops them from the result."""
+
+    def pad(x):
+        extra = W - x.shape[axis]
+        if extra <= 0:
+            return x
+        last = jax.lax.slice_in_dim(x, x.shape[axis] - 1, x.shape[axis], axis=axis)
+        return jnp.concatenate([x, jnp.repeat(last, extra, axis)], axis)
+
+    return jax.tree_util.tree_map(pad, tree)
 
 
 def _itemsize(tree) -> int:
@@ -98,15 +113,8 @@ def chunked_vmap(fn, chunk: int = 1024, on_chunk=None):
         outs = []
         for start in range(0, B, c):
             stop = min(start + c, B)
-            pad = W - (stop - start)
-
-            def take(x, start=start, stop=stop, pad=pad):
-                x = x[start:stop]
-                if pad:
-                    x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)], 0)
-                return x
-
-            out = vf(*jax.tree_util.tree_map(take, args))
+            part = jax.tree_util.tree_map(lambda x, start=start, stop=stop: x[start:stop], args)
+            out = vf(*pad_with_last(part, W))
             outs.append(jax.tree_util.tree_map(lambda y, n=stop - start: y[:n], out))
             if on_chunk is not None:
                 on_chunk(stop, B)

@@ -41,6 +41,7 @@ from .geometry import cast_surfaces
 from .keepout import KEEPOUT_TOL, Primitive, depth
 from .linalg import spd_solve
 from .residual import closed_residual, contact_geometry, object_twist, prepare, residual, residual_dim
+from .runtime import pad_with_last
 from .solution import CONVEX_TOL, Solution, Status, convexity_violation, finish_batch
 from .spatial import cross, matvec, safe_normalize
 
@@ -472,11 +473,9 @@ def _blocked(block, chunk, poses, twists, init):
         return block(poses, twists, init)
     nb = -(-B // chunk)
     size = -(-B // nb)
-    pad = nb * size - B
 
     def blocks(x):
-        x = jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)], 0) if pad else x
-        return x.reshape((nb, size) + x.shape[1:])
+        return pad_with_last(x, nb * size).reshape((nb, size) + x.shape[1:])
 
     if init is None:
         out = jax.lax.map(lambda a: block(*a, None), (blocks(poses), blocks(twists)))

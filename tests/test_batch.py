@@ -32,7 +32,9 @@ def test_linearization_matches_autodiff():
     """cost = L (eq. 9) and g = grad L / 2 exactly; Kaufman's Gauss-Newton matrix equals the
     exact J^T J at the truth of exact data and stays within O(residual) of it elsewhere.
     Mixed tip shapes (sphere, ellipsoid, capsule): the chart columns come from each surface.
-    (float64 only, for the compile budget; float32 runs end to end below.)"""
+    64 grasps, so that the sums over samples take the matrix-vector path of
+    closed._sum_samples, as identify's blocks do (float64 only, for the compile budget; float32
+    runs end to end below.)"""
     dt = jnp.dtype("float64")
     tips64 = [cj.Sphere.create(0.011), cj.Ellipsoid.create((0.009, 0.012, 0.014)), cj.Capsule.create(0.009, 0.01)]
     seed = int(np.random.default_rng().integers(1 << 30))  # fresh inputs every run
@@ -55,17 +57,18 @@ def test_linearization_matches_autodiff():
         c2, g2, A2 = jax.vmap(ref)(meas, anchors)
         return lin.cost, lin.g.T, jnp.moveaxis(lin.A, -1, 0), c2, g2, A2
 
-    noisy = _grasps(tips64, 6, seed, twist_noise=0.02)
+    noisy = _grasps(tips64, 64, seed, twist_noise=0.02)
     c, g, A, c2, g2, A2 = jax.jit(lin_both)(noisy, noisy.true_u + 0.05)
     np.testing.assert_allclose(c, c2, rtol=tol)
     np.testing.assert_allclose(g, g2, rtol=50 * tol, atol=50 * tol * float(jnp.max(jnp.abs(g2))))
-    rel = float(jnp.max(jnp.abs(A - A2)) / jnp.max(jnp.abs(A2)))
+    rel = float(jnp.max(jnp.abs(A[:6] - A2[:6])) / jnp.max(jnp.abs(A2[:6])))
     # Away from a zero residual Kaufman's matrix is O(residual) apart from J^T J: at this noise
     # the gap ranged over 0.01-0.054 in reruns with fresh seeds (0.05 failed about 1 run in 8);
-    # a wrong term would be O(1) off.  The exact-data check below is the tight one.
+    # a wrong term would be O(1) off (checked on 6 grasps: the largest gap of many grows with
+    # their number).  The exact-data check below is the tight one.
     assert rel < 0.15, rel
 
-    exact = _grasps(tips64, 6, seed + 1)
+    exact = _grasps(tips64, 64, seed + 1)
     _, _, A, c2, _, A2 = jax.jit(lin_both)(exact, exact.true_u)
     assert float(jnp.max(c2)) < (1e-20 if dt == jnp.float64 else 1e-8)
     np.testing.assert_allclose(A, A2, rtol=100 * tol, atol=100 * tol * float(jnp.max(jnp.abs(A2))))

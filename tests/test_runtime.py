@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from contactjax.runtime import chunked_vmap, padded_width
+from contactjax.runtime import chunked_vmap, pad_with_last, padded_width
 
 
 @pytest.mark.parametrize("itemsize", [4, 8])
@@ -23,6 +23,23 @@ def test_padded_width_spreads_rows_over_the_cache_sets(itemsize):
         smaller = [v for v in range(b, w) if v % line == 0 and (v // line) % 2 == 1]
         assert not smaller, (b, w, smaller)
     assert padded_width(512, 4) == 528 and padded_width(512, 8) == 520
+
+
+@pytest.mark.parametrize("axis", [0, 1, -1])
+def test_pad_with_last_repeats_the_final_entry(axis):
+    """pad_with_last: every leaf to W along axis (dtype kept), the original entries first, then
+    copies of the last; a leaf already W long (or longer) returned as it is."""
+    rng = np.random.default_rng()
+    x = jnp.asarray(rng.normal(size=(5, 4, 3)))
+    n = x.shape[axis]
+    out = pad_with_last({"a": x, "b": x.astype(jnp.int32)}, n + 3, axis)
+    ref = np.moveaxis(np.asarray(x), axis, 0)
+    for leaf, dt in ((out["a"], x.dtype), (out["b"], jnp.int32)):
+        got = np.moveaxis(np.asarray(leaf), axis, 0)
+        assert leaf.dtype == dt and got.shape == (n + 3,) + ref.shape[1:]
+        np.testing.assert_array_equal(got[:n], ref.astype(dt))
+        np.testing.assert_array_equal(got[n:], np.repeat(ref[-1:], 3, 0).astype(dt))
+    assert pad_with_last(x, n, axis) is x and pad_with_last(x, n - 1, axis) is x
 
 
 @pytest.mark.parametrize("dtype", ["float32", "float64"])
