@@ -318,5 +318,9 @@ def test_padding_and_matrix_vector_sums_change_nothing_but_rounding():
     assert np.mean(di == 0) >= 0.95 and np.sum(di > 2) == 0, (np.flatnonzero(di), di[di > 0])
     for a, b in zip((lin.cost, lin.g, lin.A), (lin0.cost, lin0.g, lin0.A)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-12 * float(np.abs(b).max()))
+    # the grasps that took the same steps to 1e-9; those that did not to sqrt(ftol) (an ftol stop
+    # leaves a last step of about that relative size)
     for a, b in zip(jax.tree_util.tree_leaves((st.x, st.cost)), jax.tree_util.tree_leaves((st0.x, st0.cost))):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-9, atol=1e-9 * float(np.abs(b).max()))
+        a, b = np.asarray(a), np.asarray(b)
+        for same, t in ((di == 0, 1e-9), (di != 0, np.sqrt(cfg.ftol))):
+            np.testing.assert_allclose(a[..., same], b[..., same], rtol=t, atol=t * float(np.abs(b).max()))
