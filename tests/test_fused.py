@@ -40,18 +40,24 @@ def _both(monkeypatch, fn):
 
 
 def _assert_same_solution(a, b, tol, iterations=True, seed=None, point_atol=None):
-    """Statuses equal; every field to tol.  A grasp whose two runs stop after different numbers of
-    steps (it reached its rounding floor, where the accept and stall tests compare costs equal to
-    rounding, and the two loops round differently: DEVELOPMENT.md hazards) is compared to
-    sqrt(ftol) instead: an ftol stop leaves a last step of about that relative size.  point_atol:
-    (same, moved), absolute bounds on the world points of the grasps that took the same and a
-    different number of steps."""
-    np.testing.assert_array_equal(np.asarray(a.status), np.asarray(b.status), err_msg=f"seed {seed}")
+    """Statuses equal; every field to tol.  A grasp at its rounding floor, where the accept and
+    stall tests compare costs equal to rounding and the two loops round differently
+    (DEVELOPMENT.md hazards), may stop after a different number of steps, or converge in one run
+    and, its trials rejected at rounding level, end at the limit in the other: such "moved"
+    grasps (a few at most) are compared to sqrt(ftol) instead, since an ftol stop leaves a last
+    step of about that relative size.  point_atol: (same, moved), absolute bounds on the
+    world points of the two kinds of grasps."""
+    sa, sb = np.asarray(a.status), np.asarray(b.status)
+    differ = sa != sb
+    pair = {int(cj.Status.CONVERGED), int(cj.Status.MAX_ITERATIONS)}
+    assert all({int(x), int(y)} == pair for x, y in zip(sa[differ], sb[differ])), (seed, sa[differ], sb[differ])
+    assert differ.sum() <= max(1, sa.size // 100), (seed, np.flatnonzero(differ))
     di = np.abs(np.asarray(a.iterations) - np.asarray(b.iterations))
     if iterations:
         # rare, and never far apart
         far = int(np.sum(di > 2))
         assert np.mean(di == 0) >= 0.95 and far <= max(1, di.size // 100), (seed, np.flatnonzero(di), di[di > 0])
+    di = np.where(differ, np.maximum(di, 1), di)  # a changed status counts as moved
     loose = max(tol, float(np.sqrt(lm.LMConfig().ftol)))
     for f in ("point_local", "point", "normal", "cost", "object_twist", "runner_up_point", "rcond"):
         x, y = np.asarray(getattr(a, f), float), np.asarray(getattr(b, f), float)
