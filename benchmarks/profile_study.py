@@ -1,0 +1,109 @@
+"""Where a synthetic study chunk's time goes: drawing and measuring the grasps, identifying them,
+scoring the errors (CPU or GPU).
+
+One chunk of ``--batch`` grasps of a synth study (``contactjax study``'s own chunk program,
+:class:`contactjax.study.program.Program`: n = 3 spheres, ``--m`` samples, start
+``--init-deg`` off, exact data unless ``--twist-noise``).  Each stage is its own jitted program
+on the previous stage's outputs; ``chunk`` is the whole chunk program as the runner compiles it
+(without the device mesh).  Times are the best of ``--reps`` calls after compilation, stages
+interleaved in rounds so that a noisy machine spreads its noise over every stage alike.  With
+``--threefry-both`` the draw stage is also compiled with ``jax_threefry_partitionable`` off (a
+different random stream: the lead for a faster draw, not a setting contactjax changes).
+
+    python benchmarks/profile_study.py [--batch 1024] [--dtype float32] [--m 10] [--no-pin]
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from _common import parser, save, start  # noqa: E402
+
+
+def main(argv=None):
+    ap = parser()
+    ap.add_argument("--batch", type=int, default=1024)
+    ap.add_argument("--dtype", default="float32")
+    ap.add_argument("--m", type=int, default=10)
+    ap.add_argument("--init-deg", type=float, default=6.0)
+    ap.add_argument("--twist-noise", type=float, default=0.0)
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--threefry-both", action="store_true", help="also time the draw with partitionable threefry off")
+    a = ap.parse_args(argv)
+    for name in ("batch", "m", "reps", "rounds"):
+        if getattr(a, name) < 1:
+            ap.error(f"--{name.replace('_', '-')}: expected a positive integer")
+    jax, dev = start(a, "profile_study")
+    import jax.numpy as jnp
+
+    from contactjax import study
+    from contactjax.sim.grasps import contact_errors
+    from contactjax.study.program import Program, traced
+
+    B = a.batch
+    raw = {
+        "study": {"source": "synth", "grasps": B, "chunk": B, "dtype": a.dtype},
+        "base": {"m": a.m, "init_error_deg": a.init_deg, "twist_noise": a.twist_noise},
+        "factors": {"speed": [0.05]},
+    }
+    cfg = study.parse_config(raw, "profile.toml")
+    cell = study.cells(cfg)[0]
+    prog = Program(cfg, cell)
+    prm = traced(cell, jnp.dtype(a.dtype))
+    idx = jnp.arange(B, dtype=jnp.int32)
+
+    def draw(prm, idx):
+        return jax.vmap(prog._measure, in_axes=(None, 0))(prm, idx)
+
+    def identify(prm, meas):
+        return prog._identify(prog._tips(prm), meas["poses"], meas["twists"], meas.get("init"))
+
+    def errors(prm, sol, s_true):
+        tips = prog._tips(prm)
+        return jax.vmap(lambda sl, st: contact_errors(tips, sl, st))(sol, s_true)
+
+    stages = {}
+    t0 = time.perf_counter()
+    stages["draw"] = (jax.jit(draw).lower(prm, idx).compile(), (prm, idx))
+    meas = stages["draw"][0](*stages["draw"][1])
+    stages["identify"] = (jax.jit(identify).lower(prm, meas).compile(), (prm, meas))
+    sol = stages["identify"][0](prm, meas)
+    stages["errors"] = (jax.jit(errors).lower(prm, sol, meas["s_true"]).compile(), (prm, sol, meas["s_true"]))
+    stages["chunk"] = (jax.jit(prog).lower(prm, idx).compile(), (prm, idx))
+    if a.threefry_both:
+        with jax.threefry_partitionable(False):
+            stages["draw, threefry not partitionable"] = (jax.jit(draw).lower(prm, idx).compile(), (prm, idx))
+    print(f"compiled {len(stages)} programs in {time.perf_counter() - t0:.1f} s", flush=True)
+
+    best = {k: float("inf") for k in stages}
+    for _ in range(a.rounds):
+        for k, (f, args) in stages.items():
+            jax.block_until_ready(f(*args))
+            for _ in range(a.reps):
+                t = time.perf_counter()
+                jax.block_until_ready(f(*args))
+                best[k] = min(best[k], time.perf_counter() - t)
+    total = best["chunk"]
+    rows = []
+    print(f"batch {B}, {a.dtype}, m {a.m}, start {a.init_deg} deg off, twist noise {a.twist_noise}")
+    print("| stage | us per grasp | share of the chunk | grasps/s |\n|---|---:|---:|---:|")
+    for k, s in best.items():
+        row = [k, f"{s / B * 1e6:.1f}", f"{100 * s / total:.0f} %", f"{B / s:,.0f}"]
+        rows.append(row)
+        print("| " + " | ".join(row) + " |")
+    save(
+        a,
+        dev,
+        "profile_study",
+        f"batch {B}, {a.dtype}, m {a.m}",
+        ["stage", "us per grasp", "share of the chunk", "grasps/s"],
+        rows,
+        {"batch": B, "dtype": a.dtype, "m": a.m, "seconds": best},
+    )
+
+
+if __name__ == "__main__":
+    main()
