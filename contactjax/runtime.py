@@ -38,8 +38,9 @@ def padded_width(B: int, itemsize: int) -> int:
 
 def pad_with_last(tree, W: int, axis: int = 0):
     """Every leaf of ``tree`` padded along ``axis`` (the batch axis) to length ``W`` with copies of
-    its last entry there: padded grasps are real, finite grasps, so they add no NaN and no
-    degenerate work, and the caller drops them from the result."""
+    its last entry there (leaves already ``W`` or longer returned as they are).  Padded grasps are
+    copies of a real grasp, so they take its code paths (a non-finite one's copies are flagged as
+    it is) and add no degenerate work of their own; the caller drops them from the result."""
 
     def pad(x):
         extra = W - x.shape[axis]
