@@ -15,6 +15,7 @@ different random stream: the lead for a faster draw, not a setting contactjax ch
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 
@@ -36,6 +37,12 @@ def main(argv=None):
     for name in ("batch", "m", "reps", "rounds"):
         if getattr(a, name) < 1:
             ap.error(f"--{name.replace('_', '-')}: expected a positive integer")
+    if a.dtype not in ("float32", "float64"):
+        ap.error(f"--dtype: expected float32 or float64, got {a.dtype!r}")
+    for name in ("init_deg", "twist_noise"):
+        v = getattr(a, name)
+        if not (math.isfinite(v) and v >= 0):
+            ap.error(f"--{name.replace('_', '-')}: expected a finite number >= 0, got {v}")
     jax, dev = start(a, "profile_study")
     import jax.numpy as jnp
 

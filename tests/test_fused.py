@@ -57,18 +57,18 @@ def _assert_same_solution(a, b, tol, iterations=True, seed=None, point_atol=None
         # rare, and never far apart
         far = int(np.sum(di > 2))
         assert np.mean(di == 0) >= 0.95 and far <= max(1, di.size // 100), (seed, np.flatnonzero(di), di[di > 0])
-    di = np.where(differ, np.maximum(di, 1), di)  # a changed status counts as moved
+    moved = (di != 0) | differ
     loose = max(tol, float(np.sqrt(lm.LMConfig().ftol)))
     for f in ("point_local", "point", "normal", "cost", "object_twist", "runner_up_point", "rcond"):
         x, y = np.asarray(getattr(a, f), float), np.asarray(getattr(b, f), float)
         np.testing.assert_array_equal(np.isfinite(x), np.isfinite(y), err_msg=f)
         fin = np.isfinite(x)
         scale = max(1.0, float(np.max(np.abs(x[fin])))) if fin.any() else 1.0
-        for same, t in ((di == 0, tol), (di != 0, loose)):
+        for same, t in ((~moved, tol), (moved, loose)):
             xs, ys, fs = x[same], y[same], fin[same]
             np.testing.assert_allclose(xs[fs], ys[fs], rtol=t, atol=t * scale, err_msg=f"{f}, seed {seed}")
     if point_atol is not None:
-        for same, t in zip((di == 0, di != 0), point_atol):
+        for same, t in zip((~moved, moved), point_atol):
             np.testing.assert_allclose(
                 np.asarray(a.point)[same], np.asarray(b.point)[same], atol=t, err_msg=f"seed {seed}"
             )
