@@ -6,9 +6,9 @@ One chunk of ``--batch`` grasps of a synth study (``contactjax study``'s own chu
 ``--init-deg`` off, exact data unless ``--twist-noise``).  Each stage is its own jitted program
 on the previous stage's outputs; ``chunk`` is the whole chunk program as the runner compiles it
 (without the device mesh).  Times are the best of ``--reps`` calls after compilation, stages
-interleaved in rounds so that a noisy machine spreads its noise over every stage alike.  With
-``--threefry-both`` the draw stage is also compiled with ``jax_threefry_partitionable`` off (a
-different random stream: the lead for a faster draw, not a setting contactjax changes).
+interleaved in rounds so that a noisy machine spreads its noise over every stage alike.  The
+study draws its grasps with threefry's non-partitionable form; ``--default-draw`` also times the
+same draw with JAX's default (partitionable) form, the baseline of that choice.
 
     python benchmarks/profile_study.py [--batch 1024] [--dtype float32] [--m 10] [--no-pin]
 """
@@ -32,7 +32,7 @@ def main(argv=None):
     ap.add_argument("--twist-noise", type=float, default=0.0)
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--threefry-both", action="store_true", help="also time the draw with partitionable threefry off")
+    ap.add_argument("--default-draw", action="store_true", help="also time the draw with JAX's default threefry form")
     a = ap.parse_args(argv)
     for name in ("batch", "m", "reps", "rounds"):
         if getattr(a, name) < 1:
@@ -80,9 +80,14 @@ def main(argv=None):
     sol = stages["identify"][0](prm, meas)
     stages["errors"] = (jax.jit(errors).lower(prm, sol, meas["s_true"]).compile(), (prm, sol, meas["s_true"]))
     stages["chunk"] = (jax.jit(prog).lower(prm, idx).compile(), (prm, idx))
-    if a.threefry_both:
-        with jax.threefry_partitionable(False):
-            stages["draw, threefry not partitionable"] = (jax.jit(draw).lower(prm, idx).compile(), (prm, idx))
+    if a.default_draw:  # the study's draw without its threefry setting (Program._measure sets it)
+
+        def default_draw(prm, idx):
+            key = lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed), i)  # noqa: E731
+            return jax.vmap(lambda i: prog._synth(prm, key(i)))(idx)
+
+        with jax.threefry_partitionable(True):
+            stages["draw, default threefry"] = (jax.jit(default_draw).lower(prm, idx).compile(), (prm, idx))
     print(f"compiled {len(stages)} programs in {time.perf_counter() - t0:.1f} s", flush=True)
 
     best = {k: float("inf") for k in stages}

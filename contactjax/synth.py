@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 
 from .contact import get_model
+from .geometry import cast_surfaces
 from .spatial import adjoint, pose, safe_normalize, tangent_basis
 
 __all__ = ["Grasp", "random_grasp", "rotation_exp", "tips_on_object"]
@@ -128,6 +129,7 @@ def random_grasp(
     model = get_model(contact)
     n = len(tips)
     dtype = dtype or jnp.result_type(float)
+    tips = cast_surfaces(tips, dtype)  # one dtype throughout: float64 tips would promote a float32 grasp
     keys = jax.random.split(key, 8)
     if true_u is None:
         dirs = safe_normalize(jax.random.normal(keys[0], (n, 3), dtype))

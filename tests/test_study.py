@@ -68,6 +68,53 @@ def test_cells_are_the_full_factorial():
     assert len({cfg.hash_of(c) for c in cs}) == 6  # each cell its own result file
 
 
+def test_synth_grasps_are_drawn_from_the_stream_the_cell_hash_names():
+    """A synth chunk draws its grasps with threefry's non-partitionable form (study.program), also
+    when the program is compiled outside that setting, as the runner compiles it: grasp i's
+    measurements are random_grasp's from key fold_in(seed, i) under that form, not under the
+    default one (StudyConfig.hash_of names the form, so no resumed cell mixes the two)."""
+    from contactjax.study.program import Program, traced
+
+    cfg = study.parse_config({"study": {"grasps": 4, "seed": 3}, "base": {"m": 5, "twist_noise": 0.01}})
+    cell = study.cells(cfg)[0]
+    prog, prm, idx = Program(cfg, cell), traced(cell, jnp.float64), jnp.arange(4)
+    got = jax.jit(jax.vmap(prog._measure, in_axes=(None, 0)))(prm, idx)
+
+    with jax.threefry_partitionable(False):
+        key = lambda i: jax.random.fold_in(jax.random.PRNGKey(3), i)  # noqa: E731
+        same = jax.jit(jax.vmap(lambda i: prog._synth(prm, key(i))))(idx)
+    for name in ("poses", "twists", "s_true", "init"):  # two programs: equal to rounding
+        np.testing.assert_allclose(got[name], same[name], rtol=1e-12, atol=1e-14)
+    # and the two forms are different streams (else the first check could not fail)
+    key = jax.random.PRNGKey(3)
+    with jax.threefry_partitionable(True):
+        a = jax.random.normal(key, (8,))
+    with jax.threefry_partitionable(False):
+        b = jax.random.normal(key, (8,))
+    assert not np.allclose(a, b)
+
+
+def test_a_float32_synth_chunk_is_float32_throughout():
+    """The study's dtype reaches every input of identify: the tips (whose default centre is a
+    float64 array under x64) and the drawn poses, twists, truth and starts.  A float64 leaf would
+    promote the whole "float32" identification to float64 (it did)."""
+    from contactjax.study.program import Program, traced
+    from contactjax.synth import random_grasp
+
+    cfg = study.parse_config({"study": {"grasps": 2, "dtype": "float32"}, "base": {"m": 4}})
+    cell = study.cells(cfg)[0]
+    prog, prm = Program(cfg, cell), traced(cell, jnp.float32)
+    assert {x.dtype for x in jax.tree_util.tree_leaves(prog._tips(prm))} == {jnp.dtype("float32")}
+    meas = jax.eval_shape(lambda p: prog._measure(p, 0), prm)
+    assert {k: str(v.dtype) for k, v in meas.items() if k != "infeasible"} == dict.fromkeys(
+        ("poses", "twists", "s_true", "init"), "float32"
+    )
+    g = jax.eval_shape(
+        lambda k: random_grasp(k, [cj.Sphere.create(0.01)] * 3, 4, dtype=jnp.float32), jax.random.PRNGKey(0)
+    )
+    assert {str(x.dtype) for x in jax.tree_util.tree_leaves(g) if jnp.issubdtype(x.dtype, jnp.floating)} == {"float32"}
+
+
 def test_traced_probing_matches_mujoco_c():
     """The JAX joint velocities of a rolling-with-twist test motion against the MuJoCo C oracle
     (sim.probing.probing_log solves the same constraints from mj_jac)."""

@@ -142,6 +142,8 @@ class StudyConfig:
             hand=[self.hand_model and os.path.abspath(self.hand_model), list(self.hand_tips), self.hand_keyframe],
             cell={k: cell[k] for k in sorted(cell)},
         )
+        if self.source == "synth":  # its grasps are drawn with another threefry form (program.Program._measure)
+            key["draw"] = "threefry, not partitionable"
         return hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 

@@ -57,7 +57,9 @@ class Program:
 
     def _tips(self, prm):
         if self.cfg.source == "synth":
-            return _tip_set(self.cell["tip_shape"], self.cell["fingers"], prm["tip_radius"])
+            # the study's dtype throughout (a default centre would be float64 under x64)
+            tips = _tip_set(self.cell["tip_shape"], self.cell["fingers"], prm["tip_radius"])
+            return cast_surfaces(tips, prm["tip_radius"].dtype)
         return cast_surfaces(self.hand.surfaces, prm["omega"].dtype)
 
     def _identify(self, tips, poses, twists, init):
@@ -83,8 +85,16 @@ class Program:
     def _measure(self, prm, idx):
         import jax
 
-        key = jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed), idx)
-        return self._synth(prm, key) if self.cfg.source == "synth" else self._hand(prm, key)
+        if self.cfg.source != "synth":
+            return self._hand(prm, jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed), idx))
+        # A synthetic grasp is hundreds of small random draws and little else, so drawing is the
+        # larger part of a synth chunk on the CPU; threefry's non-partitionable form draws them
+        # faster (benchmarks/RESULTS.md, "A synthetic study's chunk").  Nothing is partitioned
+        # here: each device draws its own grasps.  The equations traced in this block keep the
+        # setting (JAX records it per equation), wherever the chunk program is compiled.  It is a
+        # different stream from the default's, so the cell hash names it (StudyConfig.hash_of).
+        with jax.threefry_partitionable(False):
+            return self._synth(prm, jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed), idx))
 
     def _init(self, tips, s_true, prm, key):
         import jax
