@@ -102,6 +102,42 @@ def test_tip_kinematics_match_mujoco_c(name):
     np.testing.assert_allclose(np.asarray(v1), np.asarray(V[0]), atol=1e-12)
 
 
+def _chain_xml(joint2):
+    """Three fingers on a sliding palm; finger 2's second joint is ``joint2``."""
+    finger = """
+      <body name="f{i}" pos="{x} 0 0.1"><joint name="j{i}a" type="hinge" axis="0 1 0"/>
+        <geom type="capsule" size="0.01 0.03" fromto="0 0 0 0 0 0.06"/>
+        <body pos="0 0 0.06">{j2}<geom name="t{i}" type="sphere" size="0.012" pos="0 0.003 0.02"/></body>
+      </body>"""
+    fingers = "".join(
+        finger.format(
+            i=i, x=0.04 * (i - 1), j2=joint2 if i == 2 else f'<joint name="j{i}b" type="hinge" axis="1 0 0"/>'
+        )
+        for i in (1, 2, 3)
+    )
+    return f"""<mujoco><worldbody><body name="palm" pos="0 0 0.2" euler="0.3 0.2 0.1">
+      <joint name="lift" type="slide" axis="0.3 0 1"/><geom type="box" size="0.05 0.03 0.01"/>{fingers}
+    </body></worldbody></mujoco>"""
+
+
+@pytest.mark.parametrize(
+    "joint2, axial",
+    [('<joint name="j2b" type="slide" axis="0 0.6 0.8"/>', True), ('<joint name="j2b" type="ball"/>', False)],
+)
+def test_tip_twists_through_slide_and_ball_joints_match_mujoco_c(joint2, axial):
+    """Twists from the joints' own axes (hinges and slides: no Jacobians) and, where a ball joint
+    moves a tip, from MJX's Jacobians: both against MuJoCo C."""
+    hand = Hand.from_mjcf(mujoco.MjModel.from_xml_string(_chain_xml(joint2)), "t1,t2,t3")
+    assert (hand._twist_plan() is not None) == axial
+    rng = np.random.default_rng()
+    cfg = [random_config(hand.model, rng) for _ in range(8)]
+    P, V = hand.log_kinematics(np.stack([c[0] for c in cfg]), np.stack([c[1] for c in cfg]))
+    for k, (q, qd) in enumerate(cfg):
+        Po, Vo = c_oracle(hand, q, qd)
+        np.testing.assert_allclose(np.asarray(P[k]), Po, atol=1e-10, rtol=0)
+        np.testing.assert_allclose(np.asarray(V[k]), Vo, atol=1e-10, rtol=0)
+
+
 def test_tip_discovery_surfaces_and_chains():
     hand = Hand.from_mjcf(os.path.join(ASSETS, "hands/allegro4.xml"), ALLEGRO_TIPS.split(","))
     assert [type(s).__name__ for s in hand.surfaces] == ["Ellipsoid"] * 3 + ["Capsule"]
