@@ -428,7 +428,8 @@ class Hand:
         if plan is not None:
             # hinges and slides only: each dof's world axis and anchor come with the kinematics,
             # so no com_pos and no per-tip Jacobian (mjx.jac builds its dof mask with a tree scan
-            # per call); the same twists to rounding, in about 2/3 of the time
+            # per call); the same twists to rounding, faster (RESULTS.md, "Tip twists from the
+            # joints' axes")
             mask, hinge = (jnp.asarray(a, dtype) for a in plan)
             jnt = self.model.dof_jntid
             ax, anchor = d.xaxis[jnt], d.xanchor[jnt]  # (nv, 3)
