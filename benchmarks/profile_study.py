@@ -3,14 +3,17 @@ scoring the errors (CPU or GPU).
 
 One chunk of ``--batch`` grasps of a synth study (``contactjax study``'s own chunk program,
 :class:`contactjax.study.program.Program`: n = 3 spheres, ``--m`` samples, start
-``--init-deg`` off, exact data unless ``--twist-noise``).  Each stage is its own jitted program
+``--init-deg`` off, exact data unless ``--twist-noise``), or with ``--source hand`` of a hand
+study (the cell of ``assets/studies/dlr3_noise_m.toml`` at ``--m`` and ``--qvel-noise``: each
+sample's tip poses and twists through MJX).  Each stage is its own jitted program
 on the previous stage's outputs; ``chunk`` is the whole chunk program as the runner compiles it
 (without the device mesh).  Times are the best of ``--reps`` calls after compilation, stages
 interleaved in rounds so that a noisy machine spreads its noise over every stage alike.  The
 study draws its grasps with threefry's non-partitionable form; ``--default-draw`` also times the
 same draw with JAX's default (partitionable) form, the baseline of that choice.
 
-    python benchmarks/profile_study.py [--batch 1024] [--dtype float32] [--m 10] [--no-pin]
+    python benchmarks/profile_study.py [--batch 1024] [--dtype float32] [--m 10] [--default-draw]
+        [--source synth|hand] [--qvel-noise 1e-3] [--no-pin]
 """
 
 from __future__ import annotations
@@ -33,13 +36,17 @@ def main(argv=None):
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--default-draw", action="store_true", help="also time the draw with JAX's default threefry form")
+    ap.add_argument("--source", default="synth", choices=("synth", "hand"), help="hand: the dlr3 sphere grasp, MJX")
+    ap.add_argument("--qvel-noise", type=float, default=1e-3, help="hand source: joint-velocity noise (rad/s)")
     a = ap.parse_args(argv)
     for name in ("batch", "m", "reps", "rounds"):
         if getattr(a, name) < 1:
             ap.error(f"--{name.replace('_', '-')}: expected a positive integer")
     if a.dtype not in ("float32", "float64"):
         ap.error(f"--dtype: expected float32 or float64, got {a.dtype!r}")
-    for name in ("init_deg", "twist_noise"):
+    if a.default_draw and a.source != "synth":
+        ap.error("--default-draw: only the synth source draws with its own threefry form")
+    for name in ("init_deg", "twist_noise", "qvel_noise"):
         v = getattr(a, name)
         if not (math.isfinite(v) and v >= 0):
             ap.error(f"--{name.replace('_', '-')}: expected a finite number >= 0, got {v}")
@@ -51,14 +58,27 @@ def main(argv=None):
     from contactjax.study.program import Program, traced
 
     B = a.batch
-    raw = {
-        "study": {"source": "synth", "grasps": B, "chunk": B, "dtype": a.dtype},
-        "base": {"m": a.m, "init_error_deg": a.init_deg, "twist_noise": a.twist_noise},
-        "factors": {"speed": [0.05]},
-    }
+    if a.source == "synth":
+        raw = {
+            "study": {"source": "synth", "grasps": B, "chunk": B, "dtype": a.dtype},
+            "base": {"m": a.m, "init_error_deg": a.init_deg, "twist_noise": a.twist_noise},
+            "factors": {"speed": [0.05]},
+        }
+    else:  # assets/studies/dlr3_noise_m.toml's cell at one noise level
+        root = __file__.rsplit("/", 2)[0]
+        raw = {
+            "study": {"source": "hand", "grasps": B, "chunk": B, "dtype": a.dtype},
+            "hand": {"model": f"{root}/assets/scenes/dlr3_sphere.xml", "tips": ["f1_tip", "f2_tip", "f3_tip"]},
+            "base": {"m": a.m, "init_error_deg": a.init_deg, "qpos_noise": 5e-5, "omega": 0.5, "speed": 0.02},
+            "factors": {"qvel_noise": [a.qvel_noise]},
+        }
     cfg = study.parse_config(raw, "profile.toml")
     cell = study.cells(cfg)[0]
-    prog = Program(cfg, cell)
+    if a.source == "synth":
+        prog = Program(cfg, cell)
+    else:
+        r = study.Runner(cfg)
+        prog = Program(cfg, cell, r.hand, r.setup, r.s0)
     prm = traced(cell, jnp.dtype(a.dtype))
     idx = jnp.arange(B, dtype=jnp.int32)
 
@@ -100,7 +120,8 @@ def main(argv=None):
                 best[k] = min(best[k], time.perf_counter() - t)
     total = best["chunk"]
     rows = []
-    print(f"batch {B}, {a.dtype}, m {a.m}, start {a.init_deg} deg off, twist noise {a.twist_noise}")
+    noise = f"twist noise {a.twist_noise}" if a.source == "synth" else f"qvel noise {a.qvel_noise}"
+    print(f"{a.source}, batch {B}, {a.dtype}, m {a.m}, start {a.init_deg} deg off, {noise}")
     print("| stage | us per grasp | share of the chunk | grasps/s |\n|---|---:|---:|---:|")
     for k, s in best.items():
         row = [k, f"{s / B * 1e6:.1f}", f"{100 * s / total:.0f} %", f"{B / s:,.0f}"]
@@ -110,10 +131,10 @@ def main(argv=None):
         a,
         dev,
         "profile_study",
-        f"batch {B}, {a.dtype}, m {a.m}",
+        f"{a.source}, batch {B}, {a.dtype}, m {a.m}",
         ["stage", "us per grasp", "share of the chunk", "grasps/s"],
         rows,
-        {"batch": B, "dtype": a.dtype, "m": a.m, "seconds": best},
+        {"source": a.source, "batch": B, "dtype": a.dtype, "m": a.m, "seconds": best},
     )
 
 
