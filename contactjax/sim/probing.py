@@ -45,7 +45,10 @@ def twist_jacobian(model, data, point, body):
     jacp = np.zeros((3, model.nv))
     jacr = np.zeros((3, model.nv))
     mujoco.mj_jac(model, data, jacp, jacr, np.asarray(point, float), int(body))
-    return np.vstack([jacp + np.asarray(hat(np.asarray(point, float))) @ jacr, jacr])  # v_origin = v_p + p x w
+    p = np.asarray(point, float)
+    # v_origin = v_p + p x w, in NumPy: this runs in Python loops over MuJoCo C (a jnp op here
+    # would be one JAX dispatch per call, slower than the C call itself)
+    return np.vstack([jacp + np.cross(p, jacr.T).T, jacr])
 
 
 def tip_contact_frames(hand, data, points_local, project=True):
