@@ -19,6 +19,7 @@ same draw with JAX's default (partitionable) form, the baseline of that choice.
 from __future__ import annotations
 
 import math
+import os
 import sys
 import time
 
@@ -65,7 +66,7 @@ def main(argv=None):
             "factors": {"speed": [0.05]},
         }
     else:  # assets/studies/dlr3_noise_m.toml's cell at one noise level
-        root = __file__.rsplit("/", 2)[0]
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
         raw = {
             "study": {"source": "hand", "grasps": B, "chunk": B, "dtype": a.dtype},
             "hand": {"model": f"{root}/assets/scenes/dlr3_sphere.xml", "tips": ["f1_tip", "f2_tip", "f3_tip"]},
@@ -103,8 +104,7 @@ def main(argv=None):
     if a.default_draw:  # the study's draw without its threefry setting (Program._measure sets it)
 
         def default_draw(prm, idx):
-            key = lambda i: jax.random.fold_in(jax.random.PRNGKey(cfg.seed), i)  # noqa: E731
-            return jax.vmap(lambda i: prog._synth(prm, key(i)))(idx)
+            return jax.vmap(lambda i: prog._synth(prm, prog._key(i)))(idx)
 
         with jax.threefry_partitionable(True):
             stages["draw, default threefry"] = (jax.jit(default_draw).lower(prm, idx).compile(), (prm, idx))

@@ -266,7 +266,7 @@ class Hand:
     tip_dofs: tuple
     couplings: tuple
     keepout: tuple = ()
-    _mjx: dict = field(default_factory=dict, repr=False)  # MJX models per dtype, jitted log functions
+    _mjx: dict = field(default_factory=dict, repr=False)  # MJX models per dtype, jitted log functions, twist plan
 
     @property
     def n(self) -> int:

@@ -123,6 +123,8 @@ def random_grasp(
         ``v_scale / omega_scale``, linear components.  pose_noise: (rad, m) std of pose noise.
       true_u: optional (n, 2) true global parameters; default: uniform over each surface.
       collinear: degenerate layout with all contacts on a line.
+      dtype: the working dtype of every output (the tips are cast to it); default float64 under
+        x64, else float32.
     Returns:
       :class:`Grasp`.
     """

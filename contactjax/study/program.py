@@ -82,11 +82,18 @@ class Program:
             chunk=chunk,
         )
 
+    def _key(self, idx):
+        """Grasp ``idx``'s key (the same under either threefry form: fold_in does not change)."""
+        import jax
+
+        return jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed), idx)
+
     def _measure(self, prm, idx):
         import jax
 
+        key = self._key(idx)
         if self.cfg.source != "synth":
-            return self._hand(prm, jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed), idx))
+            return self._hand(prm, key)
         # A synthetic grasp is hundreds of small random draws and little else, so drawing is the
         # larger part of a synth chunk on the CPU; threefry's non-partitionable form draws them
         # faster (benchmarks/RESULTS.md, "A synthetic study's chunk").  Nothing is partitioned
@@ -94,7 +101,7 @@ class Program:
         # setting (JAX records it per equation), wherever the chunk program is compiled.  It is a
         # different stream from the default's, so the cell hash names it (StudyConfig.hash_of).
         with jax.threefry_partitionable(False):
-            return self._synth(prm, jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed), idx))
+            return self._synth(prm, key)
 
     def _init(self, tips, s_true, prm, key):
         import jax
