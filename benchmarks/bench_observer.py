@@ -3,12 +3,15 @@ sliding window every cycle (what a user would do without an observer), measured 
 
     python benchmarks/bench_observer.py [--batches 1,64,512,4096] [--dtypes float64,float32]
         [--steps 200] [--window 40] [--markdown benchmarks/RESULTS.md] [--no-pin]
+        [--vectorize-tips auto|on|off|on,off]
 
 Data: the paper's section-5 log of the DLR-like hand (kinematic simulator, first ``--steps``
 samples), tiled over the batch.  Columns: grasp-cycles/s of ``observer.track`` (jit + vmap,
 ``lax.scan`` over the steps; compile timed separately), microseconds per cycle, and the same for
 ``identify`` on a ``--window``-sample window warm-started at the truth (one sliding-window
 update per cycle); ratio = observer / sliding window.  Medians of repeats after a warm-up.
+``vectorize_tips`` is ``track``'s option (like tips as one vmapped group, or one program per tip);
+``--vectorize-tips on,off`` measures both side by side.
 """
 
 from __future__ import annotations
@@ -41,6 +44,12 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--markdown", default=None)
     ap.add_argument("--no-pin", action="store_true")
+    ap.add_argument(
+        "--vectorize-tips",
+        default="auto",
+        help="track(vectorize_tips=...): 'on', 'off', 'on,off' (both, side by side) or 'auto' (on for one grasp, "
+        "off for a batch)",
+    )
     ap.add_argument(
         "--unrolled",
         action="store_true",
@@ -88,17 +97,26 @@ def main():
         dt_ = jnp.dtype(dname)
         P, V, u0 = P0.astype(dt_), V0.astype(dt_), jnp.asarray(u_true, dt_)
         W = args.window
-        for B in [int(b) for b in args.batches.split(",")]:
+        for B, vt in [
+            (int(b), v)
+            for b in args.batches.split(",")
+            for v in (
+                ([int(b) == 1] if args.vectorize_tips == "auto" else [])
+                + [{"on": True, "off": False}[x] for x in args.vectorize_tips.split(",") if x != "auto"]
+            )
+        ]:
             Pb = jnp.broadcast_to(P, (B,) + P.shape)
             Vb = jnp.broadcast_to(V, (B,) + V.shape)
             ub = jnp.broadcast_to(u0, (B,) + u0.shape)
             if B == 1:  # one grasp: the unbatched program a controller would run (not a vmap of size 1)
-                one = jax.jit(lambda p, v, u: track(hand.surfaces, p[0], v[0], u[0]).u[None])
+                one = jax.jit(lambda p, v, u, vt=vt: track(hand.surfaces, p[0], v[0], u[0], vectorize_tips=vt).u[None])
 
                 def obs(p, v, u, one=one):
                     return one(p, v, u)
             else:
-                obs = chunked_vmap(lambda p, v, u: track(hand.surfaces, p, v, u).u, chunk=min(B, args.chunk))
+                obs = chunked_vmap(
+                    lambda p, v, u, vt=vt: track(hand.surfaces, p, v, u, vectorize_tips=vt).u, chunk=min(B, args.chunk)
+                )
             t = time.perf_counter()
             jax.block_until_ready(obs(Pb, Vb, ub))
             comp = time.perf_counter() - t
@@ -109,19 +127,20 @@ def main():
             jax.block_until_ready(idf(Pw, Vw, ub))
             ti = _median_time(lambda: jax.block_until_ready(idf(Pw, Vw, ub)), args.repeats)
             oc, ic = B * T / to, B / ti
-            rows.append((dname, B, oc, 1e6 / oc, ic, 1e6 / ic, oc / ic, comp))
+            rows.append((dname, B, "on" if vt else "off", oc, 1e6 / oc, ic, 1e6 / ic, oc / ic, comp))
             print(
-                f"  {dname} B={B:5d}: observer {oc:10.3g} grasp-cycles/s ({1e6 / oc:8.2f} us), sliding-window "
+                f"  {dname} B={B:5d} tips {'vectorized' if vt else 'per tip'}: observer {oc:10.3g} grasp-cycles/s "
+                f"({1e6 / oc:8.2f} us), sliding-window "
                 f"identify {ic:10.3g}/s, ratio {oc / ic:6.1f}, compile {comp:.1f} s",
                 flush=True,
             )
     head = (
-        "| dtype | batch | observer grasp-cycles/s | us/cycle | sliding-window identify/s | us/update | ratio | "
-        "observer compile s |\n|---|---|---|---|---|---|---|---|"
+        "| dtype | batch | vectorize_tips | observer grasp-cycles/s | us/cycle | sliding-window identify/s | "
+        "us/update | ratio | observer compile s |\n|---|---|---|---|---|---|---|---|---|"
     )
     body = "\n".join(
-        f"| {d} | {b} | {oc:.3g} | {uo:.2f} | {ic:.3g} | {ui:.1f} | {r:.1f} | {c:.1f} |"
-        for d, b, oc, uo, ic, ui, r, c in rows
+        f"| {d} | {b} | {vt} | {oc:.3g} | {uo:.2f} | {ic:.3g} | {ui:.1f} | {r:.1f} | {c:.1f} |"
+        for d, b, vt, oc, uo, ic, ui, r, c in rows
     )
     table = f"{head}\n{body}"
     print("\n" + table)

@@ -43,6 +43,7 @@ __all__ = [
     "frame_from_partials",
     "cast_surfaces",
     "check_surface",
+    "map_tips",
 ]
 
 
@@ -63,6 +64,57 @@ def cast_surfaces(tips, dtype):
         return x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x
 
     return tuple(jax.tree_util.tree_map(cast, t) for t in tips)
+
+
+def _structure(x):
+    leaves, tree = jax.tree_util.tree_flatten(x)
+    return tree, tuple((jnp.shape(v), jnp.result_type(v)) for v in leaves)
+
+
+def map_tips(f, tips, *args, vectorize: bool = True):
+    """``f(tip_i, *args_i)`` for each of the n tips, stacked: a pytree with leading axis n.
+
+    Each of ``args`` is either a tuple/list of n per-tip pytrees (e.g. the chart anchors) or a
+    pytree whose leaves have a leading axis n.  Tips of one structure (same class, static fields
+    and leaf shapes, and per-tip arguments of one structure) are evaluated by one ``jax.vmap``
+    over the group, so a hand of n like tips costs the op count of one tip, not n: the
+    one-grasp programs (the observer's cycle) are bound by the number of XLA ops, not by their
+    size.  Groups are concatenated back in the tips' order (a static permutation).
+    ``vectorize=False`` calls ``f`` once per tip instead (same result): inside a vmap over
+    hundreds of grasps the per-tip programs run faster (benchmarks/RESULTS.md, "observer").
+    """
+    tips = tuple(tips)
+    n = len(tips)
+    per_tip = []
+    for a in args:
+        if isinstance(a, (tuple, list)):
+            if len(a) != n:
+                raise ValueError(f"map_tips: a per-tip argument has {len(a)} entries for {n} tips")
+            per_tip.append(tuple(a))
+        else:
+            per_tip.append(tuple(jax.tree_util.tree_map(lambda v, i=i: v[i], a) for i in range(n)))
+    if not vectorize:
+        outs = [f(t, *(a[i] for a in per_tip)) for i, t in enumerate(tips)]
+        return jax.tree_util.tree_map(lambda *v: jnp.stack(v), *outs)
+    groups: dict = {}
+    for i in range(n):
+        key = (_structure(tips[i]),) + tuple(_structure(a[i]) for a in per_tip)
+        groups.setdefault(key, []).append(i)
+    stack = lambda xs: jax.tree_util.tree_map(lambda *v: jnp.stack(v), *xs)  # noqa: E731
+    outs, order = [], []
+    for idx in groups.values():
+        if len(idx) == 1:
+            i = idx[0]
+            out = jax.tree_util.tree_map(lambda v: jnp.expand_dims(v, 0), f(tips[i], *(a[i] for a in per_tip)))
+        else:
+            sub = (stack([tips[i] for i in idx]),) + tuple(stack([a[i] for i in idx]) for a in per_tip)
+            out = jax.vmap(f)(*sub)
+        outs.append(out)
+        order.extend(idx)
+    if len(outs) == 1:
+        return outs[0]  # one group: the tips in order
+    cat = jax.tree_util.tree_map(lambda *v: jnp.concatenate(v, 0), *outs)
+    return jax.tree_util.tree_map(lambda v: v[np.argsort(order)], cat)
 
 
 def frame_from_partials(fu1, fu2):

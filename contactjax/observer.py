@@ -47,13 +47,14 @@ Limitations: rolling with twist only (the paper's setup, the closed form); a use
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 
 from . import lm
-from .geometry import cast_surfaces
+from .geometry import cast_surfaces, map_tips
 from .linalg import small_spd_inverse, small_spd_solve
 from .residual import closed_residual_given_w
 from .solution import Solution, Status, local_covariances
@@ -162,26 +163,34 @@ def _sample(pose, twist):
     return R, d - c, shift_twist(twist, c), c
 
 
-def _chi_parts(tips, anchors, delta, w, R, d, V, ell):
-    s = jnp.stack([t.chart(a, delta[i]) for i, (t, a) in enumerate(zip(tips, anchors))])
+def _chi_parts(tips, anchors, delta, w, R, d, V, ell, vectorize=True):
+    s = map_tips(lambda t, a, dl: t.chart(a, dl), tips, anchors, delta, vectorize=vectorize)
     p = matvec(R, s) + d
     return closed_residual_given_w(p, V, ell, w)
 
 
-def _transport(tips, old, new, delta):
+def _transport(tips, old, new, delta, vectorize=True):
     """Block-diagonal T (2n, 2n) with d(delta_new) = T d(delta_old) where chart_old(delta) and
     chart_new(0) are the same point (charts re-centred by ``delta``)."""
-    n = len(tips)
-    dtype = delta.dtype
-    T = jnp.zeros((2 * n, 2 * n), dtype)
-    z = jnp.zeros((2,), dtype)
-    for i, t in enumerate(tips):
-        S_old = jax.jacfwd(lambda x, t=t, a=old[i]: t.chart(a, x))(delta[i])  # (3, 2)
-        S_new = jax.jacfwd(lambda x, t=t, a=new[i]: t.chart(a, x))(z)
-        G = S_new.T @ S_new
-        Ti = _solve2(G, S_new.T @ S_old)
-        T = T.at[2 * i : 2 * i + 2, 2 * i : 2 * i + 2].set(Ti)
-    return T
+    z = jnp.zeros((2,), delta.dtype)
+
+    def block(t, a_old, a_new, dl):
+        S_old = jax.jacfwd(lambda x: t.chart(a_old, x))(dl)  # (3, 2)
+        S_new = jax.jacfwd(lambda x: t.chart(a_new, x))(z)
+        return _solve2(S_new.T @ S_new, S_new.T @ S_old)
+
+    return _block_diag(map_tips(block, tips, old, new, delta, vectorize=vectorize))
+
+
+def _block_diag(B):
+    """(n k, n l) block-diagonal matrix of the n blocks B (n, k, l)."""
+    n, k, l = B.shape
+    return jnp.einsum("iab,ij->iajb", B, jnp.eye(n, dtype=B.dtype)).reshape(n * k, n * l)
+
+
+def _unstack(x, n):
+    """The n per-tip pytrees of a pytree stacked along a leading axis n."""
+    return tuple(jax.tree_util.tree_map(lambda v, i=i: v[i], x) for i in range(n))
 
 
 def _solve2(A, B):
@@ -225,14 +234,13 @@ from :func:`track`), plus ``curvature`` (n,) the estimated object curvature at e
 (1/m).  ``cov`` is the (3n, 3n) state covariance (see :class:`ObserverState`)."""
 
 
-def _describe(tips, anchors, kappa, w, P, pose, twist, ell):
+def _describe(tips, anchors, kappa, w, P, pose, twist, ell, vectorize=True):
     """The estimate (an :class:`Estimate`, status/iterations/rcond left zero) at the anchors for
     one sample; also the residual e, the collinearity flag and the object's angular velocity."""
     dtype = P.dtype
     R, d, V, _ = _sample(pose, twist)
     z2 = jnp.zeros((2,), dtype)
-    s_list, F_list = zip(*[t.chart_frame(a, z2) for t, a in zip(tips, anchors)])
-    s, F = jnp.stack(s_list), jnp.stack(F_list)
+    s, F = map_tips(lambda t, a: t.chart_frame(a, z2), tips, anchors, vectorize=vectorize)
     e, deficient = closed_residual_given_w(matvec(R, s) + d, V, ell, w)
     Rw, dw = pose[:, :3, :3], pose[:, :3, 3]
     point = matvec(Rw, s) + dw
@@ -241,12 +249,11 @@ def _describe(tips, anchors, kappa, w, P, pose, twist, ell):
     omega_o = twist[0, 3:] + w
     v_o = twist[0, :3] + cross(twist[0, 3:], point[0]) - cross(omega_o, point[0])
     Vo = jnp.concatenate([v_o, omega_o])
-    u = jnp.stack([t.to_u(s[i]) for i, t in enumerate(tips)])
-    covs = [
-        local_covariances(t, anchors[i], u[i], P[2 * i : 2 * i + 2, 2 * i : 2 * i + 2], Rw[i], 1e-9)
-        for i, t in enumerate(tips)
-    ]
-    point_cov, u_cov = [c[0] for c in covs], [c[1] for c in covs]
+    u = map_tips(lambda t, si: t.to_u(si), tips, s, vectorize=vectorize)
+    n = len(tips)
+    C = jnp.einsum("iaib->iab", P[: 2 * n, : 2 * n].reshape(n, 2, n, 2))  # (n, 2, 2) per-contact blocks
+    covs = lambda t, a, ui, Ci, Ri: local_covariances(t, a, ui, Ci, Ri, 1e-9)  # noqa: E731
+    point_cov, u_cov = map_tips(covs, tips, anchors, u, C, Rw, vectorize=vectorize)
     zero = jnp.zeros((), dtype)
     est = Estimate(
         u=u,
@@ -262,8 +269,8 @@ def _describe(tips, anchors, kappa, w, P, pose, twist, ell):
         status=jnp.zeros((), jnp.int32),
         rcond=zero,
         cov=P,
-        point_cov=jnp.stack(point_cov),
-        u_cov=jnp.stack(u_cov),
+        point_cov=point_cov,
+        u_cov=u_cov,
         runner_up_point_local=jnp.full_like(s, jnp.nan),  # an observer keeps one hypothesis
         runner_up_point=jnp.full_like(s, jnp.nan),
         runner_up_cost=jnp.full((), jnp.inf, dtype),
@@ -273,7 +280,15 @@ def _describe(tips, anchors, kappa, w, P, pose, twist, ell):
 
 
 def observer_step(
-    tips, state: ObserverState, pose, twist, dt, weights: ObserverWeights | None = None, iterations: int = 1
+    tips,
+    state: ObserverState,
+    pose,
+    twist,
+    dt,
+    weights: ObserverWeights | None = None,
+    iterations: int = 1,
+    *,
+    vectorize_tips: bool = True,
 ):
     """One observer cycle: correct with the sample (pose, twist) at t_k, then predict to t_k + dt.
 
@@ -282,6 +297,11 @@ def observer_step(
         (predicted).  pose: (n, 4, 4) fingertip poses at t_k.  twist: (n, 6) fingertip spatial
         twists at t_k (world convention).  dt: () time to the next sample (0: no prediction).
       weights: :class:`ObserverWeights`.  iterations: LM iterations per cycle (static).
+      vectorize_tips: evaluate tips of one kind as one vmapped group
+        (:func:`contactjax.geometry.map_tips`; static).  Same numbers either way.  True suits one
+        grasp or a few dozen side by side, where the cycle is bound by XLA's per-op overhead;
+        False suits a vmap over hundreds of grasps, where the per-tip programs run faster
+        (benchmarks/RESULTS.md).
     Returns:
       (state at t_k + dt, estimate at t_k): the estimate has the fields of
       :class:`contactjax.Solution` for one sample (``object_twist`` (6,), ``contact_velocity``
@@ -307,7 +327,8 @@ def observer_step(
     dt_c = jnp.where(finite, dt, 0.0)
     R, d, V, _ = _sample(pose_c, twist_c)
     ell = state.ell
-    tsize = jnp.stack([t.size() for t in tips]).astype(dtype)  # (n,)
+    mt = functools.partial(map_tips, vectorize=vectorize_tips)
+    tsize = mt(lambda t: t.size(), tips).astype(dtype)  # (n,)
     size = jnp.repeat(tsize, 2)
     N = 3 * n  # state dimension: chart coordinates and scaled curvatures
 
@@ -317,7 +338,7 @@ def observer_step(
     anchors = state.anchors
 
     def data(x):
-        return _chi_parts(tips, anchors, x[: 2 * n].reshape(n, 2), x[N:], R, d, V, ell)[0]
+        return _chi_parts(tips, anchors, x[: 2 * n].reshape(n, 2), x[N:], R, d, V, ell, vectorize_tips)[0]
 
     def chi_of(x, r):
         y, dw = x[:N], x[N:] - state.w
@@ -353,28 +374,27 @@ def observer_step(
     kappa = jnp.clip(state.kappa + x[2 * n : N] / tsize, 0.0, 10.0 / tsize)
     # posterior covariance: the state block of H^{-1} (H from the last linearization)
     Hinv, rc = _spd_inv(H)
-    new_anchors = tuple(t.recenter(a, delta[i]) for i, (t, a) in enumerate(zip(tips, anchors)))
-    T = jnp.eye(N, dtype=dtype).at[: 2 * n, : 2 * n].set(_transport(tips, anchors, new_anchors, delta))
+    new_anchors = _unstack(mt(lambda t, a, dl: t.recenter(a, dl), tips, anchors, delta), n)
+    T = jnp.eye(N, dtype=dtype).at[: 2 * n, : 2 * n].set(_transport(tips, anchors, new_anchors, delta, vectorize_tips))
     P_post = T @ Hinv[:N, :N] @ T.T
 
     # --- estimate at t_k, at the new anchors --------------------------------------------------
-    est, e, deficient, omega_o = _describe(tips, new_anchors, kappa, w, P_post, pose_c, twist_c, ell)
+    est, e, deficient, omega_o = _describe(tips, new_anchors, kappa, w, P_post, pose_c, twist_c, ell, vectorize_tips)
     status = jnp.where(converged, Status.CONVERGED, Status.MAX_ITERATIONS)
     status = jnp.where(deficient, Status.DEGENERATE, status)
     status = jnp.where(finite, status, Status.NONFINITE_INPUT).astype(jnp.int32)
     est = est._replace(iterations=jnp.asarray(iterations, jnp.int32), status=status, rcond=rc)
 
     # --- prediction to t_k + dt (EKF: F P F^T + Q, F = d(state_k+1)/d(state_k)) ---------------
-    disp, G = [], jnp.zeros((2 * n, n), dtype)
-    for i, t in enumerate(tips):
-        omega_rel = matvec(R[i].T, omega_o - twist_c[i, 3:])
-        step_i = lambda k, t=t, a=new_anchors[i], om=omega_rel: rolling_displacement(t, a, om, k, dt_c)  # noqa: E731
-        di, gi = jax.jvp(step_i, (kappa[i],), (1.0 / tsize[i],))
-        disp.append(di)
-        G = G.at[2 * i : 2 * i + 2, i].set(gi)
-    disp = jnp.stack(disp)  # (n, 2)
-    pred_anchors = tuple(t.recenter(a, disp[i]) for i, (t, a) in enumerate(zip(tips, new_anchors)))
-    T2 = _transport(tips, new_anchors, pred_anchors, disp)
+    omega_rel = jnp.einsum("nji,nj->ni", R, omega_o[None, :] - twist_c[:, 3:])  # (n, 3) in tip coordinates
+
+    def roll(t, a, om, k, inv_size):
+        return jax.jvp(lambda k: rolling_displacement(t, a, om, k, dt_c), (k,), (inv_size,))
+
+    disp, g = mt(roll, tips, new_anchors, omega_rel, kappa, 1.0 / tsize)  # (n, 2) each
+    G = _block_diag(g[:, :, None])  # (2n, n): d disp / d (scaled curvature)
+    pred_anchors = _unstack(mt(lambda t, a, dl: t.recenter(a, dl), tips, new_anchors, disp), n)
+    T2 = _transport(tips, new_anchors, pred_anchors, disp, vectorize_tips)
     Fm = jnp.eye(N, dtype=dtype).at[: 2 * n, : 2 * n].set(T2).at[: 2 * n, 2 * n :].set(T2 @ G)
     q_d = wt.process_std**2 * dt_c + (wt.curvature_rel**2) * jnp.repeat(jnp.sum(disp * disp, -1), 2)
     q_k = (wt.curvature_walk * tsize) ** 2 * dt_c
@@ -403,6 +423,7 @@ def track(
     weights: ObserverWeights | None = None,
     iterations: int = 1,
     w0=None,
+    vectorize_tips: bool = True,
 ) -> Estimate:
     """Run the observer over a whole log (``lax.scan``); vmap it over grasps.
 
@@ -410,7 +431,8 @@ def track(
       tips: n fingertip surfaces.  poses: (T, n, 4, 4) fingertip poses.  twists: (T, n, 6)
         fingertip spatial twists.  u0: (n, 2) initial global surface parameters (e.g. from
         :func:`contactjax.identify` on the first samples).  times: optional (T,) sample times
-        (s); otherwise samples are ``dt`` apart.  weights, iterations: see :func:`observer_step`.
+        (s); otherwise samples are ``dt`` apart.  weights, iterations, vectorize_tips: see
+        :func:`observer_step` (pass ``vectorize_tips=False`` when vmapping over hundreds of grasps).
     Returns:
       :class:`Estimate` with leading axis T: the estimate at every sample (samples with
       non-finite input repeat the previous estimate, status NONFINITE_INPUT).
@@ -438,7 +460,7 @@ def track(
     def body(carry, inp):
         st, last = carry
         p, v, h = inp
-        st, est = observer_step(tips, st, p, v, h, weights, iterations)
+        st, est = observer_step(tips, st, p, v, h, weights, iterations, vectorize_tips=vectorize_tips)
         keep = est.status == Status.NONFINITE_INPUT
         est = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, b, a), est, last)
         est = est._replace(status=jnp.where(keep, Status.NONFINITE_INPUT, est.status).astype(jnp.int32))
@@ -447,6 +469,8 @@ def track(
     # the "previous estimate" before the first sample: the initial guess at the first finite
     # pose (repeated while leading samples are non-finite)
     pose0 = jnp.where(ok[first], poses[first], jnp.broadcast_to(jnp.eye(4, dtype=dtype), poses.shape[1:]))
-    est0 = _describe(tips, state.anchors, state.kappa, state.w, state.P, pose0, jnp.zeros_like(twists[0]), state.ell)[0]
+    est0 = _describe(
+        tips, state.anchors, state.kappa, state.w, state.P, pose0, jnp.zeros_like(twists[0]), state.ell, vectorize_tips
+    )[0]
     (_, _), ests = jax.lax.scan(body, (state, est0), (poses, twists, dts))
     return ests

@@ -225,3 +225,47 @@ def test_convex_mesh_nan_safe_at_the_centre_and_bad_input():
         W = V.copy()
         W[0] *= 3.0  # a pole far outside its own faces
         cj.ConvexMesh.create(W, F[F.min(1) > 0])
+
+
+@pytest.mark.parametrize(
+    "names",
+    [("sphere", "sphere", "sphere"), ("sphere", "ellipsoid", "sphere", "capsule"), ("mesh", "user", "mesh")],
+)
+def test_map_tips_equals_the_per_tip_loop(names):
+    """``map_tips`` (one vmapped call per group of like tips, regrouped in the tips' order) gives
+    what calling each tip in turn gives, for per-tip tuple and stacked array arguments, a
+    tuple-valued function, with and without ``vectorize``, and under an outer vmap."""
+    from contactjax.geometry import map_tips
+
+    rng = np.random.default_rng(int.from_bytes(np.random.bytes(4), "little"))
+    # like tips with different numbers: the group must not mix them up
+    tips = tuple(
+        SURFACES[k]() if k != "sphere" else cj.Sphere.create(0.01 + 0.002 * i, (0.001 * i, 0.0, 0.0))
+        for i, k in enumerate(names)
+    )
+    n = len(tips)
+    anchors = tuple(t.anchor_from_u(jnp.asarray(rand_u(t, 1, i)[0])) for i, t in enumerate(tips))
+    delta = jnp.asarray(rng.normal(size=(n, 2)) * 2e-3)
+    scale = jnp.asarray(rng.uniform(0.5, 2.0, n))
+
+    def f(t, a, d, s):
+        p, F = t.chart_frame(a, d)
+        return s * p, F, t.size()
+
+    want = [f(t, a, delta[i], scale[i]) for i, (t, a) in enumerate(zip(tips, anchors))]
+    for vec in (True, False):
+        got = map_tips(f, tips, anchors, delta, scale, vectorize=vec)
+        for k in range(3):
+            np.testing.assert_allclose(got[k], np.stack([w[k] for w in want]), rtol=1e-12, atol=1e-15)
+    # under an outer vmap over grasps (the anchors as one stacked per-tip argument per grasp)
+    D = delta[None] * jnp.asarray([1.0, -0.5])[:, None, None]
+    got = jax.vmap(lambda d: map_tips(f, tips, anchors, d, scale)[0])(D)
+    for b in range(2):
+        np.testing.assert_allclose(
+            got[b],
+            np.stack([f(t, a, D[b, i], scale[i])[0] for i, (t, a) in enumerate(zip(tips, anchors))]),
+            rtol=1e-12,
+            atol=1e-15,
+        )
+    with pytest.raises(ValueError, match="per-tip argument"):
+        map_tips(f, tips, anchors[:-1], delta, scale)

@@ -107,3 +107,24 @@ def test_observer_step_float32_at_the_truth(demo, dtype):
     assert int(est.status) == Status.CONVERGED
     tol = 1e-10 if dtype == jnp.float64 else 1e-6
     assert np.max(np.linalg.norm(np.asarray(est.point_local) - sim["true_point_local"][k], axis=-1)) < tol
+
+
+def test_vectorized_tips_give_the_per_tip_observer(demo):
+    """``vectorize_tips`` (like tips as one vmapped group) changes the program, not the numbers:
+    every field of 40 observer cycles equals the per-tip program's to rounding, for tips whose
+    like members are not adjacent (two spheres around an ellipsoid: a regrouped order)."""
+    from contactjax.geometry import Ellipsoid
+    from contactjax.hands import Hand
+    from contactjax.observer import track
+
+    tips = Hand.from_mjcf(DLR, TIPS).surfaces
+    tips = (tips[0], Ellipsoid.create((0.012, 0.010, 0.011)), tips[2])
+    P, V = demo["poses"][400:440].copy(), demo["twists"][400:440]
+    P[7] = np.nan  # a skipped sample on the way
+    u0 = demo["paper"]["sim"]["true_u"][400] + 0.05
+    run = jax.jit(lambda p, v, u, vt: track(tips, p, v, u, vectorize_tips=vt), static_argnums=3)
+    a, b = run(P, V, u0, True), run(P, V, u0, False)
+    for name in a._fields:
+        x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
+        np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-13, err_msg=name)
+    assert np.all(np.asarray(a.status)[[7]] == Status.NONFINITE_INPUT)

@@ -217,7 +217,8 @@ class RollingProgram:
                 solver="auto",
                 chunk=-1,
             )
-            e = jax.vmap(lambda p, v, u0, tt: track(tips, p, v, u0, tt))(P, V, sol0.u, t)
+            # a vmap over a chunk of grasps: the per-tip observer programs are the faster form
+            e = jax.vmap(lambda p, v, u0, tt: track(tips, p, v, u0, tt, vectorize_tips=False))(P, V, sol0.u, t)
             fin = jnp.all(jnp.isfinite(e.point_local), axis=(1, 2, 3))
             st = jnp.where(fin, Status.CONVERGED, Status.NONFINITE_RESULT).astype(jnp.int32)
             return dict(
