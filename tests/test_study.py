@@ -68,6 +68,36 @@ def test_cells_are_the_full_factorial():
     assert len({cfg.hash_of(c) for c in cs}) == 6  # each cell its own result file
 
 
+def test_a_hand_cell_is_identified_by_the_compiled_model_not_its_path(tmp_path):
+    """A hand cell's identity is the compiled model's content: the same assets copied to another
+    folder give the same cell hash (a moved checkout resumes), an edit to an included file or to a
+    mesh gives another one (no stale cell is resumed), and so does another object body."""
+    import shutil
+
+    a, b = tmp_path / "a", tmp_path / "b"
+    for d in (a, b):
+        shutil.copytree(os.path.join(ROOT, "assets", "scenes"), d / "scenes")
+        shutil.copytree(os.path.join(ROOT, "assets", "hands"), d / "hands")
+
+    def cell_hash(folder, model="scenes/dlr3_sphere.xml", tips=TIPS, **hand):
+        raw = {"study": {"source": "hand"}, "hand": {"model": str(folder / model), "tips": tips, **hand}}
+        cfg = study.parse_config(raw, str(folder / "x.toml"))
+        return cfg.hash_of(study.cells(cfg)[0])
+
+    mesh = ("hands/menagerie3/menagerie3_sphere.xml", "ff_tip,mf_tip,th_tip")
+    h0, m0 = cell_hash(a), cell_hash(a, *mesh)
+    assert cell_hash(b) == h0 and cell_hash(b, *mesh) == m0
+    assert cell_hash(a, object="other") != h0
+    inc = b / "hands" / "dlr3.xml"  # included by the scene
+    text = inc.read_text()
+    k = text.index('size="') + len('size="')
+    inc.write_text(text[:k] + "0.0201 " + text[k:].split(" ", 1)[1])
+    obj = next((b / "hands" / "menagerie3" / "assets").glob("*.obj"))
+    with open(obj, "a") as f:
+        f.write("v 0.0005 0.0005 0.0005\n")
+    assert cell_hash(b) != h0 and cell_hash(b, *mesh) != m0
+
+
 def test_synth_grasps_are_drawn_from_the_stream_the_cell_hash_names():
     """A synth chunk draws its grasps with threefry's non-partitionable form (study.program), also
     when the program is compiled outside that setting, as the runner compiles it: grasp i's

@@ -139,12 +139,41 @@ class StudyConfig:
             dtype=self.dtype,
             max_iter=self.max_iter,
             n_starts=self.n_starts,
-            hand=[self.hand_model and os.path.abspath(self.hand_model), list(self.hand_tips), self.hand_keyframe],
+            hand=self.hand_model and [model_digest(self.hand_model), list(self.hand_tips), self.hand_keyframe],
             cell={k: cell[k] for k in sorted(cell)},
         )
         if self.source == "synth":  # its grasps are drawn with another threefry form (program.Program._measure)
             key["draw"] = "threefry, not partitionable"
+        if self.hand_model and self.hand_object != "object":  # the logs' object body (rolling, physics)
+            key["object"] = self.hand_object
         return hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def model_digest(path: str) -> str:
+    """Identity of a compiled MJCF model: a hash of every numeric array of ``mujoco.MjModel``
+    (geometry, inertia, joints, meshes, keyframes, names) and of its physics options, so that
+    included files and meshes count and the file's location does not (the arrays of asset
+    paths are left out).  A model that does not compile is identified by its file's bytes (the
+    runner reports the compile error).  Compiled on every call (milliseconds): a cache keyed on
+    the top-level file would miss an edit to an included one."""
+    import mujoco
+    import numpy as np
+
+    h = hashlib.sha1()
+    try:
+        m = mujoco.MjModel.from_xml_path(path)
+    except Exception:  # noqa: BLE001 -- reported where the runner loads the hand
+        with open(path, "rb") as f:
+            h.update(b"uncompiled:" + f.read())
+        return h.hexdigest()[:16]
+    for obj, skip in ((m, ("paths", "npaths")), (m.opt, ())):
+        for k in sorted(dir(obj)):
+            if k.startswith("_") or k in skip or k.endswith("_pathadr"):
+                continue
+            v = getattr(obj, k)
+            if isinstance(v, (np.ndarray, int, float)):
+                h.update(k.encode() + np.ascontiguousarray(v).tobytes())
+    return h.hexdigest()[:16]
 
 
 def config_error(msg):
