@@ -57,6 +57,9 @@ def main():
         "(the code before the LAPACK fast path); run it beside a default run",
     )
     args = ap.parse_args()
+    tip_modes = args.vectorize_tips.split(",")
+    if not tip_modes or not set(tip_modes) <= {"auto", "on", "off"}:
+        ap.error(f"--vectorize-tips: expected auto, on, off or a comma list of them, got {args.vectorize_tips!r}")
     from contactjax.runtime import pin_to_one_core
 
     if not args.no_pin:
@@ -93,47 +96,42 @@ def main():
         f"{jax.__version__}; steps {T}"
     )
     rows = []
+
+    def row(dname, B, vt, Pb, Vb, ub, ic):
+        """Time the observer (vectorize_tips=vt) on a batch of B logs; append a row beside the baseline ic."""
+        if B == 1:  # one grasp: the unbatched program a controller would run (not a vmap of size 1)
+            obs = jax.jit(lambda p, v, u: track(hand.surfaces, p[0], v[0], u[0], vectorize_tips=vt).u[None])
+        else:
+            obs = chunked_vmap(
+                lambda p, v, u: track(hand.surfaces, p, v, u, vectorize_tips=vt).u, chunk=min(B, args.chunk)
+            )
+        t = time.perf_counter()
+        jax.block_until_ready(obs(Pb, Vb, ub))
+        comp = time.perf_counter() - t
+        to = _median_time(lambda: jax.block_until_ready(obs(Pb, Vb, ub)), args.repeats)
+        oc = B * T / to
+        rows.append((dname, B, "on" if vt else "off", oc, 1e6 / oc, ic, 1e6 / ic, oc / ic, comp))
+        print(
+            f"  {dname} B={B:5d} tips {'vectorized' if vt else 'per tip'}: observer {oc:10.3g} grasp-cycles/s "
+            f"({1e6 / oc:8.2f} us), sliding-window identify {ic:10.3g}/s, ratio {oc / ic:6.1f}, compile {comp:.1f} s",
+            flush=True,
+        )
+
     for dname in args.dtypes.split(","):
         dt_ = jnp.dtype(dname)
         P, V, u0 = P0.astype(dt_), V0.astype(dt_), jnp.asarray(u_true, dt_)
         W = args.window
-        for B, vt in [
-            (int(b), v)
-            for b in args.batches.split(",")
-            for v in (
-                ([int(b) == 1] if args.vectorize_tips == "auto" else [])
-                + [{"on": True, "off": False}[x] for x in args.vectorize_tips.split(",") if x != "auto"]
-            )
-        ]:
+        for B in [int(b) for b in args.batches.split(",")]:
             Pb = jnp.broadcast_to(P, (B,) + P.shape)
             Vb = jnp.broadcast_to(V, (B,) + V.shape)
             ub = jnp.broadcast_to(u0, (B,) + u0.shape)
-            if B == 1:  # one grasp: the unbatched program a controller would run (not a vmap of size 1)
-                one = jax.jit(lambda p, v, u, vt=vt: track(hand.surfaces, p[0], v[0], u[0], vectorize_tips=vt).u[None])
-
-                def obs(p, v, u, one=one):
-                    return one(p, v, u)
-            else:
-                obs = chunked_vmap(
-                    lambda p, v, u, vt=vt: track(hand.surfaces, p, v, u, vectorize_tips=vt).u, chunk=min(B, args.chunk)
-                )
-            t = time.perf_counter()
-            jax.block_until_ready(obs(Pb, Vb, ub))
-            comp = time.perf_counter() - t
-            to = _median_time(lambda: jax.block_until_ready(obs(Pb, Vb, ub)), args.repeats)
-            # baseline: one warm-started identification of the latest window per cycle
+            # baseline, once per batch: one warm-started identification of the latest window per cycle
             Pw, Vw = jnp.broadcast_to(P[:W], (B, W) + P.shape[1:]), jnp.broadcast_to(V[:W], (B, W) + V.shape[1:])
             idf = chunked_vmap(lambda p, v, u: identify(hand.surfaces, p, v, init=u).u, chunk=min(B, args.chunk))
             jax.block_until_ready(idf(Pw, Vw, ub))
             ti = _median_time(lambda: jax.block_until_ready(idf(Pw, Vw, ub)), args.repeats)
-            oc, ic = B * T / to, B / ti
-            rows.append((dname, B, "on" if vt else "off", oc, 1e6 / oc, ic, 1e6 / ic, oc / ic, comp))
-            print(
-                f"  {dname} B={B:5d} tips {'vectorized' if vt else 'per tip'}: observer {oc:10.3g} grasp-cycles/s "
-                f"({1e6 / oc:8.2f} us), sliding-window "
-                f"identify {ic:10.3g}/s, ratio {oc / ic:6.1f}, compile {comp:.1f} s",
-                flush=True,
-            )
+            for vt in [B == 1 if m == "auto" else m == "on" for m in tip_modes]:
+                row(dname, B, vt, Pb, Vb, ub, B / ti)
     head = (
         "| dtype | batch | vectorize_tips | observer grasp-cycles/s | us/cycle | sliding-window identify/s | "
         "us/update | ratio | observer compile s |\n|---|---|---|---|---|---|---|---|---|"
