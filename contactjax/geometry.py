@@ -44,6 +44,7 @@ __all__ = [
     "cast_surfaces",
     "check_surface",
     "map_tips",
+    "unstack_tips",
 ]
 
 
@@ -71,6 +72,12 @@ def _structure(x):
     return tree, tuple((jnp.shape(v), jnp.result_type(v)) for v in leaves)
 
 
+def unstack_tips(x, n: int) -> tuple:
+    """The n per-tip pytrees of a pytree whose leaves have a leading axis n (the inverse of
+    stacking :func:`map_tips`' output)."""
+    return tuple(jax.tree_util.tree_map(lambda v, i=i: v[i], x) for i in range(n))
+
+
 def map_tips(f, tips, *args, vectorize: bool = True):
     """``f(tip_i, *args_i)`` for each of the n tips, stacked: a pytree with leading axis n.
 
@@ -92,7 +99,7 @@ def map_tips(f, tips, *args, vectorize: bool = True):
                 raise ValueError(f"map_tips: a per-tip argument has {len(a)} entries for {n} tips")
             per_tip.append(tuple(a))
         else:
-            per_tip.append(tuple(jax.tree_util.tree_map(lambda v, i=i: v[i], a) for i in range(n)))
+            per_tip.append(unstack_tips(a, n))
     if not vectorize:
         outs = [f(t, *(a[i] for a in per_tip)) for i, t in enumerate(tips)]
         return jax.tree_util.tree_map(lambda *v: jnp.stack(v), *outs)

@@ -54,7 +54,7 @@ import jax
 import jax.numpy as jnp
 
 from . import lm
-from .geometry import cast_surfaces, map_tips
+from .geometry import cast_surfaces, map_tips, unstack_tips
 from .linalg import small_spd_inverse, small_spd_solve
 from .residual import closed_residual_given_w
 from .solution import Solution, Status, local_covariances
@@ -186,11 +186,6 @@ def _block_diag(B):
     """(n k, n l) block-diagonal matrix of the n blocks B (n, k, l)."""
     n, k, l = B.shape
     return jnp.einsum("iab,ij->iajb", B, jnp.eye(n, dtype=B.dtype)).reshape(n * k, n * l)
-
-
-def _unstack(x, n):
-    """The n per-tip pytrees of a pytree stacked along a leading axis n."""
-    return tuple(jax.tree_util.tree_map(lambda v, i=i: v[i], x) for i in range(n))
 
 
 def _solve2(A, B):
@@ -374,7 +369,7 @@ def observer_step(
     kappa = jnp.clip(state.kappa + x[2 * n : N] / tsize, 0.0, 10.0 / tsize)
     # posterior covariance: the state block of H^{-1} (H from the last linearization)
     Hinv, rc = _spd_inv(H)
-    new_anchors = _unstack(mt(lambda t, a, dl: t.recenter(a, dl), tips, anchors, delta), n)
+    new_anchors = unstack_tips(mt(lambda t, a, dl: t.recenter(a, dl), tips, anchors, delta), n)
     T = jnp.eye(N, dtype=dtype).at[: 2 * n, : 2 * n].set(_transport(tips, anchors, new_anchors, delta, vectorize_tips))
     P_post = T @ Hinv[:N, :N] @ T.T
 
@@ -393,7 +388,7 @@ def observer_step(
 
     disp, g = mt(roll, tips, new_anchors, omega_rel, kappa, 1.0 / tsize)  # (n, 2) each
     G = _block_diag(g[:, :, None])  # (2n, n): d disp / d (scaled curvature)
-    pred_anchors = _unstack(mt(lambda t, a, dl: t.recenter(a, dl), tips, new_anchors, disp), n)
+    pred_anchors = unstack_tips(mt(lambda t, a, dl: t.recenter(a, dl), tips, new_anchors, disp), n)
     T2 = _transport(tips, new_anchors, pred_anchors, disp, vectorize_tips)
     Fm = jnp.eye(N, dtype=dtype).at[: 2 * n, : 2 * n].set(T2).at[: 2 * n, 2 * n :].set(T2 @ G)
     q_d = wt.process_std**2 * dt_c + (wt.curvature_rel**2) * jnp.repeat(jnp.sum(disp * disp, -1), 2)

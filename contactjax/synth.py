@@ -11,6 +11,7 @@ poses (rad, m) models encoder noise propagated to the tips.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -95,6 +96,10 @@ def tip_normal(tip, s):
     return F[:, 2]
 
 
+# One program, not op by op: an eager call (the tests', a script's) otherwise compiles every
+# operation of the generator for every new shape (a large share of the suite's compilations);
+# ``inline=True`` leaves a caller's traced program exactly as it was (no nested call in its HLO).
+@functools.partial(jax.jit, static_argnames=("m", "contact", "collinear", "dtype"), inline=True)
 def random_grasp(
     key,
     tips,

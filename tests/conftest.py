@@ -85,3 +85,41 @@ def demo():
     from contactjax import reproduce
 
     return reproduce.run(noise_seeds=1)
+
+
+def _compile_log():
+    """``CONTACTJAX_COMPILE_LOG=DIR``: every test process appends one JSON line per trace,
+    lowering and XLA compilation (program name, seconds, the test that caused it) to
+    DIR/<pid>.jsonl, for ``python scripts/compile_report.py DIR``: which programs the suite
+    compiles, how often and for how long (the suite compiles far more than it computes)."""
+    folder = os.environ.get("CONTACTJAX_COMPILE_LOG")
+    if not folder:
+        return
+    import json
+
+    from jax import monitoring
+
+    os.makedirs(folder, exist_ok=True)
+    out = open(os.path.join(folder, f"{os.getpid()}.jsonl"), "a", buffering=1)
+    stages = {
+        "/jax/core/compile/jaxpr_trace_duration": "trace",
+        "/jax/core/compile/jaxpr_to_mlir_module_duration": "lower",
+        "/jax/core/compile/backend_compile_duration": "xla",
+    }
+
+    def on_duration(event, secs, fun_name=None, **_):
+        stage = stages.get(event)
+        if stage is not None:
+            test = os.environ.get("PYTEST_CURRENT_TEST", "").rsplit(" ", 1)[0]
+            out.write(json.dumps(dict(test=test, stage=stage, fun=fun_name, s=round(secs, 4))) + "\n")
+
+    def on_event(event, **_):
+        if event == "/jax/compilation_cache/cache_hits":
+            test = os.environ.get("PYTEST_CURRENT_TEST", "").rsplit(" ", 1)[0]
+            out.write(json.dumps(dict(test=test, stage="cache_hit", fun=None, s=0.0)) + "\n")
+
+    monitoring.register_event_duration_secs_listener(on_duration)
+    monitoring.register_event_listener(on_event)
+
+
+_compile_log()

@@ -19,6 +19,10 @@ def tips_for(n, kind="sphere"):
     return [cj.Capsule.create(0.009, 0.012) for _ in range(n)]
 
 
+#: the objective as one compiled program per method (op by op it compiles every operation)
+objective = jax.jit(R.objective, static_argnums=(0, 1))
+
+
 def anchors_of(tips, s):
     return tuple(t.anchor_from_point(p) for t, p in zip(tips, s))
 
@@ -117,8 +121,8 @@ def test_closed_form_equals_generic_projection(n):
         anc = anchors_of(tips, g.true_point_local)
         for seed in range(3):
             delta = 3e-3 * jax.random.normal(jax.random.PRNGKey(seed), (n, 2))
-            Lc = R.objective(mdl, "closed", tips, anc, delta, meas)
-            Lg = R.objective(mdl, "generic", tips, anc, delta, meas)
+            Lc = objective(mdl, "closed", tips, anc, delta, meas)
+            Lg = objective(mdl, "generic", tips, anc, delta, meas)
             np.testing.assert_allclose(Lc, Lg, rtol=1e-10)
 
 
@@ -135,10 +139,12 @@ def test_residual_derivatives_agree(method):
         return R.residual(mdl, method, tips, anc, d.reshape(n, 2), meas)[0].reshape(-1)
 
     d0 = 1e-3 * jax.random.normal(jax.random.PRNGKey(0), (2 * n,))
-    Jf, Jr = jax.jacfwd(f)(d0), jax.jacrev(f)(d0)
+    # each derivative one compiled program (op by op, the eager autodiff compiled every operation)
+    Jf, Jr = jax.jit(jax.jacfwd(f))(d0), jax.jit(jax.jacrev(f))(d0)
     np.testing.assert_allclose(Jf, Jr, atol=1e-9 * float(jnp.abs(Jf).max()))
     h = 1e-7
-    fd = jnp.stack([(f(d0 + h * e) - f(d0 - h * e)) / (2 * h) for e in jnp.eye(2 * n)], -1)
+    fj = jax.jit(f)
+    fd = jnp.stack([(fj(d0 + h * e) - fj(d0 - h * e)) / (2 * h) for e in jnp.eye(2 * n)], -1)
     np.testing.assert_allclose(Jf, fd, atol=1e-5 * float(jnp.abs(Jf).max()))
 
 

@@ -134,15 +134,17 @@ def test_derivatives_agree(name):
         return s.frame(u).reshape(-1)
 
     for fn in (s.point, fr):
-        Jf, Jr = jax.jacfwd(fn)(u), jax.jacrev(fn)(u)
+        # compiled, not op by op (eager autodiff compiles every operation of the surface)
+        Jf, Jr = jax.jit(jax.jacfwd(fn))(u), jax.jit(jax.jacrev(fn))(u)
         np.testing.assert_allclose(Jf, Jr, atol=1e-12)
         h = 1e-6
+        fn = jax.jit(fn)
         fd = np.stack([(fn(u + h * e) - fn(u - h * e)) / (2 * h) for e in np.eye(2)], -1)
         np.testing.assert_allclose(Jf, fd, atol=1e-6 * max(1.0, float(np.abs(fd).max())))
     a = s.anchor_from_u(u)
     d = jnp.asarray([1e-3, -2e-3])
-    Jf = jax.jacfwd(lambda d: s.chart(a, d))(d)
-    np.testing.assert_allclose(Jf, jax.jacrev(lambda d: s.chart(a, d))(d), atol=1e-12)
+    Jf = jax.jit(jax.jacfwd(lambda d: s.chart(a, d)))(d)
+    np.testing.assert_allclose(Jf, jax.jit(jax.jacrev(lambda d: s.chart(a, d)))(d), atol=1e-12)
 
 
 def test_capsule_seam_is_c1():
@@ -252,18 +254,19 @@ def test_map_tips_equals_the_per_tip_loop(names):
         p, F = t.chart_frame(a, d)
         return s * p, F, t.size()
 
-    want = [f(t, a, delta[i], scale[i]) for i, (t, a) in enumerate(zip(tips, anchors))]
+    fj = jax.jit(f)  # compiled programs, not op by op (eager calls compile every operation)
+    want = [fj(t, a, delta[i], scale[i]) for i, (t, a) in enumerate(zip(tips, anchors))]
     for vec in (True, False):
-        got = map_tips(f, tips, anchors, delta, scale, vectorize=vec)
+        got = jax.jit(lambda a, d, s, vec=vec: map_tips(f, tips, a, d, s, vectorize=vec))(anchors, delta, scale)
         for k in range(3):
             np.testing.assert_allclose(got[k], np.stack([w[k] for w in want]), rtol=1e-12, atol=1e-15)
     # under an outer vmap over grasps (the anchors as one stacked per-tip argument per grasp)
     D = delta[None] * jnp.asarray([1.0, -0.5])[:, None, None]
-    got = jax.vmap(lambda d: map_tips(f, tips, anchors, d, scale)[0])(D)
+    got = jax.jit(jax.vmap(lambda d: map_tips(f, tips, anchors, d, scale)[0]))(D)
     for b in range(2):
         np.testing.assert_allclose(
             got[b],
-            np.stack([f(t, a, D[b, i], scale[i])[0] for i, (t, a) in enumerate(zip(tips, anchors))]),
+            np.stack([fj(t, a, D[b, i], scale[i])[0] for i, (t, a) in enumerate(zip(tips, anchors))]),
             rtol=1e-12,
             atol=1e-15,
         )
