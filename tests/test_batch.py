@@ -223,8 +223,10 @@ def test_batch_kernel_is_differentiable_like_the_per_grasp_path():
         s = cj.identify(tips, g.poses, tw, init=init, solver=solver, max_iter=12)
         return jnp.sum(s.point * jnp.arange(1.0, 4.0)) + 1e-3 * jnp.sum(s.object_twist) + jnp.sum(s.cost)
 
-    gb = jax.grad(lambda tw: loss(tw, "batch"))(g.twists)
-    gv = jax.grad(lambda tw: loss(tw, "vmap"))(g.twists)
+    # each gradient one compiled program (an eager grad compiles the forward pass, its linear
+    # part and the transpose as separate programs)
+    gb = jax.jit(jax.grad(lambda tw: loss(tw, "batch")))(g.twists)
+    gv = jax.jit(jax.grad(lambda tw: loss(tw, "vmap")))(g.twists)
     scale = float(jnp.max(jnp.abs(gv)))
     assert scale > 0
     np.testing.assert_allclose(gb, gv, atol=1e-6 * scale)

@@ -111,7 +111,7 @@ def test_underdetermined_and_degenerate_and_nonfinite():
     ok = np.isin(np.asarray(sol0.status), [S.CONVERGED, S.MAX_ITERATIONS])
     assert (err[ok] < 1e-6).all() and (err[~ok] > 1e-3).all(), (err, np.asarray(sol0.status))
     assert np.isnan(np.asarray(sol.point[2])).all()
-    grad = jax.grad(lambda t: jnp.sum(f(poses, t).point[0]))(G.twists)
+    grad = jax.jit(jax.grad(lambda t: jnp.sum(f(poses, t).point[0])))(G.twists)  # one compiled program
     assert np.isfinite(np.asarray(grad)).all()
 
 
@@ -228,7 +228,8 @@ def test_implicit_gradients_match_finite_differences():
     dirn = jnp.asarray(rng.normal(size=g.twists.shape))
     o0, jd = jvp(g.twists, r0, dirn, jnp.zeros_like(r0))  # forward mode (IFT JVP)
     w = jnp.asarray(rng.normal(size=o0.shape))
-    (vjp_t,) = jax.vjp(lambda t: out(t, r0), g.twists)[1](w)  # reverse mode (transposed IFT)
+    # reverse mode (transposed IFT), one compiled program
+    (vjp_t,) = jax.jit(lambda t, w: jax.vjp(lambda t: out(t, r0), t)[1](w))(g.twists, w)
     np.testing.assert_allclose(jnp.vdot(w, jd), jnp.vdot(vjp_t, dirn), rtol=1e-9)
     # central differences of re-solved problems; their error floor (~1e-5 relative) comes from
     # the solver's own precision, so compare relative to the largest derivative
