@@ -52,6 +52,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from . import lm
 from .geometry import cast_surfaces, map_tips, unstack_tips
@@ -182,6 +183,12 @@ def _transport(tips, old, new, delta, vectorize=True):
     return _block_diag(map_tips(block, tips, old, new, delta, vectorize=vectorize))
 
 
+def _check_vectorize_tips(v):
+    """ValueError naming ``vectorize_tips`` unless it is a Python or NumPy bool (a static choice)."""
+    if not isinstance(v, (bool, np.bool_)):
+        raise ValueError(f"vectorize_tips: expected True or False, got {v!r}")
+
+
 def _block_diag(B):
     """(n k, n l) block-diagonal matrix of the n blocks B (n, k, l)."""
     n, k, l = B.shape
@@ -306,6 +313,7 @@ def observer_step(
       DEGENERATE (collinear contacts: the sample constrains w only partly), NONFINITE_INPUT
       (sample skipped, state held).
     """
+    _check_vectorize_tips(vectorize_tips)
     weights = ObserverWeights() if weights is None else weights
     n = len(tips)
     dtype = state.P.dtype
@@ -432,6 +440,7 @@ def track(
       :class:`Estimate` with leading axis T: the estimate at every sample (samples with
       non-finite input repeat the previous estimate, status NONFINITE_INPUT).
     """
+    _check_vectorize_tips(vectorize_tips)
     tips = tuple(tips)
     weights = ObserverWeights() if weights is None else weights
     poses = jnp.asarray(poses)

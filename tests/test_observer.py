@@ -128,3 +128,18 @@ def test_vectorized_tips_give_the_per_tip_observer(demo):
         x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
         np.testing.assert_allclose(x, y, rtol=1e-9, atol=1e-13, err_msg=name)
     assert np.all(np.asarray(a.status)[[7]] == Status.NONFINITE_INPUT)
+
+
+@pytest.mark.parametrize("bad", ["no", 1, None])
+def test_vectorize_tips_must_be_a_bool(bad):
+    """A non-bool ``vectorize_tips`` (a typo'd string is truthy) is a ValueError naming it, from
+    both entry points, before anything is traced."""
+    from contactjax.geometry import Sphere
+    from contactjax.observer import track
+
+    tips = [Sphere.create(0.01)] * 3
+    P = jnp.broadcast_to(jnp.eye(4), (2, 3, 4, 4))
+    with pytest.raises(ValueError, match="vectorize_tips"):
+        track(tips, P, jnp.zeros((2, 3, 6)), jnp.zeros((3, 2)), vectorize_tips=bad)
+    with pytest.raises(ValueError, match="vectorize_tips"):
+        observer_step(tips, None, P[0], jnp.zeros((3, 6)), 0.0, vectorize_tips=bad)
