@@ -147,6 +147,14 @@ def _kernel(cfg: lm.LMConfig, n: int, m: int, length: int, rcond_tol: float):
             lin = where(accept, new, lin)
             iters_new = iters + jnp.where(done, 0, 1).astype(jnp.int32)
             cost = jnp.where(accept, c_new, lin[0])
+            # lm.minimize's floor step, the same rule (lm.floor_reached)
+            reached = lm.floor_reached(first, done_new, accept, c_new, floor) & (iters_new < cfg.max_iter)
+            delta_f, size_f = lm.damped_step_nested(cfg, new[1], new[2], lam, scale)
+            x_f = tuple(sphere_chart3(c[i], r[i], x[i], delta_f[2 * i], delta_f[2 * i + 1]) for i in range(n))
+            x = where(reached, x_f, x)
+            size = jnp.where(reached, size_f, size)
+            done_new = done_new | reached
+            iters_new = iters_new + jnp.where(reached, 1, 0).astype(jnp.int32)
             return (
                 x,
                 lin,

@@ -15,7 +15,9 @@ the batch shape then selects per member for any leaf, and one loop serves both.
 The loop linearizes at the trial point: an accepted trial's linearization is the next iterate's,
 and a rejected one keeps the stored one, so there is no separate cost evaluation.  The start's
 linearization is the loop's first step (a zero step, always accepted, not counted), so that the
-linearization -- most of the program -- is traced and compiled once.  A caller whose trial is
+linearization -- most of the program -- is traced and compiled once.  A trial accepted at the
+floor (the data's rounding level) ends the run with one more Gauss-Newton step from the
+linearization already held, not verified (:func:`floor_reached`).  A caller whose trial is
 cheaper to evaluate than to linearize (the observer, one iteration per sample) passes
 ``evaluate``: each step then linearizes at the current point and only evaluates the trial.
 """
@@ -35,6 +37,7 @@ __all__ = [
     "Linearization",
     "LMState",
     "decision",
+    "floor_reached",
     "damped_step",
     "damped_step_nested",
     "marquardt_diagonal",
@@ -96,10 +99,12 @@ class Linearization(NamedTuple):
 
 class LMState(NamedTuple):
     """x: the accepted iterate (pytree, batch last).  lin: :class:`Linearization` at x (with
-    ``evaluate``: at the point the last step was taken from).  lam: (*batch) damping.
-    done: (*batch) bool.  iters: (*batch) int32 iterations used.  accepted: (*batch) bool, the
-    last trial was accepted.  step: (*batch) largest scaled component of the last step.
-    cost: (*batch) the cost at x (with ``evaluate`` too: no evaluation after the loop needed)."""
+    ``evaluate``, or after a floor step (:func:`floor_reached`): at the point the last step was
+    taken from).  lam: (*batch) damping.  done: (*batch) bool.  iters: (*batch) int32 iterations
+    used.  accepted: (*batch) bool, the last trial was accepted.  step: (*batch) largest scaled
+    component of the last step.  cost: (*batch) the cost at x (with ``evaluate`` too: no
+    evaluation after the loop needed; after a floor step the cost where it was taken from, both at
+    the floor)."""
 
     x: Any
     lin: Linearization
@@ -125,6 +130,21 @@ def decision(cfg: LMConfig, first, done, cost, c_new, lam, step, floor, eps):
         accept, jnp.maximum(lam / cfg.lam_down, cfg.lam_min), jnp.minimum(lam * cfg.lam_up, cfg.lam_max)
     )
     return accept, done, jnp.where(first, lam, lam_next)
+
+
+def floor_reached(first, done, accept, c_new, floor):
+    """(*batch) bool: this step's trial was accepted at a cost at or below ``floor`` (the rounding
+    level of the data) and the run is not done (``done``: :func:`decision`'s, after this step), so
+    it ends with one more Gauss-Newton step that is not verified.
+
+    Why: at the floor the residual is rounding noise and the Gauss-Newton model is exact to
+    rounding, so the next step, from the linearization the loop already holds, is the step the
+    loop would take and then accept; verifying it costs a whole linearization and, in a batch,
+    one more loop step for the whole block (benchmarks/RESULTS.md, "the floor step").  The run's
+    ``lin`` and ``cost`` then stay at the point the step was taken from, both at the floor.  A floor
+    of 0 (none given) never takes this step: a cost of exactly 0 is reached or not by rounding,
+    and the verified path keeps such runs equal batched and one at a time."""
+    return accept & ~first & ~done & (c_new <= floor) & (floor > 0)
 
 
 def damped_step_nested(cfg: LMConfig, g, A, lam, scale):
@@ -311,6 +331,20 @@ def minimize(
         iters = s.iters + jnp.where(s.done, 0, 1).astype(jnp.int32)
         # lin is at s.x in both modes; an accepted trial is finite
         cost = jnp.where(accept, c_new, lin.cost)
+        if evaluate is None:
+            # an accepted trial at the floor ends the run with the next step, not verified (where
+            # budget is left: that step is an iteration).  Behind a cond on "any member": on noisy
+            # data no member ever reaches the floor, and the damped solve for the whole block
+            # would cost each loop step ~5 % (a select under vmap: the per-grasp path pays it)
+            reached = floor_reached(first, done, accept, c_new, floor) & (iters < cfg.max_iter)
+
+            def floor_step(x, size):
+                delta_f, size_f = damped_step(cfg, new, lam, scale, solve, damped_solve)
+                return _where(reached, retract(x, delta_f), x), jnp.where(reached, size_f, size)
+
+            x, size = jax.lax.cond(jnp.any(reached), floor_step, lambda x, size: (x, size), x, size)
+            done = done | reached
+            iters = iters + jnp.where(reached, 1, 0).astype(jnp.int32)
         return LMState(
             x, lin, lam, done, iters, jnp.where(s.done, s.accepted, accept), jnp.where(s.done, s.step, size), cost
         )

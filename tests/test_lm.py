@@ -102,3 +102,36 @@ def test_step_bound_and_lm_constants():
     assert bool(acc) and bool(done)  # within rounding of the current cost: accepted, and stalled
     acc, done, lam = lm.decision(CFG, False, False, 1.0, jnp.inf, 1e-3, 1e-2, 0.0, eps)
     assert not bool(acc) and float(lam) == pytest.approx(1e-3 * CFG.lam_up)
+
+
+@pytest.mark.parametrize("loop", ["scan", "while"])
+def test_a_trial_at_the_floor_ends_the_run_in_its_own_loop_step(loop):
+    """An accepted trial at or below the floor ends the run with the Gauss-Newton step from the
+    linearization the loop holds, in the same loop step (lm.floor_reached): the block does not
+    run one more linearization to find out that it is done."""
+    rng = np.random.default_rng()
+    _, lin = _rosenbrock(1.0, 0.0)
+    x0 = jnp.asarray([-1.2, 1.0]) + jnp.asarray(rng.normal(scale=0.05, size=2))
+    ret = lambda x, d: x + d  # noqa: E731
+    free = [lm.minimize(CFG, lin, ret, x0, jnp.ones(2), steps=k, loop=loop) for k in range(1, 40)]
+    # the first loop step (start included) whose accepted trial is below 1e-12, floor-free
+    j = next(k for k, s in enumerate(free, 1) if float(s.cost) <= 1e-12 and k > 1)
+    floor = 0.5 * (float(free[j - 1].cost) + float(free[j - 2].cost))  # reached first at step j
+    assert float(free[j - 2].cost) > floor >= float(free[j - 1].cost)
+    at = lm.minimize(CFG, lin, ret, x0, jnp.ones(2), floor=floor, steps=j, loop=loop)
+    sj = free[j - 1]
+    assert not bool(sj.done) and bool(at.done)
+    delta, size = lm.damped_step(CFG, sj.lin, sj.lam, jnp.ones(2))
+    np.testing.assert_allclose(np.asarray(at.x), np.asarray(sj.x + delta), rtol=0, atol=1e-15)
+    assert int(at.iters) == int(sj.iters) + 1 and float(at.step) == pytest.approx(float(size))
+    # the run's lin and cost stay where the step was taken from; the full run ends there too,
+    # at the point the floor-free run reaches one step later
+    assert float(at.cost) == float(sj.cost) and float(at.lin.cost) == float(sj.lin.cost)
+    full = lm.minimize(CFG, lin, ret, x0, jnp.ones(2), floor=floor, loop=loop)
+    np.testing.assert_array_equal(np.asarray(full.x), np.asarray(at.x))
+    assert int(full.iters) == int(at.iters)
+    np.testing.assert_allclose(np.asarray(full.x), np.asarray(free[j].x), rtol=0, atol=1e-15)
+    # no budget left: the last iteration's trial is not stepped from (the status stays as it was)
+    last = lm.minimize(CFG._replace(max_iter=int(sj.iters)), lin, ret, x0, jnp.ones(2), floor=floor, loop=loop)
+    np.testing.assert_array_equal(np.asarray(last.x), np.asarray(sj.x))
+    assert not bool(last.done) and int(last.iters) == int(sj.iters)
