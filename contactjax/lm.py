@@ -120,7 +120,10 @@ def decision(cfg: LMConfig, first, done, cost, c_new, lam, step, floor, eps):
     """One iteration's bookkeeping, element-wise: ``(accept, done, lam)`` after a trial of cost
     ``c_new`` whose largest scaled step component was ``step``; ``first`` marks the start's
     linearization (always accepted, never done).  An infinite trial is never accepted, and a
-    cost at or below ``floor`` (rounding level of the data) is done."""
+    cost at or below ``floor`` (rounding level of the data) is done.  A member that was done
+    keeps its damping: its state then does not depend on how long the rest of its block runs (a
+    compacted batch stops its blocks at other steps than the fused kernel)."""
+    was_done = done
     accept = ((c_new <= cost + cfg.noise_ulps * eps * cost) & jnp.isfinite(c_new) & ~done) | first
     small_step = step <= cfg.xtol
     stalled = (cost - c_new) <= cfg.ftol * cost

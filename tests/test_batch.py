@@ -273,9 +273,8 @@ def test_compaction_gives_every_grasp_the_same_steps():
         jax.tree_util.tree_leaves((whole.x, whole.lin, whole.cost)),
     ):
         close(np.asarray(a, float), np.asarray(b, float))
-    # a finished grasp's damping is not part of its result (it keeps changing while the block
-    # runs on); an unfinished one's is
-    close(np.asarray(compacted.lam)[~done], np.asarray(whole.lam)[~done])
+    # the damping too: a finished grasp keeps its own while the block runs on
+    close(np.asarray(compacted.lam), np.asarray(whole.lam))
 
 
 def test_padding_and_matrix_vector_sums_change_nothing_but_rounding():
