@@ -3,8 +3,11 @@
 A while loop over a block of grasps runs as long as its slowest member.  On a batch whose median
 grasp converges in a few iterations and whose tail runs to the limit, the whole block pays the
 limit; :func:`contactjax.batch.minimize` compacts the unfinished grasps after a few steps
-(``COMPACT_*``).  This prints, per variant: grasps per CPU-second, the iteration distribution,
-converged count, and the largest difference to the uncompacted solution (points, statuses).
+(``COMPACT_*``).  This prints, per variant (no compaction; compaction after a fixed
+``COMPACT_AFTER`` steps; compaction as soon as one compacted block holds what is left, the
+default): identifications/s (best and median of interleaved calls), the ratio of medians to no
+compaction, the iteration distribution, converged count, and the largest difference to the
+uncompacted solution (points, statuses).
 
     CONTACTJAX_NO_PIN=1 taskset -c 0 python benchmarks/bench_tail.py [--batch 8192] [--noise 0.0]
         [--dtype float32] [--max-iter 20] [--init global|offset] [--after K] [--div D] [--chunk C] [--min M]
@@ -30,7 +33,7 @@ def main():
     ap.add_argument("--dtype", default="float32")
     ap.add_argument("--max-iter", type=int, default=20)
     ap.add_argument("--init", default="offset", choices=("offset", "global"))
-    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--reps", type=int, default=9)
     ap.add_argument("--after", type=int, default=None, help="override batch.COMPACT_AFTER (loop steps)")
     ap.add_argument("--div", type=int, default=None, help="override batch.COMPACT_DIV")
     ap.add_argument("--chunk", type=int, default=-1, help="identify's block size (-1: its default)")
@@ -70,32 +73,51 @@ def main():
         f"B/{batch.COMPACT_DIV}"
     )
     print(
-        f"{'variant':12s} {'grasps/cpu-s':>12s} {'ratio':>6s} {'iters median':>12s} {'p99':>5s} {'max':>4s} "
-        f"{'converged':>10s} {'max |dp| m':>10s} {'status diff':>11s} {'compile s':>9s}"
+        f"{'variant':14s} {'best /s':>10s} {'median /s':>10s} {'ratio':>6s} {'iters median':>12s} {'p99':>5s} "
+        f"{'max':>4s} {'converged':>10s} {'max |dp| m':>10s} {'status diff':>11s} {'compile s':>9s}"
     )
-    ref, base = None, None
-    for name, cmin in (("no compact", 1 << 40), ("compact", batch.COMPACT_MIN)):
-        batch.COMPACT_MIN = cmin  # read when the program is traced: no cached trace may be reused
-        jax.clear_caches()
-        f = jax.jit(lambda p, v, u: cj.identify(tips_d, p, v, init=u, max_iter=a.max_iter, chunk=a.chunk))
-        t = time.process_time()
-        c = f.lower(P, V, U).compile() if U is not None else jax.jit(lambda p, v: f(p, v, None)).lower(P, V).compile()
-        tc = time.process_time() - t
-        call = (lambda: c(P, V, U)) if U is not None else (lambda: c(P, V))
-        sol = jax.block_until_ready(call())
-        t = time.process_time()
-        for _ in range(a.reps):
+    # each variant is traced and compiled with its own settings (read at trace time), then the
+    # timed calls are interleaved so that the machine's drift cancels in the ratios
+    variants = (
+        ("no compact", dict(COMPACT_MIN=1 << 40)),
+        ("compact fixed", dict(COMPACT_EARLY=False)),
+        ("compact", {}),
+    )
+    saved = {k: getattr(batch, k) for k in ("COMPACT_MIN", "COMPACT_EARLY")}
+    runs = {}
+    try:
+        for name, over in variants:
+            for k, v in saved.items():
+                setattr(batch, k, over.get(k, v))
+            jax.clear_caches()  # no cached trace of another variant may be reused
+            f = jax.jit(lambda p, v, u: cj.identify(tips_d, p, v, init=u, max_iter=a.max_iter, chunk=a.chunk))
+            t = time.perf_counter()
+            if U is not None:
+                c = f.lower(P, V, U).compile()
+                call = lambda c=c: c(P, V, U)  # noqa: E731
+            else:
+                c = jax.jit(lambda p, v: f(p, v, None)).lower(P, V).compile()
+                call = lambda c=c: c(P, V)  # noqa: E731
+            tc = time.perf_counter() - t
+            runs[name] = (call, jax.block_until_ready(call()), tc, [])
+    finally:
+        for k, v in saved.items():
+            setattr(batch, k, v)
+    for _ in range(a.reps):
+        for call, _, _, ts in runs.values():
+            t = time.perf_counter()
             jax.block_until_ready(call())
-        rate = a.batch * a.reps / (time.process_time() - t)
+            ts.append(time.perf_counter() - t)
+    base = np.median(runs["no compact"][3])
+    ref = runs["no compact"][1]
+    for name, (_, sol, tc, ts) in runs.items():
         it = np.asarray(sol.iterations)
         st = np.asarray(sol.status)
-        pts = np.asarray(sol.point_local, float)
-        if ref is None:
-            ref, base = (pts, st), rate
-        dp = np.abs(pts - ref[0]).max()
+        dp = np.abs(np.asarray(sol.point_local, float) - np.asarray(ref.point_local, float)).max()
         print(
-            f"{name:12s} {rate:12,.0f} {rate / base:6.2f} {np.median(it):12.1f} {np.percentile(it, 99):5.0f} "
-            f"{it.max():4d} {int((st == cj.Status.CONVERGED).sum()):10d} {dp:10.2e} {int((st != ref[1]).sum()):11d} "
+            f"{name:14s} {a.batch / min(ts):10,.0f} {a.batch / np.median(ts):10,.0f} {base / np.median(ts):6.3f} "
+            f"{np.median(it):12.1f} {np.percentile(it, 99):5.0f} {it.max():4d} "
+            f"{int((st == cj.Status.CONVERGED).sum()):10d} {dp:10.2e} {int((st != np.asarray(ref.status)).sum()):11d} "
             f"{tc:9.1f}"
         )
 

@@ -122,6 +122,9 @@ COMPACT_MIN = 512
 COMPACT_AFTER = 6
 #: the compacted rounds run blocks of B / COMPACT_DIV grasps
 COMPACT_DIV = 8
+#: the XLA loop also ends the whole-block phase as soon as one compacted block holds what is left
+#: (before COMPACT_AFTER steps; False: always COMPACT_AFTER steps, the kernel's rule)
+COMPACT_EARLY = True
 
 
 def minimize(cfg: lm.LMConfig, tips, data: SoAData, floor, anchors, rcond_tol, compact=None) -> lm.LMState:
@@ -131,9 +134,10 @@ def minimize(cfg: lm.LMConfig, tips, data: SoAData, floor, anchors, rcond_tol, c
     ``compact`` (default: for blocks of at least :data:`COMPACT_MIN` grasps): a while loop over
     the block runs as long as its slowest member, so a block whose median grasp converges in 4
     iterations and whose 1 % tail runs to the limit costs the limit for every grasp.  With
-    compaction the block runs :data:`COMPACT_AFTER` loop steps, then its unfinished grasps are
-    gathered into blocks of B / :data:`COMPACT_DIV` (rounds, until none is left), each of which
-    runs to the end of the budget and is scattered back.  Each grasp takes the same steps as
+    compaction the block runs :data:`COMPACT_AFTER` loop steps (the XLA loop fewer, as soon as at
+    most B / :data:`COMPACT_DIV` grasps are unfinished), then its unfinished grasps are gathered
+    into blocks of B / :data:`COMPACT_DIV` (rounds, until none is left), each of which runs to the
+    end of the budget and is scattered back.  Each grasp takes the same steps as
     without compaction (the LM of one member does not depend on the others).
 
     On the CPU the XLA loop runs the block padded to :func:`contactjax.runtime.padded_width`
@@ -161,7 +165,7 @@ def _minimize(cfg, tips, data, floor, anchors, rcond_tol, compact, kernel, B0, p
     scale = jnp.repeat(jnp.stack([t.size() for t in tips]).astype(dtype), 2)
     B = data.ell.shape[-1]
 
-    def run(d, fl, x0, state=None, steps=None):
+    def run(d, fl, x0, state=None, steps=None, until_left=None):
         if kernel != "xla":
             return fused.minimize(
                 cfg, tips, d, fl, x0, rcond_tol, state=state, steps=steps, interpret=kernel == "interpret"
@@ -177,6 +181,7 @@ def _minimize(cfg, tips, data, floor, anchors, rcond_tol, compact, kernel, B0, p
             loop="while",
             state=state,
             steps=steps,
+            until_left=until_left,
         )
 
     total = cfg.max_iter + 1  # loop steps: the start's linearization, then max_iter iterations
@@ -184,10 +189,19 @@ def _minimize(cfg, tips, data, floor, anchors, rcond_tol, compact, kernel, B0, p
         compact = B0 >= COMPACT_MIN
     if not compact or total <= COMPACT_AFTER:
         return run(data, floor, anchors)
-    s = run(data, floor, anchors, steps=COMPACT_AFTER)
     C = max(B0 // COMPACT_DIV, 1)
     if pad:
         C = min(padded_width(C, jnp.dtype(dtype).itemsize), B)
+    if kernel == "xla" and COMPACT_EARLY:
+        # the block also stops as soon as one compacted round holds what is left: on exact data
+        # most grasps are done after 3 loop steps and a few need a 4th
+        s = run(data, floor, anchors, steps=COMPACT_AFTER, until_left=C)
+        # the loop steps run: an unfinished grasp has counted an iteration in each after the start
+        ran = jnp.max(jnp.where(s.done, -1, s.iters)) + 1
+        rest = jnp.asarray(total, jnp.int32) - ran
+    else:  # the kernel's loop length is static
+        s = run(data, floor, anchors, steps=COMPACT_AFTER)
+        rest = total - COMPACT_AFTER
 
     def gather(tree, idx):
         return jax.tree_util.tree_map(lambda a: a[..., idx], tree)
@@ -200,7 +214,7 @@ def _minimize(cfg, tips, data, floor, anchors, rcond_tol, compact, kernel, B0, p
         valid = todo[idx]
         sub = gather(s, idx)
         sub = sub._replace(done=sub.done | ~valid)  # columns beyond the unfinished ones stay put
-        t = run(gather(data, idx), floor[idx], sub.x, state=sub, steps=total - COMPACT_AFTER)
+        t = run(gather(data, idx), floor[idx], sub.x, state=sub, steps=rest)
         s = jax.tree_util.tree_map(lambda a, b: a.at[..., idx].set(jnp.where(valid, b, a[..., idx])), s, t)
         return s, finished.at[idx].set(finished[idx] | valid)
 

@@ -132,7 +132,7 @@ def decision(cfg: LMConfig, first, done, cost, c_new, lam, step, floor, eps):
     lam_next = jnp.where(
         accept, jnp.maximum(lam / cfg.lam_down, cfg.lam_min), jnp.minimum(lam * cfg.lam_up, cfg.lam_max)
     )
-    return accept, done, jnp.where(first, lam, lam_next)
+    return accept, done, jnp.where(first | was_done, lam, lam_next)
 
 
 def floor_reached(first, done, accept, c_new, floor):
@@ -258,7 +258,8 @@ def minimize(
     start_A=None,
     loop: str = "scan",
     state: LMState | None = None,
-    steps: int | None = None,
+    steps: int | jax.Array | None = None,
+    until_left: int | None = None,
 ) -> LMState:
     """Minimize a sum of squares from ``x0`` by at most ``cfg.max_iter`` damped Gauss-Newton steps.
 
@@ -282,7 +283,10 @@ def minimize(
       state: continue from this state (a previous call's result, or a subset of its members)
         instead of starting at ``x0`` (which then only gives the structure).
       steps: loop steps to run (default the whole budget: ``max_iter``, plus the start's
-        linearization step without ``evaluate``); with ``state``, the budget's remainder.
+        linearization step without ``evaluate``); with ``state``, the budget's remainder.  With
+        ``loop="while"`` it may be traced.
+      until_left: with ``loop="while"``: stop as soon as at most this many members are
+        unfinished (the caller continues them, e.g. gathered into a smaller block).
     Returns:
       the final :class:`LMState`.
     """
@@ -315,7 +319,9 @@ def minimize(
     if state is not None:
         s0 = state
     if steps is not None:
-        length = int(steps)
+        length = steps if loop == "while" and isinstance(steps, jax.Array) else int(steps)
+    if until_left is not None and loop != "while":
+        raise ValueError("until_left: only with loop='while'")
 
     def step(s: LMState) -> LMState:
         first = s.iters < 0
@@ -358,7 +364,9 @@ def minimize(
     if loop == "while":
 
         def cond(c):
-            return (c[0] < length) & ~jnp.all(c[1].done)
+            if until_left is None:
+                return (c[0] < length) & ~jnp.all(c[1].done)
+            return (c[0] < length) & (jnp.sum(jnp.where(c[1].done, 0, 1)) > int(until_left))
 
         return jax.lax.while_loop(cond, lambda c: (c[0] + 1, step(c[1])), (jnp.asarray(0, jnp.int32), s0))[1]
     raise ValueError(f"loop: expected 'scan' or 'while', got {loop!r}")

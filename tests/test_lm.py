@@ -135,3 +135,29 @@ def test_a_trial_at_the_floor_ends_the_run_in_its_own_loop_step(loop):
     last = lm.minimize(CFG._replace(max_iter=int(sj.iters)), lin, ret, x0, jnp.ones(2), floor=floor, loop=loop)
     np.testing.assert_array_equal(np.asarray(last.x), np.asarray(sj.x))
     assert not bool(last.done) and int(last.iters) == int(sj.iters)
+
+
+def test_a_while_loop_stops_when_few_are_left_and_continues_to_the_same_states():
+    """until_left: the loop stops once at most that many members are unfinished; continuing
+    those from the state (with the remaining budget, traced) gives the whole run's states."""
+    rng = np.random.default_rng()
+    B = 9
+    a = jnp.asarray(rng.uniform(0.5, 1.5, B))
+    x0 = jnp.asarray(rng.normal(size=(2, B))) * jnp.asarray(rng.uniform(0.01, 1.0, B))  # fast and slow members
+    _, lin = _rosenbrock(a, 0.0)
+    cfg = CFG._replace(max_iter=60)
+    kw = dict(batch_shape=(B,), loop="while")
+    whole = lm.minimize(cfg, lin, lambda x, d: x + d, x0, jnp.ones(2), **kw)
+    part = lm.minimize(cfg, lin, lambda x, d: x + d, x0, jnp.ones(2), until_left=3, **kw)
+    left = int(np.sum(~np.asarray(part.done)))
+    assert 0 < left <= 3, np.asarray(whole.iters)
+    ran = int(np.max(np.where(np.asarray(part.done), -1, np.asarray(part.iters)))) + 1
+    assert ran < cfg.max_iter + 1 and int(np.max(np.asarray(whole.iters))) >= ran  # it stopped early
+    rest = lm.minimize(
+        cfg, lin, lambda x, d: x + d, x0, jnp.ones(2), state=part, steps=jnp.asarray(cfg.max_iter + 1 - ran), **kw
+    )
+    np.testing.assert_array_equal(np.asarray(rest.iters), np.asarray(whole.iters))
+    np.testing.assert_array_equal(np.asarray(rest.done), np.asarray(whole.done))
+    np.testing.assert_array_equal(np.asarray(rest.x), np.asarray(whole.x))
+    with pytest.raises(ValueError, match="until_left"):
+        lm.minimize(cfg, lin, lambda x, d: x + d, x0, jnp.ones(2), batch_shape=(B,), until_left=3)
