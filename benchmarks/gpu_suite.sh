@@ -29,11 +29,12 @@ step() {  # step NAME CMD...: run, keep its log, report its exit status and wall
 }
 # each step has its own time limit, so that one stuck step still leaves the others' numbers
 # issue 22: the fused Pallas kernel against the XLA loop, with the roofline (same run): float32,
-# then float64, at 10^6 grasps (each ~240 s on an H200: the kernel compiles for ~90 s, twice);
+# then float64, at 10^6 grasps (float32 ~310 s on an H100, ~240 s on an H200: the kernel compiles
+# for ~120 / ~90 s, twice; float64 longer);
 # then the kernel's block size
-step fused timeout ${FUSED_S:-280} python3 benchmarks/bench_fused.py --no-pin --batches 1048576 \
+step fused timeout ${FUSED_S:-470} python3 benchmarks/bench_fused.py --no-pin --batches 1048576 \
   --dtypes float32 --json "$OUT/gpu_fused.json" --markdown "$OUT/gpu.md"
-step fused64 timeout ${FUSED_S:-280} python3 benchmarks/bench_fused.py --no-pin --batches 1048576 \
+step fused64 timeout ${FUSED_S:-470} python3 benchmarks/bench_fused.py --no-pin --batches 1048576 \
   --dtypes float64 --json "$OUT/gpu_fused64.json" --markdown "$OUT/gpu.md"
 step fused_block timeout ${BLOCK_S:-400} bash -c 'for b in ${BLOCKS:-32 64 256}; do python3 benchmarks/bench_fused.py --no-pin \
   --batches 1048576 --dtypes float32 --kernels pallas --no-identify --block $b | grep -v "^#"; done'
