@@ -9,7 +9,9 @@ start 0.1 rad off, max_iter 10), one block of ``--batch`` grasps.  Each stage of
 * ``outputs``: the IFT zeros and the per-sample cost and object twists (batch.closed_outputs);
 * ``finish``: the Solution (points, frames, covariances, statuses);
 * ``runner_up``: the keep-out and runner-up fields;
-* ``identify``: the whole identify in one program (less than the sum: no stage boundaries).
+* ``identify``: the whole identify in one program, as one block of ``--batch`` grasps like the
+  stages (``chunk=None``; less than the sum: no stage boundaries).  On the CPU identify's default
+  runs blocks of 512, so at larger batches this row is slower than bench_identify's.
 
 Times are the best of ``--reps`` calls after compilation; the stages are measured in rounds
 (``--rounds``, interleaved) so that a noisy machine spreads its noise over every stage alike.
