@@ -323,7 +323,7 @@ def minimize(
     if until_left is not None and loop != "while":
         raise ValueError("until_left: only with loop='while'")
 
-    def step(s: LMState) -> LMState:
+    def step(s: LMState, pending):
         first = s.iters < 0
         lin = s.lin if evaluate is None else lin_at(s.x)
         delta, size = damped_step(cfg, lin, s.lam, scale, solve, damped_solve)
@@ -342,25 +342,33 @@ def minimize(
         cost = jnp.where(accept, c_new, lin.cost)
         if evaluate is None:
             # an accepted trial at the floor ends the run with the next step, not verified (where
-            # budget is left: that step is an iteration).  Behind a cond on "any member": on noisy
-            # data no member ever reaches the floor, and the damped solve for the whole block
-            # would cost each loop step ~5 % (a select under vmap: the per-grasp path pays it)
+            # budget is left: that step is an iteration).  The step is taken once, after the loop
+            # (finish_floor): from here on the member is done and its lin and lam, the step's
+            # inputs, stay as they are, so the loop body needs no cond for it (nor, under vmap, a
+            # damped solve selected in every step)
             reached = floor_reached(first, done, accept, c_new, floor) & (iters < cfg.max_iter)
-
-            def floor_step(x, size):
-                delta_f, size_f = damped_step(cfg, new, lam, scale, solve, damped_solve)
-                return _where(reached, retract(x, delta_f), x), jnp.where(reached, size_f, size)
-
-            x, size = jax.lax.cond(jnp.any(reached), floor_step, lambda x, size: (x, size), x, size)
+            pending = pending | reached
             done = done | reached
             iters = iters + jnp.where(reached, 1, 0).astype(jnp.int32)
-        return LMState(
+        st = LMState(
             x, lin, lam, done, iters, jnp.where(s.done, s.accepted, accept), jnp.where(s.done, s.step, size), cost
         )
+        return st, pending
+
+    def finish_floor(s: LMState, pending) -> LMState:
+        """The floor step of the members that reached the floor in this call (floor_reached)."""
+        if evaluate is not None:
+            return s
+
+        def take(s):
+            delta_f, size_f = damped_step(cfg, s.lin, s.lam, scale, solve, damped_solve)
+            return s._replace(x=_where(pending, retract(s.x, delta_f), s.x), step=jnp.where(pending, size_f, s.step))
+
+        return jax.lax.cond(jnp.any(pending), take, lambda s: s, s)
 
     if loop == "scan":
-        s, _ = jax.lax.scan(lambda s, _: (step(s), None), s0, None, length=length)
-        return s
+        (s, pending), _ = jax.lax.scan(lambda c, _: (step(*c), None), (s0, no), None, length=length)
+        return finish_floor(s, pending)
     if loop == "while":
 
         def cond(c):
@@ -368,5 +376,8 @@ def minimize(
                 return (c[0] < length) & ~jnp.all(c[1].done)
             return (c[0] < length) & (jnp.sum(jnp.where(c[1].done, 0, 1)) > int(until_left))
 
-        return jax.lax.while_loop(cond, lambda c: (c[0] + 1, step(c[1])), (jnp.asarray(0, jnp.int32), s0))[1]
+        _, s, pending = jax.lax.while_loop(
+            cond, lambda c: (c[0] + 1, *step(c[1], c[2])), (jnp.asarray(0, jnp.int32), s0, no)
+        )
+        return finish_floor(s, pending)
     raise ValueError(f"loop: expected 'scan' or 'while', got {loop!r}")
