@@ -166,7 +166,17 @@ def main(argv=None):
                     line += f"; flop floor {flop_rate:,.0f} grasps/s"
                     line += f"; best loop {100 * best / bind:.1f} % of the binding floor"
             print(line)
-            rows.append(dict(dtype=dtype, batch=B, kernel="roofline", read_rate=read_rate, flop_per_lin=lin_flops))
+            rows.append(
+                dict(
+                    dtype=dtype,
+                    batch=B,
+                    kernel="roofline",
+                    read_rate=read_rate,
+                    flop_per_lin=lin_flops,
+                    steps=rows[-1]["steps"],
+                    peak_flops=(peaks or {}).get(dtype),
+                )
+            )
     batch.KERNEL = "auto"
     save(
         a,
