@@ -199,7 +199,7 @@ def main(argv=None):
             for r in rows
             if r["kernel"] != "roofline"
         ],
-        dict(rows=rows),
+        dict(device_kind=kind, rows=rows),
     )
 
 

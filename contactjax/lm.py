@@ -24,6 +24,7 @@ cheaper to evaluate than to linearize (the observer, one iteration per sample) p
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -320,8 +321,11 @@ def minimize(
         s0 = state
     if steps is not None:
         length = steps if loop == "while" and isinstance(steps, jax.Array) else int(steps)
-    if until_left is not None and loop != "while":
-        raise ValueError("until_left: only with loop='while'")
+    if until_left is not None:
+        if loop != "while":
+            raise ValueError("until_left: only with loop='while'")
+        if isinstance(until_left, bool) or not isinstance(until_left, numbers.Integral) or until_left < 0:
+            raise ValueError(f"until_left: expected a non-negative integer, got {until_left!r}")
 
     def step(s: LMState, pending):
         first = s.iters < 0

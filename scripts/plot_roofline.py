@@ -7,43 +7,49 @@ benchmarks/gpu_fused_h100.json, from ``bench_fused.py --json``).  One group of b
 and dtype, log scale, grasps per second: the read floor (a program that only reads the loop's
 inputs once), the flop floor (the peak arithmetic rate over the loop's flops per grasp: the
 device's data sheet on a GPU, a large matrix product's measured rate on a CPU), the LM loop
-alone (XLA, and the fused kernel where it ran) and a whole identify.  The lower floor binds; the
-ratio of the best loop to it is printed on the bar.
+alone (XLA, and the fused kernel where it ran) and a whole identify.  The lower floor binds; each
+rate's fraction of it is printed beside its bar.  A file without the peak (written before
+bench_fused stored it) takes the data sheet's of the card its device kind or file name names
+(``bench_fused.PEAKS``), or shows no flop floor.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
+import sys
 
-#: peak float arithmetic of the data-sheet cards, when a JSON file does not carry one
-PEAKS = {"float32": 67e12, "float64": 34e12}
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "benchmarks"))
+from bench_fused import PEAKS  # noqa: E402
 
 
 def groups(path):
     """[(label, {bar: rate})] for every (dtype, batch) of one bench_fused JSON file."""
     with open(path) as f:
         doc = json.load(f)
-    dev = doc.get("device_kind") or doc.get("device", "?")
+    dev = str(doc.get("device", "?"))
+    name = os.path.basename(path).replace(".json", "")
+    where = (doc.get("device_kind") or name).lower()
+    sheet = next((v for k, v in PEAKS.items() if k.lower() in where), {})
     out = {}
     for r in doc["rows"]:
         key = (r["dtype"], r["batch"])
         g = out.setdefault(key, {})
         if r["kernel"] == "roofline":
             g["read floor"] = r["read_rate"]
-            peak = r.get("peak_flops") or (PEAKS[r["dtype"]] if "cuda" in str(dev) else None)
+            peak = r.get("peak_flops") or sheet.get(r["dtype"])
             steps = r.get("steps") or g.get("_steps")
             if r.get("flop_per_lin") and peak and steps:
                 g["flop floor"] = peak / (r["flop_per_lin"] * steps)
         else:
-            name = "fused kernel" if r["kernel"] == "pallas" else r["kernel"].upper()
-            g[f"loop, {name}"] = r["loop_rate"]
-            if r.get("identify_rate") and r["identify_rate"] == r["identify_rate"]:
-                g[f"identify, {name} loop"] = r["identify_rate"]
+            kern = "fused kernel" if r["kernel"] == "pallas" else r["kernel"].upper()
+            g[f"loop, {kern}"] = r["loop_rate"]
+            if r.get("identify_rate") is not None and math.isfinite(r["identify_rate"]):
+                g[f"identify, {kern} loop"] = r["identify_rate"]
             g["_steps"] = r["steps"]
-    host = "GPU" if "cuda" in str(dev) or "gpu" in str(dev) else "CPU, one core"
-    name = os.path.basename(path).replace(".json", "")
+    host = "GPU" if "cuda" in dev or "gpu" in dev else "CPU, one core"
     return [
         (f"{name} ({host})\n{dt}, batch {b:,}", {k: v for k, v in g.items() if not k.startswith("_")})
         for (dt, b), g in out.items()
