@@ -48,6 +48,16 @@ def batch(n):
     return max(1, int(n * SCALE))
 
 
+def full_tier(why: str):
+    """Mark a test (or one parameter) for the full tier only: ``CONTACTJAX_TEST_SCALE >= 2``.
+
+    CI runs the fast tier (every unit, each end-to-end path once at its smallest size); a variant
+    whose path another CI test already covers, or a Monte-Carlo oracle too large for CI, goes
+    here with ``why`` naming the CI test that keeps the path covered.  Run the full tier before
+    an issue is called resolved (DEVELOPMENT.md, "Testing")."""
+    return pytest.mark.skipif(SCALE < 2, reason=f"full tier (CONTACTJAX_TEST_SCALE >= 2): {why}")
+
+
 def _compilation_cache(config):
     """One XLA compilation cache per test session, shared by the xdist workers: a program that
     two tests (or workers) compile is compiled once.  The controller makes the folder (a fresh

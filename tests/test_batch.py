@@ -12,6 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import full_tier
 
 import contactjax as cj
 from contactjax import batch as B
@@ -211,6 +212,7 @@ def test_identify_batch_bad_input_names_the_argument(what, kw, msg):
         cj.identify_batch(tips, args["poses"], args["twists"], args["init"], chunk=chunk)
 
 
+@full_tier("CI keeps test_identify's IFT-vs-finite-differences and the model-error tests (batch-path gradients)")
 def test_batch_kernel_is_differentiable_like_the_per_grasp_path():
     """Implicit-function gradients flow through the structure-of-arrays path too: d(sum of contact
     points and object twists)/d(twists) equals the per-grasp path's, and a central difference of

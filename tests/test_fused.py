@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import full_tier
 
 import contactjax as cj
 from contactjax import batch, fused, lm
@@ -74,7 +75,9 @@ def _assert_same_solution(a, b, tol, iterations=True, seed=None, point_atol=None
             )
 
 
-@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize(
+    "dtype", [pytest.param("float64", marks=full_tier("float64; CI runs float32, the GPU's dtype")), "float32"]
+)
 def test_kernel_matches_the_xla_loop_given_a_start(monkeypatch, dtype):
     """200 grasps (two blocks of 128, the second padded), m = 10, noisy data, one
     non-finite grasp: same statuses, the numbers to rounding, and in float64 the same iterations
@@ -97,6 +100,7 @@ def test_kernel_matches_the_xla_loop_given_a_start(monkeypatch, dtype):
     )
 
 
+@full_tier("CI keeps the kernel given a start and continuing a compacted run")
 def test_kernel_matches_the_xla_loop_in_the_global_search(monkeypatch):
     """No start: 24 grasps x 32 start problems, then the winner/runner-up pairs, all through the
     kernel; m = 6."""

@@ -8,6 +8,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from conftest import full_tier
 
 import contactjax as cj
 from contactjax.hands import Hand
@@ -188,6 +189,7 @@ def with_free_base(path):
     return spec.compile()
 
 
+@full_tier("a second hand's compilations; CI keeps the ball/slide twists against MuJoCo C")
 def test_moving_base_gives_the_same_contacts_as_the_fixed_hand():
     """The loop closure cancels any common motion: a hand on a moving arm (free base, random
     base twists in every sample) identifies the same contacts as the fixed hand."""

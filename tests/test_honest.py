@@ -3,6 +3,7 @@
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import full_tier
 
 import contactjax as cj
 from contactjax.hands import Hand
@@ -111,7 +112,7 @@ def test_non_finite_init_is_refused(probe):
         cj.identify(hand.surfaces, poses, twists, init=init)
 
 
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+@pytest.mark.parametrize("dtype", [pytest.param(jnp.float32, marks=full_tier("float32; CI runs float64")), jnp.float64])
 def test_degenerate_threshold_keeps_degenerate_grasps_and_spares_good_ones(dtype):
     """Both dtypes: the information threshold is 10 eps (rcond of J^T J is the square of J's); the
     truly degenerate grasps (one motion repeated; collinear contacts) are DEGENERATE, with no error
@@ -288,8 +289,10 @@ def test_keepout_from_the_mjcf_and_the_search(probe):
     poses, twists = hand.log_kinematics(jnp.asarray(d["qpos"], jnp.float64), jnp.asarray(d["qvel"], jnp.float64))
     sol = cj.identify(hand.surfaces, poses, twists, keepout=hand.keepout)
     assert int(sol.status) == S.CONVERGED
-    over = [K.Primitive.create("sphere", d["true_point_local"][0], size=[0.004])]
-    ko = (tuple(over), (), ())
+    # a short capsule over tip 0's true contact: the same structure as hand.keepout (one capsule per
+    # tip), so the same compiled program
+    over = K.Primitive.create("capsule", d["true_point_local"][0], size=[0.004, 1e-4])
+    ko = ((over,), hand.keepout[1], hand.keepout[2])
     sol = cj.identify(hand.surfaces, poses, twists, keepout=ko)
     err = np.linalg.norm(np.asarray(sol.point_local) - d["true_point_local"], axis=-1)
     assert int(sol.status) != S.CONVERGED, (int(sol.status), err)

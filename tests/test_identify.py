@@ -2,7 +2,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import SCALE, batch
+from conftest import SCALE, batch, full_tier
 
 import contactjax as cj
 from contactjax.synth import random_grasp
@@ -53,6 +53,7 @@ def test_global_recovery_on_random_grasps(model, n):
     assert (nerr[ok] < 1e-5).all()
 
 
+@full_tier("CI identifies ellipsoid and capsule tips in test_cli's Allegro whole log")
 @pytest.mark.parametrize("kind", ["ellipsoid", "capsule"])
 def test_recovery_on_non_spherical_tips(kind):
     if (
@@ -177,7 +178,7 @@ def test_float32_with_init():
     # noisy data, 8 x 32 grasps through the same program: every grasp converges.  Before trials
     # within rounding of the cost were accepted, 16 of these 256 ended max-iterations at the
     # minimum (mean 8.6 iterations, now 4.5; DEVELOPMENT.md, Known hazards)
-    for seed in range(11, 19):
+    for seed in range(11, 19 if SCALE >= 2 else 13):  # CI: 2 x 32 noisy grasps, the full tier 8 x 32
         G = grasps(tips, 32, "rolling-twist", seed=seed, twist_noise=0.02)
         P, V, U = (x.astype(jnp.float32) for x in (G.poses, G.twists, G.true_u))
         sol = f(P, V, U + 0.1)

@@ -7,6 +7,7 @@ import jax
 import mujoco
 import numpy as np
 import pytest
+from conftest import SCALE, full_tier
 
 import contactjax as cj
 from contactjax.cli import main
@@ -42,6 +43,7 @@ def test_body_names_pick_the_collision_geoms(hand):
     assert sorted(c.name for c in hand.couplings) == ["mf_coupling", "th_coupling"]
 
 
+@full_tier("CI names tips by body in test_cli_identify_on_the_menagerie_style_hand")
 def test_body_names_give_the_same_contacts_as_geom_names():
     """dlr3: the tip bodies f*_distal hold a link capsule (no collisions) and the tip sphere."""
     scene = os.path.join(ASSETS, "scenes/dlr3_sphere.xml")
@@ -68,7 +70,9 @@ def test_keepout_covers_welded_links_but_not_visual_shells(hand):
         assert float(k[0].pos[2]) < -0.01  # behind the tip, on the finger's axis
 
 
-@pytest.mark.parametrize("dtype", ["float64", "float32"])
+@pytest.mark.parametrize(
+    "dtype", ["float64", pytest.param("float32", marks=full_tier("float32 mesh tips; CI runs float64"))]
+)
 def test_mesh_tip_recovered_on_mujoco_hull_faces_edges_vertices(hand, dtype):
     """Exact probing logs whose thumb contact is a point MuJoCo C found on the mesh's hull (on a face,
     an edge or a vertex), the other tips at their grasp contacts: identification to 0.02 mm (the
@@ -91,7 +95,7 @@ def test_mesh_tip_recovered_on_mujoco_hull_faces_edges_vertices(hand, dtype):
     assert all(len(v) >= 2 for v in found.values()), {k: len(v) for k, v in found.items()}
     tips = cj.geometry.cast_surfaces(hand.surfaces, dtype)
     keep = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype), hand.keepout)
-    per_kind = 2 if dtype == "float64" else 1  # CI time: float32 checks one point of each kind
+    per_kind = 2 if SCALE >= 2 else 1  # CI time: one point of each kind (the full tier two)
     for kind, points in found.items():
         for j, p in enumerate(points[:per_kind]):
             P0 = pts.copy()

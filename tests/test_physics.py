@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
+from conftest import full_tier
 
 from contactjax.cli import main
 from contactjax.hands import Hand
@@ -88,6 +89,7 @@ def test_ground_truth_against_mujoco_c(run):
             assert np.degrees(np.arccos(np.clip(n_world @ out["true_normal"][0, k, i], -1, 1))) < 0.1
 
 
+@full_tier("a rollout compiled again in the CLI; CI keeps the rollouts against MuJoCo C and the physics study")
 def test_simulate_mjx_cli(tmp_path, capsys, run):
     out = tmp_path / "mjx.npz"
     rc = main(

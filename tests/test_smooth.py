@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import full_tier
 
 from contactjax import smooth as SM
 from contactjax.hands import Hand
@@ -123,6 +124,7 @@ def rich_log():
     return hand, P, V, sim["time"], np.asarray(sim["true_point_local"]), sim["true_u"]
 
 
+@full_tier("Monte Carlo of 48 smoother runs; CI keeps test_noise_model_and_bound_are_consistent")
 @pytest.mark.xdist_group("smooth_rich")  # needs no demo: the other worker can run it
 @pytest.mark.timeout(600)  # the smoother and the bound compile for this log (about 2 min on one core)
 def test_efficiency_against_the_bound_at_two_noise_levels(rich_log):
@@ -145,6 +147,7 @@ def test_efficiency_against_the_bound_at_two_noise_levels(rich_log):
         assert 0.5 < np.median(ratio) <= 1.25, (level, np.median(ratio))
 
 
+@full_tier("the dense-Jacobian oracle of the smoother's system; CI keeps exact recovery and the bound")
 @pytest.mark.xdist_group("smooth_rich")  # needs no demo: the other worker can run it
 def test_linearization_equals_the_dense_jacobian_of_every_residual(rich_log):
     """The block-tridiagonal Gauss-Newton system (D, C, g, cost) that ``_linearize`` assembles from

@@ -81,16 +81,13 @@ def test_bad_physics_scene_names_the_key(tmp_path, hand, needle):
 
 @pytest.mark.xdist_group("study_physics")
 @pytest.mark.timeout(900)
-def test_physics_study_matches_a_direct_rollout(tmp_path):
+def test_physics_study_held_and_torn_cells_and_resume(tmp_path):
     """One study (windowed identify on 1 s physics logs of the held sphere): grasp 0's results equal
     those of a direct MJX rollout with the same random wrench, identified directly; a cell whose
     wrench tears the object out of the hand counts every grasp as dropped and leaves them out of
-    the errors; the CSV carries the physics columns, and a second run resumes every cell."""
-    from contactjax import identify
-    from contactjax.sim.grasps import contact_errors
-    from contactjax.sim.physics import random_disturbance, rollout
-    from contactjax.study.physics import FORCE, TORQUE, load_physics_scene
-
+    the errors; the CSV carries the physics columns, and a second run resumes every cell.  (The
+    direct rollout, an oracle that compiles a rollout and identify of its own, runs in the full
+    tier.)"""
     raw = physics_raw(wrench=[1.0, 40.0])
     cfg = study.parse_config(raw, "x.toml")
     out = str(tmp_path / "out")
@@ -100,20 +97,9 @@ def test_physics_study_matches_a_direct_rollout(tmp_path):
         with np.load(os.path.join(out, "cells", cfg.hash_of(c) + ".npz")) as z:
             cells[c["wrench"]] = {k: z[k] for k in z.files}
     held, torn = cells[1.0], cells[40.0]
-
-    # grasp 0, directly: the scene's own contact settings (the factors' defaults), no overrides
-    hand, scene, _, _ = load_physics_scene(SCENE, TIPS)
-    kd = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 0), 3)[0]
-    dist = random_disturbance(kd, force=FORCE, torque=TORQUE)._replace(squeeze=jnp.asarray(cfg.base["squeeze"]))
-    log = jax.tree_util.tree_map(np.asarray, jax.jit(lambda d: rollout(scene, d, 1.0))(dist))
-    assert log["valid"] and not held["infeasible"].any()
-    np.testing.assert_allclose(held["slip"][0], np.median(log["slip"][1:]), rtol=1e-6)
-    P, V = hand.log_kinematics(jnp.asarray(log["qpos"]), jnp.asarray(log["qvel"]))
-    sol = identify(hand.surfaces, P[:40], V[:40], n_starts=cfg.n_starts, max_iter=cfg.max_iter, keepout=hand.keepout)
-    assert int(sol.status) == held["status"][0] == Status.CONVERGED
-    pe, _ = jax.vmap(lambda s: contact_errors(hand.surfaces, sol, s))(jnp.asarray(log["true_point_local"]))
-    # the study's error: each finger's RMS over the log's 41 samples (all take the one window's estimate)
-    np.testing.assert_allclose(held["point_err"][0], np.sqrt(np.mean(np.asarray(pe) ** 2, axis=0)), atol=1e-9)
+    assert not held["infeasible"].any() and held["status"][0] == Status.CONVERGED
+    if SCALE >= 2:  # the direct oracle compiles a rollout and identify of its own (~40 s on one core)
+        _grasp0_matches_a_direct_rollout(cfg, held)
     # on exact joints, the physics is near rolling: slip a few % of the contacts' speed at most,
     # identify about a millimetre off (the contacts move within its window; RESULTS.md), the bound finite
     assert (held["slip"] < 0.05 * held["roll_speed"]).all(), (held["slip"], held["roll_speed"])
@@ -130,6 +116,28 @@ def test_physics_study_matches_a_direct_rollout(tmp_path):
     again = study.run_study(cfg, out, log=said.append)
     assert len(said) == len(rows) and all("resumed" in s for s in said)
     assert again[0]["slip_pct"] == rows[0]["slip_pct"] and again[1]["n_dropped"] == rows[1]["n_dropped"]
+
+
+def _grasp0_matches_a_direct_rollout(cfg, held):
+    """Grasp 0 of the held cell, directly: an MJX rollout with the same random wrench (the scene's
+    own contact settings, the factors' defaults, no overrides), identified directly."""
+    from contactjax import identify
+    from contactjax.sim.grasps import contact_errors
+    from contactjax.sim.physics import random_disturbance, rollout
+    from contactjax.study.physics import FORCE, TORQUE, load_physics_scene
+
+    hand, scene, _, _ = load_physics_scene(SCENE, TIPS)
+    kd = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 0), 3)[0]
+    dist = random_disturbance(kd, force=FORCE, torque=TORQUE)._replace(squeeze=jnp.asarray(cfg.base["squeeze"]))
+    log = jax.tree_util.tree_map(np.asarray, jax.jit(lambda d: rollout(scene, d, 1.0))(dist))
+    assert log["valid"] and not held["infeasible"].any()
+    np.testing.assert_allclose(held["slip"][0], np.median(log["slip"][1:]), rtol=1e-6)
+    P, V = hand.log_kinematics(jnp.asarray(log["qpos"]), jnp.asarray(log["qvel"]))
+    sol = identify(hand.surfaces, P[:40], V[:40], n_starts=cfg.n_starts, max_iter=cfg.max_iter, keepout=hand.keepout)
+    assert int(sol.status) == held["status"][0] == Status.CONVERGED
+    pe, _ = jax.vmap(lambda s: contact_errors(hand.surfaces, sol, s))(jnp.asarray(log["true_point_local"]))
+    # the study's error: each finger's RMS over the log's 41 samples (all take the one window's estimate)
+    np.testing.assert_allclose(held["point_err"][0], np.sqrt(np.mean(np.asarray(pe) ** 2, axis=0)), atol=1e-9)
 
 
 SHARD = r"""
