@@ -5,8 +5,9 @@ from . import contact, geometry, lm, residual, spatial, synth, velocity
 from .batch import identify_batch
 from .contact import MODELS, ContactModel, contact_jacobian, get_model, loop_closure, solvability, stacked_jacobian
 from .geometry import Capsule, ConvexMesh, Ellipsoid, FunctionSurface, Sphere, check_surface
+from .model_error import ModelUncertainty, parse_model_std, perturb_tip
 from .solution import Solution, Status
-from .solve import identify, min_samples
+from .solve import Sensitivity, identify, min_samples, model_sensitivity, with_model_covariance
 
 __version__ = "0.1.0"
 
@@ -17,6 +18,8 @@ __all__ = [
     "Ellipsoid",
     "FunctionSurface",
     "MODELS",
+    "ModelUncertainty",
+    "Sensitivity",
     "Solution",
     "Sphere",
     "Status",
@@ -30,10 +33,14 @@ __all__ = [
     "lm",
     "loop_closure",
     "min_samples",
+    "model_sensitivity",
+    "parse_model_std",
+    "perturb_tip",
     "residual",
     "solvability",
     "spatial",
     "stacked_jacobian",
     "synth",
     "velocity",
+    "with_model_covariance",
 ]

@@ -356,6 +356,38 @@ def cmd_smooth(args):
     return 0
 
 
+def _model_std(args):
+    """``--model-std`` as a ModelUncertainty (None when absent); a CLIError naming it otherwise."""
+    if getattr(args, "model_std", None) is None:
+        return None
+    from .model_error import parse_model_std
+
+    try:
+        return parse_model_std(args.model_std)
+    except ValueError as e:
+        raise CLIError(str(e)) from None
+
+
+def _print_model_cost(res, hand, spec):
+    """One line: what the hand model's error costs these contacts (and whether the error bars
+    include it)."""
+    s = res.sensitivity_summary(hand.tip_names)
+    if s is None:
+        return
+    parts = [
+        f"0.1 mm of tip-size error moves these contacts by up to {0.1 * s['radius']:.3f} mm",
+        f"0.1 mm of tip-centre offset by {0.1 * s['offset']:.3f} mm",
+    ]
+    if "joint" in s:
+        parts.append(f"0.1 deg of joint zero offset by {s['joint'] * 1e3 * 0.1 * 3.141592653589793 / 180:.3f} mm")
+        parts[-1] += f" (worst: {s['joint_name']})"
+    if spec is None or not spec.any:
+        tail = "; the error bars above are the noise's alone (give --model-std to include the model)"
+    else:
+        tail = "; the error bars above include --model-std"
+    print("  model: " + ", ".join(parts) + tail)
+
+
 def cmd_identify(args):
     dtype = _dtype(args)
     _start(x64=dtype == "float64")
@@ -375,6 +407,7 @@ def cmd_identify(args):
         raise CLIError("--starts must be a positive integer")
     if args.window is not None and args.window < 1:
         raise CLIError("--window must be a positive integer")
+    spec = _model_std(args)
     _out_file(args.out, args.log, args.model)
     hand = Hand.from_mjcf(args.model, args.tips)
     log = _load_log(args, hand)
@@ -391,10 +424,18 @@ def cmd_identify(args):
     t0 = time.time()
     try:
         res = identify_log(
-            hand, log["qpos"], log["qvel"], window=args.window, contact=args.contact, dtype=dtype, n_starts=args.starts
+            hand,
+            log["qpos"],
+            log["qvel"],
+            window=args.window,
+            contact=args.contact,
+            dtype=dtype,
+            n_starts=args.starts,
+            model_std=spec,
+            sensitivity=True,
         )
     except ValueError as e:
-        raise _library_error(e, {"window": "--window", "n_starts": "--starts"}) from None
+        raise _library_error(e, {"window": "--window", "n_starts": "--starts", "model_std": "--model-std"}) from None
     print(f"  kinematics and identification: {time.time() - t0:.1f} s (compilation included)")
     save_npz(args.out, res.arrays(hand.tip_names, log.get("time")))
 
@@ -432,6 +473,7 @@ def cmd_identify(args):
             "  median 1-sigma point uncertainty per tip [mm]: "
             + ", ".join(f"{nm} {v:.2e}" for nm, v in zip(hand.tip_names, med))
         )
+    _print_model_cost(res, hand, spec)
     if res.unused:
         print(f"  note: the last {res.unused} samples do not fill a window and were not used")
     codes = "; ".join(f"{s.value} {s.name.lower()}" for s in Status)
@@ -962,6 +1004,13 @@ def build_parser():
         default=None,
         metavar="K",
         help="for a log of several grasps (qpos (N, T, nq)): the grasp to use",
+    )
+    i.add_argument(
+        "--model-std",
+        default=None,
+        metavar="SPEC",
+        help="the hand model's error, in the error bars: radius=0.5mm,offset=0.5mm,joint=0.5deg "
+        "(each key optional, units required: m/mm/um, rad/mrad/deg)",
     )
     _log_arguments(i)
     i.set_defaults(func=cmd_identify)

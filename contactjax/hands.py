@@ -478,6 +478,54 @@ class Hand:
             self._mjx[key] = chunked_vmap(self.tip_kinematics, chunk=chunk)
         return self._mjx[key](jnp.asarray(qpos), jnp.asarray(qvel))
 
+    @property
+    def offset_joints(self) -> tuple:
+        """The joints whose zero offsets the model-error code knows: (names, qpos addresses), every
+        hinge and slide joint that moves a tip, in qpos order (ball and free joints have no scalar
+        zero).  An unnamed joint is ``#K`` (its id)."""
+        if "offset_joints" not in self._mjx:
+            import mujoco
+
+            m = self.model
+            moving = {d for dofs in self.tip_dofs for d in dofs}
+            axial = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
+            js = [j for j in range(m.njnt) if int(m.jnt_type[j]) in axial and int(m.jnt_dofadr[j]) in moving]
+            js.sort(key=lambda j: int(m.jnt_qposadr[j]))
+            names = tuple(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, j) or f"#{j}" for j in js)
+            self._mjx["offset_joints"] = (names, np.asarray([int(m.jnt_qposadr[j]) for j in js], int))
+        return self._mjx["offset_joints"]
+
+    def joint_tangents(self, qpos, qvel):
+        """d(poses)/dq and d(twists)/dq of a joint log for each joint's zero offset
+        (:attr:`offset_joints`: true angle = logged + offset), by forward-mode autodiff of the MJX
+        kinematics: the ``joint_tangents`` of :func:`contactjax.identify` (model error).
+
+        Args:
+          qpos: (..., T, nq), qvel (..., T, nv): leading axes are a batch (e.g. windows).
+        Returns:
+          (dposes (k, ..., T, n, 4, 4), dtwists (k, ..., T, n, 6)), k = len(offset_joints[0]).
+        """
+        _, adr = self.offset_joints
+        qpos, qvel = jnp.asarray(qpos), jnp.asarray(qvel)
+        key = ("joint_tangents", qpos.shape, str(qpos.dtype))
+        if key not in self._mjx:
+            E = np.zeros((len(adr), self.nq))
+            E[np.arange(len(adr)), adr] = 1.0
+
+            def tangents(q, v):
+                lead = q.shape[:-1]
+                qf, vf = q.reshape(-1, q.shape[-1]), v.reshape(-1, v.shape[-1])
+                kin = jax.vmap(self.tip_kinematics)
+
+                def one(e):
+                    _, (dP, dV) = jax.jvp(lambda x: kin(x, vf), (qf,), (jnp.broadcast_to(e, qf.shape),))
+                    return dP.reshape(lead + dP.shape[1:]), dV.reshape(lead + dV.shape[1:])
+
+                return jax.lax.map(one, jnp.asarray(E, q.dtype))
+
+            self._mjx[key] = jax.jit(tangents)
+        return self._mjx[key](qpos, qvel)
+
     # ----------------------------------------------------------------------------------------
     def coupling_matrix(self, qpos) -> tuple[np.ndarray, np.ndarray]:
         """Velocity map of the joint couplings at ``qpos`` (NumPy, static use).

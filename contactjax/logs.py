@@ -36,6 +36,30 @@ class LogIdentification(NamedTuple):
     window_start: np.ndarray
     unused: int
     contact: str
+    sensitivity: object = None
+    joint_names: tuple = ()
+
+    def sensitivity_summary(self, tip_names) -> dict | None:
+        """The largest contact displacement per unit of model error over every window and tip:
+        {"radius": m per m of tip-size error, "offset": m per m of tip-centre offset (the worst
+        direction), "joint": m per rad of one joint's zero offset, "joint_name": that joint}, or
+        None without a sensitivity (windows whose solution is not finite are left out)."""
+        if self.sensitivity is None:
+            return None
+        J = np.asarray(self.sensitivity.point)  # (W, n, 3, K)
+        ok = np.isfinite(J).all(axis=(1, 2, 3)) & np.isfinite(np.asarray(self.solution.point)).all(axis=(1, 2))
+        if not ok.any():
+            return None
+        J = J[ok]
+        n = len(tip_names)
+        radius = float(np.linalg.norm(J[..., :n], axis=-2).max())
+        off = J[..., n : 4 * n].reshape(J.shape[:-1] + (n, 3))  # (W, n, 3, n, 3)
+        offset = float(np.linalg.svd(np.moveaxis(off, -2, 1), compute_uv=False).max())
+        out = {"radius": radius, "offset": offset}
+        if J.shape[-1] > 4 * n:
+            per = np.linalg.norm(J[..., 4 * n :], axis=-2).max(axis=(0, 1))
+            out.update(joint=float(per.max()), joint_name=self.joint_names[int(np.argmax(per))])
+        return out
 
     def arrays(self, tip_names, time=None) -> dict:
         """The result as a dict of NumPy arrays (the ``contactjax identify`` output file)."""
@@ -54,6 +78,7 @@ class LogIdentification(NamedTuple):
                 "iterations",
                 "rcond",
                 "point_cov",
+                "point_cov_model",
                 "u_cov",
                 "object_twist",
                 "runner_up_point_local",
@@ -73,7 +98,16 @@ class LogIdentification(NamedTuple):
 
 
 def identify_log(
-    hand, qpos, qvel, *, window: int | None = None, contact="rolling-twist", dtype="float64", n_starts: int = 32
+    hand,
+    qpos,
+    qvel,
+    *,
+    window: int | None = None,
+    contact="rolling-twist",
+    dtype="float64",
+    n_starts: int = 32,
+    model_std=None,
+    sensitivity: bool = False,
 ) -> LogIdentification:
     """Identify the contacts of a joint log, the whole log or every run of ``window`` samples.
 
@@ -82,9 +116,22 @@ def identify_log(
       window: samples per window (None: the whole log is one window).  contact: contact model.
       dtype: ``"float64"`` (needs ``jax_enable_x64``) or ``"float32"``.  n_starts: multi-start count
         of the global search (every window is searched globally).
+      model_std: optional :class:`contactjax.ModelUncertainty`: the hand model's error enters the
+        error bars (``point_cov`` and ``point_cov_model``; joint offsets for
+        :attr:`Hand.offset_joints`).
+      sensitivity: also return the contacts' sensitivity to the model
+        (:class:`contactjax.Sensitivity`, every tip and offset joint; implied by ``model_std``).
     Returns:
-      :class:`LogIdentification`.  Raises ValueError naming ``window``/``contact``/``n_starts``.
+      :class:`LogIdentification`.  Raises ValueError naming ``window``/``contact``/``n_starts``/
+      ``model_std``.
     """
+    from .model_error import ModelUncertainty
+    from .solve import model_sensitivity, with_model_covariance
+
+    if model_std is not None:
+        if not isinstance(model_std, ModelUncertainty):
+            raise ValueError(f"model_std: expected a contactjax.ModelUncertainty, got {type(model_std).__name__}")
+        model_std = model_std.checked()
     model = get_model(contact)
     if int(n_starts) < 1:
         raise ValueError(f"n_starts: expected a positive integer, got {n_starts}")
@@ -110,8 +157,28 @@ def identify_log(
         )
     else:  # many windows: a batch (identify picks the structure-of-arrays kernel where it applies)
         sol = identify(hand.surfaces, poses, twists, model.free, n_starts=n_starts, keepout=hand.keepout)
+    sens, names = None, ()
+    if sensitivity or (model_std is not None and model_std.any):
+        names, _ = hand.offset_joints
+        q = jnp.asarray(qpos, dt)[: W * K].reshape(W, K, -1)
+        v = jnp.asarray(qvel, dt)[: W * K].reshape(W, K, -1)
+        jt = hand.joint_tangents(q, v) if names else None
+        if W == 1:
+            one = jax.tree_util.tree_map(lambda x: x[0], sol)
+            jt1 = None if jt is None else tuple(x[:, 0] for x in jt)
+            sens = model_sensitivity(
+                hand.surfaces, poses[0], twists[0], one, model.free, keepout=hand.keepout, joint_tangents=jt1
+            )
+            sens = jax.tree_util.tree_map(lambda x: x[None], sens)
+        else:
+            sens = model_sensitivity(
+                hand.surfaces, poses, twists, sol, model.free, keepout=hand.keepout, joint_tangents=jt
+            )
+        if model_std is not None and model_std.any:
+            sol = with_model_covariance(sol, sens, model_std)
+        sens = jax.tree_util.tree_map(np.asarray, sens)
     sol = jax.tree_util.tree_map(np.asarray, sol)
-    return LogIdentification(sol, K, np.arange(W) * K, T - W * K, model.name)
+    return LogIdentification(sol, K, np.arange(W) * K, T - W * K, model.name, sens, tuple(names))
 
 
 def track_log(

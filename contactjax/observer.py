@@ -272,6 +272,7 @@ def _describe(tips, anchors, kappa, w, P, pose, twist, ell, vectorize=True):
         rcond=zero,
         cov=P,
         point_cov=point_cov,
+        point_cov_model=jnp.zeros_like(point_cov),  # no model uncertainty in the observer yet
         u_cov=u_cov,
         runner_up_point_local=jnp.full_like(s, jnp.nan),  # an observer keeps one hypothesis
         runner_up_point=jnp.full_like(s, jnp.nan),

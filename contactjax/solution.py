@@ -71,7 +71,10 @@ class Solution(NamedTuple):
     cov: (2n, 2n) Gauss-Newton covariance of the chart coordinates, sigma^2 (J^T J)^{-1},
       sigma^2 = cost / dof, dof = m * rank - 2n the residual degrees of freedom (regions from it:
       Student-t / F quantiles, :func:`point_region`).
-    point_cov: (n, 3, 3) covariance of each contact point, world coordinates at sample 0 (m^2).
+    point_cov: (n, 3, 3) covariance of each contact point, world coordinates at sample 0 (m^2):
+      the noise part, plus ``point_cov_model`` where a model uncertainty was given.
+    point_cov_model: (n, 3, 3) the hand model's part of ``point_cov`` alone, J_theta Sigma_theta
+      J_theta^T (:mod:`contactjax.model_error`); zeros where no model uncertainty was given.
     u_cov: (n, 2, 2) covariance of u; +inf where the global parameterization is singular.
     runner_up_point_local: (n, 3) the contacts (tip frames) of the global search's best distinct
       feasible alternative minimum; NaN where there is none (or ``init`` was given).
@@ -94,6 +97,7 @@ class Solution(NamedTuple):
     rcond: jax.Array
     cov: jax.Array
     point_cov: jax.Array
+    point_cov_model: jax.Array
     u_cov: jax.Array
     runner_up_point_local: jax.Array
     runner_up_point: jax.Array
@@ -343,6 +347,7 @@ def finish_batch(
         rcond=rcond,
         cov=jnp.where(unknown, jnp.inf, cov),
         point_cov=jnp.where(unknown, jnp.inf, jnp.stack([c[0] for c in covs])),
+        point_cov_model=jnp.zeros((n, 3, 3) + cost.shape, dtype),
         u_cov=jnp.where(unknown, jnp.inf, jnp.stack([c[1] for c in covs])),
         runner_up_point_local=nan_pts,
         runner_up_point=nan_pts,

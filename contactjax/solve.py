@@ -40,6 +40,7 @@ from .contact import MODELS, get_model, solvability
 from .geometry import cast_surfaces
 from .keepout import KEEPOUT_TOL, Primitive, depth
 from .linalg import spd_solve
+from .model_error import ModelUncertainty, perturb_tip, perturb_tips, variances
 from .residual import closed_residual, contact_geometry, object_twist, prepare, residual, residual_dim
 from .runtime import pad_with_last
 from .solution import CONVEX_TOL, Solution, Status, convexity_violation, finish_batch
@@ -504,6 +505,8 @@ def identify(
     solver: str = "auto",
     chunk: int | None = -1,
     keepout=None,
+    model_std=None,
+    joint_tangents=None,
 ) -> Solution:
     """Identify the contact point on every fingertip of one grasp or of a batch (eq. 9-10).
 
@@ -537,6 +540,13 @@ def identify(
         where no contact can lie, e.g. ``hand.keepout`` (the solid geoms on each tip's own link,
         from the MJCF).  The global search passes over starts with a contact inside them, and a
         solution there is INFEASIBLE.  ``None``: no region (only the convexity test).
+      model_std: optional :class:`contactjax.model_error.ModelUncertainty`: the hand model's error
+        (tip sizes, tip centres, joint zeros).  Its first-order effect on each contact,
+        J_theta Sigma_theta J_theta^T (:func:`model_sensitivity`), is added to ``point_cov`` and
+        reported alone as ``point_cov_model``.  Not differentiable (the covariance is a report).
+      joint_tangents: with a joint part in ``model_std``: (dposes (k, ..., m, n, 4, 4), dtwists
+        (k, ..., m, n, 6)), the derivatives of poses and twists for each of k joints' zero offset
+        (:meth:`contactjax.hands.Hand.joint_tangents`).
     Returns:
       :class:`Solution` with the batch's leading axes on every field.  jit- and vmap-able, and
       differentiable in (tips, poses, twists) on every path (implicit function theorem).
@@ -578,8 +588,12 @@ def identify(
     ls = None if length_scale is None else jnp.asarray(length_scale, dtype)
     keepout = _keepout(keepout, len(tips), dtype)
     poses, twists = poses.astype(dtype), twists.astype(dtype)
+    spec, jt = _model_spec(model_std, joint_tangents, tips, poses, twists, dtype)
     if not batch:
-        return _identify_jit(cfg, "one", tips, poses, twists, init, None, ls, keepout)
+        sol = _identify_jit(cfg, "one", tips, poses, twists, init, None, ls, keepout)
+        if spec is not None:
+            sol = _with_model_cov(cfg, "one", tips, poses, twists, sol, None, ls, keepout, spec, jt)
+        return sol
 
     if solver not in SOLVERS:
         raise ValueError(f"solver: expected one of {SOLVERS}, got {solver!r}")
@@ -602,10 +616,224 @@ def identify(
         raise ValueError(f"chunk: expected a positive number of grasps or None, got {chunk}")
     B = int(np.prod(batch))
     flat = lambda x: None if x is None else x.reshape((B,) + x.shape[len(batch) :])  # noqa: E731
-    sol = _identify_jit(
-        cfg, path, tips, flat(poses), flat(twists), flat(init), None if chunk is None else int(chunk), ls, keepout
-    )
+    chunk = None if chunk is None else int(chunk)
+    sol = _identify_jit(cfg, path, tips, flat(poses), flat(twists), flat(init), chunk, ls, keepout)
+    if spec is not None:
+        jt = None if jt is None else tuple(x.reshape((x.shape[0], B) + x.shape[1 + len(batch) :]) for x in jt)
+        sol = _with_model_cov(cfg, path, tips, flat(poses), flat(twists), sol, chunk, ls, keepout, spec, jt)
     return jax.tree_util.tree_map(lambda x: x.reshape(batch + x.shape[1:]), sol)
+
+
+# --- the hand model's error (contactjax.model_error) ----------------------------------------------
+
+
+def _model_spec(model_std, joint_tangents, tips, poses, twists, dtype):
+    """(checked ModelUncertainty or None where it is absent or all zero, joint tangents cast)."""
+    if model_std is None:
+        if joint_tangents is not None:
+            raise ValueError("joint_tangents: given without model_std (they serve its joint part)")
+        return None, None
+    if not isinstance(model_std, ModelUncertainty):
+        raise ValueError(f"model_std: expected a contactjax.ModelUncertainty, got {type(model_std).__name__}")
+    spec = model_std.checked()
+    if not spec.any:
+        return None, None
+    if spec.tip_radius_std > 0 or spec.tip_offset_std > 0:
+        for t in tips:
+            perturb_tip(t)  # a ValueError naming model_std for a tip without a size
+    if spec.joint_offset_std == 0:
+        return spec, None
+    if joint_tangents is None:
+        raise ValueError(
+            "joint_tangents: model_std.joint_offset_std needs the poses' and twists' derivatives per joint "
+            "offset (hands.Hand.joint_tangents; contactjax.logs.identify_log computes them)"
+        )
+    try:
+        dP, dV = (jnp.asarray(x, dtype) for x in joint_tangents)
+    except (TypeError, ValueError):
+        raise ValueError("joint_tangents: expected a pair (dposes, dtwists)") from None
+    if dP.shape[1:] != poses.shape or dV.shape[1:] != twists.shape or dP.shape[0] != dV.shape[0]:
+        raise ValueError(
+            f"joint_tangents: expected shapes (k,) + {poses.shape} and (k,) + {twists.shape}, "
+            f"got {dP.shape} and {dV.shape}"
+        )
+    concrete = not isinstance(dP, jax.core.Tracer) and not isinstance(dV, jax.core.Tracer)
+    if concrete and not (np.isfinite(np.asarray(dP)).all() and np.isfinite(np.asarray(dV)).all()):
+        raise ValueError("joint_tangents: expected finite numbers")
+    return spec, (dP, dV)
+
+
+def _with_model_cov(cfg, path, tips, poses, twists, sol, chunk, ls, keepout, spec, jt):
+    sens = Sensitivity(*_sensitivity_jit(cfg, path, tips, poses, twists, sol.u, chunk, ls, keepout, jt))
+    return with_model_covariance(sol, sens, spec)
+
+
+class Sensitivity(NamedTuple):
+    """First-order effect of the hand model's parameters theta on an identification
+    (:func:`model_sensitivity`).  theta, in this order: n tip sizes (metres, see
+    :func:`contactjax.perturb_tip`), 3n tip centre offsets (metres, tip frames, tip by tip), then k
+    joint zero offsets (radians).
+
+    point: (..., n, 3, 4n + k) d(point)/d(theta), world coordinates at sample 0 (a model that is
+      off by dtheta gives contacts off by -point @ dtheta).
+    noise_scale: (...,) the noise variance left once theta, too, absorbs what it can (the residual
+      of a least-squares fit in u and theta together, over its own degrees of freedom), relative
+      to identify's sigma^2 = L / dof: a model error that leaves cost is not noise.  1 where no
+      degrees of freedom are left (``noise_dof`` 0) or L = 0.
+    noise_dof: (...,) int, the degrees of freedom of that estimate.
+    """
+
+    point: jax.Array
+    noise_scale: jax.Array
+    noise_dof: jax.Array
+
+
+def model_sensitivity(
+    tips,
+    poses,
+    twists,
+    sol: Solution,
+    contact="rolling-twist",
+    *,
+    method="auto",
+    length_scale=None,
+    keepout=None,
+    joint_tangents=None,
+) -> Sensitivity:
+    """How a wrong hand model moves the contacts of ``sol``, an identification of these data.
+
+    Args:
+      tips, poses, twists, contact, method, length_scale, keepout: as given to :func:`identify`.
+      sol: its :class:`Solution`.
+      joint_tangents: optional (dposes (k, ..., m, n, 4, 4), dtwists (k, ..., m, n, 6)), the
+        derivatives of poses and twists per joint zero offset
+        (:meth:`contactjax.hands.Hand.joint_tangents`); ``None``: no joint parameters.
+    Returns:
+      :class:`Sensitivity`, from the implicit-function gradients of identify at its own answer.
+    """
+    poses, twists = jnp.asarray(poses), jnp.asarray(twists)
+    batch = poses.shape[:-4]
+    one = (0,) * len(batch)
+    cfg, tips, dtype = _configure(
+        tips, poses[one], twists[one], contact, method, jnp.asarray(sol.u)[one], 1, 1, 1, None, None
+    )
+    for t in tips:
+        perturb_tip(t)  # a ValueError for a tip without a size
+    ls = None if length_scale is None else jnp.asarray(length_scale, dtype)
+    keepout = _keepout(keepout, len(tips), dtype)
+    jt = None
+    if joint_tangents is not None:
+        _, jt = _model_spec(ModelUncertainty(joint_offset_std=1.0), joint_tangents, tips, poses, twists, dtype)
+    poses, twists, u = poses.astype(dtype), twists.astype(dtype), jnp.asarray(sol.u, dtype)
+    if not batch:
+        return Sensitivity(*_sensitivity_jit(cfg, "one", tips, poses, twists, u, None, ls, keepout, jt))
+    B = int(np.prod(batch))
+    flat = lambda x: x.reshape((B,) + x.shape[len(batch) :])  # noqa: E731
+    if jt is not None:
+        jt = tuple(x.reshape((x.shape[0], B) + x.shape[1 + len(batch) :]) for x in jt)
+    path = "vmap" if cfg.method != "closed" or cfg.model.free != (3, 4, 5) else "soa"
+    out = _sensitivity_jit(cfg, path, tips, flat(poses), flat(twists), flat(u), None, ls, keepout, jt)
+    return Sensitivity(*(x.reshape(batch + x.shape[1:]) for x in out))
+
+
+def with_model_covariance(sol: Solution, sens: Sensitivity, model_std) -> Solution:
+    """``sol`` with a model uncertainty in its error bars.
+
+    point_cov_model = J_theta Sigma_theta J_theta^T; point_cov = its noise part + point_cov_model.
+    The noise part's variance factor sigma^2 = L / dof takes ``sens.noise_scale``: the cost that the
+    model's errors leave is explained by them, not by noise, and counting it in both parts would
+    inflate the error bars (on exact data with a wrong model, L / dof is all model error).
+    ``cov`` and ``u_cov`` (noise only) take the same factor.
+    """
+    spec = model_std.checked() if isinstance(model_std, ModelUncertainty) else None
+    if spec is None:
+        raise ValueError(f"model_std: expected a contactjax.ModelUncertainty, got {type(model_std).__name__}")
+    J = jnp.asarray(sens.point)
+    n = J.shape[-3]
+    var = variances(spec, n, J.shape[-1] - 4 * n, J.dtype)
+    C = jnp.einsum("...ak,k,...bk->...ab", J, var, J)
+    ok = jnp.all(jnp.isfinite(J), axis=(-1, -2, -3), keepdims=True)
+    C = jnp.where(ok, C, jnp.inf)
+    C = jnp.where(jnp.isnan(sol.point[..., None]), jnp.nan, C)  # a grasp without an answer stays NaN
+    factor = jnp.where(jnp.isfinite(sens.noise_scale), sens.noise_scale, 1.0)
+
+    def scaled(x, extra):
+        f = factor.reshape(factor.shape + (1,) * extra)
+        return jnp.where(jnp.isinf(x), x, x * f)
+
+    return sol._replace(
+        point_cov=scaled(sol.point_cov, 3) + C,
+        point_cov_model=C,
+        cov=scaled(sol.cov, 2),
+        u_cov=scaled(sol.u_cov, 3),
+    )
+
+
+@partial(jax.jit, static_argnums=(0, 1, 6))
+def _sensitivity_jit(cfg: _Config, path, tips, poses, twists, u, chunk, ls, keepout, jt):
+    """(d(point)/d(theta) (..., n, 3, K), noise_scale (...,), noise_dof (...,)) at the solution u
+    (:class:`Sensitivity`): theta = n tip sizes, 3n tip offsets (tip frames), then the joints of
+    ``jt``.  One small program per grasp (vmapped over a batch): the residual r(delta, theta) and
+    the contacts p(delta, theta) linearized at the solution, the implicit-function theorem in its
+    Gauss-Newton form, d delta / d theta = -(J_u^T J_u)^+ J_u^T J_theta (exact to first order in
+    the model's error, whose residual it is), then J = dp/dtheta + dp/ddelta d delta / d theta; the
+    noise re-estimated outside the span of [J_u, J_theta].  ``path`` and ``chunk``: identify's
+    (one grasp or a batch; the chunk is unused: the program is small)."""
+    n = len(tips)
+    K = 4 * n + (0 if jt is None else jt[0].shape[0])
+    u = jnp.where(jnp.isfinite(u), u, 0.0)  # a grasp without an answer: NaN-free stand-in
+    m = poses.shape[-4]
+    _, rank = residual_dim(cfg.model, n, cfg.method)
+    nd = jax.lax.stop_gradient(tips)
+
+    def one(P0, V0, u0, dP, dV):
+        anchors = tuple(t.anchor_from_u(u0[i]) for i, t in enumerate(nd))
+
+        def data(theta):
+            P, V = P0, V0
+            if dP is not None:
+                P = P + jnp.tensordot(theta[4 * n :], dP, 1)
+                V = V + jnp.tensordot(theta[4 * n :], dV, 1)
+            return perturb_tips(tips, theta), P, V
+
+        def f(d, theta):
+            t, P, V = data(theta)
+            _, Pc, _, meas = _prepare(t, P, V, ls)
+            e, _ = residual(cfg.model, cfg.method, t, anchors, d.reshape(n, 2), meas)
+            s, _ = contact_geometry(t, anchors, d.reshape(n, 2), False)
+            p = matvec(Pc[0, :, :3, :3], s) + Pc[0, :, :3, 3]
+            return e.reshape(-1), p
+
+        z, th = jnp.zeros((2 * n,), P0.dtype), jnp.zeros((K,), P0.dtype)
+        e, _ = f(z, th)
+        (Ju, Rt), (Pu, Pt) = jax.jacfwd(f, (0, 1))(z, th)
+        # d delta / d theta by the Gauss-Newton normal equations (a pseudo-inverse: a direction
+        # the data do not inform moves nothing)
+        A = Ju.T @ Ju
+        lam, vec = jnp.linalg.eigh(A)
+        keep_u = lam > 1e-12 * jnp.max(lam)
+        dd = -vec @ jnp.where(keep_u[:, None], (vec.T @ (Ju.T @ Rt)) / jnp.where(keep_u, lam, 1.0)[:, None], 0.0)
+        J = Pt + jnp.einsum("naj,jk->nak", Pu.reshape(n, 3, 2 * n), dd)
+        # the noise: what of e lies outside the span of [J_u, J_theta], over its own dof
+        Q = jnp.concatenate([Ju, Rt], 1)
+        norm = jnp.sqrt(jnp.sum(Q * Q, 0))
+        D = jnp.where(norm > 0, 1.0 / jnp.where(norm > 0, norm, 1.0), 0.0)
+        lam, vec = jnp.linalg.eigh((Q * D).T @ (Q * D))
+        keep = lam > 1e-10 * jnp.max(lam)
+        coef = vec @ jnp.where(keep, (vec.T @ (D * (Q.T @ e))) / jnp.where(keep, lam, 1.0), 0.0)
+        left = e - Q @ (D * coef)
+        dof_new = m * rank - jnp.sum(keep)
+        old = jnp.sum(e * e) / max(m * rank - 2 * n, 1)
+        new = jnp.sum(left * left) / jnp.maximum(dof_new, 1)
+        scale = jnp.where((dof_new > 0) & (old > 0), new / jnp.where(old > 0, old, 1.0), 1.0)
+        return J, scale, jnp.maximum(dof_new, 0).astype(jnp.int32)
+
+    none = (None, None)
+    if path == "one":
+        return one(poses, twists, u, *(jt if jt is not None else none))
+    if jt is None:
+        return jax.vmap(lambda P, V, u0: one(P, V, u0, None, None))(poses, twists, u)
+    return jax.vmap(one, in_axes=(0, 0, 0, 1, 1))(poses, twists, u, *jt)
 
 
 # --- implicit-function derivatives, starts and validation ----------------------------------------

@@ -6,6 +6,7 @@ import os
 
 import numpy as np
 import pytest
+from conftest import full_tier
 
 from contactjax.cli import main
 from contactjax.hands import Hand
@@ -37,14 +38,39 @@ def test_identify_dlr_windows(tmp_path, capsys):
     text = capsys.readouterr().out
     assert rc == 0
     assert "2 window(s) of 12" in text and "last 5 samples" in text
+    # without --model-std: one line with what the model's error costs these contacts
+    model = [ln for ln in text.splitlines() if ln.strip().startswith("model:")]
+    assert len(model) == 1 and "tip-size" in model[0] and "joint zero offset" in model[0] and "--model-std" in model[0]
     r = np.load(out)
     assert r["point"].shape == (2, 3, 3) and r["point_cov"].shape == (2, 3, 3, 3) and r["u"].shape == (2, 3, 2)
+    assert np.all(r["point_cov_model"] == 0)
     assert list(r["status"]) == [0, 0] and list(r["window_start"]) == [0, 12]
     for w in range(2):
         np.testing.assert_allclose(r["point"][w], a["true_point"], atol=1e-6)
         np.testing.assert_allclose(r["point_local"][w], a["true_point_local"], atol=1e-6)
         np.testing.assert_allclose(r["normal"][w], a["true_normal"], atol=1e-6)
     assert list(r["tips"]) == DLR_TIPS.split(",")
+
+
+def test_identify_model_std(tmp_path, capsys):
+    """--model-std puts the hand model's error into the error bars (point_cov_model written, the
+    bars wider than the noise's alone); a spec without units, a negative std or an unknown key is
+    one line naming --model-std, exit 2, nothing written."""
+    make_log(tmp_path / "log.npz", "dlr3_sphere.xml", DLR_TIPS, 12, seed=1)
+    base = ["identify", DLR, str(tmp_path / "log.npz"), "--tips", DLR_TIPS]
+    for spec, needle in [("radius=0.5", "unit"), ("joint=-1deg", ">= 0"), ("length=1mm", "KEY one of")]:
+        bad = tmp_path / "bad.npz"
+        assert main([*base, "--out", str(bad), "--model-std", spec]) == 2
+        err = capsys.readouterr().err
+        assert "--model-std" in err and needle in err and len(err.strip().splitlines()) == 1, err
+        assert not bad.exists()
+    out = tmp_path / "out.npz"
+    assert main([*base, "--out", str(out), "--model-std", "radius=0.2mm,offset=0.2mm,joint=0.2deg"]) == 0
+    assert "include --model-std" in capsys.readouterr().out
+    r = np.load(out)
+    sd_model = np.sqrt(np.trace(r["point_cov_model"][0], axis1=-2, axis2=-1))
+    assert np.all(sd_model > 1e-4) and np.all(sd_model < 5e-3), sd_model  # 0.2 mm / 0.2 deg: about a mm
+    assert np.all(np.linalg.eigvalsh(r["point_cov"][0] - r["point_cov_model"][0]) > -1e-15)
 
 
 def test_identify_allegro_whole_log(tmp_path, capsys):
@@ -201,7 +227,7 @@ def test_cli_exit_code_as_a_process(tmp_path):
     assert "Traceback" not in r.stderr and "MODEL: no such file" in r.stderr
 
 
-@pytest.mark.parametrize("verb", ["identify", "track"])
+@pytest.mark.parametrize("verb", ["identify", pytest.param("track", marks=full_tier("CI runs identify's"))])
 def test_ctrl_c_exits_130_within_2_s_while_xla_works(tmp_path, verb):
     """SIGINT while XLA compiles (identify --window) or while one long observer program runs (track
     on a 1 600-sample log, where the main thread does not return to Python for tens of seconds and a

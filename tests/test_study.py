@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import full_tier
 
 import contactjax as cj
 from contactjax import study
@@ -260,6 +261,7 @@ def test_study_cli_exact_noisy_and_resume(synth_study, capsys):
     np.testing.assert_allclose(rb["normal_err"], rv["normal_err"], rtol=0, atol=1e-6)
 
 
+@pytest.mark.xdist_group("hand_study")  # one compiled hand-source program for both
 def test_hand_study_exact_and_noisy(tmp_path):
     """The hand source (jittered grasps, MJX kinematics of the joint log): exact logs give the
     truth; encoder noise gives errors, never NaN."""
@@ -282,6 +284,41 @@ def test_hand_study_exact_and_noisy(tmp_path):
         assert len(counts) == len(cj.Status) - 1
         assert sum(counts) == round(cfg.grasps * (1 - r["converged_rate"]))
     assert exact["n_max_iterations"] == exact["n_inconsistent"] == 0
+
+
+@pytest.mark.xdist_group("hand_study")
+def test_hand_study_model_error_factors(tmp_path):
+    """The model-error factors of the hand source: the truth is made with grown, moved tips and
+    joint zeros off the log, the estimator gets the nominal hand.  Exact joints, so the error is the
+    model's alone: a 0.3 mm size error costs about as much (the issue's table: 0.69 mm for 0.5 mm),
+    and 0.2 deg of joint offsets costs tenths of a mm.  At level 0 a factor leaves the cell's identity
+    as it was (its committed results stay valid)."""
+    raw = {
+        "study": {"source": "hand", "grasps": 16, "chunk": 16},
+        "hand": {"model": SCENE, "tips": TIPS},
+        "base": {"m": 8},
+        "factors": {"tip_radius_error_mm": [0.0, 0.3], "joint_offset_deg": [0.0, 0.2]},
+    }
+    cfg = study.parse_config(raw, "x.toml")
+    rows = study.run_study(cfg, str(tmp_path / "o"))
+    by = {(r["tip_radius_error_mm"], r["joint_offset_deg"]): r for r in rows}
+    assert by[(0.0, 0.0)]["point_err_p90_mm"] < 1e-6
+    radius, joint = by[(0.3, 0.0)]["point_err_median_mm"], by[(0.0, 0.2)]["point_err_median_mm"]
+    assert 0.1 < radius < 1.5 and 0.02 < joint < 2.0, (radius, joint)
+    assert by[(0.3, 0.2)]["point_err_median_mm"] > 0.5 * max(radius, joint)
+    # the CSV's sensitivity: mm of contact error per mm (per degree) of the one model error a cell has
+    import csv
+
+    with open(tmp_path / "o" / "results.csv") as f:
+        got = {(float(r["tip_radius_error_mm"]), float(r["joint_offset_deg"])): r for r in csv.DictReader(f)}
+    floor = by[(0.0, 0.0)]["point_err_median_mm"]
+    assert float(got[(0.3, 0.0)]["model_sensitivity"]) == pytest.approx((radius - floor) / 0.3, rel=1e-5)
+    assert float(got[(0.0, 0.2)]["model_sensitivity"]) == pytest.approx((joint - floor) / 0.2, rel=1e-5)
+    assert all(np.isnan(float(got[k]["model_sensitivity"])) for k in ((0.3, 0.2), (0.0, 0.0)))
+    plain = study.parse_config({**raw, "factors": {}}, "x.toml")
+    assert plain.hash_of(study.cells(plain)[0]) == cfg.hash_of(study.cells(cfg)[0])
+    with pytest.raises(ValueError, match="joint_offset_deg"):  # the synth source has no joints
+        study.parse_config({"study": {"source": "synth"}, "factors": {"joint_offset_deg": [0.1]}}, "x.toml")
 
 
 SHARD = r"""
@@ -310,6 +347,7 @@ def _free_port():
         return s.getsockname()[1]
 
 
+@full_tier("two CLI processes, both cores; CI keeps test_sharded_over_four_host_devices_matches_one")
 @pytest.mark.timeout(600)
 def test_two_processes_through_jax_distributed_match_one(synth_study, tmp_path):
     """The multi-host path, run: two `contactjax study` processes on this machine (jax.distributed

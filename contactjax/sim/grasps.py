@@ -120,12 +120,13 @@ def random_object_twists(key, m, centre, omega, speed):
     return jnp.concatenate([vc - jnp.cross(centre, w), w], -1)
 
 
-def hand_measure(hand, setup, g: HandGrasp, Vo, key, qpos_noise, qvel_noise, qvel=None):
+def hand_measure(hand, setup, g: HandGrasp, Vo, key, qpos_noise, qvel_noise, qvel=None, qpos_offset=None):
     """The noisy measurements of object twists ``Vo`` (m, 6) at grasp ``g``: joint velocities that
     keep every contact rolling with twist, encoder noise on the chain joints (qpos, qvel), then
     the tips' poses and twists through MJX, as from a real joint log.  Returns poses (m, n, 4, 4),
     twists (m, n, 6) and the constraint mismatch (m,) (m/s).  ``qvel`` (m, nv): use these joint
-    velocities (already solved) instead."""
+    velocities (already solved) instead.  ``qpos_offset`` (addresses (k,), values (k,)): added to
+    the logged angles there (a model's joint zeros off the truth: logged = true - offset)."""
     import jax
     import jax.numpy as jnp
 
@@ -143,6 +144,8 @@ def hand_measure(hand, setup, g: HandGrasp, Vo, key, qpos_noise, qvel_noise, qve
         .at[:, setup.chain_qpos]
         .add(qpos_noise * jax.random.normal(k1, (m, len(setup.chain_qpos)), dtype))
     )
+    if qpos_offset is not None:
+        qpos_log = qpos_log.at[:, np.asarray(qpos_offset[0], int)].add(jnp.asarray(qpos_offset[1], dtype))
     qvel_log = qvel + qvel_noise * jax.random.normal(k2, (m, hand.nv), dtype)
     poses, twists = jax.vmap(hand.tip_kinematics)(qpos_log, qvel_log)
     return poses, twists, err

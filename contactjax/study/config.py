@@ -14,6 +14,7 @@ __all__ = [
     "FACTORS",
     "ESTIMATORS",
     "SOURCES",
+    "MODEL_FACTORS",
     "TIP_SHAPES",
     "SOLVERS",
     "CONTACTS",
@@ -48,6 +49,11 @@ FACTORS = {
     "qvel_noise": (0.0, "float", ("hand", "rolling", "physics")),  # rad/s
     "qpos_jitter": (0.05, "float", ("hand",)),  # rad: random grasp configurations about the keyframe
     "point_jitter_deg": (15.0, "float", ("hand",)),  # random contact points about the keyframe's
+    # the hand model's error (contactjax.model_error): the truth is made with the true tips and
+    # joints, the estimator is given the nominal ones
+    "tip_radius_error_mm": (0.0, "float", ("synth", "hand")),  # every tip grown by this (mm)
+    "tip_offset_mm": (0.0, "float", ("synth", "hand")),  # every tip's centre moved this far, random direction
+    "joint_offset_deg": (0.0, "float", ("hand",)),  # each joint's zero offset ~ N(0, level^2), per grasp
     # whole logs (rolling and physics)
     "estimator": ("smooth", "str", ("rolling", "physics")),  # ESTIMATORS
     "seconds": (10.0, "sfloat", ("rolling", "physics")),  # log length (25 ms samples)
@@ -63,6 +69,8 @@ FACTORS = {
 # factor defaults that differ by source (the rolling motions of benchmarks/bench_smooth.py)
 SOURCE_DEFAULTS = {"rolling": {"omega": 0.1, "speed": 0.01}}
 SOURCES = ("synth", "hand", "rolling", "physics")
+#: the model-error factors: at their default 0 they leave a cell's identity (and results) as before
+MODEL_FACTORS = ("tip_radius_error_mm", "tip_offset_mm", "joint_offset_deg")
 #: estimators of the rolling-log source: the whole-log smoother (no initial guess), the online
 #: observer started by identify on the first ``window`` samples (contactjax.logs.track_log's
 #: default), and identify (global search) on every ``window`` samples
@@ -140,7 +148,7 @@ class StudyConfig:
             max_iter=self.max_iter,
             n_starts=self.n_starts,
             hand=self.hand_model and [model_digest(self.hand_model), list(self.hand_tips), self.hand_keyframe],
-            cell={k: cell[k] for k in sorted(cell)},
+            cell={k: cell[k] for k in sorted(cell) if not (k in MODEL_FACTORS and cell[k] == 0)},
         )
         if self.source == "synth":  # its grasps are drawn with another threefry form (program.Program._measure)
             key["draw"] = "threefry, not partitionable"

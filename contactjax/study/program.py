@@ -117,6 +117,23 @@ class Program:
             out["init"] = self._init(tips, s_true, prm, key)
         return out
 
+    def _true_tips(self, prm, key, tips):
+        """The tips as they truly are (the model-error factors; the estimator gets ``tips``): every
+        tip grown by tip_radius_error_mm and moved tip_offset_mm in a random direction (its own
+        stream, so a cell without model error draws what it did before)."""
+        import jax
+        import jax.numpy as jnp
+
+        from ..model_error import perturb_tips
+
+        n, dtype = len(tips), prm["omega"].dtype
+        d = jax.random.normal(jax.random.fold_in(key, 0x6D6F), (n, 3), dtype)
+        d = d / jnp.sqrt(jnp.sum(d * d, -1, keepdims=True))
+        theta = jnp.concatenate(
+            [jnp.full((n,), 1e-3 * prm["tip_radius_error_mm"], dtype), (1e-3 * prm["tip_offset_mm"] * d).reshape(-1)]
+        )
+        return perturb_tips(tips, theta)
+
     def _synth(self, prm, key):
         import jax
 
@@ -128,7 +145,7 @@ class Program:
         k1, k2 = jax.random.split(key)
         g = random_grasp(
             k1,
-            tips,
+            self._true_tips(prm, key, tips),
             c["m"],
             c["contact_true"],
             object_radius=prm["object_radius"],
@@ -142,12 +159,24 @@ class Program:
 
     def _hand(self, prm, key):
         import jax
+        import jax.numpy as jnp
 
         c, hand, st = self.cell, self.hand, self.setup
         ks = jax.random.split(key, 4)
         g = hand_grasp(hand, st, self.s0, ks[0], prm["qpos_jitter"], prm["point_jitter_deg"])
+        # the model's error: the contacts lie on the true tips (the nominal tip's point moved with
+        # its tip), the joints' true zeros are off the logged ones
+        true_tips = self._true_tips(prm, key, g.tips)
+        s_true = jnp.stack([t.project(t.center - g.tips[i].center + g.s_true[i]) for i, t in enumerate(true_tips)])
+        g = g._replace(s_true=s_true)
+        names, adr = hand.offset_joints
+        dq = jnp.deg2rad(prm["joint_offset_deg"]) * jax.random.normal(
+            jax.random.fold_in(key, 0x6A6F), (len(adr),), prm["omega"].dtype
+        )
         Vo = random_object_twists(ks[1], c["m"], g.centre, prm["omega"], prm["speed"])
-        poses, twists, err = hand_measure(hand, st, g, Vo, ks[2], prm["qpos_noise"], prm["qvel_noise"])
+        poses, twists, err = hand_measure(
+            hand, st, g, Vo, ks[2], prm["qpos_noise"], prm["qvel_noise"], qpos_offset=(adr, -dq)
+        )
         scale = prm["omega"] * 0.05 + prm["speed"]  # m/s: the motion's speed at a 5 cm lever
         infeasible = jax.numpy.max(err) > 1e-6 * jax.numpy.maximum(scale, 1e-12)
         return self._out(g.tips, poses, twists, g.s_true, prm, ks[3], infeasible)

@@ -62,11 +62,40 @@ def summarize(res: dict, success_mm: float) -> dict:
     )
 
 
+def model_sensitivity(rows, cfg: StudyConfig) -> list:
+    """Per row, the sensitivity to the hand model's error where it is defined: for a cell with
+    exactly one model-error factor above 0 (``config.MODEL_FACTORS``), (its median contact error -
+    that of the cell without model error and otherwise the same factors) / the factor's level, in
+    mm of contact error per mm (tip size, tip offset) or per degree (joint offset); NaN elsewhere."""
+    from .config import MODEL_FACTORS
+
+    swept = [f for f in MODEL_FACTORS if f in cfg.factors]
+    rest = [f for f in cfg.factors if f not in MODEL_FACTORS]
+    floor = {
+        tuple(r[f] for f in rest): r["point_err_median_mm"]
+        for r in rows
+        if all(r.get(f, 0.0) == 0 for f in MODEL_FACTORS)
+    }
+    out = []
+    for r in rows:
+        on = [f for f in swept if r[f] > 0]
+        base = floor.get(tuple(r[f] for f in rest))
+        ok = len(on) == 1 and base is not None and all(r.get(f, 0.0) == 0 for f in MODEL_FACTORS if f not in on)
+        out.append((r["point_err_median_mm"] - base) / r[on[0]] if ok else float("nan"))
+    return out
+
+
 def write_csv(rows, path, cfg: StudyConfig):
-    """Tidy CSV: one row per cell (atomic rewrite, so an interrupted study leaves a valid file)."""
+    """Tidy CSV: one row per cell (atomic rewrite, so an interrupted study leaves a valid file).
+    A study that sweeps a model-error factor also gets ``model_sensitivity`` (:func:`model_sensitivity`)."""
     import csv
 
+    from .config import MODEL_FACTORS
+
     cols = ["cell", *cfg.factors, "grasps", *METRICS, "seconds"]
+    if any(f in cfg.factors for f in MODEL_FACTORS):
+        cols.insert(cols.index("seconds"), "model_sensitivity")
+        rows = [dict(r, model_sensitivity=v) for r, v in zip(rows, model_sensitivity(rows, cfg))]
     tmp = path + ".tmp"
     with open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
