@@ -112,7 +112,8 @@ def test_non_finite_init_is_refused(probe):
         cj.identify(hand.surfaces, poses, twists, init=init)
 
 
-@pytest.mark.parametrize("dtype", [pytest.param(jnp.float32, marks=full_tier("float32; CI runs float64")), jnp.float64])
+@full_tier("CI checks DEGENERATE (a repeated sample, collinear contacts) in test_identify's degenerate test")
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_degenerate_threshold_keeps_degenerate_grasps_and_spares_good_ones(dtype):
     """Both dtypes: the information threshold is 10 eps (rcond of J^T J is the square of J's); the
     truly degenerate grasps (one motion repeated; collinear contacts) are DEGENERATE, with no error
