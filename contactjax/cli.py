@@ -281,7 +281,7 @@ def cmd_smooth(args):
 
     from .hands import Hand
     from .io import save_npz
-    from .logs import smooth_log, status_names
+    from .logs import fit_qvel_std, smooth_log, status_names
     from .smooth import SmootherWeights
 
     _out_file(args.out, args.log, args.model)
@@ -291,31 +291,22 @@ def cmd_smooth(args):
     hand = Hand.from_mjcf(args.model, args.tips)
     log = _load_log(args, hand)
     T, n = log["qpos"].shape[0], hand.n
+    stated = args.qvel_std is not None or "qvel_gain" in log
     if args.qvel_std is None:
         args.qvel_std = args.qpos_std * log["qvel_gain"] if "qvel_gain" in log else 2e-3
     kw = {k: getattr(args, k) for k in ("meas_std", "process_std", "curvature_std") if getattr(args, k) is not None}
     if args.object_curvature is not None:
         kw["object_curvature"] = args.object_curvature
-    print(
-        f"contactjax smooth: {n} tips ({', '.join(hand.tip_names)}), {T} samples, qvel noise {args.qvel_std:g} rad/s, "
-        f"{dtype}"
-    )
+    noise = f"qvel noise {args.qvel_std:g} rad/s" if stated else "qvel noise not given (estimated from the log)"
+    print(f"contactjax smooth: {n} tips ({', '.join(hand.tip_names)}), {T} samples, {noise}, {dtype}")
     if "qvel_note" in log:
         print(log["qvel_note"])
     t0 = time.time()
     try:
-        est = smooth_log(
-            hand,
-            log["qpos"],
-            log["qvel"],
-            log.get("time"),
-            qvel_std=args.qvel_std,
-            dt=args.dt,
-            weights=SmootherWeights(**kw),
-            dtype=dtype,
-            max_iter=args.iterations,
-            lag=args.lag,
-        )
+        opts = dict(dt=args.dt, weights=SmootherWeights(**kw), dtype=dtype, max_iter=args.iterations, lag=args.lag)
+        data = (hand, log["qpos"], log["qvel"], log.get("time"))
+        fit = None if stated else fit_qvel_std(*data, qvel_std=args.qvel_std, **opts)
+        est = smooth_log(*data, qvel_std=args.qvel_std, **opts) if stated else fit.smoothed
     except ValueError as e:
         raise _library_error(
             e,
@@ -343,6 +334,12 @@ def cmd_smooth(args):
         f"  status {status_names()[int(est.status)]}, {int(est.iterations)} iterations, cost {float(est.cost):.1f} "
         f"(chi-square: about {float(est.dof):.0f} +- {np.sqrt(2 * float(est.dof)):.0f} where the noise model holds)"
     )
+    if fit is not None:
+        print(
+            f"  noise: no --qvel-std given; estimated from the fit's variance factor: {fit.qvel_std:.2g} rad/s "
+            f"({fit.refits} smoother run{'s' if fit.refits > 1 else ''} from {args.qvel_std:g}); error bars scaled by "
+            f"a remaining {np.sqrt(fit.factor):.2f} (give --qvel-std when the noise is known)"
+        )
     true = log.get("true_point_local")
     for i, name in enumerate(hand.tip_names):
         line = (

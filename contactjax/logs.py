@@ -18,7 +18,7 @@ from .contact import get_model
 from .solution import Solution, Status
 from .solve import identify, min_samples
 
-__all__ = ["LogIdentification", "identify_log", "track_log", "smooth_log", "status_names"]
+__all__ = ["LogIdentification", "NoiseFit", "fit_qvel_std", "identify_log", "track_log", "smooth_log", "status_names"]
 
 
 def status_names() -> np.ndarray:
@@ -261,13 +261,61 @@ def track_log(
     return jax.tree_util.tree_map(np.asarray, est), u0, how
 
 
+class NoiseFit(NamedTuple):
+    """The smoother with its joint-velocity noise estimated from the log (:func:`fit_qvel_std`).
+
+    smoothed: :class:`contactjax.smooth.Smoothed` (NumPy), the last refit with its error bars
+    scaled by ``factor``; qvel_std: the noise level (rad/s) the last refit used; factor: that
+    fit's remaining variance factor max(1, cost / dof); refits: smoother runs made (1-4)."""
+
+    smoothed: object
+    qvel_std: float
+    factor: float
+    refits: int
+
+
+def fit_qvel_std(hand, qpos, qvel, time=None, *, qvel_std: float = 2e-3, max_refits: int = 4, **kw) -> NoiseFit:
+    """The smoother on a log whose joint-velocity noise is not known: start from ``qvel_std``,
+    and while the fit's a-posteriori variance factor f = cost / dof exceeds 1.2, scale the noise
+    by sqrt(f) and smooth again (a variance-component estimate: the data term carries the noise,
+    the process and curvature priors do not, so a single rescaling of the bars undershoots; on
+    a 4 s log with 5x the assumed noise it left the bars 1.9x too small).  The last fit's
+    remaining factor (>= 1) then scales its point covariances
+    (:func:`contactjax.smooth.scaled_to_the_fit`), so the answer never claims less than the data
+    show.  Each refit reuses the first run's compiled program (the noise is a traced number).
+
+    Args:
+      hand, qpos, qvel, time: as :func:`smooth_log`; ``qvel_std`` the starting guess (rad/s, > 0);
+      max_refits: at most this many smoother runs; ``kw``: :func:`smooth_log`'s other options.
+    Returns:
+      :class:`NoiseFit`.
+    """
+    from .smooth import scaled_to_the_fit
+
+    if not (np.isfinite(qvel_std) and qvel_std > 0):
+        raise ValueError(f"qvel_std: expected a finite starting guess > 0 rad/s, got {qvel_std}")
+    if int(max_refits) != max_refits or max_refits < 1:
+        raise ValueError(f"max_refits: expected a positive integer, got {max_refits}")
+    s, runs = float(qvel_std), 0
+    while True:
+        out = smooth_log(hand, qpos, qvel, time, qvel_std=s, **kw)
+        runs += 1
+        cost, dof = float(out.cost), float(out.dof)
+        f = cost / dof if np.isfinite(cost) and dof > 0 else 1.0
+        if f <= 1.2 or runs >= max_refits:
+            break
+        s *= float(np.sqrt(f))
+    out, factor = scaled_to_the_fit(out)
+    return NoiseFit(out, s, float(factor), runs)
+
+
 def smooth_log(
     hand,
     qpos,
     qvel,
     time=None,
     *,
-    qvel_std: float = 2e-3,
+    qvel_std: float | None = 2e-3,
     dt: float = 0.025,
     weights=None,
     dtype="float64",
@@ -282,13 +330,18 @@ def smooth_log(
       qvel_std: rad/s, joint-velocity noise; mapped to fingertip-twist covariances through the
         hand's Jacobians at every logged configuration (:func:`contactjax.smooth.twist_covariance`).
         Joint-angle noise moves the contacts by about a link length times its std (micrometres for
-        encoders) and is left to the floor ``weights.meas_std``.
+        encoders) and is left to the floor ``weights.meas_std``.  ``None``: not known: estimated
+        from the log (:func:`fit_qvel_std`, which also says what it found), and the error bars
+        never claim less than the data show.
       weights: :class:`contactjax.smooth.SmootherWeights`.  No initial guess is needed.
     Returns:
       :class:`contactjax.smooth.Smoothed` (NumPy).  Raises ValueError naming the argument.
     """
     from .smooth import fixed_lag, smooth, twist_covariance
 
+    kw = dict(dt=dt, weights=weights, dtype=dtype, max_iter=max_iter, lag=lag)
+    if qvel_std is None:
+        return fit_qvel_std(hand, qpos, qvel, time, **kw).smoothed
     if not (np.isfinite(qvel_std) and qvel_std >= 0):
         raise ValueError(f"qvel_std: expected a finite number >= 0, got {qvel_std}")
     if not (np.isfinite(dt) and dt > 0):

@@ -68,6 +68,7 @@ from .solution import Status, local_covariances
 from .spatial import hat, matvec, shift_twist
 
 __all__ = [
+    "scaled_to_the_fit",
     "SmootherWeights",
     "Smoothed",
     "smooth",
@@ -145,6 +146,22 @@ class _Data(NamedTuple):
     ell: jax.Array
     Linv: jax.Array
     Sc: jax.Array
+
+
+def scaled_to_the_fit(est: Smoothed):
+    """(the estimate with its error bars scaled to what the data show, the variance factor).
+
+    Where the noise level is not known, the fit's a-posteriori variance factor f = cost / dof (the
+    chi-square of the residuals over its expectation) estimates how far the assumed noise is off:
+    with f > 1 the noise is larger than assumed, and every point covariance is multiplied by f
+    (the error bars by sqrt(f)), so the estimate does not claim less than the data show.  With
+    f <= 1 nothing changes (a fit better than its model keeps the model's bars).  Element-wise on
+    NumPy or JAX arrays; the factor is 1 where cost or dof is not finite and positive."""
+    cost, dof = np.asarray(est.cost, float), np.asarray(est.dof, float)
+    ok = np.isfinite(cost) & np.isfinite(dof) & (dof > 0)
+    f = np.where(ok, np.maximum(cost / np.where(ok, dof, 1.0), 1.0), 1.0)
+    cov = np.asarray(est.point_cov)
+    return est._replace(point_cov=(cov * f.reshape(f.shape + (1,) * (cov.ndim - f.ndim))).astype(cov.dtype)), f
 
 
 def twist_covariance(hand, qpos, qvel_std, dtype=None):

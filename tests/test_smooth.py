@@ -269,3 +269,55 @@ def test_fixed_lag_equals_the_smoother_at_full_lag_and_recovers_exact_data(rolli
     assert np.all(np.isfinite(np.asarray(fl.point_cov)))
     with pytest.raises(ValueError, match="lag"):
         SM.fixed_lag(hand.surfaces, P, V, times, lag=-1)
+
+
+def test_error_bars_scaled_to_the_fit_where_the_noise_is_unknown():
+    """The a-posteriori variance factor: cost / dof above 1 scales every point covariance by it (the
+    bars by its square root), at or below 1 nothing changes, and a fit without degrees of freedom
+    or with a non-finite cost keeps its bars."""
+    rng = np.random.default_rng()
+    cov = rng.normal(size=(7, 3, 3, 3))
+    cov = np.einsum("tnij,tnkj->tnik", cov, cov)
+    base = SM.Smoothed(*[np.zeros(1)] * 6, cov, np.float64(0), np.int32(3), np.int32(0), np.float64(40.0))
+    for cost, want in ((160.0, 4.0), (40.0, 1.0), (10.0, 1.0), (np.nan, 1.0)):
+        est, f = SM.scaled_to_the_fit(base._replace(cost=np.float64(cost)))
+        assert float(f) == want
+        np.testing.assert_allclose(est.point_cov, want * cov, rtol=1e-15)
+    est, f = SM.scaled_to_the_fit(base._replace(cost=np.float64(99.0), dof=np.float64(0.0)))
+    assert float(f) == 1.0 and np.array_equal(est.point_cov, cov)
+
+
+@full_tier("a smoother compiled for a 4 s log with twist covariances; CI checks the rule itself")
+@pytest.mark.xdist_group("smooth_rich")
+@pytest.mark.timeout(900)
+def test_unknown_noise_scales_the_error_bars_to_what_the_data_show(rich_log):
+    """Joint-velocity noise 5x the assumed 2e-3 rad/s on a 4 s rich log: with the noise stated
+    wrongly the bars are several times too small; with it unknown the noise is estimated by
+    refits (logs.fit_qvel_std) to within a factor 1.5 of the truth, and the bars hold as well as
+    with the true noise given (median error / median sqrt(trace cov) within 25 %; on this short
+    log at this noise both read about 1.9, where a 3-d Gaussian gives 0.89: RESULTS.md, "The
+    noise level from the log")."""
+    from contactjax.logs import fit_qvel_std, smooth_log
+    from contactjax.sim.kinematic import RollingScene, rich_motion, simulate
+
+    hand = rich_log[0]
+    scene = RollingScene.from_hand(hand)
+    sim = jax.jit(lambda q, mo: simulate(scene, q, mo, 4.0))(
+        jnp.asarray(hand.model.key_qpos[0]), rich_motion(4.0, seed=11)
+    )
+    qvel = np.asarray(sim["qvel"]) + 1e-2 * np.random.default_rng(5).normal(size=np.shape(sim["qvel"]))
+    truth = np.asarray(sim["true_point_local"])
+
+    def ratio(est):
+        err = np.linalg.norm(np.asarray(est.point_local) - truth, axis=-1)
+        sd = np.sqrt(np.trace(np.asarray(est.point_cov), axis1=-2, axis2=-1))
+        return np.median(err) / np.median(sd)
+
+    data = (hand, sim["qpos"], qvel, sim["time"])
+    wrong = ratio(smooth_log(*data, qvel_std=2e-3))
+    right = ratio(smooth_log(*data, qvel_std=1e-2))
+    fit = fit_qvel_std(*data)
+    assert 1 < fit.refits <= 4 and 1e-2 / 1.5 < fit.qvel_std < 1.5e-2, fit[1:]
+    fitted = ratio(fit.smoothed)
+    np.testing.assert_allclose(ratio(smooth_log(*data, qvel_std=None)), fitted, rtol=1e-12)
+    assert wrong > 2.5 * right and abs(fitted / right - 1) < 0.25, (wrong, fitted, right)
