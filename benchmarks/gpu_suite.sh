@@ -56,8 +56,11 @@ step tail timeout 200 python3 benchmarks/bench_tail.py --no-pin --batch 262144 -
 step physics timeout ${PHYSICS_S:-400} python3 -m contactjax.cli study benchmarks/study_physics_gpu.toml --no-pin \
   --out /tmp/study_physics_gpu
 cp /tmp/study_physics_gpu/results.csv "$OUT/gpu_study_physics.csv" 2>/dev/null
-# issue 18: the smoother vmapped over logs (not in the default steps: STEPS="... smooth")
-step smooth timeout 200 python3 benchmarks/gpu_smooth.py --batches 64,512
+# issue 45 item 4: the smoother vmapped over thirty-second logs (not in the default steps:
+# STEPS="... smooth"); the float64 loop alone (item 3: does the kernel compile?)
+step smooth timeout ${SMOOTH_S:-330} python3 benchmarks/gpu_smooth.py --seconds 30 --batches ${SMOOTH_B:-64,512,2048}
+step fused64_loop timeout ${FUSED_S:-470} python3 benchmarks/bench_fused.py --no-pin --batches 1048576 \
+  --dtypes float64 --no-identify --json "$OUT/gpu_fused64_loop.json"
 if [ "${SCALING:-0}" = 1 ]; then
   step scaling timeout 200 python3 benchmarks/bench_scaling.py --no-pin --ns 3,5 --ms 10,40 \
     --batches 65536 --json "$OUT/gpu_scaling.json" --markdown "$OUT/gpu.md"
