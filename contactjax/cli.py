@@ -137,7 +137,13 @@ def _load_log(args, hand):
 
 
 def _log_arguments(p):
-    """--rate and --diff-window: logs without qvel (or without time)."""
+    """--rate and --diff-window: logs without qvel (or without time); --calibration."""
+    p.add_argument(
+        "--calibration",
+        default=None,
+        metavar="FILE.json",
+        help="apply a calibration of this hand (contactjax calibrate): tip sizes and centres, joint zeros",
+    )
     p.add_argument(
         "--rate", type=float, default=None, metavar="HZ", help="sample rate of a log without 'time' (samples/s)"
     )
@@ -150,6 +156,36 @@ def _log_arguments(p):
     )
 
 
+def _calibrated(args, hand, log):
+    """(hand, log) with ``--calibration`` applied: the tips grown and moved, the joint offsets
+    added to the logged angles (true = logged + offset).  One line says what was applied."""
+    if getattr(args, "calibration", None) is None:
+        return hand, log
+    import dataclasses
+
+    import jax.numpy as jnp
+    import numpy as np
+
+    from .io import load_calibration
+    from .model_error import perturb_tips
+
+    theta = load_calibration(args.calibration, hand)
+    n = hand.n
+    _, adr = hand.offset_joints
+    tips = tuple(perturb_tips(hand.surfaces, jnp.asarray(theta)))
+    hand = dataclasses.replace(hand, surfaces=tips)
+    log = dict(log)
+    q = np.array(log["qpos"], float)
+    q[..., adr] += theta[4 * n :]
+    log["qpos"] = q
+    print(
+        f"  calibration {args.calibration}: tip sizes {', '.join(f'{x * 1e3:+.3f}' for x in theta[:n])} mm, "
+        f"largest tip-centre offset {np.abs(theta[n : 4 * n]).max() * 1e3:.3f} mm, "
+        f"largest joint offset {np.degrees(np.abs(theta[4 * n :]).max(initial=0.0)):.3f} deg"
+    )
+    return hand, log
+
+
 def _library_error(e: ValueError, flags: dict):
     """A library ValueError 'name: ...' as a CLI error naming the flag."""
     msg = str(e)
@@ -157,6 +193,73 @@ def _library_error(e: ValueError, flags: dict):
         if msg.startswith(name) and msg[len(name) : len(name) + 1] in (":", " "):
             return CLIError(flag + msg[len(name) :])
     return CLIError(msg)
+
+
+def cmd_calibrate(args):
+    dtype = _dtype(args)
+    _start(x64=dtype == "float64")
+    import numpy as np
+
+    from .hands import Hand
+    from .io import calibration_dict, check_writable, load_log, save_calibration
+    from .logs import calibrate_logs
+    from .model_error import ModelUncertainty
+
+    if not str(args.out).endswith(".json"):
+        raise CLIError(f"--out: expected a .json file name, got {args.out}")
+    check_writable(args.out, "--out", inputs=[args.model, *args.logs])
+    params = tuple(p.strip() for p in args.params.split(",") if p.strip())
+    spec = _model_std(args)
+    if spec is None:
+        spec = ModelUncertainty(1e-3, 1e-3, np.radians(1.0))
+    if not (np.isfinite(args.qvel_std) and args.qvel_std > 0):
+        raise CLIError(f"--qvel-std must be a positive number (rad/s), got {args.qvel_std}")
+    hand = Hand.from_mjcf(args.model, args.tips)
+    logs = []
+    for path in args.logs:
+        log = load_log(path, hand.nq, hand.nv, name=path, grasp=args.grasp)
+        logs.append((log["qpos"], log["qvel"], log.get("time")))
+    print(
+        f"contactjax calibrate: {hand.n} tips ({', '.join(hand.tip_names)}), {len(logs)} log(s), "
+        f"estimating {', '.join(params)}; prior std radius {spec[0] * 1e3:g} mm, offset {spec[1] * 1e3:g} mm, "
+        f"joint {np.degrees(spec[2]):g} deg; {dtype}"
+    )
+    t0 = time.time()
+    try:
+        cal = calibrate_logs(
+            hand, logs, params=params, model_std=spec, qvel_std=args.qvel_std, segment=args.segment, dtype=dtype
+        )
+    except ValueError as e:
+        raise _library_error(
+            e, {"params": "--params", "model_std": "--model-std", "segment": "--segment", "qvel_std": "--qvel-std"}
+        ) from None
+    seg = cal.segments[0][2] - cal.segments[0][1]
+    print(f"  {len(cal.segments)} piece(s) of {seg} samples, {time.time() - t0:.1f} s (compilation included)")
+    r = cal.result
+    th, sd, est = (np.asarray(x) for x in (r.theta, r.std, r.estimated))
+    n = hand.n
+    for i, name in enumerate(hand.tip_names):
+        o = th[n + 3 * i : n + 3 * i + 3] * 1e3
+        so = sd[n + 3 * i : n + 3 * i + 3] * 1e3
+        print(
+            f"    {name:<14} size {th[i] * 1e3:+.4f} +- {sd[i] * 1e3:.4f} mm, centre offset "
+            f"[{o[0]:+.4f} {o[1]:+.4f} {o[2]:+.4f}] +- [{so[0]:.4f} {so[1]:.4f} {so[2]:.4f}] mm"
+        )
+    names_j, _ = hand.offset_joints
+    shown = [(j, nm) for j, nm in enumerate(names_j) if est[4 * n + j]]
+    if shown:
+        print(
+            "    joint zeros (deg): "
+            + ", ".join(f"{nm} {np.degrees(th[4 * n + j]):+.4f} +- {np.degrees(sd[4 * n + j]):.4f}" for j, nm in shown)
+        )
+    lost = cal.unidentified()
+    if lost:
+        print(f"  unidentified (the logs do not inform them; held at the model's value): {', '.join(lost)}")
+    status = "converged" if int(r.status) == 0 else "max_iterations"
+    print(f"  status {status}, cost {float(r.cost):.1f}, dof {float(r.dof):.0f}")
+    save_calibration(args.out, calibration_dict(cal, hand, args.logs, args.model))
+    print(f"wrote {args.out}")
+    return 0
 
 
 def cmd_demo(args):
@@ -204,8 +307,9 @@ def cmd_track(args):
     _non_negative(args, "meas_std", "init_std", "process_std", "curvature_std")
     if args.meas_std is not None and args.meas_std <= 0:
         raise CLIError("--meas-std must be > 0")
+    spec = _model_std(args)
     hand = Hand.from_mjcf(args.model, args.tips)
-    log = _load_log(args, hand)
+    hand, log = _calibrated(args, hand, _load_log(args, hand))
     T, n = log["qpos"].shape[0], hand.n
     init = None
     if args.init is not None:
@@ -234,6 +338,8 @@ def cmd_track(args):
         "iterations": "--iterations",
         "dt": "--dt",
         "time": "the log's time",
+        "model_std": "--model-std",
+        "joint_tangents": "--model-std",
     }
     try:
         est, _, how = track_log(
@@ -248,6 +354,7 @@ def cmd_track(args):
             iterations=args.iterations,
             dtype=dtype,
             on_init=lambda how: print(f"  initial contacts: {'--init' if init is not None else how}; observer running"),
+            model_std=spec,
         )
     except ValueError as e:
         raise _library_error(e, flags) from None
@@ -267,6 +374,10 @@ def cmd_track(args):
             f"    {name:<14} last point in tip frame [{p[0]:8.3f} {p[1]:8.3f} {p[2]:8.3f}] mm, "
             f"object curvature {est.curvature[-1, i]:.1f} 1/m"
         )
+        if spec is not None:
+            sd = np.sqrt(max(float(np.trace(est.point_cov[-1, i])), 0.0)) * 1e3
+            sdm = np.sqrt(max(float(np.trace(est.point_cov_model[-1, i])), 0.0)) * 1e3
+            line += f", last 1-sigma {sd:.3f} mm (model {sdm:.3f} mm)"
         if true is not None and np.shape(true) == (T, n, 3):
             line += f"  (error vs log's truth {np.linalg.norm(est.point_local[-1, i] - true[-1, i]) * 1e3:.3f} mm)"
         print(line)
@@ -286,10 +397,13 @@ def cmd_smooth(args):
 
     _out_file(args.out, args.log, args.model)
     _non_negative(args, "qvel_std", "qpos_std", "meas_std", "process_std", "curvature_std")
+    spec = _model_std(args)
+    if spec is not None and args.lag is not None:
+        raise CLIError("--model-std: the fixed-lag smoother (--lag) does not take a model uncertainty yet")
     if args.object_curvature is not None and not np.isfinite(args.object_curvature):
         raise CLIError(f"--object-curvature must be a finite number, got {args.object_curvature}")
     hand = Hand.from_mjcf(args.model, args.tips)
-    log = _load_log(args, hand)
+    hand, log = _calibrated(args, hand, _load_log(args, hand))
     T, n = log["qpos"].shape[0], hand.n
     stated = args.qvel_std is not None or "qvel_gain" in log
     if args.qvel_std is None:
@@ -304,6 +418,8 @@ def cmd_smooth(args):
     t0 = time.time()
     try:
         opts = dict(dt=args.dt, weights=SmootherWeights(**kw), dtype=dtype, max_iter=args.iterations, lag=args.lag)
+        if spec is not None:
+            opts["model_std"] = spec
         data = (hand, log["qpos"], log["qvel"], log.get("time"))
         fit = None if stated else fit_qvel_std(*data, qvel_std=args.qvel_std, **opts)
         est = smooth_log(*data, qvel_std=args.qvel_std, **opts) if stated else fit.smoothed
@@ -317,6 +433,8 @@ def cmd_smooth(args):
                 "max_iter": "--iterations",
                 "times": "the log's time",
                 "poses": "the log",
+                "model_std": "--model-std",
+                "joint_tangents": "--model-std",
             },
         ) from None
     print(
@@ -340,11 +458,15 @@ def cmd_smooth(args):
             f"({fit.refits} smoother run{'s' if fit.refits > 1 else ''} from {args.qvel_std:g}); error bars scaled by "
             f"a remaining {np.sqrt(fit.factor):.2f} (give --qvel-std when the noise is known)"
         )
+    sdm = np.sqrt(np.maximum(np.trace(est.point_cov_model, axis1=-2, axis2=-1), 0.0)) * 1e3
+    if spec is not None:
+        print(f"  model: the error bars include --model-std {args.model_std} (its part per tip below)")
     true = log.get("true_point_local")
     for i, name in enumerate(hand.tip_names):
-        line = (
-            f"    {name:<14} median 1-sigma {np.median(sd[:, i]):.3f} mm, last curvature {est.curvature[-1, i]:.1f} 1/m"
-        )
+        line = f"    {name:<14} median 1-sigma {np.median(sd[:, i]):.3f} mm"
+        if spec is not None:
+            line += f" (model {np.median(sdm[:, i]):.3f} mm)"
+        line += f", last curvature {est.curvature[-1, i]:.1f} 1/m"
         if true is not None and np.shape(true) == (T, n, 3):
             err = np.linalg.norm(est.point_local[:, i] - true[:, i], axis=-1) * 1e3
             line += f"  (error vs log's truth: median {np.median(err):.3f} mm, max {err.max():.3f} mm)"
@@ -407,7 +529,7 @@ def cmd_identify(args):
     spec = _model_std(args)
     _out_file(args.out, args.log, args.model)
     hand = Hand.from_mjcf(args.model, args.tips)
-    log = _load_log(args, hand)
+    hand, log = _calibrated(args, hand, _load_log(args, hand))
     T, n = log["qpos"].shape[0], hand.n
     K = T if args.window is None else args.window
     W = T // K if K else 0
@@ -929,6 +1051,13 @@ def build_parser():
     tr.add_argument(
         "--grasp", type=int, default=None, help="grasp index of a batched log (from contactjax simulate --grasps)"
     )
+    tr.add_argument(
+        "--model-std",
+        default=None,
+        metavar="SPEC",
+        help="the hand model's error, in the error bars: radius=0.5mm,offset=0.5mm,joint=0.5deg "
+        "(each key optional, units required: m/mm/um, rad/mrad/deg)",
+    )
     _log_arguments(tr)
     tr.set_defaults(func=cmd_track)
 
@@ -975,8 +1104,37 @@ def build_parser():
     )
     so.add_argument("--dtype", default="float64")
     so.add_argument("--grasp", type=int, default=None, help="grasp index of a batched log")
+    so.add_argument(
+        "--model-std",
+        default=None,
+        metavar="SPEC",
+        help="the hand model's error, in the error bars: radius=0.5mm,offset=0.5mm,joint=0.5deg "
+        "(each key optional, units required: m/mm/um, rad/mrad/deg; not with --lag)",
+    )
     _log_arguments(so)
     so.set_defaults(func=cmd_smooth)
+
+    ca = sub.add_parser(
+        "calibrate", help="the hand's tip sizes, tip centres and joint zeros from rolling logs (self-calibration)"
+    )
+    ca.add_argument("model", metavar="MODEL.xml", help="MJCF model of the hand (and scene)")
+    ca.add_argument("logs", metavar="LOG.npz", nargs="+", help="rolling joint logs: qpos (T, nq), qvel (T, nv), time")
+    ca.add_argument("--tips", required=True, help="comma-separated fingertips: geom names, body names or #K")
+    ca.add_argument("--out", required=True, metavar="calibration.json")
+    ca.add_argument("--params", default="radius,offset,joint", help="what to estimate (default radius,offset,joint)")
+    ca.add_argument(
+        "--model-std",
+        default=None,
+        metavar="SPEC",
+        help="the prior: radius=1mm,offset=1mm,joint=1deg (the default; units required)",
+    )
+    ca.add_argument("--qvel-std", type=float, default=2e-3, help="joint-velocity noise (rad/s; default 2e-3)")
+    ca.add_argument(
+        "--segment", type=int, default=None, metavar="K", help="samples per piece (default: the shortest log)"
+    )
+    ca.add_argument("--grasp", type=int, default=None, help="grasp index of batched logs")
+    ca.add_argument("--dtype", default="float64")
+    ca.set_defaults(func=cmd_calibrate)
 
     i = sub.add_parser("identify", help="contact points of a hand's fingertips from a joint log (qpos, qvel)")
     i.add_argument("model", metavar="MODEL.xml", help="MJCF model of the hand (and scene)")

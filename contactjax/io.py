@@ -13,7 +13,7 @@ import tempfile
 
 import numpy as np
 
-__all__ = ["load_log", "save_npz", "check_writable"]
+__all__ = ["load_log", "save_npz", "check_writable", "calibration_dict", "save_calibration", "load_calibration"]
 
 
 def load_log(
@@ -158,3 +158,136 @@ def save_npz(path, arrays: dict, name: str = "--out") -> None:
         if os.path.exists(tmp):
             os.remove(tmp)
         raise
+
+
+#: the calibration file's schema version (docs/calibration.md); bump on an incompatible change
+CALIBRATION_SCHEMA = 1
+
+
+def calibration_dict(cal, hand, logs=(), model=None) -> dict:
+    """The calibration file's content (docs/calibration.md) from :func:`contactjax.logs.calibrate_logs`'s
+    result: per tip ``radius_scale`` (the tip's size times it; the growth in metres as
+    ``radius_growth``) and ``offset`` (metres, tip geom frame: the true centre is the model's moved
+    by it), per joint ``offset`` (rad: true angle = logged + offset), each with its ``std``; the
+    parameters asked for that the logs do not inform under ``unidentified`` (not fitted: zero)."""
+    r = cal.result
+    n = hand.n
+    th, sd, est = (np.asarray(x) for x in (r.theta, r.std, r.estimated))
+    tips = {}
+    for i, name in enumerate(hand.tip_names):
+        size = float(hand.surfaces[i].size())
+        off = th[n + 3 * i : n + 3 * i + 3]
+        tips[name] = {
+            "radius_scale": 1.0 + float(th[i]) / size,
+            "radius_growth": float(th[i]),
+            "offset": [float(x) for x in off],
+            "std": {
+                "radius_scale": float(sd[i]) / size,
+                "radius_growth": float(sd[i]),
+                "offset": [float(x) for x in sd[n + 3 * i : n + 3 * i + 3]],
+            },
+            "estimated": {"radius": bool(est[i]), "offset": bool(est[n + 3 * i : n + 3 * i + 3].any())},
+        }
+    names_j, _ = hand.offset_joints
+    joints = {
+        name: {"offset": float(th[4 * n + j]), "std": float(sd[4 * n + j]), "estimated": bool(est[4 * n + j])}
+        for j, name in enumerate(names_j)
+    }
+    return {
+        "schema": CALIBRATION_SCHEMA,
+        "model": None if model is None else os.path.basename(str(model)),
+        "tips": tips,
+        "joints": joints,
+        "unidentified": cal.unidentified(),
+        "logs": [str(x) for x in logs],
+        "segments": [list(s) for s in cal.segments],
+        "cost": float(r.cost),
+        "dof": float(r.dof),
+        "status": "converged" if int(r.status) == 0 else "max_iterations",
+    }
+
+
+def save_calibration(path, content: dict, name: str = "--out") -> None:
+    """Write a calibration file atomically (JSON)."""
+    import json
+
+    text = json.dumps(content, indent=2, allow_nan=False) + "\n"
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise ValueError(f"{name}: folder does not exist: {folder}")
+    try:
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".json")
+    except OSError as e:
+        raise ValueError(f"{name}: cannot write in {folder} ({e.strerror})") from None
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_calibration(path, hand, name: str = "--calibration"):
+    """(theta (4n + k,), the tips' and joints' names) from a calibration file for ``hand``, in
+    :data:`contactjax.model_error.KINDS` order.  Raises ValueError naming ``name`` and the problem:
+    not JSON, another schema, a tip or joint the hand does not have (or one of its tips missing),
+    a value that is not a finite number."""
+    import json
+    import math
+
+    if not os.path.isfile(path):
+        raise ValueError(f"{name}: no such file: {path}")
+    try:
+        with open(path) as f:
+            d = json.load(f, parse_constant=lambda c: float("nan"))
+    except (OSError, ValueError) as e:
+        raise ValueError(f"{name}: {path} is not a readable JSON calibration file ({type(e).__name__})") from None
+    if not isinstance(d, dict) or d.get("schema") != CALIBRATION_SCHEMA:
+        raise ValueError(f"{name}: {path} is not a contactjax calibration file (schema {CALIBRATION_SCHEMA})")
+    tips, joints = d.get("tips"), d.get("joints", {})
+    if not isinstance(tips, dict) or not isinstance(joints, dict):
+        raise ValueError(f"{name}: {path}: 'tips' and 'joints' must be objects")
+    n = hand.n
+    names_j, _ = hand.offset_joints
+    extra = sorted(set(tips) - set(hand.tip_names))
+    missing = [t for t in hand.tip_names if t not in tips]
+    if extra or missing:
+        raise ValueError(
+            f"{name}: {path} is for another hand: tips {extra or missing} "
+            f"({'not in this hand' if extra else 'missing from the file'}; this hand's: {', '.join(hand.tip_names)})"
+        )
+    bad_j = sorted(set(joints) - set(names_j))
+    if bad_j:
+        raise ValueError(f"{name}: {path} is for another hand: joints {bad_j} are not in this hand")
+
+    def number(x, where):
+        if isinstance(x, bool) or not isinstance(x, int | float) or not math.isfinite(x):
+            raise ValueError(f"{name}: {path}: {where} must be a finite number, got {x!r}")
+        return float(x)
+
+    theta = np.zeros(4 * n + len(names_j))
+    for i, t in enumerate(hand.tip_names):
+        e = tips[t]
+        if not isinstance(e, dict):
+            raise ValueError(f"{name}: {path}: tips.{t} must be an object")
+        size = float(hand.surfaces[i].size())
+        scale = number(e.get("radius_scale", 1.0), f"tips.{t}.radius_scale")
+        if scale <= 0:
+            raise ValueError(f"{name}: {path}: tips.{t}.radius_scale must be > 0, got {scale}")
+        theta[i] = (scale - 1.0) * size
+        off = e.get("offset", [0.0, 0.0, 0.0])
+        if not isinstance(off, list) or len(off) != 3:
+            raise ValueError(f"{name}: {path}: tips.{t}.offset must be 3 numbers (metres)")
+        theta[n + 3 * i : n + 3 * i + 3] = [number(x, f"tips.{t}.offset") for x in off]
+    for j, jn in enumerate(names_j):
+        if jn in joints:
+            e = joints[jn]
+            if not isinstance(e, dict):
+                raise ValueError(f"{name}: {path}: joints.{jn} must be an object")
+            theta[4 * n + j] = number(e.get("offset", 0.0), f"joints.{jn}.offset")
+    return theta

@@ -18,7 +18,17 @@ from .contact import get_model
 from .solution import Solution, Status
 from .solve import identify, min_samples
 
-__all__ = ["LogIdentification", "NoiseFit", "fit_qvel_std", "identify_log", "track_log", "smooth_log", "status_names"]
+__all__ = [
+    "LogIdentification",
+    "LogCalibration",
+    "NoiseFit",
+    "calibrate_logs",
+    "fit_qvel_std",
+    "identify_log",
+    "track_log",
+    "smooth_log",
+    "status_names",
+]
 
 
 def status_names() -> np.ndarray:
@@ -194,6 +204,7 @@ def track_log(
     iterations: int = 1,
     dtype="float64",
     on_init=None,
+    model_std=None,
 ):
     """Run the online observer over a joint log.
 
@@ -204,12 +215,19 @@ def track_log(
       weights, iterations: see :func:`contactjax.observer.observer_step`.
       on_init: optional callable, given ``how`` once the initial contacts are known and before the
         observer runs (the CLI prints it, so progress shows while the long observer program runs).
+      model_std: optional :class:`contactjax.ModelUncertainty`: the hand model's error in the error
+        bars (``point_cov`` += J Sigma J^T, and ``point_cov_model``), by forward-mode derivatives
+        through the observer (:func:`contactjax.observer.model_sensitivity`; causal, the start held).
     Returns:
       (estimate, u0, how): the :class:`contactjax.observer.Estimate` (NumPy, leading axis T), the
       initial u and a sentence saying where it came from.  Raises ValueError naming the argument.
     """
+    from .model_error import ModelUncertainty
     from .observer import ObserverWeights, track
 
+    if model_std is not None and not isinstance(model_std, ModelUncertainty):
+        raise ValueError(f"model_std: expected a contactjax.ModelUncertainty, got {type(model_std).__name__}")
+    spec = None if model_std is None else model_std.checked()
     T, n = int(np.shape(qpos)[0]), hand.n
     dt_ = jnp.dtype(dtype)
     if int(iterations) < 1:
@@ -248,16 +266,19 @@ def track_log(
     if on_init is not None:
         on_init(how)
     times = None if time is None else jnp.asarray(time, dt_)
-    est = track(
-        hand.surfaces,
-        poses,
-        twists,
-        jnp.asarray(u0, dt_),
-        times,
-        dt=dt,
-        weights=ObserverWeights() if weights is None else weights,
-        iterations=iterations,
-    )
+    kw = dict(dt=dt, weights=ObserverWeights() if weights is None else weights, iterations=iterations)
+    est = track(hand.surfaces, poses, twists, jnp.asarray(u0, dt_), times, **kw)
+    if spec is not None and spec.any:
+        from .model_error import variances
+        from .observer import model_sensitivity
+
+        jt = None
+        if spec.joint_offset_std > 0:
+            jt = hand.joint_tangents(jnp.asarray(qpos, dt_), jnp.asarray(qvel, dt_))
+        S = model_sensitivity(hand.surfaces, poses, twists, jnp.asarray(u0, dt_), times, joint_tangents=jt, **kw)
+        var = variances(spec, n, S.shape[-1] - 4 * n, S.dtype)
+        C = jnp.einsum("tnak,k,tnbk->tnab", S, var, S)
+        est = est._replace(point_cov=est.point_cov + C, point_cov_model=C)
     return jax.tree_util.tree_map(np.asarray, est), u0, how
 
 
@@ -321,6 +342,7 @@ def smooth_log(
     dtype="float64",
     max_iter: int = 60,
     lag: int | None = None,
+    model_std=None,
 ):
     """The whole-log smoother (:func:`contactjax.smooth.smooth`) on a joint log; with ``lag`` the
     online fixed-lag smoother (:func:`contactjax.smooth.fixed_lag`: sample k from samples <= k + lag).
@@ -334,12 +356,20 @@ def smooth_log(
         from the log (:func:`fit_qvel_std`, which also says what it found), and the error bars
         never claim less than the data show.
       weights: :class:`contactjax.smooth.SmootherWeights`.  No initial guess is needed.
+      model_std: optional :class:`contactjax.ModelUncertainty`: the hand model's error in the error
+        bars (``point_cov`` and ``point_cov_model``; joint zeros through
+        :meth:`contactjax.hands.Hand.joint_tangents`); the whole-log smoother only (not ``lag``).
     Returns:
       :class:`contactjax.smooth.Smoothed` (NumPy).  Raises ValueError naming the argument.
     """
+    from .model_error import ModelUncertainty
     from .smooth import fixed_lag, smooth, twist_covariance
 
-    kw = dict(dt=dt, weights=weights, dtype=dtype, max_iter=max_iter, lag=lag)
+    if model_std is not None and not isinstance(model_std, ModelUncertainty):
+        raise ValueError(f"model_std: expected a contactjax.ModelUncertainty, got {type(model_std).__name__}")
+    if model_std is not None and lag is not None:
+        raise ValueError("model_std: the fixed-lag smoother (lag) does not take a model uncertainty yet")
+    kw = dict(dt=dt, weights=weights, dtype=dtype, max_iter=max_iter, lag=lag, model_std=model_std)
     if qvel_std is None:
         return fit_qvel_std(hand, qpos, qvel, time, **kw).smoothed
     if not (np.isfinite(qvel_std) and qvel_std >= 0):
@@ -356,7 +386,192 @@ def smooth_log(
     cov = twist_covariance(hand, qpos, qvel_std) if qvel_std > 0 else None
     times = None if time is None else jnp.asarray(time, dt_)
     if lag is None:
-        out = smooth(hand.surfaces, poses, twists, times, dt=dt, weights=weights, twist_cov=cov, max_iter=max_iter)
+        jt = None
+        if model_std is not None and float(model_std.checked().joint_offset_std) > 0:
+            jt = hand.joint_tangents(qpos, qvel)
+        out = smooth(
+            hand.surfaces,
+            poses,
+            twists,
+            times,
+            dt=dt,
+            weights=weights,
+            twist_cov=cov,
+            max_iter=max_iter,
+            model_std=model_std,
+            joint_tangents=jt,
+        )
     else:
         out = fixed_lag(hand.surfaces, poses, twists, times, lag=int(lag), dt=dt, weights=weights, twist_cov=cov)
     return jax.tree_util.tree_map(np.asarray, out)
+
+
+class LogCalibration(NamedTuple):
+    """:func:`calibrate_logs`'s result: ``result`` (:class:`contactjax.calibrate.Calibrated`, NumPy),
+    ``names`` (K,) each parameter's name (``TIP.radius``, ``TIP.offset.x/y/z``, the joint's name),
+    ``segments`` [(log index, first sample, last sample + 1)] the pieces that were fitted,
+    ``passes`` the joint-kinematics relinearizations run."""
+
+    result: object
+    names: tuple
+    segments: tuple
+    passes: int
+
+    def unidentified(self) -> list:
+        """The parameters asked for that the logs do not inform, as the calibration file names
+        them: ``TIP.radius``, ``TIP.offset`` (any component) or the joint's name."""
+        out = []
+        for name, lost in zip(self.names, np.asarray(self.result.unidentified)):
+            key = name[: -len(".x")] if name.rsplit(".", 1)[-1] in ("x", "y", "z") else name
+            if lost and key not in out:
+                out.append(key)
+        return out
+
+
+def calibrate_logs(
+    hand,
+    logs,
+    *,
+    params=("radius", "offset", "joint"),
+    model_std=None,
+    qvel_std: float = 2e-3,
+    segment: int | None = None,
+    passes: int = 2,
+    weights=None,
+    dtype="float64",
+    max_iter: int = 40,
+    init=None,
+):
+    """Self-calibration of a hand from joint logs (:mod:`contactjax.calibrate`): tip sizes, tip
+    centres and joint zeros, jointly with every log's contacts.
+
+    Args:
+      hand: :class:`contactjax.hands.Hand` (the nominal model).
+      logs: a sequence of (qpos (T, nq), qvel (T, nv), time (T,) or None) rolling logs.
+      params: which kinds to estimate: any of ``radius``, ``offset``, ``joint``.
+      model_std: :class:`contactjax.ModelUncertainty`, the prior of the parameters (default 1 mm,
+        1 mm, 1 deg); an estimated kind needs a std > 0.
+      qvel_std: rad/s, the joint-velocity noise (:func:`contactjax.smooth.twist_covariance`).
+      segment: samples per piece: every log is cut into pieces of this length, the rest of a log
+        dropped (default: the shortest log's length).  One compiled program serves every piece.
+      passes: the joint kinematics are relinearized this many times (poses from MuJoCo's
+        kinematics at the current joint offsets, then their tangents there).
+      init: optional list of (T, n, 2) starting trajectories, one per log (e.g. a simulator's
+        truth in tests); default: the smoother under the nominal model (no guess).
+    Returns:
+      :class:`LogCalibration`.  Raises ValueError naming the argument.
+    """
+    from .calibrate import calibrate
+    from .model_error import ModelUncertainty
+    from .smooth import smooth_traced, twist_covariance
+
+    kinds = {"radius", "offset", "joint"}
+    params = tuple(params)
+    if not params or any(p not in kinds for p in params):
+        raise ValueError(f"params: expected some of radius, offset, joint, got {','.join(map(str, params))}")
+    spec = ModelUncertainty(1e-3, 1e-3, np.radians(1.0)) if model_std is None else model_std
+    if not isinstance(spec, ModelUncertainty):
+        raise ValueError(f"model_std: expected a contactjax.ModelUncertainty, got {type(spec).__name__}")
+    spec = spec.checked()
+    for p, v in zip(("radius", "offset", "joint"), spec):
+        if p in params and not v > 0:
+            raise ValueError(f"model_std: estimating {p} needs its prior std > 0 (the --model-std key {p}=...)")
+    if not (np.isfinite(qvel_std) and qvel_std > 0):
+        raise ValueError(f"qvel_std: expected a finite number > 0 rad/s, got {qvel_std}")
+    if int(passes) != passes or passes < 1:
+        raise ValueError(f"passes: expected a positive integer, got {passes}")
+    logs = list(logs)
+    if not logs:
+        raise ValueError("logs: expected at least one log")
+    lengths = [int(np.shape(q)[0]) for q, _, _ in logs]
+    seg = min(lengths) if segment is None else int(segment)
+    if seg < 3:
+        raise ValueError(f"segment: expected at least 3 samples, got {seg}")
+    pieces, Q, W, TT, U = [], [], [], [], []
+    dt_ = jnp.dtype(dtype)
+    for j, (q, v, t) in enumerate(logs):
+        q, v = np.asarray(q, float), np.asarray(v, float)
+        if q.ndim != 2 or q.shape[1] != hand.nq or v.shape != (q.shape[0], hand.nv):
+            raise ValueError(
+                f"logs[{j}]: expected qpos (T, {hand.nq}) and qvel (T, {hand.nv}), got {q.shape}, {v.shape}"
+            )
+        if not (np.all(np.isfinite(q)) and np.all(np.isfinite(v))):
+            raise ValueError(f"logs[{j}]: calibration needs finite samples (drop or interpolate NaN samples first)")
+        t = np.arange(q.shape[0]) * 0.025 if t is None else np.asarray(t, float)
+        if t.shape != (q.shape[0],) or not np.all(np.diff(t) > 0):
+            raise ValueError(f"logs[{j}]: time must be strictly increasing, one per sample")
+        for s0 in range(0, q.shape[0] - seg + 1, seg):
+            pieces.append((j, s0, s0 + seg))
+            Q.append(q[s0 : s0 + seg])
+            W.append(v[s0 : s0 + seg])
+            TT.append(t[s0 : s0 + seg])
+            if init is not None:
+                U.append(np.asarray(init[j], float)[s0 : s0 + seg])
+    if not pieces:
+        raise ValueError(f"segment: {seg} samples is longer than every log")
+    Q, W, TT = np.stack(Q), np.stack(W), np.stack(TT)
+    names_j, adr = hand.offset_joints
+    n, k = hand.n, len(adr)
+    K = 4 * n + k
+    prior = np.concatenate([np.full(n, spec[0]), np.full(3 * n, spec[1]), np.full(k, spec[2])])
+    free = np.concatenate(
+        [np.full(n, "radius" in params), np.full(3 * n, "offset" in params), np.full(k, "joint" in params)]
+    )
+    names = tuple(
+        [f"{t}.radius" for t in hand.tip_names]
+        + [f"{t}.offset.{c}" for t in hand.tip_names for c in "xyz"]
+        + list(names_j)
+    )
+    theta = np.zeros(K)
+    # the noise model at the logged angles (offsets of tenths of a degree change it little)
+    tc = jnp.stack([twist_covariance(hand, jnp.asarray(q, dt_), qvel_std) for q in Q])
+    u0 = curv0 = None
+    if init is not None:
+        u0 = np.stack(U)
+    res = None
+    for _ in range(int(passes)):
+        q_now = Q.copy()
+        q_now[..., adr] += theta[4 * n :]
+        kin = [hand.log_kinematics(jnp.asarray(q, dt_), jnp.asarray(v, dt_)) for q, v in zip(q_now, W)]
+        poses, twists = jnp.stack([p for p, _ in kin]), jnp.stack([t for _, t in kin])
+        if u0 is None:
+            # the nominal model's smoother (no guess) starts every piece
+            sm = jax.jit(jax.vmap(lambda P, V, t, c: smooth_traced(hand.surfaces, P, V, t, c, weights)))(
+                poses, twists, jnp.asarray(TT, dt_), tc
+            )
+            u0, curv0 = np.asarray(sm.u), np.asarray(sm.curvature)
+        jt = hand.joint_tangents(jnp.asarray(q_now, dt_), jnp.asarray(W, dt_)) if "joint" in params else None
+        res = calibrate(
+            hand.surfaces,
+            poses,
+            twists,
+            jnp.asarray(TT, dt_),
+            u0,
+            prior_std=prior if jt is not None else prior[: 4 * n],
+            free=free if jt is not None else free[: 4 * n],
+            curvature0=curv0,
+            weights=weights,
+            twist_cov=tc,
+            joint_tangents=jt,
+            theta0=theta if jt is not None else theta[: 4 * n],
+            max_iter=max_iter,
+        )
+        th = np.asarray(res.theta)
+        theta = th if jt is not None else np.concatenate([th, np.zeros(k)])
+        u0, curv0 = np.asarray(res.logs.u), np.asarray(res.logs.curvature)
+        if jt is None:
+            break  # no joint kinematics to relinearize
+    out = jax.tree_util.tree_map(np.asarray, res)
+    if "joint" not in params:  # report the joints as not estimated, at the prior
+        pad = lambda x, fill: np.concatenate([x, np.full(k, fill, x.dtype)])  # noqa: E731
+        cov = np.zeros((K, K))
+        cov[: 4 * n, : 4 * n] = out.cov
+        out = out._replace(
+            theta=pad(out.theta, 0.0),
+            std=pad(out.std, spec[2]),
+            prior_std=pad(out.prior_std, spec[2]),
+            estimated=pad(out.estimated, False),
+            unidentified=pad(out.unidentified, False),
+            cov=cov,
+        )
+    return LogCalibration(out, names, tuple(pieces), int(passes))

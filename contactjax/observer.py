@@ -65,6 +65,7 @@ __all__ = [
     "ObserverWeights",
     "ObserverState",
     "Estimate",
+    "model_sensitivity",
     "observer_init",
     "observer_step",
     "track",
@@ -479,3 +480,84 @@ def track(
     )[0]
     (_, _), ests = jax.lax.scan(body, (state, est0), (poses, twists, dts))
     return ests
+
+
+def model_sensitivity(
+    tips,
+    poses,
+    twists,
+    u0,
+    times=None,
+    *,
+    dt=0.025,
+    weights: ObserverWeights | None = None,
+    iterations: int = 1,
+    joint_tangents=None,
+    vectorize_tips: bool = True,
+):
+    """How a wrong hand model moves :func:`track`'s estimates: (T, n, 3, K) d(point)/d(theta), world.
+
+    theta as :func:`contactjax.smooth.model_sensitivity` (n tip sizes, 3n tip-centre offsets, then
+    the joints of ``joint_tangents``: (dposes (k, T, n, 4, 4), dtwists (k, T, n, 6))).  Forward-mode
+    derivatives through the observer itself, in K directions at once: causal like the observer
+    (sample t's column uses samples <= t only), so an online user has it at every sample.  The
+    start ``u0`` is held fixed (the observer forgets it; an identified start's own model error is
+    :func:`contactjax.model_sensitivity`'s).
+
+    Args:
+      tips, poses, twists, u0, times, dt, weights, iterations, vectorize_tips: as :func:`track`.
+    Returns:
+      (T, n, 3, K) array.
+    """
+    from .model_error import perturb_tip
+
+    _check_vectorize_tips(vectorize_tips)
+    tips = tuple(tips)
+    for t in tips:
+        perturb_tip(t)  # a ValueError for a tip without a size
+    poses = jnp.asarray(poses)
+    dtype = jnp.result_type(poses.dtype, float)
+    poses, twists = poses.astype(dtype), jnp.asarray(twists, dtype)
+    T, n = poses.shape[:2]
+    jt = None
+    if joint_tangents is not None:
+        dP, dV = (jnp.asarray(x, dtype) for x in joint_tangents)
+        if dP.ndim != 5 or dP.shape[1:] != (T, n, 4, 4) or dV.shape != (dP.shape[0], T, n, 6):
+            raise ValueError(
+                f"joint_tangents: expected (k, {T}, {n}, 4, 4) and (k, {T}, {n}, 6), got {dP.shape} and {dV.shape}"
+            )
+        jt = (dP, dV)
+    times = None if times is None else jnp.asarray(times, dtype)
+    weights = ObserverWeights() if weights is None else weights
+    return _track_sensitivity_jit(
+        cast_surfaces(tips, dtype),
+        poses,
+        twists,
+        jnp.asarray(u0, dtype),
+        times,
+        dt,
+        weights,
+        jt,
+        int(iterations),
+        bool(vectorize_tips),
+    )
+
+
+@functools.partial(jax.jit, static_argnums=(8, 9))
+def _track_sensitivity_jit(tips, poses, twists, u0, times, dt, weights, jt, iterations, vectorize_tips):
+    from .model_error import perturb_tips
+
+    n = len(tips)
+    K = 4 * n + (0 if jt is None else jt[0].shape[0])
+
+    def run(theta):
+        P, V = poses, twists
+        if jt is not None:
+            P = P + jnp.tensordot(theta[4 * n :], jt[0], 1)
+            V = V + jnp.tensordot(theta[4 * n :], jt[1], 1)
+        t = perturb_tips(tips, theta)
+        est = track(t, P, V, u0, times, dt=dt, weights=weights, iterations=iterations, vectorize_tips=vectorize_tips)
+        return est.point
+
+    th0 = jnp.zeros((K,), poses.dtype)
+    return jax.vmap(lambda e: jax.jvp(run, (th0,), (e,))[1], out_axes=-1)(jnp.eye(K, dtype=poses.dtype))

@@ -62,12 +62,14 @@ import numpy as np
 from . import lm
 from .geometry import cast_surfaces
 from .linalg import cholesky, forward_substitution, small_spd_inverse, spd_solve
+from .model_error import ModelUncertainty, perturb_tip, perturb_tips, variances
 from .observer import rolling_displacement
 from .residual import closed_residual
 from .solution import Status, local_covariances
 from .spatial import hat, matvec, shift_twist
 
 __all__ = [
+    "model_sensitivity",
     "scaled_to_the_fit",
     "SmootherWeights",
     "Smoothed",
@@ -118,6 +120,9 @@ class Smoothed(NamedTuple):
     objective, iterations (), status () a :class:`contactjax.Status` code for the whole log, dof ()
     the residual's degrees of freedom: where the noise model holds, cost is about dof (chi-square,
     std sqrt(2 dof)); a cost far above it means a wrong minimum or a wrong noise model.
+    point_cov_model (T, n, 3, 3): the hand model's part of ``point_cov`` alone (J_theta
+    Sigma_theta J_theta^T, :func:`model_sensitivity`), zeros where no ``model_std`` was given
+    (``None`` only in a Smoothed built by hand).
     """
 
     u: jax.Array
@@ -131,6 +136,7 @@ class Smoothed(NamedTuple):
     iterations: jax.Array
     status: jax.Array
     dof: jax.Array
+    point_cov_model: jax.Array | None = None
 
 
 class _Data(NamedTuple):
@@ -604,6 +610,8 @@ def smooth(
     kappa0=None,
     max_iter: int = 60,
     candidates: int = 3,
+    model_std: ModelUncertainty | None = None,
+    joint_tangents=None,
 ) -> Smoothed:
     """The MAP contact trajectory of a whole log (module docstring).
 
@@ -620,9 +628,49 @@ def smooth(
         each smoothed (one after another) and the lowest MAP cost kept: under noise the objective has
         local minima, and the best observer start is not always in the best basin
         (docs/smoother.md, DEVELOPMENT.md hazards).
+      model_std: optional :class:`contactjax.ModelUncertainty`: the hand model's error enters
+        ``point_cov`` (+ J_theta Sigma_theta J_theta^T, :func:`model_sensitivity`) and
+        ``point_cov_model``.  joint_tangents: (dposes (k, T, n, 4, 4), dtwists (k, T, n, 6)) per
+        joint zero (:meth:`contactjax.hands.Hand.joint_tangents`), needed for a joint std.
     Returns:
       :class:`Smoothed`.  Non-finite samples are not supported yet (ValueError).
     """
+    spec = _model_spec(model_std, joint_tangents, tips)
+    est = _smooth(tips, poses, twists, times, u0, dt, weights, twist_cov, kappa0, max_iter, candidates)
+    return _with_model(est, spec, tips, poses, twists, times, dt, weights, twist_cov, joint_tangents)
+
+
+def _model_spec(model_std, joint_tangents, tips):
+    """The checked :class:`ModelUncertainty` (or None); ValueErrors name the argument."""
+    if model_std is None:
+        return None
+    if not isinstance(model_std, ModelUncertainty):
+        raise ValueError(f"model_std: expected a contactjax.ModelUncertainty, got {type(model_std).__name__}")
+    spec = model_std.checked()
+    if spec.joint_offset_std > 0 and joint_tangents is None:
+        raise ValueError(
+            "joint_tangents: a joint_offset_std needs the joints' tangents (Hand.joint_tangents(qpos, qvel))"
+        )
+    for t in tips:
+        perturb_tip(t)  # a ValueError for a tip without a size
+    return spec
+
+
+def _with_model(est, spec, tips, poses, twists, times, dt, weights, twist_cov, joint_tangents):
+    """``est`` with ``point_cov_model`` (zeros without a spec) and the model part in ``point_cov``."""
+    if spec is None or not spec.any:
+        return est._replace(point_cov_model=jnp.zeros_like(est.point_cov))
+    jt = joint_tangents if spec.joint_offset_std > 0 else None
+    S = model_sensitivity(
+        tips, poses, twists, est, times, dt=dt, weights=weights, twist_cov=twist_cov, joint_tangents=jt
+    )
+    n = S.shape[1]
+    var = variances(spec, n, S.shape[-1] - 4 * n, S.dtype)
+    C = jnp.einsum("tnak,k,tnbk->tnab", S, var, S)
+    return est._replace(point_cov=est.point_cov + C, point_cov_model=C)
+
+
+def _smooth(tips, poses, twists, times, u0, dt, weights, twist_cov, kappa0, max_iter, candidates):
     weights = _check_weights(SmootherWeights() if weights is None else weights)
     poses = jnp.asarray(poses)
     dtype = jnp.result_type(poses.dtype, float)
@@ -841,7 +889,9 @@ def fixed_lag(
     tips = cast_surfaces(tips, dtype)
     wt = _traced_weights(weights, dtype)
     tc = None if twist_cov is None else jnp.asarray(twist_cov, dtype)
-    return _fixed_lag_jit(tips, poses, twists, times, wt, tc, first, int(lag), M, int(max_iter))
+    first = first._replace(point_cov_model=None)
+    out = _fixed_lag_jit(tips, poses, twists, times, wt, tc, first, int(lag), M, int(max_iter))
+    return out._replace(point_cov_model=jnp.zeros_like(out.point_cov))
 
 
 @partial(jax.jit, static_argnums=(7, 8, 9))
@@ -888,6 +938,98 @@ def _fixed_lag_jit(tips, poses, twists, times, wt, tc, first: Smoothed, lag, M, 
 
 
 _PER_SAMPLE = ("u", "point_local", "normal_local", "point", "normal", "curvature", "point_cov")
+
+
+def model_sensitivity(
+    tips, poses, twists, est: Smoothed, times=None, *, dt=0.025, weights=None, twist_cov=None, joint_tangents=None
+):
+    """How a wrong hand model moves every smoothed contact: (T, n, 3, K) d(point)/d(theta), world.
+
+    theta (K = 4n + k, the order of :data:`contactjax.model_error.KINDS`): the n tip sizes, the 3n
+    tip-centre offsets (tip frames), then the k joint zeros of ``joint_tangents``.  The implicit
+    function theorem on the smoother's stationarity, g(x, theta) = J^T r = 0 at the estimate ``est``:
+    dx/dtheta = -H^-1 dg/dtheta, H the Gauss-Newton matrix of :func:`smooth` (block tridiagonal,
+    solved for all K right-hand sides in one O(T) elimination), dg/dtheta by forward-mode autodiff
+    of the linearization in the K directions; then the contacts' own dependence on theta (a tip
+    that grows moves its surface, a joint moves the tip) is added.  A model error is one constant
+    for the whole log, so these columns are correlated across samples: the marginal covariance
+    J Sigma J^T of each sample is what ``point_cov`` takes, not an error that averages out.
+
+    Args:
+      tips, poses, twists, times, dt, weights, twist_cov: as given to :func:`smooth`.
+      est: its :class:`Smoothed`.
+      joint_tangents: optional (dposes (k, T, n, 4, 4), dtwists (k, T, n, 6)).
+    Returns:
+      (T, n, 3, K) array.
+    """
+    weights = _check_weights(SmootherWeights() if weights is None else weights)
+    poses = jnp.asarray(poses)
+    dtype = jnp.result_type(poses.dtype, float)
+    poses, twists = poses.astype(dtype), jnp.asarray(twists, dtype)
+    tips, T, n = _validate(tips, poses, twists, times, est.u)
+    for t in tips:
+        perturb_tip(t)
+    times = jnp.arange(T, dtype=dtype) * dt if times is None else jnp.asarray(times, dtype)
+    jt = None
+    if joint_tangents is not None:
+        dP, dV = (jnp.asarray(x, dtype) for x in joint_tangents)
+        if dP.ndim != 5 or dP.shape[1:] != (T, n, 4, 4) or dV.shape != (dP.shape[0], T, n, 6):
+            raise ValueError(
+                f"joint_tangents: expected (k, {T}, {n}, 4, 4) and (k, {T}, {n}, 6), got {dP.shape} and {dV.shape}"
+            )
+        jt = (dP, dV)
+    tc = None if twist_cov is None else jnp.asarray(twist_cov, dtype)
+    return _model_sensitivity_jit(
+        cast_surfaces(tips, dtype),
+        poses,
+        twists,
+        times,
+        jnp.asarray(est.u, dtype),
+        jnp.asarray(est.curvature, dtype),
+        _traced_weights(weights, dtype),
+        tc,
+        jt,
+    )
+
+
+@jax.jit
+def _model_sensitivity_jit(tips, poses, twists, times, u, curvature, wt, tc, jt):
+    T, n = poses.shape[:2]
+    N = 3 * n
+    dtype = poses.dtype
+    K = 4 * n + (0 if jt is None else jt[0].shape[0])
+    nd = jax.lax.stop_gradient(tips)
+    anchors = tuple(jax.vmap(t.anchor_from_u)(u[:, i]) for i, t in enumerate(nd))
+    size = jnp.stack([t.size() for t in nd]).astype(dtype)
+    st = _State(anchors, curvature * size)
+    z2 = jnp.zeros((T, n, 2), dtype)
+
+    def model(theta):
+        t = perturb_tips(tips, theta)
+        P, V = poses, twists
+        if jt is not None:
+            P = P + jnp.tensordot(theta[4 * n :], jt[0], 1)
+            V = V + jnp.tensordot(theta[4 * n :], jt[1], 1)
+        return t, P, V
+
+    def grad(theta):
+        t, P, V = model(theta)
+        data = _prepare(t, P, V, times, tc, wt, _points(t, anchors, z2))
+        return _linearize(t, data, wt)(st)
+
+    th0 = jnp.zeros((K,), dtype)
+    D, C = grad(th0).A
+    E = jnp.eye(K, dtype=dtype)
+    G = jax.vmap(lambda e: jax.jvp(lambda th: grad(th).g, (th0,), (e,))[1], out_axes=-1)(E)  # (T N, K)
+    dx, _ = _block_solve(D, C, -G.reshape(T, N, K))  # (T, N, K)
+    ddelta = dx[:, : 2 * n].reshape(T, n, 2, K)
+
+    def point(dl, theta):
+        t, P, _ = model(theta)
+        return matvec(P[..., :3, :3], _points(t, anchors, dl)) + P[..., :3, 3]
+
+    cols = jax.vmap(lambda d, e: jax.jvp(point, (z2, th0), (d, e))[1], in_axes=(-1, 0), out_axes=-1)(ddelta, E)
+    return cols  # (T, n, 3, K)
 
 
 def bound(

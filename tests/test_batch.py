@@ -241,17 +241,19 @@ def test_batch_kernel_is_differentiable_like_the_per_grasp_path():
 def test_compaction_gives_every_grasp_the_same_steps():
     """A block's slow grasps compacted into smaller blocks (batch.minimize(compact=True)) take the
     same LM steps as in the whole block: states equal per grasp.  The batch has a tail: 36 exact
-    grasps started 0.1 rad off (a few iterations) and 12 noisy ones started 0.8 rad off (many), so
+    grasps started 0.1 rad off (a few iterations) and 16 noisy ones started 0.8 rad off (many), so
     more grasps are unfinished after COMPACT_AFTER steps than one compacted round holds
-    (48 / COMPACT_DIV = 3 columns): several rounds run, and some grasps end at the limit."""
+    (52 / COMPACT_DIV = 6 columns): several rounds run, and some grasps end at the limit (8
+    iterations; the noisy grasps need 7-15: with 12 of them and a limit of 10 a fresh draw once
+    finished every grasp, so the path that ends unfinished grasps went untested)."""
     from contactjax.solve import _floor
 
     tips = [cj.Sphere.create(0.012) for _ in range(3)]
     seed = int(np.random.default_rng().integers(1 << 30))
-    ex, no = _grasps(tips, 36, seed), _grasps(tips, 12, seed + 1, twist_noise=0.05)
+    ex, no = _grasps(tips, 36, seed), _grasps(tips, 16, seed + 1, twist_noise=0.05)
     g = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a, b]), ex, no)
-    u0 = g.true_u + jnp.concatenate([jnp.full((36, 3, 2), 0.1), jnp.full((12, 3, 2), 0.8)])
-    cfg = cj.lm.LMConfig(max_iter=10)  # below the slow grasps' needs (7-15 iterations seen): some end at the limit
+    u0 = g.true_u + jnp.concatenate([jnp.full((36, 3, 2), 0.1), jnp.full((16, 3, 2), 0.8)])
+    cfg = cj.lm.LMConfig(max_iter=8)  # below the slow grasps' needs (7-15 iterations seen): some end at the limit
 
     @jax.jit
     def both(poses, twists, u0):
@@ -262,7 +264,7 @@ def test_compaction_gives_every_grasp_the_same_steps():
 
     whole, compacted = both(g.poses, g.twists, u0)
     it = np.asarray(whole.iters)
-    assert (it > B.COMPACT_AFTER).sum() > 48 // B.COMPACT_DIV, it  # several compacted rounds
+    assert (it > B.COMPACT_AFTER).sum() > 52 // B.COMPACT_DIV, it  # several compacted rounds
     assert (~np.asarray(whole.done)).any(), it  # and the rounds end for grasps that never finish
     done = np.asarray(whole.done)
     np.testing.assert_array_equal(np.asarray(compacted.iters), it)

@@ -449,6 +449,9 @@ def test_design_cli_bad_arguments(tmp_path, capsys, extra, needle):
         (["--qpos-std", "-1"], "--qpos-std"),
         (["--rate", "40"], "--rate: "),
         (["--diff-window", "3"], "--diff-window must be an integer >= 4"),
+        (["--model-std", "radius=0.5"], "--model-std"),
+        (["--model-std", "radius=0.5mm", "--lag", "4"], "--model-std: the fixed-lag"),
+        (["--calibration", "/nonexistent/cal.json"], "--calibration: no such file"),
     ],
 )
 def test_smooth_cli_bad_arguments(good_log, tmp_path, capsys, extra, needle):
@@ -509,3 +512,31 @@ def test_each_process_of_a_study_pins_its_own_core():
         assert p.returncode == 0, p.stderr[-2000:]
         index, pinned, allowed = map(int, p.stdout.split())
         assert pinned == 1 and index == k % allowed
+
+
+def test_calibration_file_errors_are_one_line(good_log, tmp_path, capsys):
+    """A calibration file for another hand (a tip it does not have, a tip missing, a joint it does
+    not have), a NaN value, another schema or not JSON: one line naming the problem, exit 2,
+    nothing written."""
+    import json
+
+    ok_tips = {t: {"radius_scale": 1.0, "offset": [0.0, 0.0, 0.0]} for t in DLR_TIPS.split(",")}
+    cases = [
+        ({"schema": 1, "tips": {**ok_tips, "thumb_tip": {}}, "joints": {}}, "another hand: tips ['thumb_tip']"),
+        ({"schema": 1, "tips": dict(list(ok_tips.items())[:2]), "joints": {}}, "missing from the file"),
+        ({"schema": 1, "tips": ok_tips, "joints": {"elbow": {"offset": 0.1}}}, "joints ['elbow']"),
+        ({"schema": 2, "tips": ok_tips, "joints": {}}, "not a contactjax calibration file"),
+        ("not json", "not a readable JSON"),
+    ]
+    nan_tips = json.loads(json.dumps(ok_tips))
+    nan_tips["f1_tip"]["offset"][1] = "NaN"
+    cases.append((json.dumps({"schema": 1, "tips": nan_tips, "joints": {}}).replace('"NaN"', "NaN"), "finite number"))
+    out = tmp_path / "s.npz"
+    for content, needle in cases:
+        f = tmp_path / "cal.json"
+        f.write_text(content if isinstance(content, str) else json.dumps(content))
+        argv = ["smooth", DLR, str(good_log), "--tips", DLR_TIPS, "--out", str(out), "--calibration", str(f)]
+        assert main(argv) == 2, needle
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and "--calibration" in err and needle in err, err
+        assert not out.exists()

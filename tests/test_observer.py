@@ -143,3 +143,47 @@ def test_vectorize_tips_must_be_a_bool(bad):
         track(tips, P, jnp.zeros((2, 3, 6)), jnp.zeros((3, 2)), vectorize_tips=bad)
     with pytest.raises(ValueError, match="vectorize_tips"):
         observer_step(tips, None, P[0], jnp.zeros((3, 6)), 0.0, vectorize_tips=bad)
+
+
+def test_model_sensitivity_against_re_tracking_with_a_wrong_model(demo):
+    """track's model sensitivity (forward mode through the observer) against the observer re-run
+    on a perturbed model, as a central difference: every tip grown and moved by fresh random
+    amounts of ~10 um, two joints' zeros moved by ~0.1 mrad (poses from MuJoCo's kinematics at
+    the offset angles); prediction and difference agree to 2 % of the largest shift.  The column
+    of sample t uses samples <= t only (causal): other data after sample 20 leave the columns up
+    to it as they are (the same compiled program)."""
+    from contactjax.hands import Hand
+    from contactjax.model_error import perturb_tips
+    from contactjax.observer import model_sensitivity, track
+
+    hand = Hand.from_mjcf(DLR, TIPS)
+    sl = slice(400, 440)
+    qpos, qvel = (np.asarray(demo["paper"]["sim"][k])[sl] for k in ("qpos", "qvel"))
+    P, V = (jnp.asarray(x[sl]) for x in (demo["poses"], demo["twists"]))
+    u0 = jnp.asarray(demo["paper"]["sim"]["true_u"][400])
+    names, adr = hand.offset_joints
+    jt = hand.joint_tangents(qpos, qvel)
+    S = np.asarray(model_sensitivity(hand.surfaces, P, V, u0, joint_tangents=jt))
+    n = 3
+    assert S.shape == (40, n, 3, 4 * n + len(adr)) and np.all(np.isfinite(S))
+    rng = np.random.default_rng()
+    theta = np.zeros(S.shape[-1])
+    theta[: 4 * n] = rng.uniform(-1e-5, 1e-5, size=4 * n)
+    q_off = np.zeros(hand.nq)
+    for j in rng.choice(len(adr), 2, replace=False):
+        theta[4 * n + j] = rng.choice([-1, 1]) * rng.uniform(5e-5, 1e-4)
+        q_off[adr[j]] = theta[4 * n + j]
+    run = jax.jit(lambda tips, p, v: track(tips, p, v, u0).point)
+
+    def shifted(sign):
+        P2, V2 = hand.log_kinematics(jnp.asarray(qpos + sign * q_off), jnp.asarray(qvel))
+        return np.asarray(run(perturb_tips(hand.surfaces, jnp.asarray(sign * theta)), P2, V2))
+
+    moved = (shifted(1) - shifted(-1)) / 2
+    pred = np.einsum("tnak,k->tna", S, theta)
+    scale = np.abs(moved).max()
+    assert scale > 1e-6, scale
+    np.testing.assert_allclose(pred, moved, atol=0.02 * scale)
+    later = np.asarray(model_sensitivity(hand.surfaces, P, V.at[21:].multiply(1.5), u0, joint_tangents=jt))
+    np.testing.assert_array_equal(later[:21], S[:21])
+    assert not np.allclose(later[21:], S[21:])

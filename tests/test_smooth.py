@@ -321,3 +321,57 @@ def test_unknown_noise_scales_the_error_bars_to_what_the_data_show(rich_log):
     fitted = ratio(fit.smoothed)
     np.testing.assert_allclose(ratio(smooth_log(*data, qvel_std=None)), fitted, rtol=1e-12)
     assert wrong > 2.5 * right and abs(fitted / right - 1) < 0.25, (wrong, fitted, right)
+
+
+@full_tier(
+    "the smoother's IFT through the block-tridiagonal system and two re-smoothings (~150 s); CI keeps "
+    "test_observer's model sensitivity and test_calibrate (the same block elimination with K right-hand sides)"
+)
+@pytest.mark.timeout(900)
+def test_model_sensitivity_against_re_smoothing_with_a_wrong_model(rolling, demo):
+    """The smoother's model sensitivity (IFT through the block-tridiagonal system) against the
+    smoother re-run with the model perturbed: every tip grown and moved by fresh random amounts
+    of ~0.05 mm, and two joints' zeros moved by ~0.5 mrad (poses from MuJoCo's kinematics at the
+    offset angles, not the tangents); predicted and re-smoothed contact shifts agree to 5 % of
+    their size.  smooth(model_std=...) then adds J Sigma J^T to point_cov and writes it alone as
+    point_cov_model.  The paper slice and weights of test_noise_model_and_bound_are_consistent
+    (the same compiled smoother)."""
+    from contactjax import ModelUncertainty
+    from contactjax.model_error import perturb_tips
+
+    hand, P, V, times, truth, true_u = rolling
+    sl = slice(280, 340)
+    P, V, times, true_u = P[sl], V[sl], times[sl], jnp.asarray(true_u[sl])
+    w = SM.SmootherWeights(twist_std=2e-4, object_curvature=1 / 0.03, curvature_std=20.0)
+    est = SM.smooth(hand.surfaces, P, V, times, true_u, weights=w, kappa0=1 / 0.03)
+    names, adr = hand.offset_joints
+    pick = np.array([1, 4])
+    qpos, qvel = (np.asarray(demo["paper"]["sim"][k])[sl] for k in ("qpos", "qvel"))
+    dP, dV = hand.joint_tangents(qpos, qvel)
+    S = np.asarray(SM.model_sensitivity(hand.surfaces, P, V, est, times, weights=w, joint_tangents=(dP, dV)))
+    n = 3
+    assert S.shape == (60, n, 3, 4 * n + len(adr)) and np.all(np.isfinite(S))
+    rng = np.random.default_rng()
+    theta = np.zeros(S.shape[-1])
+    theta[: 4 * n] = rng.uniform(-5e-5, 5e-5, size=4 * n)
+    q_off = np.zeros(hand.nq)
+    for j in pick:
+        theta[4 * n + j] = rng.choice([-1, 1]) * rng.uniform(3e-4, 5e-4)
+        q_off[adr[j]] = theta[4 * n + j]
+    P2, V2 = hand.log_kinematics(jnp.asarray(qpos + q_off), jnp.asarray(qvel))
+    tips2 = perturb_tips(hand.surfaces, jnp.asarray(theta))
+    est2 = SM.smooth(tips2, P2, V2, times, jnp.asarray(est.u), weights=w, kappa0=jnp.asarray(est.curvature))
+    moved = np.asarray(est2.point) - np.asarray(est.point)
+    pred = np.einsum("tnak,k->tna", S, theta)
+    scale = np.abs(moved).max()
+    assert scale > 1e-5, scale  # the perturbation moves the contacts measurably
+    np.testing.assert_allclose(pred, moved, atol=0.05 * scale)
+    spec = ModelUncertainty(tip_radius_std=1e-4, tip_offset_std=1e-4)
+    with_model = SM.smooth(hand.surfaces, P, V, times, true_u, weights=w, kappa0=1 / 0.03, model_std=spec)
+    Sm = S[..., : 4 * n]
+    C = np.einsum("tnak,tnbk->tnab", Sm, Sm) * 1e-8
+    np.testing.assert_allclose(np.asarray(with_model.point_cov_model), C, rtol=1e-6, atol=1e-18)
+    np.testing.assert_allclose(np.asarray(with_model.point_cov), np.asarray(est.point_cov) + C, rtol=1e-6, atol=1e-18)
+    assert np.all(np.asarray(est.point_cov_model) == 0)
+    with pytest.raises(ValueError, match="joint_tangents"):
+        SM.smooth(hand.surfaces, P, V, times, true_u, weights=w, model_std=ModelUncertainty(joint_offset_std=1e-3))

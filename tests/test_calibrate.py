@@ -1,0 +1,167 @@
+"""Self-calibration (contactjax.calibrate, logs.calibrate_logs): planted tip sizes, tip centres and
+joint zeros recovered from exact rolling logs made with the true hand, the estimator given the
+nominal one; the unidentified list; bad input."""
+
+import dataclasses
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import full_tier
+
+from contactjax import ModelUncertainty
+from contactjax.hands import Hand
+from contactjax.model_error import perturb_tips
+
+DLR = os.path.join(os.path.dirname(__file__), "..", "assets", "scenes", "dlr3_sphere.xml")
+TIPS = "f1_tip,f2_tip,f3_tip"
+pytestmark = pytest.mark.xdist_group("calibrate")
+
+
+def _true_logs(hand, theta, seconds, seeds, joint_offsets=None):
+    """Exact rolling logs of the hand with its tips perturbed by theta (tips part) and, with
+    ``joint_offsets`` (nq,), logged angles = true angles - offsets.  The first 4 samples are
+    dropped (the keyframe touches the nominal tips; the simulator's stabilization closes the
+    gap within an interval)."""
+    from contactjax.sim.kinematic import RollingScene, rich_motion, simulate
+
+    true = dataclasses.replace(hand, surfaces=perturb_tips(hand.surfaces, jnp.asarray(theta)), _mjx={})
+    scene = RollingScene.from_hand(true)
+    run = jax.jit(lambda q, mo: simulate(scene, q, mo, seconds))
+    out = []
+    for s in seeds:
+        sim = jax.tree_util.tree_map(np.asarray, run(jnp.asarray(hand.model.key_qpos[0]), rich_motion(seconds, seed=s)))
+        assert np.abs(sim["gap"][4:]).max() < 1e-7, np.abs(sim["gap"][4:]).max()
+        q = sim["qpos"][4:] - (0.0 if joint_offsets is None else joint_offsets)
+        out.append((q, sim["qvel"][4:], sim["time"][4:], sim["true_u"][4:], sim["true_point_local"][4:]))
+    return out
+
+
+@full_tier("the calibration program compiles for about 2 min; CI keeps the file round trip and bad input")
+@pytest.mark.timeout(900)
+def test_planted_tip_sizes_are_recovered():
+    """Two exact 2 s rich logs of a hand whose tips are 0.3 mm larger (exact data: the noise model
+    at a floor of 1e-5 rad/s): calibrate_logs (started from the true trajectories: the smoother's
+    own start has its tests) recovers each size to 0.02 mm, with a posterior std below half its
+    prior and the truth within 3 of it, and the contacts under the calibrated model lie closer to
+    the truth than the nominal model's smoother puts them."""
+    from contactjax import smooth as SM
+    from contactjax.logs import calibrate_logs
+
+    hand = Hand.from_mjcf(DLR, TIPS)
+    n = hand.n
+    theta = np.zeros(4 * n)
+    theta[:n] = np.random.default_rng().uniform(0.2e-3, 0.4e-3, size=n)
+    logs = _true_logs(hand, theta, 2.0, seeds=(31, 32))
+    cal = calibrate_logs(
+        hand,
+        [(q, v, t) for q, v, t, _, _ in logs],
+        params=("radius",),
+        model_std=ModelUncertainty(1e-3, 1e-3, 0.0),
+        qvel_std=1e-5,
+        init=[u for *_, u, _ in logs],
+    )
+    r = cal.result
+    got, sd = np.asarray(r.theta), np.asarray(r.std)
+    assert np.asarray(r.estimated)[:n].all() and cal.unidentified() == [], cal.unidentified()
+    assert np.abs(got[:n] - theta[:n]).max() < 2e-5, (got[:n], theta[:n])
+    assert np.all(sd[:n] < 0.5e-3) and np.all(np.abs(got[:n] - theta[:n]) < 3 * sd[:n]), sd[:n]
+    assert np.all(got[n:] == 0)  # not asked for: the model's value
+    assert cal.names[0] == "f1_tip.radius" and cal.names[n] == "f1_tip.offset.x"
+    assert int(r.status) == 0
+    q, v, t, u, truth = logs[0]
+    P, V = hand.log_kinematics(jnp.asarray(q), jnp.asarray(v))
+    cov = SM.twist_covariance(hand, jnp.asarray(q), 1e-5)
+    nominal = SM.smooth(hand.surfaces, P, V, jnp.asarray(t), jnp.asarray(u), twist_cov=cov)
+    e_nom = np.median(np.linalg.norm(np.asarray(nominal.point_local) - truth, axis=-1))
+    e_cal = np.median(np.linalg.norm(np.asarray(r.logs.point_local[0]) - truth, axis=-1))
+    assert e_cal < 0.25 * e_nom, (e_cal, e_nom)
+
+
+def test_bad_calibration_input_names_the_argument():
+    from contactjax.logs import calibrate_logs
+
+    hand = Hand.from_mjcf(DLR, TIPS)
+    q = np.tile(hand.model.key_qpos[0], (10, 1))
+    v = np.zeros((10, hand.nv))
+    with pytest.raises(ValueError, match="params"):
+        calibrate_logs(hand, [(q, v, None)], params=("radius", "links"))
+    with pytest.raises(ValueError, match="model_std"):
+        calibrate_logs(hand, [(q, v, None)], model_std=ModelUncertainty(0.0, 1e-3, 1e-2))
+    with pytest.raises(ValueError, match=r"logs\[0\]"):
+        calibrate_logs(hand, [(q[:, :3], v, None)])
+    bad = q.copy()
+    bad[3, 0] = np.nan
+    with pytest.raises(ValueError, match=r"logs\[0\].*finite"):
+        calibrate_logs(hand, [(bad, v, None)])
+    with pytest.raises(ValueError, match="segment"):
+        calibrate_logs(hand, [(q, v, None)], segment=20)
+
+
+@full_tier("planted joint zeros with tips, 4 logs; CI keeps the tip-size recovery")
+@pytest.mark.timeout(1800)
+def test_planted_joint_zeros_and_tips_are_recovered():
+    """Four exact 3 s rich logs, tips off by 0.3 mm and every joint's zero off by N(0, 0.3 deg):
+    every parameter reported as estimated lies within 3 of its std of the truth, and every one
+    listed as unidentified reports its prior std."""
+    from contactjax.logs import calibrate_logs
+
+    hand = Hand.from_mjcf(DLR, TIPS)
+    n = hand.n
+    names, adr = hand.offset_joints
+    rng = np.random.default_rng()
+    theta = np.zeros(4 * n + len(adr))
+    theta[:n] = 3e-4
+    d = rng.normal(size=(n, 3))
+    theta[n : 4 * n] = (3e-4 * d / np.linalg.norm(d, axis=1, keepdims=True)).ravel()
+    theta[4 * n :] = np.radians(0.3) * rng.normal(size=len(adr))
+    q_off = np.zeros(hand.nq)
+    q_off[adr] = theta[4 * n :]
+    logs = _true_logs(hand, theta[: 4 * n], 3.0, seeds=(41, 42, 43, 44), joint_offsets=q_off)
+    cal = calibrate_logs(
+        hand,
+        [(q, v, t) for q, v, t, _, _ in logs],
+        model_std=ModelUncertainty(1e-3, 1e-3, np.radians(1.0)),
+        qvel_std=1e-5,
+        init=[u for *_, u, _ in logs],
+    )
+    r = cal.result
+    est, lost = np.asarray(r.estimated), np.asarray(r.unidentified)
+    got, sd, prior = np.asarray(r.theta), np.asarray(r.std), np.asarray(r.prior_std)
+    bad = est & (np.abs(got - theta) > 3 * sd)
+    assert not bad.any(), [(cal.names[i], got[i], theta[i], sd[i]) for i in np.flatnonzero(bad)]
+    np.testing.assert_array_equal(sd[lost], prior[lost])
+    assert est.sum() >= n, cal.unidentified()
+
+
+def test_calibration_file_round_trip(tmp_path):
+    """calibration_dict -> save_calibration -> load_calibration gives back every parameter (tip
+    sizes through radius_scale), and the schema's keys are there."""
+    import json
+
+    from contactjax.calibrate import Calibrated
+    from contactjax.io import calibration_dict, load_calibration, save_calibration
+    from contactjax.logs import LogCalibration
+
+    hand = Hand.from_mjcf(DLR, TIPS)
+    names_j, _ = hand.offset_joints
+    K = 4 * hand.n + len(names_j)
+    rng = np.random.default_rng()
+    theta = rng.normal(size=K) * 1e-4
+    est = np.ones(K, bool)
+    lost = np.zeros(K, bool)
+    lost[hand.n + 3 : hand.n + 6] = True  # f2_tip's offset
+    r = Calibrated(theta, np.full(K, 1e-5), np.full(K, 1e-3), est & ~lost, lost, np.eye(K), None, 1.0, 10.0, 5, 0)
+    names = tuple(
+        [f"{t}.radius" for t in hand.tip_names] + [f"{t}.offset.{c}" for t in hand.tip_names for c in "xyz"]
+    ) + tuple(names_j)
+    cal = LogCalibration(r, names, ((0, 0, 10),), 2)
+    d = calibration_dict(cal, hand, ["a.npz"], DLR)
+    assert d["unidentified"] == ["f2_tip.offset"] and d["schema"] == 1 and set(d["tips"]) == set(hand.tip_names)
+    assert set(d["joints"]) == set(names_j) and d["status"] == "converged"
+    f = tmp_path / "cal.json"
+    save_calibration(f, d)
+    json.loads(f.read_text())
+    np.testing.assert_allclose(load_calibration(str(f), hand), theta, rtol=1e-12, atol=1e-18)
