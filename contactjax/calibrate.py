@@ -273,14 +273,18 @@ def _calibrate_jit(tips, poses, twists, times, u0, k0, wt, tc, jt, th0, th_lin, 
     tc_ = tc if tc is not None else jnp.zeros((L,), dtype)  # a placeholder to vmap over
     jt_ = jt if jt is not None else (jnp.zeros((L,), dtype), jnp.zeros((L,), dtype))
 
-    def one_log(st, P, V, t_, c_, dP, dV, theta):
+    # the rolling model's angular-velocity weights are held at the run's start, as in the smoother
+    # (re-evaluated at every linearization, the objective moved under the LM and it stalled)
+    t_start = perturb_tips(nd, th0)
+    pts0 = jax.vmap(lambda *a: _points(t_start, a, z2))(*anchors)  # (L, T, n, 3)
+
+    def one_log(st, P, V, t_, c_, dP, dV, p0, theta):
         c = c_ if tc is not None else None
         dP, dV = (dP, dV) if jt is not None else (None, None)
 
         def data_at(th):
             tt, PP, VV = _model(tips, P, V, dP, dV, th, th_lin, n)
-            pts0 = jax.lax.stop_gradient(_points(tt, st.anchors, z2))
-            return tt, PP, _prepare(tt, PP, VV, t_, c, wt, pts0)
+            return tt, PP, _prepare(tt, PP, VV, t_, c, wt, p0)
 
         tt, _, data = data_at(theta)
         lin = _linearize(tt, data, wt)(st)
@@ -297,8 +301,8 @@ def _calibrate_jit(tips, poses, twists, times, u0, k0, wt, tc, jt, th0, th_lin, 
         return lin, B, Jt.T @ Jt, Jt.T @ r0
 
     def linearize(x: _CalState):
-        lin, B, Ht, gt = jax.vmap(one_log, in_axes=(0, 0, 0, 0, 0, 0, 0, None))(
-            x.logs, poses, twists, times, tc_, *jt_, x.theta
+        lin, B, Ht, gt = jax.vmap(one_log, in_axes=(0, 0, 0, 0, 0, 0, 0, 0, None))(
+            x.logs, poses, twists, times, tc_, *jt_, pts0, x.theta
         )
         D, C = lin.A
         pr = fmask / prior**2
