@@ -475,6 +475,18 @@ def cmd_smooth(args):
     return 0
 
 
+def _model_std_argument(p, prior=False, note=""):
+    """--model-std SPEC: the hand model's error (the error bars' model part, or calibrate's prior)."""
+    what = (
+        "the prior: radius=1mm,offset=1mm,joint=1deg (the default"
+        if prior
+        else ("the hand model's error, in the error bars: radius=0.5mm,offset=0.5mm,joint=0.5deg (each key optional")
+    )
+    p.add_argument(
+        "--model-std", default=None, metavar="SPEC", help=f"{what}; units required: m/mm/um, rad/mrad/deg{note})"
+    )
+
+
 def _model_std(args):
     """``--model-std`` as a ModelUncertainty (None when absent); a CLIError naming it otherwise."""
     if getattr(args, "model_std", None) is None:
@@ -1051,13 +1063,7 @@ def build_parser():
     tr.add_argument(
         "--grasp", type=int, default=None, help="grasp index of a batched log (from contactjax simulate --grasps)"
     )
-    tr.add_argument(
-        "--model-std",
-        default=None,
-        metavar="SPEC",
-        help="the hand model's error, in the error bars: radius=0.5mm,offset=0.5mm,joint=0.5deg "
-        "(each key optional, units required: m/mm/um, rad/mrad/deg)",
-    )
+    _model_std_argument(tr)
     _log_arguments(tr)
     tr.set_defaults(func=cmd_track)
 
@@ -1104,13 +1110,7 @@ def build_parser():
     )
     so.add_argument("--dtype", default="float64")
     so.add_argument("--grasp", type=int, default=None, help="grasp index of a batched log")
-    so.add_argument(
-        "--model-std",
-        default=None,
-        metavar="SPEC",
-        help="the hand model's error, in the error bars: radius=0.5mm,offset=0.5mm,joint=0.5deg "
-        "(each key optional, units required: m/mm/um, rad/mrad/deg; not with --lag)",
-    )
+    _model_std_argument(so, note="; not with --lag")
     _log_arguments(so)
     so.set_defaults(func=cmd_smooth)
 
@@ -1122,12 +1122,7 @@ def build_parser():
     ca.add_argument("--tips", required=True, help="comma-separated fingertips: geom names, body names or #K")
     ca.add_argument("--out", required=True, metavar="calibration.json")
     ca.add_argument("--params", default="radius,offset,joint", help="what to estimate (default radius,offset,joint)")
-    ca.add_argument(
-        "--model-std",
-        default=None,
-        metavar="SPEC",
-        help="the prior: radius=1mm,offset=1mm,joint=1deg (the default; units required)",
-    )
+    _model_std_argument(ca, prior=True)
     ca.add_argument("--qvel-std", type=float, default=2e-3, help="joint-velocity noise (rad/s; default 2e-3)")
     ca.add_argument(
         "--segment", type=int, default=None, metavar="K", help="samples per piece (default: the shortest log)"
@@ -1160,13 +1155,7 @@ def build_parser():
         metavar="K",
         help="for a log of several grasps (qpos (N, T, nq)): the grasp to use",
     )
-    i.add_argument(
-        "--model-std",
-        default=None,
-        metavar="SPEC",
-        help="the hand model's error, in the error bars: radius=0.5mm,offset=0.5mm,joint=0.5deg "
-        "(each key optional, units required: m/mm/um, rad/mrad/deg)",
-    )
+    _model_std_argument(i)
     _log_arguments(i)
     i.set_defaults(func=cmd_identify)
 

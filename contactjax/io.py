@@ -134,6 +134,13 @@ def check_writable(path, name: str = "--out", inputs=()) -> None:
         raise ValueError(f"{name}: cannot write in {folder} (permission denied)")
 
 
+def _open_mode(path):
+    """mkstemp creates a file 0600; give it the mode an ordinary open() would (the umask)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
+
+
 def save_npz(path, arrays: dict, name: str = "--out") -> None:
     """Write ``arrays`` to ``path`` atomically (a temporary file in the same folder, then a
     rename), so that an interrupted or failed run leaves nothing half-written."""
@@ -147,10 +154,7 @@ def save_npz(path, arrays: dict, name: str = "--out") -> None:
     except OSError as e:
         raise ValueError(f"{name}: cannot write in {folder} ({e.strerror})") from None
     try:
-        # mkstemp creates the file 0600; give it the mode an ordinary open() would (umask)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
+        _open_mode(tmp)
         with os.fdopen(fd, "wb") as f:
             np.savez(f, **arrays)
         os.replace(tmp, path)
@@ -220,9 +224,7 @@ def save_calibration(path, content: dict, name: str = "--out") -> None:
     except OSError as e:
         raise ValueError(f"{name}: cannot write in {folder} ({e.strerror})") from None
     try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
+        _open_mode(tmp)
         with os.fdopen(fd, "w") as f:
             f.write(text)
         os.replace(tmp, path)

@@ -31,7 +31,7 @@ import jax.numpy as jnp
 
 from .geometry import Capsule, ConvexMesh, Ellipsoid, Sphere
 
-__all__ = ["ModelUncertainty", "perturb_tip", "parse_model_std", "KINDS"]
+__all__ = ["ModelUncertainty", "perturb_tip", "parse_model_std", "checked_joint_tangents", "KINDS"]
 
 #: the parameter kinds, in the order of a sensitivity's last axis: n sizes, 3n offsets, then joints
 KINDS = ("radius", "offset", "joint")
@@ -101,6 +101,17 @@ def perturb_tips(tips, theta):
     n = len(tips)
     dr, dc = theta[:n], theta[n : 4 * n].reshape(n, 3)
     return tuple(perturb_tip(t, dr[i], dc[i]) for i, t in enumerate(tips))
+
+
+def checked_joint_tangents(joint_tangents, T: int, n: int, dtype):
+    """(dposes (k, T, n, 4, 4), dtwists (k, T, n, 6)) as arrays of ``dtype``, or a ValueError
+    naming ``joint_tangents`` (a whole log's tangents: :meth:`contactjax.hands.Hand.joint_tangents`)."""
+    dP, dV = (jnp.asarray(x, dtype) for x in joint_tangents)
+    if dP.ndim != 5 or dP.shape[1:] != (T, n, 4, 4) or dV.shape != (dP.shape[0], T, n, 6):
+        raise ValueError(
+            f"joint_tangents: expected (k, {T}, {n}, 4, 4) and (k, {T}, {n}, 6), got {dP.shape} and {dV.shape}"
+        )
+    return dP, dV
 
 
 def variances(spec: ModelUncertainty, n: int, n_joints: int, dtype) -> jax.Array:

@@ -509,7 +509,7 @@ def model_sensitivity(
     Returns:
       (T, n, 3, K) array.
     """
-    from .model_error import perturb_tip
+    from .model_error import checked_joint_tangents, perturb_tip
 
     _check_vectorize_tips(vectorize_tips)
     tips = tuple(tips)
@@ -519,14 +519,7 @@ def model_sensitivity(
     dtype = jnp.result_type(poses.dtype, float)
     poses, twists = poses.astype(dtype), jnp.asarray(twists, dtype)
     T, n = poses.shape[:2]
-    jt = None
-    if joint_tangents is not None:
-        dP, dV = (jnp.asarray(x, dtype) for x in joint_tangents)
-        if dP.ndim != 5 or dP.shape[1:] != (T, n, 4, 4) or dV.shape != (dP.shape[0], T, n, 6):
-            raise ValueError(
-                f"joint_tangents: expected (k, {T}, {n}, 4, 4) and (k, {T}, {n}, 6), got {dP.shape} and {dV.shape}"
-            )
-        jt = (dP, dV)
+    jt = None if joint_tangents is None else checked_joint_tangents(joint_tangents, T, n, dtype)
     times = None if times is None else jnp.asarray(times, dtype)
     weights = ObserverWeights() if weights is None else weights
     return _track_sensitivity_jit(

@@ -62,7 +62,7 @@ import numpy as np
 from . import lm
 from .geometry import cast_surfaces
 from .linalg import cholesky, forward_substitution, small_spd_inverse, spd_solve
-from .model_error import ModelUncertainty, perturb_tip, perturb_tips, variances
+from .model_error import ModelUncertainty, checked_joint_tangents, perturb_tip, perturb_tips, variances
 from .observer import rolling_displacement
 from .residual import closed_residual
 from .solution import Status, local_covariances
@@ -970,14 +970,7 @@ def model_sensitivity(
     for t in tips:
         perturb_tip(t)
     times = jnp.arange(T, dtype=dtype) * dt if times is None else jnp.asarray(times, dtype)
-    jt = None
-    if joint_tangents is not None:
-        dP, dV = (jnp.asarray(x, dtype) for x in joint_tangents)
-        if dP.ndim != 5 or dP.shape[1:] != (T, n, 4, 4) or dV.shape != (dP.shape[0], T, n, 6):
-            raise ValueError(
-                f"joint_tangents: expected (k, {T}, {n}, 4, 4) and (k, {T}, {n}, 6), got {dP.shape} and {dV.shape}"
-            )
-        jt = (dP, dV)
+    jt = None if joint_tangents is None else checked_joint_tangents(joint_tangents, T, n, dtype)
     tc = None if twist_cov is None else jnp.asarray(twist_cov, dtype)
     return _model_sensitivity_jit(
         cast_surfaces(tips, dtype),
