@@ -178,7 +178,7 @@ def _calibrated(args, hand, log):
     q = np.array(log["qpos"], float)
     q[..., adr] += theta[4 * n :]
     log["qpos"] = q
-    print(
+    log["calibration_note"] = (
         f"  calibration {args.calibration}: tip sizes {', '.join(f'{x * 1e3:+.3f}' for x in theta[:n])} mm, "
         f"largest tip-centre offset {np.abs(theta[n : 4 * n]).max() * 1e3:.3f} mm, "
         f"largest joint offset {np.degrees(np.abs(theta[4 * n :]).max(initial=0.0)):.3f} deg"
@@ -329,8 +329,9 @@ def cmd_track(args):
     if args.object_curvature is not None:
         kw["object_curvature"] = args.object_curvature
     print(f"contactjax track: {n} tips ({', '.join(hand.tip_names)}), {T} samples, {dtype}")
-    if "qvel_note" in log:
-        print(log["qvel_note"])
+    for note in ("qvel_note", "calibration_note"):
+        if note in log:
+            print(log[note])
     t0 = time.time()
     flags = {
         "init": "--init",
@@ -413,8 +414,9 @@ def cmd_smooth(args):
         kw["object_curvature"] = args.object_curvature
     noise = f"qvel noise {args.qvel_std:g} rad/s" if stated else "qvel noise not given (estimated from the log)"
     print(f"contactjax smooth: {n} tips ({', '.join(hand.tip_names)}), {T} samples, {noise}, {dtype}")
-    if "qvel_note" in log:
-        print(log["qvel_note"])
+    for note in ("qvel_note", "calibration_note"):
+        if note in log:
+            print(log[note])
     t0 = time.time()
     try:
         opts = dict(dt=args.dt, weights=SmootherWeights(**kw), dtype=dtype, max_iter=args.iterations, lag=args.lag)
@@ -549,8 +551,9 @@ def cmd_identify(args):
         f"contactjax identify: {n} tips ({', '.join(hand.tip_names)}), {T} samples -> {W} window(s) of {K}, "
         f"contact {model.name!r}, {dtype}"
     )
-    if "qvel_note" in log:
-        print(log["qvel_note"])
+    for note in ("qvel_note", "calibration_note"):
+        if note in log:
+            print(log[note])
     print("  fingertip kinematics through MJX, then identification (compiled on first use, then cached)")
     t0 = time.time()
     try:
