@@ -91,8 +91,8 @@ class ObserverWeights(NamedTuple):
       s2 a running estimate (time constant ``noise_tau``) of the variance of the corrected
       residual.  On noisy data one sample's linearization is itself noisy (errors in variables:
       the residual's Jacobian is made of the measured twists), and a filter that weights it by
-      the bare noise level is overconfident and diverges (measured: 15 mm off at 0.2 % twist
-      noise); inflating by about 10 keeps it stable, and on exact data s2 ~ 0 changes nothing.
+      the bare noise level is overconfident and diverges (DEVELOPMENT.md hazards, "The observer
+      diverges"); inflating by about 10 keeps it stable, and on exact data s2 ~ 0 changes nothing.
     noise_tau: () s, time constant of that running estimate.
     """
 

@@ -1,15 +1,14 @@
 import os
 
-# Tests compile far more than they compute: XLA's LLVM backend at -O0 halves identify's
-# compile time (measured 18-33 s -> 11-12 s on one core) and leaves HLO optimization (and so
-# the numerics) as they are.  Set before jax is imported, so the CLI subprocesses inherit it.
+# Tests compile far more than they compute: XLA's LLVM backend at -O0 about halves identify's
+# compile time and leaves HLO optimization (and so the numerics) as they are (benchmarks/RESULTS.md,
+# "Test suite").  Set before jax is imported, so the CLI subprocesses inherit it.
 os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 
 def _fast_codegen_flag():
-    """XLA's CPU codegen without the (newer, MLIR) fusion emitters: identify compiles in 0.4x
-    the time at -O0 (12.4 s -> 5.2 s given a start, 26 s -> 9.4 s with the global search, one
-    core, 2026-12-14; DEVELOPMENT.md "Testing").  XLA aborts a process on a flag it does not
+    """XLA's CPU codegen without the (newer, MLIR) fusion emitters: identify compiles in well
+    under half the time at -O0 (benchmarks/RESULTS.md, "Test suite").  XLA aborts a process on a flag it does not
     know, so a throw-away interpreter tries it first (once: the xdist workers and the CLI
     subprocesses inherit the environment, and the marker)."""
     if os.environ.get("CONTACTJAX_TEST_FLAGS_CHECKED"):

@@ -9,8 +9,8 @@ Physics and contact settings (documented choices, measured in ``benchmarks/RESUL
   roll and twist freely but resist sliding -- rolling with twist, the paper's model.  Slip is not
   zero in a soft-constraint simulator: it is the constraints' regularization (not friction running
   out), so :meth:`PhysicsScene.from_hand` sets the tips' and the object's solref (5 ms), solimp
-  (:data:`SOLIMP`) and ``impratio`` (:data:`IMPRATIO`), which bring it from about 30 % of the
-  rolling speed (the MJCF's impratio 10 and MuJoCo's solimp) to about 0.4 %.  It is measured
+  (:data:`SOLIMP`) and ``impratio`` (:data:`IMPRATIO`), which bring it from a large fraction of the
+  rolling speed to well under 1 % (benchmarks/RESULTS.md, "Slip per contact setting").  It is measured
   (``slip``: tangential speed of the tip's material point relative to the object's at the
   contact) and reported.
 * Control: every position actuator holds its joint's keyframe angle plus ``squeeze`` (rad) in
@@ -108,7 +108,7 @@ class PhysicsScene(NamedTuple):
         """``hand``: a :class:`contactjax.hands.Hand` of a scene (hand + free object + keyframe 0
         grasp).  ``timestep``: physics step (s), a divisor of the log interval.  ``solref``: contact
         (time constant s, damping ratio) of the tips and the object -- stiffer than MuJoCo's
-        default 0.02 s, which lets a squeezed grasp creep (measured: 0.5 mm/s of slip at rest).
+        default 0.02 s, which lets a squeezed grasp creep (benchmarks/RESULTS.md, "MJX physics rollouts").
         ``impratio`` (the friction rows' impedance over the normal's; None: the MJCF's) and
         ``solimp`` (5 numbers, tips and object; None: the MJCF's) set how far the soft contacts
         slip while they roll: the defaults (:data:`IMPRATIO`, :data:`SOLIMP`) keep the slip at
