@@ -129,46 +129,17 @@ def _kernel(cfg: lm.LMConfig, n: int, m: int, length: int, rcond_tol: float):
                 for jj in range(j + 1):
                     A[j][jj] = A[jj][j] = next(it)
             cost = jnp.where(jnp.isfinite(cost), cost, jnp.inf)
-            return cost, tuple(g), tuple(tuple(row) for row in A), deficient
+            return lm.Linearization(cost, tuple(g), tuple(tuple(row) for row in A), deficient)
 
-        def where(cnd, a, b):
-            return jax.tree_util.tree_map(lambda u, v: jnp.where(cnd, u, v), a, b)
+        def retract(x, delta):
+            return tuple(sphere_chart3(c[i], r[i], x[i], delta[2 * i], delta[2 * i + 1]) for i in range(n))
 
-        def step(s):
-            x, lin, lam, done, iters, accepted, size_old, _ = s
-            first = iters < 0
-            delta, size = lm.damped_step_nested(cfg, lin[1], lin[2], lam, scale)
-            trial = tuple(sphere_chart3(c[i], r[i], x[i], delta[2 * i], delta[2 * i + 1]) for i in range(n))
-            trial = where(first, x, trial)
-            new = linearize(trial)
-            c_new = new[0]
-            accept, done_new, lam = lm.decision(cfg, first, done, lin[0], c_new, lam, size, floor, eps)
-            x = where(accept, trial, x)
-            lin = where(accept, new, lin)
-            iters_new = iters + jnp.where(done, 0, 1).astype(jnp.int32)
-            cost = jnp.where(accept, c_new, lin[0])
-            # lm.minimize's floor step, the same rule (lm.floor_reached)
-            reached = lm.floor_reached(first, done_new, accept, c_new, floor) & (iters_new < cfg.max_iter)
-            delta_f, size_f = lm.damped_step_nested(cfg, new[1], new[2], lam, scale)
-            x_f = tuple(sphere_chart3(c[i], r[i], x[i], delta_f[2 * i], delta_f[2 * i + 1]) for i in range(n))
-            x = where(reached, x_f, x)
-            size = jnp.where(reached, size_f, size)
-            done_new = done_new | reached
-            iters_new = iters_new + jnp.where(reached, 1, 0).astype(jnp.int32)
-            return (
-                x,
-                lin,
-                lam,
-                done_new,
-                iters_new,
-                jnp.where(done, accepted, accept),
-                jnp.where(done, size_old, size),
-                cost,
-            )
+        def damped(lin, lam):
+            return lm.damped_step_nested(cfg, lin.g, lin.A, lam, scale)
 
-        s0 = (
+        s0 = lm.LMState(
             tuple(tuple(x_ref[i, j] for j in range(3)) for i in range(n)),
-            (
+            lm.Linearization(
                 lc_ref[...],
                 tuple(g_ref[j] for j in range(k2)),
                 tuple(tuple(A_ref[i, j] for j in range(k2)) for i in range(k2)),
@@ -182,11 +153,21 @@ def _kernel(cfg: lm.LMConfig, n: int, m: int, length: int, rcond_tol: float):
             cost_ref[...],
         )
 
+        def body(carry):
+            # lm.minimize's loop body, the same function (lm.iterate)
+            i, s, pending = carry
+            s, pending = lm.iterate(
+                cfg, s, pending, lin_at=linearize, retract=retract, damped=damped, floor=floor, eps=eps
+            )
+            return i + 1, s, pending
+
         def cond(carry):
             # jnp.all lowers to a reduction Triton lacks; a sum of the unfinished members does not
-            return (carry[0] < length) & (jnp.sum(jnp.where(carry[1][3], 0, 1)) > 0)
+            return (carry[0] < length) & (jnp.sum(jnp.where(carry[1].done, 0, 1)) > 0)
 
-        _, s = jax.lax.while_loop(cond, lambda cr: (cr[0] + 1, step(cr[1])), (jnp.int32(0), s0))
+        _, s, pending = jax.lax.while_loop(cond, body, (jnp.int32(0), s0, jnp.zeros(ell.shape, bool)))
+        # lm.minimize's floor step after the loop; computed and selected (no scalar predicate in Triton)
+        s = lm.finish_floor(s, pending, retract=retract, damped=damped, branch=False)
         x, lin, lam, done, iters, accepted, size, cost = s
         for i in range(n):
             for j in range(3):

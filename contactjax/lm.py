@@ -43,7 +43,10 @@ __all__ = [
     "damped_step_nested",
     "marquardt_diagonal",
     "trial_start",
+    "iterate",
+    "finish_floor",
     "minimize",
+    "batched_like",
 ]
 
 
@@ -239,6 +242,83 @@ def trial_start(x0, template: Linearization, lam0, start_A=None) -> LMState:
     return LMState(x0, lin0, lam0, no, jnp.full(batch_shape, -1, jnp.int32), no, jnp.zeros(batch_shape, dtype), inf)
 
 
+def iterate(cfg: LMConfig, s: LMState, pending, *, lin_at, retract, damped, floor, eps, evaluate=None):
+    """One Levenberg-Marquardt iteration, the loop body of :func:`minimize` and of the fused Pallas
+    kernel (:mod:`contactjax.fused`): the damped solve, the trial, its linearization (or, with
+    ``evaluate``, its cost only), the decision (:func:`decision`) and the floor rule
+    (:func:`floor_reached`).
+
+    Args:
+      cfg: :class:`LMConfig`.  s: the :class:`LMState` (any pytree layout; batch last).
+      pending: (*batch) bool, members whose floor step is still to be taken (:func:`finish_floor`).
+      lin_at: ``x -> Linearization`` (cost already ``inf`` where not finite).
+      retract: ``(x, delta) -> x'``.  damped: ``(lin, lam) -> (delta, step)``, e.g.
+        :func:`damped_step` or :func:`damped_step_nested` with the config and scale bound.
+      floor: (*batch) rounding level of the cost.  eps: the dtype's machine epsilon.
+      evaluate: ``x -> cost``: linearize at the current point and only evaluate the trial.
+    Returns:
+      ``(state, pending)`` after the iteration.
+    """
+    first = s.iters < 0
+    lin = s.lin if evaluate is None else lin_at(s.x)
+    delta, size = damped(lin, s.lam)
+    trial = retract(s.x, delta)
+    if evaluate is None:
+        trial = _where(first, s.x, trial)
+        new = lin_at(trial)
+        c_new = new.cost
+    else:
+        c_new = evaluate(trial)
+    accept, done, lam = decision(cfg, first, s.done, lin.cost, c_new, s.lam, size, floor, eps)
+    x = _where(accept, trial, s.x)
+    lin = _where(accept, new, s.lin) if evaluate is None else lin
+    iters = s.iters + jnp.where(s.done, 0, 1).astype(jnp.int32)
+    # lin is at s.x in both modes; an accepted trial is finite
+    cost = jnp.where(accept, c_new, lin.cost)
+    if evaluate is None:
+        # an accepted trial at the floor ends the run with the next step, not verified (where
+        # budget is left: that step is an iteration).  The step is taken once, after the loop
+        # (finish_floor): from here on the member is done and its lin and lam, the step's inputs,
+        # stay as they are, so the loop body needs no cond for it (nor, under vmap, a damped solve
+        # selected in every step)
+        reached = floor_reached(first, done, accept, c_new, floor) & (iters < cfg.max_iter)
+        pending = pending | reached
+        done = done | reached
+        iters = iters + jnp.where(reached, 1, 0).astype(jnp.int32)
+    st = LMState(x, lin, lam, done, iters, jnp.where(s.done, s.accepted, accept), jnp.where(s.done, s.step, size), cost)
+    return st, pending
+
+
+def finish_floor(s: LMState, pending, *, retract, damped, branch: bool = True) -> LMState:
+    """The floor step (:func:`floor_reached`) of the members ``pending`` after a loop of
+    :func:`iterate`: one Gauss-Newton step from the linearization held, not verified.  branch:
+    skip the solve by a ``lax.cond`` when no member is pending (False: compute and select, for
+    a Pallas kernel, whose Triton lowering has no reduction to a scalar predicate)."""
+
+    def take(s):
+        delta_f, size_f = damped(s.lin, s.lam)
+        return s._replace(x=_where(pending, retract(s.x, delta_f), s.x), step=jnp.where(pending, size_f, s.step))
+
+    if not branch:
+        return take(s)
+    return jax.lax.cond(jnp.any(pending), take, lambda s: s, s)
+
+
+def batched_like(tree, ref):
+    """``tree`` unchanged, each leaf made to depend on ``ref`` (a pytree: the loop's inputs): under
+    ``vmap`` every leaf of the loop's start is then batched where any input is, so that the batching of ``lax.scan``/``while_loop``
+    finds its carry batched at once instead of re-batching the whole loop body once more per
+    carry that turns out batched (the body is most of the program: its tracing time halves)."""
+    leaves = [
+        x for x in jax.tree_util.tree_leaves(ref) if jnp.size(x) and jnp.issubdtype(jnp.result_type(x), jnp.inexact)
+    ]
+    if not leaves:
+        return tree
+    r = jnp.stack([jnp.ravel(x)[0].astype(jnp.float32) for x in leaves])  # one element of each: batched if any is
+    true = jnp.all(jnp.isnan(r) | ~jnp.isnan(r))
+    return jax.tree_util.tree_map(lambda a: jnp.where(true, a, a), tree)
+
+
 def _where(c, x, y):
     return jax.tree_util.tree_map(lambda a, b: jnp.where(c, a, b), x, y)
 
@@ -319,6 +399,7 @@ def minimize(
 
     if state is not None:
         s0 = state
+    s0, no = batched_like((s0, no), x0)
     if steps is not None:
         length = steps if loop == "while" and isinstance(steps, jax.Array) else int(steps)
     if until_left is not None:
@@ -327,52 +408,20 @@ def minimize(
         if isinstance(until_left, bool) or not isinstance(until_left, numbers.Integral) or until_left < 0:
             raise ValueError(f"until_left: expected a non-negative integer, got {until_left!r}")
 
+    def damped(lin, lam):
+        return damped_step(cfg, lin, lam, scale, solve, damped_solve)
+
     def step(s: LMState, pending):
-        first = s.iters < 0
-        lin = s.lin if evaluate is None else lin_at(s.x)
-        delta, size = damped_step(cfg, lin, s.lam, scale, solve, damped_solve)
-        trial = retract(s.x, delta)
-        if evaluate is None:
-            trial = _where(first, s.x, trial)
-            new = lin_at(trial)
-            c_new = new.cost
-        else:
-            c_new = evaluate(trial)
-        accept, done, lam = decision(cfg, first, s.done, lin.cost, c_new, s.lam, size, floor, eps)
-        x = _where(accept, trial, s.x)
-        lin = _where(accept, new, s.lin) if evaluate is None else lin
-        iters = s.iters + jnp.where(s.done, 0, 1).astype(jnp.int32)
-        # lin is at s.x in both modes; an accepted trial is finite
-        cost = jnp.where(accept, c_new, lin.cost)
-        if evaluate is None:
-            # an accepted trial at the floor ends the run with the next step, not verified (where
-            # budget is left: that step is an iteration).  The step is taken once, after the loop
-            # (finish_floor): from here on the member is done and its lin and lam, the step's
-            # inputs, stay as they are, so the loop body needs no cond for it (nor, under vmap, a
-            # damped solve selected in every step)
-            reached = floor_reached(first, done, accept, c_new, floor) & (iters < cfg.max_iter)
-            pending = pending | reached
-            done = done | reached
-            iters = iters + jnp.where(reached, 1, 0).astype(jnp.int32)
-        st = LMState(
-            x, lin, lam, done, iters, jnp.where(s.done, s.accepted, accept), jnp.where(s.done, s.step, size), cost
+        return iterate(
+            cfg, s, pending, lin_at=lin_at, retract=retract, damped=damped, floor=floor, eps=eps, evaluate=evaluate
         )
-        return st, pending
 
-    def finish_floor(s: LMState, pending) -> LMState:
-        """The floor step of the members that reached the floor in this call (floor_reached)."""
-        if evaluate is not None:
-            return s
-
-        def take(s):
-            delta_f, size_f = damped_step(cfg, s.lin, s.lam, scale, solve, damped_solve)
-            return s._replace(x=_where(pending, retract(s.x, delta_f), s.x), step=jnp.where(pending, size_f, s.step))
-
-        return jax.lax.cond(jnp.any(pending), take, lambda s: s, s)
+    def finish(s: LMState, pending) -> LMState:
+        return finish_floor(s, pending, retract=retract, damped=damped) if evaluate is None else s
 
     if loop == "scan":
         (s, pending), _ = jax.lax.scan(lambda c, _: (step(*c), None), (s0, no), None, length=length)
-        return finish_floor(s, pending)
+        return finish(s, pending)
     if loop == "while":
 
         def cond(c):
@@ -383,5 +432,5 @@ def minimize(
         _, s, pending = jax.lax.while_loop(
             cond, lambda c: (c[0] + 1, *step(c[1], c[2])), (jnp.asarray(0, jnp.int32), s0, no)
         )
-        return finish_floor(s, pending)
+        return finish(s, pending)
     raise ValueError(f"loop: expected 'scan' or 'while', got {loop!r}")

@@ -478,7 +478,10 @@ def track(
     est0 = _describe(
         tips, state.anchors, state.kappa, state.w, state.P, pose0, jnp.zeros_like(twists[0]), state.ell, vectorize_tips
     )[0]
-    (_, _), ests = jax.lax.scan(body, (state, est0), (poses, twists, dts))
+    # the start batched as the log is (under vmap: the scan's body is batched once, not once per carry)
+    (_, _), ests = jax.lax.scan(
+        body, lm.batched_like((state, est0), (state.anchors, poses, twists)), (poses, twists, dts)
+    )
     return ests
 
 
