@@ -105,3 +105,11 @@ def dlr3_rolling(seconds: float, scene: str = "dlr3_sphere"):
     fn = jax.jit(lambda q, mo: simulate(scene, q, mo, seconds))
     q0 = jnp.asarray(hand.model.key_qpos[0])
     return hand, lambda motion: jax.tree_util.tree_map(np.asarray, fn(q0, motion))
+
+
+def identify_batch(tips, poses, twists, init=None, **kw):
+    """``contactjax.identify`` on a batch through the structure-of-arrays kernel (rolling with
+    twist, closed form): what the benchmarks call "batch" (the removed ``identify_batch`` alias)."""
+    import contactjax as cj
+
+    return cj.identify(tips, poses, twists, "rolling-twist", init, method="closed", solver="batch", **kw)

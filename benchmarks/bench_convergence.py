@@ -12,6 +12,7 @@ many grasps converged.  Meant for A/B runs of two commits in one session (RESULT
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 
 import jax
@@ -29,8 +30,10 @@ def main():
     a = ap.parse_args()
     jax.config.update("jax_enable_x64", True)
     import contactjax as cj
-    from contactjax.batch import identify_batch
     from contactjax.synth import random_grasp
+
+    sys.path.insert(0, __file__.rsplit("/", 1)[0])
+    from _common import identify_batch
 
     tips = [cj.Sphere.create(0.012) for _ in range(3)]
     keys = jax.random.split(jax.random.PRNGKey(0), a.batch)

@@ -28,7 +28,7 @@ def worker(core: int, batch: int, dtype: str, reps: int, sync: str) -> None:
 
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
-    from _common import synth_batch
+    from _common import identify_batch, synth_batch
 
     import contactjax as cj
 
@@ -38,7 +38,7 @@ def worker(core: int, batch: int, dtype: str, reps: int, sync: str) -> None:
     P, V, U = (tile(x, batch).astype(dt) for x in (g.poses, g.twists, g.true_u))
     U = U + 0.1
     t0 = time.perf_counter()
-    sol = jax.block_until_ready(cj.identify_batch(tips, P, V, U, max_iter=10))
+    sol = jax.block_until_ready(identify_batch(tips, P, V, U, max_iter=10))
     compile_s = time.perf_counter() - t0
     err = float(jnp.max(jnp.abs(sol.point_local - tile(g.true_point_local, batch).astype(dt))))
     if sync:
@@ -47,7 +47,7 @@ def worker(core: int, batch: int, dtype: str, reps: int, sync: str) -> None:
             time.sleep(0.01)
     t0 = time.perf_counter()
     for _ in range(reps):
-        jax.block_until_ready(cj.identify_batch(tips, P, V, U, max_iter=10))
+        jax.block_until_ready(identify_batch(tips, P, V, U, max_iter=10))
     dt_s = time.perf_counter() - t0
     print(json.dumps(dict(core=core, rate=reps * batch / dt_s, compile_s=compile_s, max_err=err)), flush=True)
 

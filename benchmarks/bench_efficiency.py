@@ -5,7 +5,7 @@
 One exact rolling log from the kinematic simulator (dlr3 hand, 30 mm sphere); ``--logs`` noisy
 copies with joint-velocity noise drawn from the smoother's noise model (2e-3 rad/s, qpos exact),
 each smoothed from the true trajectory; per sample and finger, the Monte-Carlo RMSE of the contact
-point against sqrt(trace) of ``contactjax.smooth.bound`` at the truth.  Prints the bound, the RMSE
+point against sqrt(trace) of ``contactjax.smoother.bound`` at the truth.  Prints the bound, the RMSE
 and their ratio (median, p10, p90 over samples and fingers) for the default weights and for
 near-rigid rolling weights.  A ratio below 1 is possible: the bound is Bayesian (it averages over
 the slip the process model admits) and the simulated truth does not slip.
@@ -35,7 +35,7 @@ def main():
     import numpy as np
 
     jax.config.update("jax_enable_x64", True)
-    from contactjax import smooth as S
+    from contactjax import smoother as S
     from contactjax.hands import Hand
     from contactjax.sim.kinematic import RollingScene, paper_motion, rich_motion, simulate
 
@@ -68,7 +68,7 @@ def main():
             rng = np.random.default_rng(1000 + r)
             qv = sim["qvel"] + a.qvel_std * rng.normal(size=sim["qvel"].shape)
             _, tw = hand.log_kinematics(qpos, jnp.asarray(qv))
-            sm = S.smooth(tips, poses, tw, times, u0=true_u, kappa0=kappa, weights=w, twist_cov=cov)
+            sm = S.smooth(tips, poses, tw, times, init=true_u, kappa0=kappa, weights=w, twist_cov=cov)
             err2.append(np.sum((np.asarray(sm.point_local) - truth) ** 2, -1))
         rmse = np.sqrt(np.mean(err2, 0)) * 1e3
         ratio = rmse / crb

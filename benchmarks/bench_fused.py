@@ -28,7 +28,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from _common import parser, save, start, synth_batch  # noqa: E402
+from _common import identify_batch, parser, save, start, synth_batch  # noqa: E402
 
 #: peak non-tensor-core FLOP/s by device kind substring (NVIDIA's data sheets, SXM parts)
 PEAKS = {"H100": {"float32": 67e12, "float64": 34e12}, "H200": {"float32": 67e12, "float64": 34e12}}
@@ -125,7 +125,7 @@ def main(argv=None):
                 if a.no_identify:  # the loop's own points and statuses stand in for the Solution's
                     pts, stat, t_id = np.stack([np.asarray(x, float) for x in st.x]), np.asarray(st.done), np.nan
                 else:
-                    ident = lambda p, v, u: cj.identify_batch(tips, p, v, u, max_iter=a.max_iter)  # noqa: E731
+                    ident = lambda p, v, u: identify_batch(tips, p, v, u, max_iter=a.max_iter)  # noqa: E731
                     sol = jax.block_until_ready(ident(P, V, U))
                     t_id = best_time(ident, P, V, U)
                     pts, stat = np.asarray(sol.point_local, float), np.asarray(sol.status)

@@ -21,7 +21,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from _common import parser, save, start, synth_batch  # noqa: E402
+from _common import identify_batch, parser, save, start, synth_batch  # noqa: E402
 
 
 def scipy_baseline(g, tips_r, k_grasps):
@@ -99,7 +99,7 @@ def main(argv=None):
             dt = jnp.dtype(dtype)
             tips = [cj.Sphere(jnp.asarray(0.012, dt), jnp.zeros(3, dt)) for _ in range(n)]
             if method == "batch":  # structure-of-arrays identify_batch (its own jit and blocks)
-                f = lambda p, v, i, tips=tips: cj.identify_batch(tips, p, v, i, max_iter=10)  # noqa: E731
+                f = lambda p, v, i, tips=tips: identify_batch(tips, p, v, i, max_iter=10)  # noqa: E731
             else:
                 f = jax.jit(jax.vmap(lambda p, v, i: cj.identify(tips, p, v, init=i, method=method, max_iter=10)))
             for B in batches:

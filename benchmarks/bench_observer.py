@@ -100,10 +100,10 @@ def main():
     def row(dname, B, vt, Pb, Vb, ub, ic):
         """Time the observer (vectorize_tips=vt) on a batch of B logs; append a row beside the baseline ic."""
         if B == 1:  # one grasp: the unbatched program a controller would run (not a vmap of size 1)
-            obs = jax.jit(lambda p, v, u: track(hand.surfaces, p[0], v[0], u[0], vectorize_tips=vt).u[None])
+            obs = jax.jit(lambda p, v, u: track(hand.surfaces, p[0], v[0], init=u[0], vectorize_tips=vt).u[None])
         else:
             obs = chunked_vmap(
-                lambda p, v, u: track(hand.surfaces, p, v, u, vectorize_tips=vt).u, chunk=min(B, args.chunk)
+                lambda p, v, u: track(hand.surfaces, p, v, init=u, vectorize_tips=vt).u, chunk=min(B, args.chunk)
             )
         t = time.perf_counter()
         jax.block_until_ready(obs(Pb, Vb, ub))

@@ -28,7 +28,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from _common import parser, save, start, synth_batch  # noqa: E402
+from _common import identify_batch, parser, save, start, synth_batch  # noqa: E402
 from bench_identify import scipy_baseline  # noqa: E402
 
 
@@ -102,7 +102,7 @@ def main(argv=None):
         f_ox = jax.jit(jax.vmap(optx_one))
 
         def f_cb(p, v, i, tips=tips):
-            s = cj.identify_batch(tips, p, v, i, max_iter=10)
+            s = identify_batch(tips, p, v, i, max_iter=10)
             return s.point_local, s.iterations
 
         for B in batches:

@@ -71,7 +71,7 @@ def main():
     import jax.numpy as jnp
 
     import contactjax as cj
-    from contactjax import smooth as SM
+    from contactjax import smoother as SM
     from contactjax.sim.kinematic import rich_motion
 
     hand, sim_of = dlr3_rolling(args.seconds)

@@ -27,7 +27,7 @@ def main():
     if a.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
     dt = jnp.dtype(a.dtype)
-    from contactjax import smooth as S
+    from contactjax import smoother as S
     from contactjax.geometry import cast_surfaces
     from contactjax.hands import Hand
     from contactjax.sim.kinematic import RollingScene, rich_motion, simulate

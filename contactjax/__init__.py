@@ -2,10 +2,13 @@
 after Haidacher & Hirzinger (ICRA 2002).  See README.md for the conventions."""
 
 from . import contact, geometry, lm, residual, spatial, synth, velocity
-from .batch import identify_batch
+from .calibration import calibrate
 from .contact import MODELS, ContactModel, contact_jacobian, get_model, loop_closure, solvability, stacked_jacobian
 from .geometry import Capsule, ConvexMesh, Ellipsoid, FunctionSurface, Sphere, check_surface
+from .hands import Hand
 from .model_error import ModelUncertainty, parse_model_std, perturb_tip
+from .observer import track
+from .smoother import fixed_lag, smooth
 from .solution import Solution, Status
 from .solve import Sensitivity, identify, min_samples, model_sensitivity, with_model_covariance
 
@@ -17,19 +20,21 @@ __all__ = [
     "ConvexMesh",
     "Ellipsoid",
     "FunctionSurface",
+    "Hand",
     "MODELS",
     "ModelUncertainty",
     "Sensitivity",
     "Solution",
     "Sphere",
     "Status",
+    "calibrate",
     "check_surface",
     "contact",
     "contact_jacobian",
+    "fixed_lag",
     "geometry",
     "get_model",
     "identify",
-    "identify_batch",
     "lm",
     "loop_closure",
     "min_samples",
@@ -37,10 +42,12 @@ __all__ = [
     "parse_model_std",
     "perturb_tip",
     "residual",
+    "smooth",
     "solvability",
     "spatial",
     "stacked_jacobian",
     "synth",
+    "track",
     "velocity",
     "with_model_covariance",
 ]

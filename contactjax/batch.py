@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from . import closed, fused, lm
 from .runtime import pad_with_last, padded_width
 
-__all__ = ["SoAData", "soa", "linearize", "minimize", "kernel_for", "closed_outputs", "identify_batch"]
+__all__ = ["SoAData", "soa", "linearize", "minimize", "kernel_for", "closed_outputs"]
 
 
 class SoAData(NamedTuple):
@@ -244,41 +244,3 @@ def closed_outputs(tips, anchors, delta, data: SoAData, center, rcond_tol):
     om = V1[:, 3:] + w
     v = V1[:, :3] + jnp.cross(p1, w, axis=1) - jnp.cross(om, jnp.moveaxis(center, 1, 2), axis=1)
     return cost, jnp.moveaxis(jnp.concatenate([v, om], 1), 1, 2)
-
-
-def identify_batch(
-    tips,
-    poses,
-    twists,
-    init=None,
-    *,
-    max_iter: int = 20,
-    n_starts: int = 32,
-    start_iter: int = 12,
-    xtol=None,
-    ftol=None,
-    chunk: int | None = -1,
-):
-    """Alias of ``contactjax.identify(tips, poses, twists, "rolling-twist", init, solver="batch")``
-    for a batch with one leading axis: poses (B, m, n, 4, 4), twists (B, m, n, 6), init (B, n, 2)
-    or None.  Kept for existing callers; :func:`contactjax.identify` chooses this kernel by itself."""
-    from .solve import identify
-
-    poses, twists = jnp.asarray(poses), jnp.asarray(twists)
-    if poses.ndim != 5 or poses.shape[-2:] != (4, 4):
-        raise ValueError(f"poses: expected shape (B, m, n, 4, 4), got {poses.shape}")
-    return identify(
-        tips,
-        poses,
-        twists,
-        "rolling-twist",
-        init,
-        method="closed",
-        solver="batch",
-        max_iter=max_iter,
-        n_starts=n_starts,
-        start_iter=start_iter,
-        xtol=xtol,
-        ftol=ftol,
-        chunk=chunk,
-    )

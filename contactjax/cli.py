@@ -336,9 +336,9 @@ def cmd_track(args):
     flags = {
         "init": "--init",
         "init_window": "--init-window",
-        "iterations": "--iterations",
+        "max_iter": "--max-iter",
         "dt": "--dt",
-        "time": "the log's time",
+        "times": "the log's time",
         "model_std": "--model-std",
         "joint_tangents": "--model-std",
     }
@@ -352,7 +352,7 @@ def cmd_track(args):
             init_window=args.init_window,
             dt=args.dt,
             weights=ObserverWeights(**kw),
-            iterations=args.iterations,
+            max_iter=args.max_iter,
             dtype=dtype,
             on_init=lambda how: print(f"  initial contacts: {'--init' if init is not None else how}; observer running"),
             model_std=spec,
@@ -394,7 +394,7 @@ def cmd_smooth(args):
     from .hands import Hand
     from .io import save_npz
     from .logs import fit_qvel_std, smooth_log, status_names
-    from .smooth import SmootherWeights
+    from .smoother import SmootherWeights
 
     _out_file(args.out, args.log, args.model)
     _non_negative(args, "qvel_std", "qpos_std", "meas_std", "process_std", "curvature_std")
@@ -419,7 +419,7 @@ def cmd_smooth(args):
             print(log[note])
     t0 = time.time()
     try:
-        opts = dict(dt=args.dt, weights=SmootherWeights(**kw), dtype=dtype, max_iter=args.iterations, lag=args.lag)
+        opts = dict(dt=args.dt, weights=SmootherWeights(**kw), dtype=dtype, max_iter=args.max_iter, lag=args.lag)
         if spec is not None:
             opts["model_std"] = spec
         data = (hand, log["qpos"], log["qvel"], log.get("time"))
@@ -432,7 +432,7 @@ def cmd_smooth(args):
                 "lag": "--lag",
                 "qvel_std": "--qvel-std",
                 "dt": "--dt",
-                "max_iter": "--iterations",
+                "max_iter": "--max-iter",
                 "times": "the log's time",
                 "poses": "the log",
                 "model_std": "--model-std",
@@ -907,7 +907,7 @@ def cmd_design(args):
     checks = [
         ("--m", args.m, 2),
         ("--grasps", args.grasps, 1),
-        ("--steps", args.steps, 1),
+        ("--max-iter", args.max_iter, 1),
         ("--restarts", args.restarts, 1),
         ("--eval-grasps", args.eval_grasps, 0),
     ]
@@ -954,7 +954,7 @@ def cmd_design(args):
         s0,
         spec,
         grasps=args.grasps,
-        steps=args.steps,
+        max_iter=args.max_iter,
         restarts=args.restarts,
         lr=args.lr,
         seed=args.seed,
@@ -1054,7 +1054,14 @@ def build_parser():
     tr.add_argument(
         "--dt", type=float, default=0.025, help="sample interval when the log has no time (default: 0.025 s)"
     )
-    tr.add_argument("--iterations", type=int, default=1, help="Levenberg-Marquardt iterations per cycle (default: 1)")
+    tr.add_argument(
+        "--max-iter",
+        "--iterations",
+        dest="max_iter",
+        type=int,
+        default=1,
+        help="Levenberg-Marquardt iterations per cycle (default: 1; --iterations is the old name)",
+    )
     tr.add_argument("--meas-std", type=float, default=None, help="data-term std (rad/s, weighted twist; default 3e-4)")
     tr.add_argument("--init-std", type=float, default=None, help="initial contact std along the tip (m; default 5e-3)")
     tr.add_argument("--process-std", type=float, default=None, help="contact random walk (m/sqrt(s); default 2e-4)")
@@ -1101,7 +1108,14 @@ def build_parser():
     so.add_argument("--process-std", type=float, default=None, help="contact random walk (m/sqrt(s); default 2e-4)")
     so.add_argument("--object-curvature", type=float, default=None, help="prior object curvature (1/m; default 0)")
     so.add_argument("--curvature-std", type=float, default=None, help="its prior std (1/m; default 1000: weak)")
-    so.add_argument("--iterations", type=int, default=60, help="Levenberg-Marquardt iterations (default 60)")
+    so.add_argument(
+        "--max-iter",
+        "--iterations",
+        dest="max_iter",
+        type=int,
+        default=60,
+        help="Levenberg-Marquardt iterations (default 60; --iterations is the old name)",
+    )
     so.add_argument(
         "--lag",
         type=int,
@@ -1248,7 +1262,14 @@ def build_parser():
         default=15.0,
         help="grasp distribution: contact-point jitter (deg, default 15)",
     )
-    de.add_argument("--steps", type=int, default=200, help="Adam steps per restart (default 200)")
+    de.add_argument(
+        "--max-iter",
+        "--steps",
+        dest="max_iter",
+        type=int,
+        default=200,
+        help="Adam steps per restart (default 200; --steps is the old name)",
+    )
     de.add_argument("--restarts", type=int, default=2)
     de.add_argument("--lr", type=float, default=0.05)
     de.add_argument("--eval-grasps", type=int, default=1024, help="Monte-Carlo check size (0: skip)")

@@ -174,15 +174,15 @@ def _unit(x):
     return x / jnp.sqrt(jnp.mean(x * x))
 
 
-def design(hand, setup, s0, spec: DesignSpec, *, grasps=32, steps=300, restarts=4, lr=0.05, seed=0, progress=None):
+def design(hand, setup, s0, spec: DesignSpec, *, grasps=32, max_iter=300, restarts=4, lr=0.05, seed=0, progress=None):
     """Optimise probing motions for a hand at a keyframe grasp.
 
     Args:
       hand, setup, s0: from :func:`contactjax.sim.grasps.load_hand_grasp`.  spec: :class:`DesignSpec`.
-      grasps: design grasps drawn about the keyframe (the criterion's average).  steps: Adam steps
+      grasps: design grasps drawn about the keyframe (the criterion's average).  max_iter: Adam steps
         per restart.  restarts: random initial motions; the best final criterion is kept.
     Returns:
-      dict: ``x`` (m, 6) best motion (unit RMS), ``history`` (restarts, steps + 1) criterion,
+      dict: ``x`` (m, 6) best motion (unit RMS), ``history`` (restarts, max_iter + 1) criterion,
       ``x0`` (m, 6) that restart's initial (random) motion, ``criterion_random`` the criterion of
       ``restarts`` random motions (for reference).
     """
@@ -207,11 +207,11 @@ def design(hand, setup, s0, spec: DesignSpec, *, grasps=32, steps=300, restarts=
         starts.append(np.asarray(x))
         s = opt.init(x)
         h = []
-        for i in range(steps):
+        for i in range(max_iter):
             x, s, v = step(x, s, G)
             h.append(float(v))
             if progress is not None:
-                progress(r * steps + i + 1, restarts * steps)
+                progress(r * max_iter + i + 1, restarts * max_iter)
         h.append(float(f(x, G)))
         hist.append(h)
         if best is None or h[-1] < best[1]:

@@ -287,14 +287,14 @@ class Hand:
         m = self.model
         return tuple((int(m.jnt_type[j]), int(m.jnt_qposadr[j]), int(m.jnt_dofadr[j])) for j in range(m.njnt))
 
-    def joint_velocities(self, qpos, time, window=None, degree=None):
-        """qvel (T, nv) differentiated from qpos (T, nq) and time (T,)
+    def joint_velocities(self, qpos, times, window=None, degree=None):
+        """qvel (T, nv) differentiated from qpos (T, nq) and times (T,)
         (:func:`contactjax.velocity.differentiate`; quaternion joints included)."""
         from . import velocity
 
         return velocity.differentiate(
             qpos,
-            time,
+            times,
             self.joint_layout,
             velocity.DEFAULT_WINDOW if window is None else window,
             velocity.DEFAULT_DEGREE if degree is None else degree,
@@ -373,10 +373,18 @@ class Hand:
             tuple(surfaces),
             tuple(dofs),
             tuple(couplings),
-            from_model(m, geoms, surfaces),
+            from_model(m, geoms, *_geom_kinds_and_poses(m), surfaces),
         )
 
     # ----------------------------------------------------------------------------------------
+    def cached(self, key, build):
+        """The object kept with this hand under ``key`` (a hashable), made by ``build()`` the first
+        time: a compiled program of this hand (e.g. :func:`contactjax.smoother.twist_covariance`'s)
+        lives as long as the hand, and is compiled once."""
+        if key not in self._mjx:
+            self._mjx[key] = build()
+        return self._mjx[key]
+
     def mjx_model(self, dtype=None):
         """The MJX model (cached per dtype; float64 when ``jax_enable_x64`` is on)."""
         mjx = mjx_module()
@@ -564,3 +572,16 @@ class Hand:
                 x = q[c.ind_qpos] - c.ref[1]
                 q[c.dep_qpos] = c.ref[0] + sum(c.coef[k] * x**k for k in range(5))
         return q
+
+
+def _geom_kinds_and_poses(m):
+    """What :func:`contactjax.keepout.from_model` needs from MuJoCo: {geom type number: kind} for
+    its primitive kinds, and every geom's world pose at the model's qpos0 (mj_kinematics)."""
+    import mujoco
+
+    from .keepout import KINDS
+
+    kinds = {int(getattr(mujoco.mjtGeom, f"mjGEOM_{k.upper()}")): k for k in KINDS}
+    d = mujoco.MjData(m)
+    mujoco.mj_kinematics(m, d)
+    return kinds, np.array(d.geom_xpos), np.array(d.geom_xmat)

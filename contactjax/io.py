@@ -106,7 +106,8 @@ def load_log(
             data["qvel"] = np.asarray(velocities(data["qpos"], np.asarray(data["time"], float)), float)
         except ValueError as e:
             msg = str(e)
-            raise ValueError(f"{name}: {msg.replace('window:', '--diff-window:', 1)}") from None
+            msg = msg.replace("window:", "--diff-window:", 1).replace("times:", "time:", 1)  # the file's key
+            raise ValueError(f"{name}: {msg}") from None
         data["qvel_source"] = np.asarray("differentiated")
     return data
 

@@ -114,21 +114,21 @@ def link_bodies(model, body: int) -> set:
     return group
 
 
-def from_model(model, tip_geoms, surfaces=None) -> tuple:
+def from_model(model, tip_geoms, geom_kinds, geom_xpos, geom_xmat, surfaces=None) -> tuple:
     """Per tip, the tuple of :class:`Primitive` of its keep-out region (module docstring rule),
-    in the tip geom's frame.  model: ``mujoco.MjModel``; tip_geoms: geom ids; surfaces: the tips'
-    engine surfaces (optional): a geom that holds most of its tip's surface inside it (a visual
-    shell drawn over the tip, as MuJoCo Menagerie models have) is a copy of the tip, not a link,
-    and is left out."""
-    import mujoco
-
-    names = {int(getattr(mujoco.mjtGeom, f"mjGEOM_{k.upper()}")): k for k in KINDS}
+    in the tip geom's frame.  model: the model's arrays (``mujoco.MjModel``: geom_bodyid,
+    geom_type, geom_size, body_parentid, body_jntnum; read, never called); tip_geoms: geom ids;
+    geom_kinds: {geom type number: one of :data:`KINDS`}; geom_xpos (ngeom, 3), geom_xmat
+    (ngeom, 9): the geoms' world poses at any configuration (relative poses within a rigid group
+    do not depend on it).  :meth:`contactjax.hands.Hand.from_mjcf` reads these from MuJoCo, so
+    this module does not touch it.  surfaces: the tips' engine surfaces (optional): a geom that
+    holds most of its tip's surface inside it (a visual shell drawn over the tip, as MuJoCo
+    Menagerie models have) is a copy of the tip, not a link, and is left out."""
+    names = {int(k): v for k, v in geom_kinds.items()}
     tips = {int(g) for g in tip_geoms}
-    data = mujoco.MjData(model)
-    mujoco.mj_kinematics(model, data)  # relative poses within a rigid group do not depend on qpos
 
     def pose(g):
-        return np.asarray(data.geom_xpos[g], float), np.asarray(data.geom_xmat[g], float).reshape(3, 3)
+        return np.asarray(geom_xpos[g], float), np.asarray(geom_xmat[g], float).reshape(3, 3)
 
     out = []
     for i, g in enumerate(tip_geoms):

@@ -192,7 +192,7 @@ def damped_step(cfg: LMConfig, lin: Linearization, lam, scale, solve=None, dampe
     ``|delta_j| / scale_j``.  scale: (k,) per-unknown step scale (``inf``: unbounded and not part
     of the xtol test).  solve: ``(M, b) -> x`` for M (k, k, *batch); default: unrolled Cholesky.
     damped_solve: ``(A, g, lam) -> delta`` for a structured A (any pytree, e.g. the block-tridiagonal
-    system of :mod:`contactjax.smooth`); it applies the damping itself (``marquardt_diagonal``).
+    system of :mod:`contactjax.smoother`); it applies the damping itself (``marquardt_diagonal``).
     With neither, :func:`damped_step_nested` on the entries.
     """
     A, g = lin.A, lin.g
@@ -305,10 +305,11 @@ def finish_floor(s: LMState, pending, *, retract, damped, branch: bool = True) -
 
 
 def batched_like(tree, ref):
-    """``tree`` unchanged, each leaf made to depend on ``ref`` (a pytree: the loop's inputs): under
-    ``vmap`` every leaf of the loop's start is then batched where any input is, so that the batching of ``lax.scan``/``while_loop``
-    finds its carry batched at once instead of re-batching the whole loop body once more per
-    carry that turns out batched (the body is most of the program: its tracing time halves)."""
+    """``tree`` unchanged, each leaf made to depend on ``ref`` (a pytree: the loop's inputs):
+    under ``vmap`` every leaf of the loop's start is then batched where any input is, so that the
+    batching of ``lax.scan`` / ``while_loop`` finds its carry batched at once instead of
+    re-batching the whole loop body once more per carry that turns out batched (the body is most
+    of the program: its tracing time halves, benchmarks/RESULTS.md "Loop starts batched")."""
     leaves = [
         x for x in jax.tree_util.tree_leaves(ref) if jnp.size(x) and jnp.issubdtype(jnp.result_type(x), jnp.inexact)
     ]

@@ -71,7 +71,7 @@ class LogIdentification(NamedTuple):
             out.update(joint=float(per.max()), joint_name=self.joint_names[int(np.argmax(per))])
         return out
 
-    def arrays(self, tip_names, time=None) -> dict:
+    def arrays(self, tip_names, times=None) -> dict:
         """The result as a dict of NumPy arrays (the ``contactjax identify`` output file)."""
         s = self.solution
         out = {
@@ -102,8 +102,8 @@ class LogIdentification(NamedTuple):
             contact=np.asarray(self.contact),
             status_names=status_names(),
         )
-        if time is not None:
-            out["window_time"] = np.asarray(time)[self.window_start]
+        if times is not None:
+            out["window_time"] = np.asarray(times)[self.window_start]
         return out
 
 
@@ -195,13 +195,13 @@ def track_log(
     hand,
     qpos,
     qvel,
-    time=None,
+    times=None,
     *,
     init=None,
     init_window: int = 40,
     dt: float = 0.025,
     weights=None,
-    iterations: int = 1,
+    max_iter: int = 1,
     dtype="float64",
     on_init=None,
     model_std=None,
@@ -209,10 +209,10 @@ def track_log(
     """Run the online observer over a joint log.
 
     Args:
-      hand: :class:`contactjax.hands.Hand`.  qpos (T, nq), qvel (T, nv), time: optional (T,) (s).
+      hand: :class:`contactjax.hands.Hand`.  qpos (T, nq), qvel (T, nv), times: optional (T,) (s).
       init: optional (n, 2) initial u (radians); default: :func:`contactjax.identify` on the first
-        ``init_window`` samples.  dt: sample interval without ``time``.
-      weights, iterations: see :func:`contactjax.observer.observer_step`.
+        ``init_window`` samples.  dt: sample interval without ``times``.
+      weights, max_iter: see :func:`contactjax.observer.observer_step`.
       on_init: optional callable, given ``how`` once the initial contacts are known and before the
         observer runs (the CLI prints it, so progress shows while the long observer program runs).
       model_std: optional :class:`contactjax.ModelUncertainty`: the hand model's error in the error
@@ -230,15 +230,15 @@ def track_log(
     spec = None if model_std is None else model_std.checked()
     T, n = int(np.shape(qpos)[0]), hand.n
     dt_ = jnp.dtype(dtype)
-    if int(iterations) < 1:
-        raise ValueError(f"iterations: expected a positive integer, got {iterations}")
+    if int(max_iter) < 1:
+        raise ValueError(f"max_iter: expected a positive integer, got {max_iter}")
     if not (np.isfinite(dt) and dt > 0):
         raise ValueError(f"dt: expected a positive number of seconds, got {dt}")
-    if time is not None and not np.all(np.diff(np.asarray(time, float)) > 0):
-        k = int(np.flatnonzero(~(np.diff(np.asarray(time, float)) > 0))[0])
+    if times is not None and not np.all(np.diff(np.asarray(times, float)) > 0):
+        k = int(np.flatnonzero(~(np.diff(np.asarray(times, float)) > 0))[0])
         raise ValueError(
-            f"time: sample times must increase strictly (the observer integrates over them); sample {k + 1} is "
-            f"at {float(time[k + 1]):g} s after {float(time[k]):g} s"
+            f"times: sample times must increase strictly (the observer integrates over them); sample {k + 1} is "
+            f"at {float(times[k + 1]):g} s after {float(times[k]):g} s"
         )
     poses, twists = hand.log_kinematics(jnp.asarray(qpos, dt_), jnp.asarray(qvel, dt_))
     if init is not None:
@@ -265,9 +265,9 @@ def track_log(
         how = f"identify on the first {init_window} samples (status {st})"
     if on_init is not None:
         on_init(how)
-    times = None if time is None else jnp.asarray(time, dt_)
-    kw = dict(dt=dt, weights=ObserverWeights() if weights is None else weights, iterations=iterations)
-    est = track(hand.surfaces, poses, twists, jnp.asarray(u0, dt_), times, **kw)
+    times = None if times is None else jnp.asarray(times, dt_)
+    kw = dict(dt=dt, weights=ObserverWeights() if weights is None else weights, max_iter=max_iter)
+    est = track(hand.surfaces, poses, twists, times, init=jnp.asarray(u0, dt_), **kw)
     if spec is not None and spec.any:
         from .model_error import variances
         from .observer import model_sensitivity
@@ -275,7 +275,7 @@ def track_log(
         jt = None
         if spec.joint_offset_std > 0:
             jt = hand.joint_tangents(jnp.asarray(qpos, dt_), jnp.asarray(qvel, dt_))
-        S = model_sensitivity(hand.surfaces, poses, twists, jnp.asarray(u0, dt_), times, joint_tangents=jt, **kw)
+        S = model_sensitivity(hand.surfaces, poses, twists, times, init=jnp.asarray(u0, dt_), joint_tangents=jt, **kw)
         var = variances(spec, n, S.shape[-1] - 4 * n, S.dtype)
         C = jnp.einsum("tnak,k,tnbk->tnab", S, var, S)
         est = est._replace(point_cov=est.point_cov + C, point_cov_model=C)
@@ -285,7 +285,7 @@ def track_log(
 class NoiseFit(NamedTuple):
     """The smoother with its joint-velocity noise estimated from the log (:func:`fit_qvel_std`).
 
-    smoothed: :class:`contactjax.smooth.Smoothed` (NumPy), the last refit with its error bars
+    smoothed: :class:`contactjax.smoother.Smoothed` (NumPy), the last refit with its error bars
     scaled by ``factor``; qvel_std: the noise level (rad/s) the last refit used; factor: that
     fit's remaining variance factor max(1, cost / dof); refits: smoother runs made (1-4)."""
 
@@ -295,23 +295,23 @@ class NoiseFit(NamedTuple):
     refits: int
 
 
-def fit_qvel_std(hand, qpos, qvel, time=None, *, qvel_std: float = 2e-3, max_refits: int = 4, **kw) -> NoiseFit:
+def fit_qvel_std(hand, qpos, qvel, times=None, *, qvel_std: float = 2e-3, max_refits: int = 4, **kw) -> NoiseFit:
     """The smoother on a log whose joint-velocity noise is not known: start from ``qvel_std``,
     and while the fit's a-posteriori variance factor f = cost / dof exceeds 1.2, scale the noise
     by sqrt(f) and smooth again (a variance-component estimate: the data term carries the noise,
     the process and curvature priors do not, so a single rescaling of the bars undershoots; on
     a 4 s log with 5x the assumed noise it left the bars 1.9x too small).  The last fit's
     remaining factor (>= 1) then scales its point covariances
-    (:func:`contactjax.smooth.scaled_to_the_fit`), so the answer never claims less than the data
+    (:func:`contactjax.smoother.scaled_to_the_fit`), so the answer never claims less than the data
     show.  Each refit reuses the first run's compiled program (the noise is a traced number).
 
     Args:
-      hand, qpos, qvel, time: as :func:`smooth_log`; ``qvel_std`` the starting guess (rad/s, > 0);
+      hand, qpos, qvel, times: as :func:`smooth_log`; ``qvel_std`` the starting guess (rad/s, > 0);
       max_refits: at most this many smoother runs; ``kw``: :func:`smooth_log`'s other options.
     Returns:
       :class:`NoiseFit`.
     """
-    from .smooth import scaled_to_the_fit
+    from .smoother import scaled_to_the_fit
 
     if not (np.isfinite(qvel_std) and qvel_std > 0):
         raise ValueError(f"qvel_std: expected a finite starting guess > 0 rad/s, got {qvel_std}")
@@ -319,7 +319,7 @@ def fit_qvel_std(hand, qpos, qvel, time=None, *, qvel_std: float = 2e-3, max_ref
         raise ValueError(f"max_refits: expected a positive integer, got {max_refits}")
     s, runs = float(qvel_std), 0
     while True:
-        out = smooth_log(hand, qpos, qvel, time, qvel_std=s, **kw)
+        out = smooth_log(hand, qpos, qvel, times, qvel_std=s, **kw)
         runs += 1
         cost, dof = float(out.cost), float(out.dof)
         f = cost / dof if np.isfinite(cost) and dof > 0 else 1.0
@@ -334,7 +334,7 @@ def smooth_log(
     hand,
     qpos,
     qvel,
-    time=None,
+    times=None,
     *,
     qvel_std: float | None = 2e-3,
     dt: float = 0.025,
@@ -344,26 +344,26 @@ def smooth_log(
     lag: int | None = None,
     model_std=None,
 ):
-    """The whole-log smoother (:func:`contactjax.smooth.smooth`) on a joint log; with ``lag`` the
-    online fixed-lag smoother (:func:`contactjax.smooth.fixed_lag`: sample k from samples <= k + lag).
+    """The whole-log smoother (:func:`contactjax.smoother.smooth`) on a joint log; with ``lag`` the
+    online fixed-lag smoother (:func:`contactjax.smoother.fixed_lag`: sample k from samples <= k + lag).
 
     Args:
-      hand: :class:`contactjax.hands.Hand`.  qpos (T, nq), qvel (T, nv), time: optional (T,) (s).
+      hand: :class:`contactjax.hands.Hand`.  qpos (T, nq), qvel (T, nv), times: optional (T,) (s).
       qvel_std: rad/s, joint-velocity noise; mapped to fingertip-twist covariances through the
-        hand's Jacobians at every logged configuration (:func:`contactjax.smooth.twist_covariance`).
+        hand's Jacobians at every logged configuration (:func:`contactjax.smoother.twist_covariance`).
         Joint-angle noise moves the contacts by about a link length times its std (micrometres for
         encoders) and is left to the floor ``weights.meas_std``.  ``None``: not known: estimated
         from the log (:func:`fit_qvel_std`, which also says what it found), and the error bars
         never claim less than the data show.
-      weights: :class:`contactjax.smooth.SmootherWeights`.  No initial guess is needed.
+      weights: :class:`contactjax.smoother.SmootherWeights`.  No initial guess is needed.
       model_std: optional :class:`contactjax.ModelUncertainty`: the hand model's error in the error
         bars (``point_cov`` and ``point_cov_model``; joint zeros through
         :meth:`contactjax.hands.Hand.joint_tangents`); the whole-log smoother only (not ``lag``).
     Returns:
-      :class:`contactjax.smooth.Smoothed` (NumPy).  Raises ValueError naming the argument.
+      :class:`contactjax.smoother.Smoothed` (NumPy).  Raises ValueError naming the argument.
     """
     from .model_error import ModelUncertainty
-    from .smooth import fixed_lag, smooth, twist_covariance
+    from .smoother import fixed_lag, smooth, twist_covariance
 
     if model_std is not None and not isinstance(model_std, ModelUncertainty):
         raise ValueError(f"model_std: expected a contactjax.ModelUncertainty, got {type(model_std).__name__}")
@@ -371,7 +371,7 @@ def smooth_log(
         raise ValueError("model_std: the fixed-lag smoother (lag) does not take a model uncertainty yet")
     kw = dict(dt=dt, weights=weights, dtype=dtype, max_iter=max_iter, lag=lag, model_std=model_std)
     if qvel_std is None:
-        return fit_qvel_std(hand, qpos, qvel, time, **kw).smoothed
+        return fit_qvel_std(hand, qpos, qvel, times, **kw).smoothed
     if not (np.isfinite(qvel_std) and qvel_std >= 0):
         raise ValueError(f"qvel_std: expected a finite number >= 0, got {qvel_std}")
     if not (np.isfinite(dt) and dt > 0):
@@ -384,7 +384,7 @@ def smooth_log(
     qpos, qvel = jnp.asarray(qpos, dt_), jnp.asarray(qvel, dt_)
     poses, twists = hand.log_kinematics(qpos, qvel)
     cov = twist_covariance(hand, qpos, qvel_std) if qvel_std > 0 else None
-    times = None if time is None else jnp.asarray(time, dt_)
+    times = None if times is None else jnp.asarray(times, dt_)
     if lag is None:
         jt = None
         if model_std is not None and float(model_std.checked().joint_offset_std) > 0:
@@ -407,7 +407,7 @@ def smooth_log(
 
 
 class LogCalibration(NamedTuple):
-    """:func:`calibrate_logs`'s result: ``result`` (:class:`contactjax.calibrate.Calibrated`, NumPy),
+    """:func:`calibrate_logs`'s result: ``result`` (:class:`contactjax.calibration.Calibrated`, NumPy),
     ``names`` (K,) each parameter's name (``TIP.radius``, ``TIP.offset.x/y/z``, the joint's name),
     ``segments`` [(log index, first sample, last sample + 1)] the pieces that were fitted,
     ``passes`` the joint-kinematics relinearizations run."""
@@ -442,7 +442,7 @@ def calibrate_logs(
     max_iter: int = 40,
     init=None,
 ):
-    """Self-calibration of a hand from joint logs (:mod:`contactjax.calibrate`): tip sizes, tip
+    """Self-calibration of a hand from joint logs (:mod:`contactjax.calibration`): tip sizes, tip
     centres and joint zeros, jointly with every log's contacts.
 
     Args:
@@ -451,7 +451,7 @@ def calibrate_logs(
       params: which kinds to estimate: any of ``radius``, ``offset``, ``joint``.
       model_std: :class:`contactjax.ModelUncertainty`, the prior of the parameters (default 1 mm,
         1 mm, 1 deg); an estimated kind needs a std > 0.
-      qvel_std: rad/s, the joint-velocity noise (:func:`contactjax.smooth.twist_covariance`).
+      qvel_std: rad/s, the joint-velocity noise (:func:`contactjax.smoother.twist_covariance`).
       segment: samples per piece: every log is cut into pieces of this length, the rest of a log
         dropped (default: the shortest log's length).  One compiled program serves every piece.
       passes: the joint kinematics are relinearized this many times (poses from MuJoCo's
@@ -461,9 +461,9 @@ def calibrate_logs(
     Returns:
       :class:`LogCalibration`.  Raises ValueError naming the argument.
     """
-    from .calibrate import calibrate
+    from .calibration import calibrate
     from .model_error import ModelUncertainty
-    from .smooth import smooth_traced, twist_covariance
+    from .smoother import smooth_traced, twist_covariance
 
     kinds = {"radius", "offset", "joint"}
     params = tuple(params)
@@ -546,7 +546,7 @@ def calibrate_logs(
             poses,
             twists,
             jnp.asarray(TT, dt_),
-            u0,
+            init=u0,
             prior_std=prior if jt is not None else prior[: 4 * n],
             free=free if jt is not None else free[: 4 * n],
             curvature0=curv0,

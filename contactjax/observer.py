@@ -11,7 +11,7 @@ estimate), the covariance P (2n, 2n) of the chart coordinates about the anchors,
 angular velocity relative to finger 1, w (3,) (the rolling-with-twist contact velocities of all
 fingers follow from w and the fingertip twists, see :mod:`contactjax.residual`).
 
-**Correction** at sample k (``iterations`` Levenberg-Marquardt steps, default 1) on
+**Correction** at sample k (``max_iter`` Levenberg-Marquardt steps, default 1) on
 
     chi(delta, w) = |e_k(delta, w)|^2 / sigma_m^2  +  delta^T P^{-1} delta  +  |w - w_prev|^2 / sigma_w^2
 
@@ -137,14 +137,14 @@ def _spd_inv(A):
     return 0.5 * (Ainv + Ainv.T), rc
 
 
-def observer_init(tips, u0, pose0, weights: ObserverWeights | None = None, w0=None) -> ObserverState:
-    """Initial state from global surface parameters u0 (n, 2) and the first fingertip poses
+def observer_init(tips, init, pose0, weights: ObserverWeights | None = None, w0=None) -> ObserverState:
+    """Initial state from global surface parameters init (n, 2) and the first fingertip poses
     pose0 (n, 4, 4) (for the length scale; see :func:`contactjax.residual.prepare`)."""
     weights = ObserverWeights() if weights is None else weights
     n = len(tips)
     dtype = jnp.result_type(pose0.dtype, float)
     tips = cast_surfaces(tips, dtype)
-    anchors = tuple(t.anchor_from_u(jnp.asarray(u0[i], dtype)) for i, t in enumerate(tips))
+    anchors = tuple(t.anchor_from_u(jnp.asarray(init[i], dtype)) for i, t in enumerate(tips))
     d = pose0[:, :3, 3]
     dl = d - jnp.mean(d, 0)
     ell = jnp.sqrt(jnp.mean(jnp.sum(dl * dl, -1)))
@@ -290,8 +290,8 @@ def observer_step(
     twist,
     dt,
     weights: ObserverWeights | None = None,
-    iterations: int = 1,
     *,
+    max_iter: int = 1,
     vectorize_tips: bool = True,
 ):
     """One observer cycle: correct with the sample (pose, twist) at t_k, then predict to t_k + dt.
@@ -300,7 +300,7 @@ def observer_step(
       tips: n fingertip surfaces (static structure).  state: :class:`ObserverState` at t_k
         (predicted).  pose: (n, 4, 4) fingertip poses at t_k.  twist: (n, 6) fingertip spatial
         twists at t_k (world convention).  dt: () time to the next sample (0: no prediction).
-      weights: :class:`ObserverWeights`.  iterations: LM iterations per cycle (static).
+      weights: :class:`ObserverWeights`.  max_iter: LM iterations per cycle (static).
       vectorize_tips: evaluate tips of one kind as one vmapped group
         (:func:`contactjax.geometry.map_tips`; static).  Same numbers either way.  True suits one
         grasp or a few dozen side by side, where the cycle is bound by XLA's per-op overhead;
@@ -360,7 +360,7 @@ def observer_step(
     # are step-bounded and tested for convergence (scale inf elsewhere)
     x0 = jnp.concatenate([jnp.zeros((N,), dtype), state.w])
     scale = jnp.concatenate([size, jnp.full((n + 3,), jnp.inf, dtype)])
-    cfg = _LM._replace(max_iter=int(iterations))
+    cfg = _LM._replace(max_iter=int(max_iter))
     res = lm.minimize(
         cfg,
         linearize,
@@ -388,7 +388,7 @@ def observer_step(
     status = jnp.where(converged, Status.CONVERGED, Status.MAX_ITERATIONS)
     status = jnp.where(deficient, Status.DEGENERATE, status)
     status = jnp.where(finite, status, Status.NONFINITE_INPUT).astype(jnp.int32)
-    est = est._replace(iterations=jnp.asarray(iterations, jnp.int32), status=status, rcond=rc)
+    est = est._replace(iterations=jnp.asarray(max_iter, jnp.int32), status=status, rcond=rc)
 
     # --- prediction to t_k + dt (EKF: F P F^T + Q, F = d(state_k+1)/d(state_k)) ---------------
     omega_rel = jnp.einsum("nji,nj->ni", R, omega_o[None, :] - twist_c[:, 3:])  # (n, 3) in tip coordinates
@@ -421,12 +421,12 @@ def track(
     tips,
     poses,
     twists,
-    u0,
     times=None,
     *,
+    init,
     dt=0.025,
     weights: ObserverWeights | None = None,
-    iterations: int = 1,
+    max_iter: int = 1,
     w0=None,
     vectorize_tips: bool = True,
 ) -> Estimate:
@@ -434,9 +434,9 @@ def track(
 
     Args:
       tips: n fingertip surfaces.  poses: (T, n, 4, 4) fingertip poses.  twists: (T, n, 6)
-        fingertip spatial twists.  u0: (n, 2) initial global surface parameters (e.g. from
-        :func:`contactjax.identify` on the first samples).  times: optional (T,) sample times
-        (s); otherwise samples are ``dt`` apart.  weights, iterations, vectorize_tips: see
+        fingertip spatial twists.  times: optional (T,) sample times (s); otherwise samples are
+        ``dt`` apart.  init: (n, 2) initial global surface parameters (e.g. ``u`` of
+        :func:`contactjax.identify` on the first samples).  weights, max_iter, vectorize_tips: see
         :func:`observer_step` (pass ``vectorize_tips=False`` when vmapping over hundreds of grasps).
     Returns:
       :class:`Estimate` with leading axis T: the estimate at every sample (samples with
@@ -460,13 +460,13 @@ def track(
     ok = jnp.all(jnp.isfinite(poses), axis=(1, 2, 3))
     first = jnp.argmax(ok)
     state = observer_init(
-        tips, jnp.asarray(u0, dtype), jnp.where(ok[first], poses[first], jnp.eye(4, dtype=dtype)), weights, w0
+        tips, jnp.asarray(init, dtype), jnp.where(ok[first], poses[first], jnp.eye(4, dtype=dtype)), weights, w0
     )
 
     def body(carry, inp):
         st, last = carry
         p, v, h = inp
-        st, est = observer_step(tips, st, p, v, h, weights, iterations, vectorize_tips=vectorize_tips)
+        st, est = observer_step(tips, st, p, v, h, weights, max_iter=max_iter, vectorize_tips=vectorize_tips)
         keep = est.status == Status.NONFINITE_INPUT
         est = jax.tree_util.tree_map(lambda a, b: jnp.where(keep, b, a), est, last)
         est = est._replace(status=jnp.where(keep, Status.NONFINITE_INPUT, est.status).astype(jnp.int32))
@@ -489,26 +489,26 @@ def model_sensitivity(
     tips,
     poses,
     twists,
-    u0,
     times=None,
     *,
+    init,
     dt=0.025,
     weights: ObserverWeights | None = None,
-    iterations: int = 1,
+    max_iter: int = 1,
     joint_tangents=None,
     vectorize_tips: bool = True,
 ):
     """How a wrong hand model moves :func:`track`'s estimates: (T, n, 3, K) d(point)/d(theta), world.
 
-    theta as :func:`contactjax.smooth.model_sensitivity` (n tip sizes, 3n tip-centre offsets, then
+    theta as :func:`contactjax.smoother.model_sensitivity` (n tip sizes, 3n tip-centre offsets, then
     the joints of ``joint_tangents``: (dposes (k, T, n, 4, 4), dtwists (k, T, n, 6))).  Forward-mode
     derivatives through the observer itself, in K directions at once: causal like the observer
     (sample t's column uses samples <= t only), so an online user has it at every sample.  The
-    start ``u0`` is held fixed (the observer forgets it; an identified start's own model error is
+    start ``init`` is held fixed (the observer forgets it; an identified start's own model error is
     :func:`contactjax.model_sensitivity`'s).
 
     Args:
-      tips, poses, twists, u0, times, dt, weights, iterations, vectorize_tips: as :func:`track`.
+      tips, poses, twists, times, init, dt, weights, max_iter, vectorize_tips: as :func:`track`.
     Returns:
       (T, n, 3, K) array.
     """
@@ -529,18 +529,18 @@ def model_sensitivity(
         cast_surfaces(tips, dtype),
         poses,
         twists,
-        jnp.asarray(u0, dtype),
+        jnp.asarray(init, dtype),
         times,
         dt,
         weights,
         jt,
-        int(iterations),
+        int(max_iter),
         bool(vectorize_tips),
     )
 
 
 @functools.partial(jax.jit, static_argnums=(8, 9))
-def _track_sensitivity_jit(tips, poses, twists, u0, times, dt, weights, jt, iterations, vectorize_tips):
+def _track_sensitivity_jit(tips, poses, twists, init, times, dt, weights, jt, max_iter, vectorize_tips):
     from .model_error import perturb_tips
 
     n = len(tips)
@@ -552,7 +552,7 @@ def _track_sensitivity_jit(tips, poses, twists, u0, times, dt, weights, jt, iter
             P = P + jnp.tensordot(theta[4 * n :], jt[0], 1)
             V = V + jnp.tensordot(theta[4 * n :], jt[1], 1)
         t = perturb_tips(tips, theta)
-        est = track(t, P, V, u0, times, dt=dt, weights=weights, iterations=iterations, vectorize_tips=vectorize_tips)
+        est = track(t, P, V, times, init=init, dt=dt, weights=weights, max_iter=max_iter, vectorize_tips=vectorize_tips)
         return est.point
 
     th0 = jnp.zeros((K,), poses.dtype)

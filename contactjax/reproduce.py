@@ -48,7 +48,7 @@ def run(
     """Simulate, observe and measure.  Returns a dict of numpy arrays and timings.
 
     progress: optional callable(label) called as each stage starts.  smoother: also refine the
-    observer's trajectory of the paper motion over the whole log (:func:`contactjax.smooth.smooth`
+    observer's trajectory of the paper motion over the whole log (:func:`contactjax.smoother.smooth`
     started at it, joint-velocity noise model of each level) on the noise-free log and the first
     noisy log of each level.
     """
@@ -130,7 +130,7 @@ def _smooth_logs(hand, levels, S, qs, P, V, e, sim, say, timings):
     in metres."""
     import jax.numpy as jnp
 
-    from . import smooth as S_
+    from . import smoother as S_
 
     say("smoother on the paper motion: the observer's trajectory refined over the whole log, one log per level")
     t0 = time.time()
@@ -141,7 +141,13 @@ def _smooth_logs(hand, levels, S, qs, P, V, e, sim, say, timings):
         # the noise model of the level; the noise-free log gets the finest level's (a weight, not a claim)
         cov = S_.twist_covariance(hand, jnp.asarray(qs[b]), max(sv, levels[1][2] if len(levels) > 1 else 1e-4))
         sm = S_.smooth(
-            hand.surfaces, P[b], V[b], times, u0=jnp.asarray(e.u[b]), kappa0=jnp.asarray(e.curvature[b]), twist_cov=cov
+            hand.surfaces,
+            P[b],
+            V[b],
+            times,
+            init=jnp.asarray(e.u[b]),
+            kappa0=jnp.asarray(e.curvature[b]),
+            twist_cov=cov,
         )
         perr.append(np.linalg.norm(np.asarray(sm.point) - sim["true_point"], axis=-1))
     timings["smoother_paper"] = time.time() - t0
@@ -159,7 +165,7 @@ def batched_observer(tips, weights=None):
     leaves = [(type(t).__name__, tuple(np.asarray(x).tobytes() for x in jax.tree_util.tree_leaves(t))) for t in tips]
     key = (tuple(leaves), tuple(float(x) for x in weights))  # by value: surfaces hold arrays
     if key not in _BATCHED:
-        _BATCHED[key] = jax.jit(jax.vmap(lambda p, v, u0: track(tips, p, v, u0, weights=weights)))
+        _BATCHED[key] = jax.jit(jax.vmap(lambda p, v, u0: track(tips, p, v, init=u0, weights=weights)))
     return _BATCHED[key]
 
 
@@ -298,7 +304,7 @@ def table(res) -> str:
         )
     if "smooth" in res:
         lines.append(
-            "(smoother: contactjax.smooth.smooth started at the observer's trajectory, one log per level "
+            "(smoother: contactjax.smoother.smooth started at the observer's trajectory, one log per level "
             "(the first seed), worst finger; median over all samples)"
         )
     return "\n".join(lines)

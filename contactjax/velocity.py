@@ -34,32 +34,32 @@ DEFAULT_DEGREE = 3
 HINGE, SLIDE, BALL, FREE = 3, 2, 1, 0  # mujoco.mjtJoint
 
 
-def _check(time, window, degree, T):
+def _check(times, window, degree, T):
     if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 2:
         raise ValueError(f"window: expected an integer >= 2 samples, got {window!r}")
     if isinstance(degree, bool) or not isinstance(degree, (int, np.integer)) or not 1 <= degree < window:
         raise ValueError(f"degree: expected an integer in 1 .. window - 1 = {window - 1}, got {degree!r}")
-    t = np.asarray(time, float)
+    t = np.asarray(times, float)
     if t.shape != (T,):
-        raise ValueError(f"time: expected shape ({T},), got {t.shape}")
+        raise ValueError(f"times: expected shape ({T},), got {t.shape}")
     if not np.all(np.isfinite(t)):
-        raise ValueError("time: non-finite values")
+        raise ValueError("times: non-finite values")
     if T < window:
         raise ValueError(f"window: the log has {T} samples, fewer than the differentiation window of {window}")
     dt = np.diff(t)
     if np.any(dt <= 0):
         k = int(np.flatnonzero(dt <= 0)[0])
         raise ValueError(
-            f"time: must increase strictly to differentiate qpos (sample {k + 1}: {t[k + 1]} after {t[k]})"
+            f"times: must increase strictly to differentiate qpos (sample {k + 1}: {t[k + 1]} after {t[k]})"
         )
     return t
 
 
-def filter_weights(time, window=DEFAULT_WINDOW, degree=DEFAULT_DEGREE, samples=None):
+def filter_weights(times, window=DEFAULT_WINDOW, degree=DEFAULT_DEGREE, samples=None):
     """Per sample k, the window's sample indices (T, window) and the weights (T, window) with
     d/dt q(t_k) ~= sum_j w_kj q[idx_kj] (a degree-``degree`` least-squares polynomial fit).
-    ``samples``: the log's T, when ``time`` must match it (else its own length)."""
-    t = _check(time, window, degree, len(np.atleast_1d(time)) if samples is None else samples)
+    ``samples``: the log's T, when ``times`` must match it (else its own length)."""
+    t = _check(times, window, degree, len(np.atleast_1d(times)) if samples is None else samples)
     T = t.shape[0]
     h = window // 2
     start = np.clip(np.arange(T) - h, 0, T - window)
@@ -71,9 +71,9 @@ def filter_weights(time, window=DEFAULT_WINDOW, degree=DEFAULT_DEGREE, samples=N
     return idx, w
 
 
-def noise_gain(time, window=DEFAULT_WINDOW, degree=DEFAULT_DEGREE):
+def noise_gain(times, window=DEFAULT_WINDOW, degree=DEFAULT_DEGREE):
     """(T,) std of the differentiated velocity per unit std of independent qpos noise (1/s)."""
-    _, w = filter_weights(time, window, degree)
+    _, w = filter_weights(times, window, degree)
     return np.sqrt(np.sum(w * w, axis=1))
 
 
@@ -100,19 +100,19 @@ def _quat_log(q):
     return k[..., None] * v
 
 
-def differentiate(qpos, time, layout, window=DEFAULT_WINDOW, degree=DEFAULT_DEGREE):
-    """qvel (T, nv) from qpos (T, nq) and time (T,) (module docstring).
+def differentiate(qpos, times, layout, window=DEFAULT_WINDOW, degree=DEFAULT_DEGREE):
+    """qvel (T, nv) from qpos (T, nq) and times (T,) (module docstring).
 
     Args:
-      qpos: (T, nq) joint positions.  time: (T,) strictly increasing, seconds (irregular allowed).
+      qpos: (T, nq) joint positions.  times: (T,) strictly increasing, seconds (irregular allowed).
       layout: per joint (type, qpos address, dof address), MuJoCo's ``jnt_type``/``jnt_qposadr``/
         ``jnt_dofadr`` (:attr:`contactjax.hands.Hand.joint_layout`); nv is implied by it.
       window: samples per fit (default 9).  degree: polynomial degree (default 3).
-    Raises ValueError naming ``time``, ``window`` or ``degree``.
+    Raises ValueError naming ``times``, ``window`` or ``degree``.
     """
     q = np.asarray(qpos, float)
     T = q.shape[0]
-    idx, w = filter_weights(time, window, degree, samples=T)
+    idx, w = filter_weights(times, window, degree, samples=T)
     nv = sum({FREE: 6, BALL: 3}.get(int(k), 1) for k, _, _ in layout)
     out = np.zeros((T, nv))
     for kind, qa, da in layout:

@@ -111,7 +111,7 @@ def main():
         P, V = hand.log_kinematics(jnp.asarray(out["qpos"][b]), jnp.asarray(out["qvel"][b]))
         u0 = out["true_u"][b, 0].copy()
         u0[1, 1] += np.radians(10.0)
-        est = track(hand.surfaces, P, V, u0)
+        est = track(hand.surfaces, P, V, init=u0)
         pe = np.linalg.norm(np.asarray(est.point_local) - out["true_point_local"][b], axis=-1)
         eo.append(np.median(pe[-int(2.0 / 0.025) :], axis=0).max())
         sol = identify(hand.surfaces, P[:40], V[:40])
@@ -125,7 +125,7 @@ def main():
         f"max {np.max(ei) * 1e3:.2f} mm"
     )
     if args.smooth:
-        from contactjax.smooth import smooth, twist_covariance
+        from contactjax.smoother import smooth, twist_covariance
 
         es = []
         for b in np.flatnonzero(v)[: args.smooth]:

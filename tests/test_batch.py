@@ -24,6 +24,11 @@ pytestmark = pytest.mark.xdist_group("batch")
 RT = cj.get_model("rolling-twist")
 
 
+def identify_batch(tips, poses, twists, init=None, **kw):
+    """The structure-of-arrays kernel through the public entry point (rolling with twist, closed form)."""
+    return cj.identify(tips, poses, twists, "rolling-twist", init, method="closed", solver="batch", **kw)
+
+
 def _grasps(tips, n_grasps, seed, m=8, **kw):
     keys = jax.random.split(jax.random.PRNGKey(seed), n_grasps)
     return jax.jit(jax.vmap(lambda k: random_grasp(k, tips, m, **kw)))(keys)
@@ -86,7 +91,7 @@ def mixed_batch():
     cat = jax.tree_util.tree_map(lambda a, b, c: jnp.concatenate([a, b, c]), ex, no, co)
     twists = cat.twists.at[10, 3, 1, 4].set(jnp.nan)  # grasp 10: non-finite input
     init = cat.true_u + 0.1
-    sb = cj.identify_batch(tips, cat.poses, twists, init, max_iter=12, chunk=5)  # 3 blocks of 4
+    sb = identify_batch(tips, cat.poses, twists, init, max_iter=12, chunk=5)  # 3 blocks of 4
     sv = jax.jit(jax.vmap(lambda p, v, u: cj.identify(tips, p, v, init=u, method="closed", max_iter=12)))(
         cat.poses, twists, init
     )
@@ -132,7 +137,7 @@ def test_identify_batch_float32():
     tips = [cj.Sphere.create(0.012) for _ in range(3)]
     g = _grasps(tips, 16, int(np.random.default_rng().integers(1 << 30)), m=10)
     f32 = lambda x: x.astype(jnp.float32)  # noqa: E731
-    sol = cj.identify_batch(tips, f32(g.poses), f32(g.twists), f32(g.true_u + 0.1), max_iter=10)
+    sol = identify_batch(tips, f32(g.poses), f32(g.twists), f32(g.true_u + 0.1), max_iter=10)
     assert sol.point.dtype == jnp.float32
     err = np.abs(np.asarray(sol.point_local - g.true_point_local)).max((-1, -2))
     assert (err < 1e-6).sum() >= 15, err
@@ -209,7 +214,7 @@ def test_identify_batch_bad_input_names_the_argument(what, kw, msg):
     chunk = kw.pop("chunk", -1)
     args.update(kw)
     with pytest.raises(ValueError, match=msg):
-        cj.identify_batch(tips, args["poses"], args["twists"], args["init"], chunk=chunk)
+        identify_batch(tips, args["poses"], args["twists"], args["init"], chunk=chunk)
 
 
 @full_tier("CI keeps test_identify's IFT-vs-finite-differences and the model-error tests (batch-path gradients)")

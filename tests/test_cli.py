@@ -361,7 +361,7 @@ def test_track_cli(demo, tmp_path, capsys):
     assert np.max(err2) < 1e-3, err2  # exact qpos: the differentiator's truncation error only
     for extra, match in [
         (["--init", "1,2,3"], "--init"),
-        (["--iterations", "0"], "--iterations"),
+        (["--max-iter", "0"], "--max-iter"),
         (["--dt", "-1"], "--dt"),
         (["--meas-std", "0"], "--meas-std"),
         (["--init-window", "100000"], "--init-window"),
@@ -445,7 +445,7 @@ def test_design_cli_bad_arguments(tmp_path, capsys, extra, needle):
         (["--meas-std", "nan"], "--meas-std"),
         (["--object-curvature", "inf"], "--object-curvature"),
         (["--dtype", "float16"], "--dtype"),
-        (["--iterations", "0"], "--iterations"),
+        (["--max-iter", "0"], "--max-iter"),
         (["--qpos-std", "-1"], "--qpos-std"),
         (["--rate", "40"], "--rate: "),
         (["--diff-window", "3"], "--diff-window must be an integer >= 4"),

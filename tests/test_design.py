@@ -60,7 +60,7 @@ def test_design_cli_beats_random_motions(tmp_path, capsys):
         TIPS,
         "--grasps",
         "8",
-        "--steps",
+        "--max-iter",
         "60",
         "--restarts",
         "1",

@@ -122,7 +122,7 @@ def test_vectorized_tips_give_the_per_tip_observer(demo):
     P, V = demo["poses"][400:440].copy(), demo["twists"][400:440]
     P[7] = np.nan  # a skipped sample on the way
     u0 = demo["paper"]["sim"]["true_u"][400] + 0.05
-    run = jax.jit(lambda p, v, u, vt: track(tips, p, v, u, vectorize_tips=vt), static_argnums=3)
+    run = jax.jit(lambda p, v, u, vt: track(tips, p, v, init=u, vectorize_tips=vt), static_argnums=3)
     a, b = run(P, V, u0, True), run(P, V, u0, False)
     for name in a._fields:
         x, y = np.asarray(getattr(a, name)), np.asarray(getattr(b, name))
@@ -140,7 +140,7 @@ def test_vectorize_tips_must_be_a_bool(bad):
     tips = [Sphere.create(0.01)] * 3
     P = jnp.broadcast_to(jnp.eye(4), (2, 3, 4, 4))
     with pytest.raises(ValueError, match="vectorize_tips"):
-        track(tips, P, jnp.zeros((2, 3, 6)), jnp.zeros((3, 2)), vectorize_tips=bad)
+        track(tips, P, jnp.zeros((2, 3, 6)), init=jnp.zeros((3, 2)), vectorize_tips=bad)
     with pytest.raises(ValueError, match="vectorize_tips"):
         observer_step(tips, None, P[0], jnp.zeros((3, 6)), 0.0, vectorize_tips=bad)
 
@@ -163,7 +163,7 @@ def test_model_sensitivity_against_re_tracking_with_a_wrong_model(demo):
     u0 = jnp.asarray(demo["paper"]["sim"]["true_u"][400])
     names, adr = hand.offset_joints
     jt = hand.joint_tangents(qpos, qvel)
-    S = np.asarray(model_sensitivity(hand.surfaces, P, V, u0, joint_tangents=jt))
+    S = np.asarray(model_sensitivity(hand.surfaces, P, V, init=u0, joint_tangents=jt))
     n = 3
     assert S.shape == (40, n, 3, 4 * n + len(adr)) and np.all(np.isfinite(S))
     rng = np.random.default_rng()
@@ -173,7 +173,7 @@ def test_model_sensitivity_against_re_tracking_with_a_wrong_model(demo):
     for j in rng.choice(len(adr), 2, replace=False):
         theta[4 * n + j] = rng.choice([-1, 1]) * rng.uniform(5e-5, 1e-4)
         q_off[adr[j]] = theta[4 * n + j]
-    run = jax.jit(lambda tips, p, v: track(tips, p, v, u0).point)
+    run = jax.jit(lambda tips, p, v: track(tips, p, v, init=u0).point)
 
     def shifted(sign):
         P2, V2 = hand.log_kinematics(jnp.asarray(qpos + sign * q_off), jnp.asarray(qvel))
@@ -184,6 +184,6 @@ def test_model_sensitivity_against_re_tracking_with_a_wrong_model(demo):
     scale = np.abs(moved).max()
     assert scale > 1e-6, scale
     np.testing.assert_allclose(pred, moved, atol=0.02 * scale)
-    later = np.asarray(model_sensitivity(hand.surfaces, P, V.at[21:].multiply(1.5), u0, joint_tangents=jt))
+    later = np.asarray(model_sensitivity(hand.surfaces, P, V.at[21:].multiply(1.5), init=u0, joint_tangents=jt))
     np.testing.assert_array_equal(later[:21], S[:21])
     assert not np.allclose(later[21:], S[21:])

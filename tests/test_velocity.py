@@ -79,12 +79,12 @@ def test_noise_gain_matches_monte_carlo():
 @pytest.mark.parametrize(
     "kw,match",
     [
-        (dict(time=np.r_[0.0, 0.1, 0.1, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9]), "time: must increase strictly"),
-        (dict(time=np.arange(5) * 0.1), "time: expected shape"),
+        (dict(time=np.r_[0.0, 0.1, 0.1, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9]), "times: must increase strictly"),
+        (dict(time=np.arange(5) * 0.1), "times: expected shape"),
         (dict(window=20), "fewer than the differentiation window"),
         (dict(window=4, degree=4), "degree: expected an integer in 1 .. window - 1"),
         (dict(window=1), "window: expected an integer >= 2"),
-        (dict(time=np.r_[np.nan, np.arange(1, 10) * 0.1]), "time: non-finite"),
+        (dict(time=np.r_[np.nan, np.arange(1, 10) * 0.1]), "times: non-finite"),
     ],
 )
 def test_bad_arguments(kw, match):

@@ -9,7 +9,7 @@ log).  Then the estimator under study on the whole batch of logs, and per grasp:
 * ``point_err`` (n,): each finger's RMS contact-point error over the log's samples (m), against
   the simulator's truth; ``normal_err`` (n,) likewise (rad);
 * ``crb`` (n,): the mean over the samples of trace(CRB), the smoother's Cramér-Rao bound
-  (:func:`contactjax.smooth.bound` at the true trajectory, with the same joint-velocity noise
+  (:func:`contactjax.smoother.bound` at the true trajectory, with the same joint-velocity noise
   mapped through the hand's Jacobians, and the object's true mean curvature at each contact)
   (m^2): sqrt(crb) is the smallest RMS error an unbiased estimator with the smoother's priors can
   reach, so ``point_err / sqrt(crb)`` is the estimator's efficiency;
@@ -73,8 +73,14 @@ class RollingProgram:
     EXTRA = ()
 
     def __init__(self, cfg, cell, hand, scene, q0, chain_qpos):
+        from .config import MODEL_FACTORS
+
         self.cfg, self.cell, self.hand, self.scene = cfg, cell, hand, scene
         self.q0, self.chain_qpos = q0, chain_qpos
+        # static: a study that has the hand model's error anywhere gives its estimators the
+        # erroneous model (levels are traced, so its cells share one program; a study without
+        # it compiles what it did before)
+        self.model_error = any(f in cfg.factors or cfg.base.get(f, 0) for f in MODEL_FACTORS)
 
     def __call__(self, prm, idx):
         return self.estimate(prm, self.logs(prm, idx))
@@ -84,16 +90,67 @@ class RollingProgram:
 
         log = jax.vmap(self._log, in_axes=(None, 0))(prm, idx)
         log["crb"] = jax.vmap(self._bound, in_axes=(None, 0))(prm, log).mean(1)
+        if self.model_error:
+            log["model_dir"], log["model_z"] = jax.vmap(self._model_draw, in_axes=(None, 0))(prm, idx)
         return log
+
+    def _model_draw(self, prm, idx):
+        """One grasp's model-error directions: (n, 3) unit vectors (each tip centre's offset) and
+        (k,) standard normals (each joint's zero, :attr:`contactjax.hands.Hand.offset_joints`),
+        the hand source's streams; the levels scale them in :meth:`estimate`."""
+        import jax
+        import jax.numpy as jnp
+
+        dtype = prm["qvel_noise"].dtype
+        key = jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed), idx)
+        n, k = len(self.hand.surfaces), len(self.hand.offset_joints[1])
+        d = jax.random.normal(jax.random.fold_in(key, 0x6D6F), (n, 3), dtype)
+        d = d / jnp.sqrt(jnp.sum(d * d, -1, keepdims=True))
+        return d, jax.random.normal(jax.random.fold_in(key, 0x6A6F), (k,), dtype)
+
+    def _model_view(self, prm, log):
+        """What the estimator is given where the hand model is wrong.  The truth (the logs) is made
+        with the scene's hand.  The estimator's tips are that hand's shrunk by tip_radius_error_mm
+        and moved by ``off`` = tip_offset_mm in a random direction per grasp and tip (so the true
+        tip = the model's + the error, as in the hand source), and its tip poses and twists are the
+        MJX kinematics of the logged angles, whose zeros are joint_offset_deg off (true angle =
+        logged + offset).  A moved tip is the unmoved one in a frame moved by ``off`` (poses
+        translated by R off; spatial twists do not change), so the tips stay one structure shared by
+        the batch and the estimate in the tip frame is the estimator's point + ``off``.
+
+        Returns (tips, poses (b, T, n, 4, 4), twists (b, T, n, 6), off (b, n, 3) or None)."""
+        import jax
+        import jax.numpy as jnp
+
+        from ..model_error import perturb_tips
+
+        tips = self._tips(prm)
+        if not self.model_error:
+            return tips, log["poses"], log["twists"], None
+        n, dtype = len(tips), prm["qvel_noise"].dtype
+        est_tips = perturb_tips(
+            tips, jnp.concatenate([jnp.full((n,), -1e-3 * prm["tip_radius_error_mm"], dtype), jnp.zeros(3 * n, dtype)])
+        )
+        _, adr = self.hand.offset_joints
+        off = -1e-3 * prm["tip_offset_mm"] * log["model_dir"]  # (b, n, 3)
+
+        def one(z, q, v, o):
+            dq = jnp.deg2rad(prm["joint_offset_deg"]) * z
+            P, V = jax.vmap(self.hand.tip_kinematics)(q.at[:, adr].add(-dq), v)
+            P = P.at[..., :3, 3].add(jnp.einsum("tnij,nj->tni", P[..., :3, :3], o))
+            return P, V
+
+        P, V = jax.vmap(one)(log["model_z"], log["qpos"], log["qvel"], off)
+        return est_tips, P, V, off
 
     def estimate(self, prm, log):
         import jax
 
-        est = self._estimate(prm, log)
-        tips = self._tips(prm)
-        pe, ne = jax.vmap(jax.vmap(lambda p, q, s: _errors(tips, p, q, s)))(
-            est["point_local"], est["normal_local"], log["s"]
-        )
+        est_tips, P, V, off = self._model_view(prm, log)
+        est = self._estimate(prm, log, est_tips, P, V)
+        tips = self._tips(prm)  # the true tips: the truth's normals
+        pl = est["point_local"] if off is None else est["point_local"] + off[:, None]
+        pe, ne = jax.vmap(jax.vmap(lambda p, q, s: _errors(tips, p, q, s)))(pl, est["normal_local"], log["s"])
         return dict(
             point_err=_rms(pe),
             normal_err=_rms(ne),
@@ -146,6 +203,7 @@ class RollingProgram:
             poses0=poses0,
             twists0=twists0,
             qpos=noisy_q,
+            qvel=noisy_v,
             qpos0=qpos,
             time=sim["time"].astype(dtype),
             s=s,
@@ -159,7 +217,7 @@ class RollingProgram:
         the smoother's whitening needs a positive noise model, as bench_smooth's)."""
         import jax.numpy as jnp
 
-        from ..smooth import twist_covariance
+        from ..smoother import twist_covariance
 
         return twist_covariance(self.hand, qpos, jnp.maximum(prm["qvel_noise"], 1e-4))
 
@@ -167,7 +225,7 @@ class RollingProgram:
         """(T, n) trace of the Cramér-Rao bound of each sample's contact point (m^2)."""
         import jax.numpy as jnp
 
-        from ..smooth import bound_traced
+        from ..smoother import bound_traced
 
         B = bound_traced(
             self._tips(prm),
@@ -180,19 +238,19 @@ class RollingProgram:
         )
         return jnp.trace(B, axis1=-2, axis2=-1)
 
-    def _estimate(self, prm, log):
-        """The cell's estimator on the batch: point_local, normal_local (b, T, n, 3), status (b,),
-        iterations (b,)."""
+    def _estimate(self, prm, log, tips, P, V):
+        """The cell's estimator on the batch, given the estimator's tips and tip poses and twists
+        (:meth:`_model_view`): point_local, normal_local (b, T, n, 3), status (b,), iterations (b,)."""
         import jax
         import jax.numpy as jnp
 
         from ..solution import Status
 
-        tips, est, c = self._tips(prm), self.cell["estimator"], self.cell
-        P, V, t = log["poses"], log["twists"], log["time"]
+        est, c = self.cell["estimator"], self.cell
+        t = log["time"]
         B, T, n = P.shape[:3]
         if est == "smooth":
-            from ..smooth import smooth_traced
+            from ..smoother import smooth_traced
 
             def one(p, v, tt, q):
                 out = smooth_traced(tips, p, v, tt, self._twist_cov(prm, q), max_iter=self.cfg.max_iter)
@@ -218,7 +276,7 @@ class RollingProgram:
                 chunk=-1,
             )
             # a vmap over a chunk of grasps: the per-tip observer programs are the faster form
-            e = jax.vmap(lambda p, v, u0, tt: track(tips, p, v, u0, tt, vectorize_tips=False))(P, V, sol0.u, t)
+            e = jax.vmap(lambda p, v, u0, tt: track(tips, p, v, tt, init=u0, vectorize_tips=False))(P, V, sol0.u, t)
             fin = jnp.all(jnp.isfinite(e.point_local), axis=(1, 2, 3))
             st = jnp.where(fin, Status.CONVERGED, Status.NONFINITE_RESULT).astype(jnp.int32)
             return dict(

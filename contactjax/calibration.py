@@ -9,7 +9,7 @@ trajectory, as one maximum-a-posteriori problem:
 
     min over (x_1 .. x_L, theta)   sum_l |r_l(x_l, theta)|^2 + sum_k (theta_k / prior_std_k)^2
 
-r_l: the smoother's residuals of log l (:mod:`contactjax.smooth`: data, convexity, rolling
+r_l: the smoother's residuals of log l (:mod:`contactjax.smoother`: data, convexity, rolling
 process, curvature), with the model perturbed by theta (:func:`contactjax.model_error.perturb_tips`
 for the tips; the joints through the logs' pose and twist tangents d(poses)/dq, d(twists)/dq).
 
@@ -43,7 +43,7 @@ import numpy as np
 from . import lm
 from .geometry import cast_surfaces
 from .model_error import perturb_tip, perturb_tips
-from .smooth import (
+from .smoother import (
     Smoothed,
     SmootherWeights,
     _block_solve,
@@ -78,7 +78,7 @@ class Calibrated(NamedTuple):
     estimated or unidentified.  std (K,): posterior std (the prior's where not estimated).
     prior_std (K,).  estimated (K,) bool: asked for and identified.  unidentified (K,) bool: asked
     for, but the logs do not inform it (held at zero).  cov (K, K): posterior covariance of the
-    estimated parameters (zero rows elsewhere).  logs: :class:`contactjax.smooth.Smoothed` with a
+    estimated parameters (zero rows elsewhere).  logs: :class:`contactjax.smoother.Smoothed` with a
     leading axis L (the contacts under the calibrated model; point_cov includes the parameters'
     uncertainty, point_cov_model is that part).  cost (): the MAP objective.  dof (): residual
     dimensions minus unknowns.  iterations (), status () of the last LM run."""
@@ -101,8 +101,8 @@ def calibrate(
     poses,
     twists,
     times,
-    u0,
     *,
+    init,
     prior_std,
     free=None,
     curvature0=None,
@@ -116,12 +116,12 @@ def calibrate(
 
     Args:
       tips: n >= 3 fingertip surfaces (the nominal model).  poses (L, T, n, 4, 4), twists (L, T, n,
-        6), times (L, T): L logs of one length (cut longer logs into segments).  u0 (L, T, n, 2):
-        each log's starting trajectory (e.g. :func:`contactjax.smooth.smooth` under the nominal
+        6), times (L, T): L logs of one length (cut longer logs into segments).  init (L, T, n, 2):
+        each log's starting trajectory (e.g. :func:`contactjax.smoother.smooth` under the nominal
         model).  curvature0: optional (L, T, n) starting curvature (1/m).
       prior_std: (K,) prior std of each parameter (K = 4n + k joints); > 0 where estimated.
       free: optional (K,) bool, the parameters to estimate (default: every one with prior_std > 0).
-      weights, twist_cov (L, T, n, 6, 6): the smoother's noise model (:func:`contactjax.smooth.smooth`).
+      weights, twist_cov (L, T, n, 6, 6): the smoother's noise model (:func:`contactjax.smoother.smooth`).
       joint_tangents: (dposes (k, L, T, n, 4, 4), dtwists (k, L, T, n, 6)) at the joint offsets
         ``theta0[4n:]`` the poses were computed at (:meth:`contactjax.hands.Hand.joint_tangents`).
       theta0: optional (K,) start; its joint part is where the poses were computed.
@@ -143,8 +143,8 @@ def calibrate(
         raise ValueError(f"twists: expected shape {(L, T, n, 6)}, got {twists.shape}")
     if times.shape != (L, T) or not bool(jnp.all(jnp.diff(times, axis=1) > 0)):
         raise ValueError(f"times: expected strictly increasing sample times of shape {(L, T)}, got {times.shape}")
-    if np.shape(u0) != (L, T, n, 2):
-        raise ValueError(f"u0: expected shape {(L, T, n, 2)}, got {np.shape(u0)}")
+    if np.shape(init) != (L, T, n, 2):
+        raise ValueError(f"init: expected shape {(L, T, n, 2)}, got {np.shape(init)}")
     for t in tips:
         perturb_tip(t)
     k = 0
@@ -176,7 +176,7 @@ def calibrate(
     wt = _traced_weights(weights, dtype)
     tc = None if twist_cov is None else jnp.asarray(twist_cov, dtype)
     k0 = jnp.full((L, T, n), weights.object_curvature, dtype) if curvature0 is None else jnp.asarray(curvature0, dtype)
-    args = (tips, poses, twists, times, jnp.asarray(u0, dtype), k0, wt, tc, jt)
+    args = (tips, poses, twists, times, jnp.asarray(init, dtype), k0, wt, tc, jt)
     lin_at = jnp.asarray(th0, dtype)
     prior_j = jnp.asarray(np.where(prior > 0, prior, 1.0), dtype)
     Pi = np.diag(want.astype(float))

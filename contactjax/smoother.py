@@ -177,15 +177,17 @@ def twist_covariance(hand, qpos, qvel_std, dtype=None):
     dtype = dtype or jnp.asarray(qpos).dtype
     qpos = jnp.asarray(qpos, dtype)
     s2 = jnp.broadcast_to(jnp.asarray(qvel_std, dtype) ** 2, (hand.nv,))
-    key = ("twist_covariance", jnp.dtype(dtype).name)  # one compiled program per hand and dtype
-    if key not in hand._mjx:
 
-        def one(q, s2):
-            J = jax.jacfwd(lambda v: hand.tip_kinematics(q, v)[1])(jnp.zeros((hand.nv,), q.dtype))  # (n, 6, nv)
-            return jnp.einsum("nav,v,nbv->nab", J, s2, J)
+    def one(q, s2):
+        J = jax.jacfwd(lambda v: hand.tip_kinematics(q, v)[1])(jnp.zeros((hand.nv,), q.dtype))  # (n, 6, nv)
+        return jnp.einsum("nav,v,nbv->nab", J, s2, J)
 
-        hand._mjx[key] = jax.jit(lambda qs, s2: jax.lax.map(lambda q: one(q, s2), qs))
-    return hand._mjx[key](qpos, s2)
+    # one compiled program per hand and dtype
+    run = hand.cached(
+        ("twist_covariance", jnp.dtype(dtype).name),
+        lambda: jax.jit(lambda qs, s2: jax.lax.map(lambda q: one(q, s2), qs)),
+    )
+    return run(qpos, s2)
 
 
 def _residual_sensitivity(p, V, ell):
@@ -579,7 +581,7 @@ def _check_weights(weights: SmootherWeights) -> SmootherWeights:
     return weights
 
 
-def _validate(tips, poses, twists, times, u0):
+def _validate(tips, poses, twists, times, init):
     tips = tuple(tips)
     if poses.ndim != 4 or poses.shape[-2:] != (4, 4):
         raise ValueError(f"poses: expected shape (T, n, 4, 4), got {poses.shape}")
@@ -592,8 +594,8 @@ def _validate(tips, poses, twists, times, u0):
         raise ValueError(f"poses: a log of {T} samples is too short to smooth (need at least 3)")
     if times is not None and np.shape(times) != (T,):
         raise ValueError(f"times: expected shape ({T},), got {np.shape(times)}")
-    if u0 is not None and np.shape(u0) != (T, n, 2):
-        raise ValueError(f"u0: expected shape ({T}, {n}, 2), got {np.shape(u0)}")
+    if init is not None and np.shape(init) != (T, n, 2):
+        raise ValueError(f"init: expected shape ({T}, {n}, 2), got {np.shape(init)}")
     return tips, T, n
 
 
@@ -602,8 +604,8 @@ def smooth(
     poses,
     twists,
     times=None,
-    u0=None,
     *,
+    init=None,
     dt=0.025,
     weights: SmootherWeights | None = None,
     twist_cov=None,
@@ -618,13 +620,13 @@ def smooth(
     Args:
       tips: n >= 3 fingertip surfaces.  poses: (T, n, 4, 4) fingertip poses.  twists: (T, n, 6)
         fingertip twists (world convention).  times: optional (T,) sample times (s), else ``dt``.
-      u0: optional (T, n, 2) starting trajectory (global u); default :func:`initial_trajectory`
+      init: optional (T, n, 2) starting trajectory (global u); default :func:`initial_trajectory`
         (no guess needed).  kappa0: optional (n,) or (T, n) starting curvature (1/m).
       weights: :class:`SmootherWeights`.  twist_cov: optional (T, n, 6, 6) fingertip twist noise
         covariance (:func:`twist_covariance`); default isotropic ``weights.twist_std``.
       max_iter: Levenberg-Marquardt iterations over the trajectory (the loop stops at convergence;
         candidates the observer started far off need many more than a start near the minimum).
-      candidates: without ``u0``: the best ``candidates`` starts of :func:`initial_trajectory` are
+      candidates: without ``init``: the best ``candidates`` starts of :func:`initial_trajectory` are
         each smoothed (one after another) and the lowest MAP cost kept: under noise the objective has
         local minima, and the best observer start is not always in the best basin
         (docs/smoother.md, DEVELOPMENT.md hazards).
@@ -636,7 +638,7 @@ def smooth(
       :class:`Smoothed`.  Non-finite samples are not supported yet (ValueError).
     """
     spec = _model_spec(model_std, joint_tangents, tips)
-    est = _smooth(tips, poses, twists, times, u0, dt, weights, twist_cov, kappa0, max_iter, candidates)
+    est = _smooth(tips, poses, twists, times, init, dt, weights, twist_cov, kappa0, max_iter, candidates)
     return _with_model(est, spec, tips, poses, twists, times, dt, weights, twist_cov, joint_tangents)
 
 
@@ -670,12 +672,12 @@ def _with_model(est, spec, tips, poses, twists, times, dt, weights, twist_cov, j
     return est._replace(point_cov=est.point_cov + C, point_cov_model=C)
 
 
-def _smooth(tips, poses, twists, times, u0, dt, weights, twist_cov, kappa0, max_iter, candidates):
+def _smooth(tips, poses, twists, times, init, dt, weights, twist_cov, kappa0, max_iter, candidates):
     weights = _check_weights(SmootherWeights() if weights is None else weights)
     poses = jnp.asarray(poses)
     dtype = jnp.result_type(poses.dtype, float)
     poses, twists = poses.astype(dtype), jnp.asarray(twists, dtype)
-    tips, T, n = _validate(tips, poses, twists, times, u0)
+    tips, T, n = _validate(tips, poses, twists, times, init)
     if not (bool(jnp.all(jnp.isfinite(poses))) and bool(jnp.all(jnp.isfinite(twists)))):
         raise ValueError("poses/twists: the smoother needs finite samples (drop or interpolate NaN samples first)")
     times = jnp.arange(T, dtype=dtype) * dt if times is None else jnp.asarray(times, dtype)
@@ -690,12 +692,12 @@ def _smooth(tips, poses, twists, times, u0, dt, weights, twist_cov, kappa0, max_
         raise ValueError(f"dt: expected a positive number of seconds, got {dt}")
     wt = _traced_weights(weights, dtype)
     tc = None if twist_cov is None else jnp.asarray(twist_cov, dtype)
-    if u0 is None:
+    if init is None:
         k0 = None if kappa0 is None else jnp.broadcast_to(jnp.asarray(kappa0, dtype), (T, n))
         return _smooth_global_jit(tips, poses, twists, times, k0, wt, tc, int(max_iter), int(candidates))
     kappa0 = jnp.full((T, n), weights.object_curvature, dtype) if kappa0 is None else jnp.broadcast_to(kappa0, (T, n))
     return _smooth_jit(
-        tips, poses, twists, times, jnp.asarray(u0, dtype), jnp.asarray(kappa0, dtype), wt, tc, int(max_iter)
+        tips, poses, twists, times, jnp.asarray(init, dtype), jnp.asarray(kappa0, dtype), wt, tc, int(max_iter)
     )
 
 
@@ -828,7 +830,7 @@ def fixed_lag(
     twist_cov=None,
     max_iter: int = 10,
     candidates: int = 3,
-    u0=None,
+    init=None,
     warmup: int = 200,
 ) -> Smoothed:
     """Online fixed-lag smoothing: the estimate of sample k uses the samples up to k + ``lag`` only.
@@ -845,7 +847,7 @@ def fixed_lag(
 
     Args:
       lag: samples of look-ahead (>= 0).  history: samples before the output sample in each window
-        (default ``max(lag, 8)``).  max_iter: LM iterations per window.  u0: optional (T, n, 2) or
+        (default ``max(lag, 8)``).  max_iter: LM iterations per window.  init: optional (T, n, 2) or
         (warmup, n, 2) start of the warm-up (default: no guess).  warmup: samples smoothed together
         at the start (at least one window).  Others as :func:`smooth`.
     Returns:
@@ -857,8 +859,8 @@ def fixed_lag(
     dtype = jnp.result_type(poses.dtype, float)
     poses, twists = poses.astype(dtype), jnp.asarray(twists, dtype)
     tips, T, n = _validate(tips, poses, twists, times, None)
-    if u0 is not None and (np.ndim(u0) != 3 or np.shape(u0)[1:] != (n, 2)):
-        raise ValueError(f"u0: expected shape (T, {n}, 2), got {np.shape(u0)}")
+    if init is not None and (np.ndim(init) != 3 or np.shape(init)[1:] != (n, 2)):
+        raise ValueError(f"init: expected shape (T, {n}, 2), got {np.shape(init)}")
     if int(lag) != lag or lag < 0:
         raise ValueError(f"lag: expected an integer >= 0 samples, got {lag}")
     history = max(int(lag), 8) if history is None else history
@@ -866,7 +868,7 @@ def fixed_lag(
         raise ValueError(f"history: expected an integer >= 1 samples, got {history}")
     if lag >= T - 1:
         return smooth(
-            tips, poses, twists, times, u0, dt=dt, weights=weights, twist_cov=twist_cov, candidates=candidates
+            tips, poses, twists, times, init=init, dt=dt, weights=weights, twist_cov=twist_cov, candidates=candidates
         )
     M = min(int(history) + int(lag) + 1, T)
     if int(warmup) != warmup or warmup < 1:
@@ -878,7 +880,7 @@ def fixed_lag(
         poses[:W0],
         twists[:W0],
         times[:W0],
-        None if u0 is None else jnp.asarray(u0)[:W0],
+        init=None if init is None else jnp.asarray(init)[:W0],
         dt=dt,
         weights=weights,
         twist_cov=None if twist_cov is None else twist_cov[:W0],
@@ -1080,7 +1082,7 @@ def initial_trajectory(tips, poses, twists, times, n_starts: int = 32, candidate
     starts = _start_anchors(tips, n_starts, poses[0])
     U = jnp.stack([jax.vmap(t.to_u)(jax.vmap(t.anchor_point)(starts[i])) for i, t in enumerate(tips)], 1)
     # jitted: both passes share one trace of the observer (tracing it is much of the compile time)
-    run = jax.jit(lambda P, V, u, t: track(tips, P, V, u, t))
+    run = jax.jit(lambda P, V, u, t: track(tips, P, V, t, init=u))
     fwd = jax.vmap(lambda u: run(poses, twists, u, times))(U)  # leading axis: starts
     score = jnp.median(fwd.cost[:, T // 2 :], axis=1)
     keep = jnp.argsort(jnp.where(jnp.isfinite(score), score, jnp.inf))[: min(candidates, n_starts)]

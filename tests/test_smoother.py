@@ -1,4 +1,4 @@
-"""The whole-log smoother (contactjax.smooth): block-tridiagonal algebra against dense linear algebra,
+"""The whole-log smoother (contactjax.smoother): block-tridiagonal algebra against dense linear algebra,
 exact recovery from no initial guess on a rolling log, the data-noise model against a Monte Carlo of
 the residual and the bound against the smoother's own covariance, and bad input."""
 
@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import full_tier
 
-from contactjax import smooth as SM
+from contactjax import smoother as SM
 from contactjax.hands import Hand
 
 pytestmark = pytest.mark.xdist_group("observer")  # the session's demo run (conftest): its rolling log
@@ -104,7 +104,7 @@ def test_noise_model_and_bound_are_consistent(rolling):
     chi2 = np.sum(r * r, -1)
     assert abs(chi2.mean() - 3.0) < 0.2 and abs(chi2.var() - 6.0) < 1.2, (chi2.mean(), chi2.var())
     crb = np.asarray(SM.bound(hand.surfaces, P, V, true_u, times, weights=w, true_curvature=1 / 0.03))
-    own = SM.smooth(hand.surfaces, P, V, times, true_u, weights=w, kappa0=1 / 0.03)
+    own = SM.smooth(hand.surfaces, P, V, times, init=true_u, weights=w, kappa0=1 / 0.03)
     np.testing.assert_allclose(np.asarray(own.point_cov), crb, rtol=0.2, atol=1e-3 * np.abs(crb).max())
 
 
@@ -140,7 +140,7 @@ def test_efficiency_against_the_bound_at_two_noise_levels(rich_log):
         err2 = []
         for r in range(24):
             nz = level * jax.random.normal(jax.random.PRNGKey(100 + r), V.shape, V.dtype)
-            est = SM.smooth(hand.surfaces, P, V + nz, times, true_u, weights=w, kappa0=1 / 0.03)
+            est = SM.smooth(hand.surfaces, P, V + nz, times, init=true_u, weights=w, kappa0=1 / 0.03)
             err2.append(np.sum((np.asarray(est.point_local) - truth) ** 2, -1))
         rmse = np.sqrt(np.mean(err2, 0))
         ratio = rmse / np.sqrt(np.trace(crb, axis1=-2, axis2=-1))
@@ -225,7 +225,7 @@ def test_convexity_residual_is_zero_on_one_convex_object_and_its_maximum_is_the_
         ("nan", dict(nan=True), "finite"),
         ("times", dict(times=np.zeros(10)), "times"),
         ("tips", dict(ntips=2), "tips"),
-        ("u0", dict(u0=np.zeros((3, 3, 2))), "u0"),
+        ("init", dict(init=np.zeros((3, 3, 2))), "init"),
         ("weights", dict(weights=SM.SmootherWeights(convexity_std=0.0)), "weights.convexity_std"),
         ("weights nan", dict(weights=SM.SmootherWeights(meas_std=float("nan"))), "weights.meas_std"),
     ],
@@ -240,7 +240,7 @@ def test_bad_input_is_a_clear_error(what, kw, msg):
         V[4, 1, 2] = np.nan
     tips = hand.surfaces[: kw.get("ntips", 3)]
     with pytest.raises(ValueError, match=msg):
-        SM.smooth(tips, P, V, kw.get("times"), kw.get("u0"), weights=kw.get("weights"))
+        SM.smooth(tips, P, V, kw.get("times"), init=kw.get("init"), weights=kw.get("weights"))
 
 
 @pytest.mark.timeout(900)  # three smoother programs compile here (about 2 min each on one core)
@@ -255,14 +255,14 @@ def test_fixed_lag_equals_the_smoother_at_full_lag_and_recovers_exact_data(rolli
     # 1.5 s of one twist direction does not determine the curvature: the object's is given (a weak
     # prior about a flat object moved these contacts 0.2-0.4 mm, even from the truth)
     w = SM.SmootherWeights(object_curvature=1 / 0.03, curvature_std=1.0)
-    full = SM.smooth(hand.surfaces, P, V, times, u0, weights=w)
-    same = SM.fixed_lag(hand.surfaces, P, V, times, lag=T - 1, u0=u0, weights=w)
+    full = SM.smooth(hand.surfaces, P, V, times, init=u0, weights=w)
+    same = SM.fixed_lag(hand.surfaces, P, V, times, lag=T - 1, init=u0, weights=w)
     for a, b in zip(full, same):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     # the windows' bookkeeping (shift, held sample, output assembly) on exact data from the truth:
     # an off-by-one sample would show as the contact's motion per sample (about 25 um).  (From a
     # 0.02 rad offset, 20 samples of one twist direction do not pin the warm-up: 0.3 mm.)
-    fl = SM.fixed_lag(hand.surfaces, P, V, times, lag=5, history=10, u0=true_u, warmup=20, weights=w)
+    fl = SM.fixed_lag(hand.surfaces, P, V, times, lag=5, history=10, init=true_u, warmup=20, weights=w)
     assert fl.point_local.shape == (T, 3, 3)
     err = np.linalg.norm(np.asarray(fl.point_local) - truth, axis=-1)
     assert err.max() < 1e-5, err.max()
@@ -343,7 +343,7 @@ def test_model_sensitivity_against_re_smoothing_with_a_wrong_model(rolling, demo
     sl = slice(280, 340)
     P, V, times, true_u = P[sl], V[sl], times[sl], jnp.asarray(true_u[sl])
     w = SM.SmootherWeights(twist_std=2e-4, object_curvature=1 / 0.03, curvature_std=20.0)
-    est = SM.smooth(hand.surfaces, P, V, times, true_u, weights=w, kappa0=1 / 0.03)
+    est = SM.smooth(hand.surfaces, P, V, times, init=true_u, weights=w, kappa0=1 / 0.03)
     names, adr = hand.offset_joints
     pick = np.array([1, 4])
     qpos, qvel = (np.asarray(demo["paper"]["sim"][k])[sl] for k in ("qpos", "qvel"))
@@ -360,18 +360,18 @@ def test_model_sensitivity_against_re_smoothing_with_a_wrong_model(rolling, demo
         q_off[adr[j]] = theta[4 * n + j]
     P2, V2 = hand.log_kinematics(jnp.asarray(qpos + q_off), jnp.asarray(qvel))
     tips2 = perturb_tips(hand.surfaces, jnp.asarray(theta))
-    est2 = SM.smooth(tips2, P2, V2, times, jnp.asarray(est.u), weights=w, kappa0=jnp.asarray(est.curvature))
+    est2 = SM.smooth(tips2, P2, V2, times, init=jnp.asarray(est.u), weights=w, kappa0=jnp.asarray(est.curvature))
     moved = np.asarray(est2.point) - np.asarray(est.point)
     pred = np.einsum("tnak,k->tna", S, theta)
     scale = np.abs(moved).max()
     assert scale > 1e-5, scale  # the perturbation moves the contacts measurably
     np.testing.assert_allclose(pred, moved, atol=0.05 * scale)
     spec = ModelUncertainty(tip_radius_std=1e-4, tip_offset_std=1e-4)
-    with_model = SM.smooth(hand.surfaces, P, V, times, true_u, weights=w, kappa0=1 / 0.03, model_std=spec)
+    with_model = SM.smooth(hand.surfaces, P, V, times, init=true_u, weights=w, kappa0=1 / 0.03, model_std=spec)
     Sm = S[..., : 4 * n]
     C = np.einsum("tnak,tnbk->tnab", Sm, Sm) * 1e-8
     np.testing.assert_allclose(np.asarray(with_model.point_cov_model), C, rtol=1e-6, atol=1e-18)
     np.testing.assert_allclose(np.asarray(with_model.point_cov), np.asarray(est.point_cov) + C, rtol=1e-6, atol=1e-18)
     assert np.all(np.asarray(est.point_cov_model) == 0)
     with pytest.raises(ValueError, match="joint_tangents"):
-        SM.smooth(hand.surfaces, P, V, times, true_u, weights=w, model_std=ModelUncertainty(joint_offset_std=1e-3))
+        SM.smooth(hand.surfaces, P, V, times, init=true_u, weights=w, model_std=ModelUncertainty(joint_offset_std=1e-3))

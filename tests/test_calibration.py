@@ -1,4 +1,4 @@
-"""Self-calibration (contactjax.calibrate, logs.calibrate_logs): planted tip sizes, tip centres and
+"""Self-calibration (contactjax.calibration, logs.calibrate_logs): planted tip sizes, tip centres and
 joint zeros recovered from exact rolling logs made with the true hand, the estimator given the
 nominal one; the unidentified list; bad input."""
 
@@ -47,7 +47,7 @@ def test_planted_tip_sizes_are_recovered():
     own start has its tests) recovers each size to 0.02 mm, with a posterior std below half its
     prior and the truth within 3 of it, and the contacts under the calibrated model lie closer to
     the truth than the nominal model's smoother puts them."""
-    from contactjax import smooth as SM
+    from contactjax import smoother as SM
     from contactjax.logs import calibrate_logs
 
     hand = Hand.from_mjcf(DLR, TIPS)
@@ -74,7 +74,7 @@ def test_planted_tip_sizes_are_recovered():
     q, v, t, u, truth = logs[0]
     P, V = hand.log_kinematics(jnp.asarray(q), jnp.asarray(v))
     cov = SM.twist_covariance(hand, jnp.asarray(q), 1e-5)
-    nominal = SM.smooth(hand.surfaces, P, V, jnp.asarray(t), jnp.asarray(u), twist_cov=cov)
+    nominal = SM.smooth(hand.surfaces, P, V, jnp.asarray(t), init=jnp.asarray(u), twist_cov=cov)
     e_nom = np.median(np.linalg.norm(np.asarray(nominal.point_local) - truth, axis=-1))
     e_cal = np.median(np.linalg.norm(np.asarray(r.logs.point_local[0]) - truth, axis=-1))
     assert e_cal < 0.25 * e_nom, (e_cal, e_nom)
@@ -141,7 +141,7 @@ def test_calibration_file_round_trip(tmp_path):
     sizes through radius_scale), and the schema's keys are there."""
     import json
 
-    from contactjax.calibrate import Calibrated
+    from contactjax.calibration import Calibrated
     from contactjax.io import calibration_dict, load_calibration, save_calibration
     from contactjax.logs import LogCalibration
 
