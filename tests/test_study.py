@@ -439,3 +439,22 @@ def test_multi_process_flags_are_checked(synth_study, tmp_path, capsys, extra, n
     err = capsys.readouterr().err.strip()
     assert "\n" not in err and needle in err, err
     assert not (tmp_path / "x").exists()
+
+
+def test_model_errors_one_at_a_time_cells():
+    """``model_errors = "one-at-a-time"``: the other factors crossed with the base and each model
+    error's levels alone (the cells a sensitivity uses); a bad value names the key."""
+    raw = {
+        "study": {"source": "hand", "model_errors": "one-at-a-time"},
+        "hand": {"model": SCENE, "tips": TIPS},
+        "factors": {"m": [8, 12], "tip_radius_error_mm": [0.0, 0.1, 0.3], "joint_offset_deg": [0.0, 0.2]},
+    }
+    cfg = study.parse_config(raw, "x.toml")
+    got = [(c["m"], c["tip_radius_error_mm"], c["joint_offset_deg"]) for c in study.cells(cfg)]
+    assert got == [(m, r, j) for m in (8, 12) for r, j in ((0.0, 0.0), (0.1, 0.0), (0.3, 0.0), (0.0, 0.2))]
+    crossed = study.parse_config({**raw, "study": {"source": "hand"}}, "x.toml")
+    assert len(study.cells(crossed)) == 2 * 3 * 2
+    # the same cell is the same cell (hash) whichever sweep made it
+    assert {cfg.hash_of(c) for c in study.cells(cfg)} <= {crossed.hash_of(c) for c in study.cells(crossed)}
+    with pytest.raises(ValueError, match="model_errors"):
+        study.parse_config({**raw, "study": {"source": "hand", "model_errors": "each"}}, "x.toml")

@@ -101,7 +101,7 @@ def test_rolling_study_estimators_against_the_bound(tmp_path):
     grasp) and every grasp within the bound of its assumed noise floor; at 2e-3 rad/s within 2x of
     the bound and at least 3x better than the other two.  CI runs identify's cells only (CI-time
     budget): each estimator compiles its own program (the smoother's about 3 min on one core);
-    tests/test_smooth.py checks the smoother itself."""
+    tests/test_smoother.py checks the smoother itself."""
     full = SCALE >= 2
     estimators = ["identify", "smooth", "track"] if full else ["identify"]
     raw = rolling_raw(estimator=estimators, qvel_noise=[0.0, 2e-3])
@@ -143,3 +143,81 @@ def test_rolling_study_estimators_against_the_bound(tmp_path):
     again = study.run_study(cfg, out, log=said.append)
     assert len(said) == len(rows) and all("resumed" in s for s in said)
     assert [r["rmse_mm"] for r in again] == [r["rmse_mm"] for r in rows]
+
+
+def test_rolling_model_error_gives_the_estimator_the_erroneous_hand():
+    """The rolling and physics sources' model error (:meth:`RollingProgram._model_view`), against
+    its definition on a short log of the keyframe with random joint velocities: at level 0 the
+    estimator gets the log's own poses, twists and tips; a joint offset is the MJX kinematics of
+    the logged angles off by level x the draw (true = logged + offset); a tip offset moves the
+    tip frame so that a point x' of the estimator's tip lies in the world where the point x' + off
+    of the tip frame lies (the estimator's tip = the true one moved by off); a radius error shrinks
+    every tip by the level."""
+    from contactjax.study.program import traced
+    from contactjax.study.rolling import RollingProgram, load_rolling_scene
+
+    raw = rolling_raw(tip_radius_error_mm=[0.0, 0.3], tip_offset_mm=[0.0, 0.5], joint_offset_deg=[0.0, 0.4])
+    cfg = study.parse_config(raw, "x.toml")
+    hand, scene, q0, chain = load_rolling_scene(SCENE, TIPS)
+    prog = RollingProgram(cfg, study.cells(cfg)[0], hand, scene, q0, chain)
+    plain = RollingProgram(study.parse_config(rolling_raw(), "x.toml"), study.cells(cfg)[0], hand, scene, q0, chain)
+    assert prog.model_error and not plain.model_error
+    rng = np.random.default_rng(7)
+    T, B = 3, 2
+    qpos = np.broadcast_to(q0, (B, T, q0.size)).copy()
+    qvel = rng.normal(0, 0.3, (B, T, hand.model.nv))
+    kin = jax.jit(jax.vmap(jax.vmap(hand.tip_kinematics)))
+    P, V = kin(qpos, qvel)
+    draw = jax.vmap(prog._model_draw, in_axes=(None, 0))
+    log = dict(poses=P, twists=V, qpos=jnp.asarray(qpos), qvel=jnp.asarray(qvel))
+    cell0 = dict(study.cells(cfg)[0])
+    log["model_dir"], log["model_z"] = draw(traced(cell0, jnp.float64), jnp.arange(B))
+    np.testing.assert_allclose(np.linalg.norm(log["model_dir"], axis=-1), 1.0, rtol=1e-12)
+    tips0, P0, V0, off0 = prog._model_view(traced(cell0, jnp.float64), log)
+    np.testing.assert_allclose(P0, P, atol=1e-14)
+    np.testing.assert_allclose(V0, V, atol=1e-14)
+    assert np.all(np.asarray(off0) == 0) and [float(t.radius) for t in tips0] == [
+        float(t.radius) for t in hand.surfaces
+    ]
+    assert plain._model_view(traced(cell0, jnp.float64), log)[3] is None
+
+    lv = dict(cell0, tip_radius_error_mm=0.3, tip_offset_mm=0.5, joint_offset_deg=0.4)
+    tips1, P1, V1, off = prog._model_view(traced(lv, jnp.float64), log)
+    for t, t0 in zip(tips1, hand.surfaces):
+        assert float(t.radius) == pytest.approx(float(t0.radius) - 3e-4, abs=1e-15)
+        np.testing.assert_array_equal(np.asarray(t.center), np.asarray(t0.center))
+    np.testing.assert_allclose(np.linalg.norm(off, axis=-1), 5e-4, rtol=1e-12)
+    _, adr = hand.offset_joints
+    dq = np.deg2rad(0.4) * np.asarray(log["model_z"])  # (B, k)
+    q_est = qpos.copy()
+    q_est[:, :, adr] -= dq[:, None, :]
+    Pq, Vq = kin(q_est, qvel)
+    np.testing.assert_allclose(V1, Vq, atol=1e-14)  # spatial twists: the frame's move leaves them
+    np.testing.assert_allclose(P1[..., :3, :3], Pq[..., :3, :3], atol=1e-14)
+    x = rng.normal(0, 0.01, 3)
+    world_est = np.einsum("btnij,j->btni", P1[..., :3, :3], x) + P1[..., :3, 3]
+    world_true = np.einsum("btnij,bnj->btni", Pq[..., :3, :3], x + np.asarray(off)) + Pq[..., :3, 3]
+    np.testing.assert_allclose(world_est, world_true, atol=1e-14)
+
+
+@pytest.mark.skipif(SCALE < 2, reason="CONTACTJAX_TEST_SCALE >= 2: the smoother's program (about 3 min on one core)")
+@pytest.mark.xdist_group("study_rolling")
+@pytest.mark.timeout(1500)
+def test_rolling_study_smoother_against_the_hand_models_error(tmp_path):
+    """The smoother on exact 2 s logs given a wrong hand (one model error at a time): exact with
+    the true model; a 0.3 mm tip-size error and 0.2 deg joint zeros cost tenths of a mm (the
+    size of the error, as in the hand source), and the CSV's sensitivity is (error - floor) / level."""
+    raw = rolling_raw(estimator=["smooth"], tip_radius_error_mm=[0.0, 0.3], joint_offset_deg=[0.0, 0.2])
+    raw["study"]["model_errors"] = "one-at-a-time"
+    cfg = study.parse_config(raw, "x.toml")
+    out = str(tmp_path / "out")
+    rows = study.run_study(cfg, out, log=lambda s: None)
+    by = {(r["tip_radius_error_mm"], r["joint_offset_deg"]): r for r in rows}
+    assert set(by) == {(0.0, 0.0), (0.3, 0.0), (0.0, 0.2)}
+    floor, radius, joint = (by[k]["point_err_median_mm"] for k in ((0.0, 0.0), (0.3, 0.0), (0.0, 0.2)))
+    assert floor < 0.01 and 0.05 < radius < 1.5 and 0.01 < joint < 2.0, (floor, radius, joint)
+    import csv
+
+    with open(os.path.join(out, "results.csv")) as f:
+        got = {(float(r["tip_radius_error_mm"]), float(r["joint_offset_deg"])): r for r in csv.DictReader(f)}
+    assert float(got[(0.3, 0.0)]["model_sensitivity"]) == pytest.approx((radius - floor) / 0.3, rel=1e-5)

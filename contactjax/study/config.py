@@ -15,6 +15,7 @@ __all__ = [
     "ESTIMATORS",
     "SOURCES",
     "MODEL_FACTORS",
+    "MODEL_SWEEPS",
     "TIP_SHAPES",
     "SOLVERS",
     "CONTACTS",
@@ -51,9 +52,12 @@ FACTORS = {
     "point_jitter_deg": (15.0, "float", ("hand",)),  # random contact points about the keyframe's
     # the hand model's error (contactjax.model_error): the truth is made with the true tips and
     # joints, the estimator is given the nominal ones
-    "tip_radius_error_mm": (0.0, "float", ("synth", "hand")),  # every tip grown by this (mm)
-    "tip_offset_mm": (0.0, "float", ("synth", "hand")),  # every tip's centre moved this far, random direction
-    "joint_offset_deg": (0.0, "float", ("hand",)),  # each joint's zero offset ~ N(0, level^2), per grasp
+    # (rolling and physics logs: the truth is the scene's hand, the estimator's model is off by as much)
+    "tip_radius_error_mm": (0.0, "float", ("synth", "hand", "rolling", "physics")),  # every tip grown by this (mm)
+    # every tip's centre moved this far, in a random direction per grasp and tip
+    "tip_offset_mm": (0.0, "float", ("synth", "hand", "rolling", "physics")),
+    # each joint's zero offset ~ N(0, level^2), per grasp
+    "joint_offset_deg": (0.0, "float", ("hand", "rolling", "physics")),
     # whole logs (rolling and physics)
     "estimator": ("smooth", "str", ("rolling", "physics")),  # ESTIMATORS
     "seconds": (10.0, "sfloat", ("rolling", "physics")),  # log length (25 ms samples)
@@ -71,6 +75,10 @@ SOURCE_DEFAULTS = {"rolling": {"omega": 0.1, "speed": 0.01}}
 SOURCES = ("synth", "hand", "rolling", "physics")
 #: the model-error factors: at their default 0 they leave a cell's identity (and results) as before
 MODEL_FACTORS = ("tip_radius_error_mm", "tip_offset_mm", "joint_offset_deg")
+#: how a study sweeps the model-error factors: "crossed" (the full factorial, as every other
+#: factor) or "one-at-a-time" (each model error's levels alone, the others at their base value,
+#: crossed with the other factors: the cells a sensitivity and its figure use)
+MODEL_SWEEPS = ("crossed", "one-at-a-time")
 #: estimators of the rolling-log source: the whole-log smoother (no initial guess), the online
 #: observer started by identify on the first ``window`` samples (contactjax.logs.track_log's
 #: default), and identify (global search) on every ``window`` samples
@@ -102,7 +110,7 @@ METRICS = (
     "n_ambiguous",
     "n_infeasible",
     # rolling logs: RMS contact error over every sample, finger and grasp, the RMS of the smoother
-    # model's Cramér-Rao bound (contactjax.smooth.bound) over the same, and their ratio
+    # model's Cramér-Rao bound (contactjax.smoother.bound) over the same, and their ratio
     "rmse_mm",
     "crb_rms_mm",
     "efficiency",
@@ -134,6 +142,7 @@ class StudyConfig:
     hand_keyframe: str = "grasp"
     hand_object: str = "object"
     solver: str = "batch"
+    model_errors: str = "crossed"
     path: str = field(default="", compare=False)
 
     def hash_of(self, cell: dict) -> str:
@@ -244,7 +253,19 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
         if tbl in raw and not isinstance(raw[tbl], dict):
             raise config_error(f"{tbl} = {raw[tbl]!r}: must be a table ([{tbl}])")
     st = dict(raw.get("study", {}))
-    known = {"name", "source", "grasps", "chunk", "seed", "dtype", "max_iter", "n_starts", "success_mm", "solver"}
+    known = {
+        "name",
+        "source",
+        "grasps",
+        "chunk",
+        "seed",
+        "dtype",
+        "max_iter",
+        "n_starts",
+        "success_mm",
+        "solver",
+        "model_errors",
+    }
     if set(st) - known:
         raise config_error(f"[study] unknown key(s) {sorted(set(st) - known)}")
     source = st.get("source", "synth")
@@ -264,6 +285,11 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
     solver = st.get("solver", "batch")
     if solver not in SOLVERS:
         raise config_error(f"[study] solver = {solver!r}: must be one of {', '.join(map(repr, SOLVERS))}")
+    model_errors = st.get("model_errors", "crossed")
+    if model_errors not in MODEL_SWEEPS:
+        raise config_error(
+            f"[study] model_errors = {model_errors!r}: must be one of {', '.join(map(repr, MODEL_SWEEPS))}"
+        )
     success = st.get("success_mm", 1.0)
     if isinstance(success, bool) or not isinstance(success, (int, float)) or not success > 0:
         raise config_error(f"[study] success_mm = {success!r}: must be a positive number")
@@ -341,6 +367,7 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
         hand_keyframe=keyframe,
         hand_object=obj,
         solver=solver,
+        model_errors=model_errors,
         path=path,
     )
 
@@ -358,11 +385,21 @@ def _check_rolling_lengths(base, factors):
 
 
 def cells(cfg: StudyConfig) -> list[dict]:
-    """Every cell of the full-factorial sweep: base values overridden by one level per factor."""
+    """Every cell of the sweep: base values overridden by one level per factor; the full factorial,
+    except that with ``model_errors = "one-at-a-time"`` the model-error factors are swept one at a
+    time (the base, then each level of each above its base, the others at theirs)."""
     names = list(cfg.factors)
+    if cfg.model_errors == "one-at-a-time":
+        rest = [k for k in names if k not in MODEL_FACTORS]
+        model = [k for k in names if k in MODEL_FACTORS]
+        combos = [{}] + [{k: v} for k in model for v in cfg.factors[k] if v != cfg.base.get(k, 0.0)]
+    else:
+        rest, combos = names, [{}]
     out = []
-    for levels in itertools.product(*(cfg.factors[k] for k in names)):
-        c = dict(cfg.base)
-        c.update(zip(names, levels))
-        out.append(c)
+    for levels in itertools.product(*(cfg.factors[k] for k in rest)):
+        for extra in combos:
+            c = dict(cfg.base)
+            c.update(zip(rest, levels))
+            c.update(extra)
+            out.append(c)
     return out

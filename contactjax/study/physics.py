@@ -125,6 +125,7 @@ class PhysicsProgram(RollingProgram):
             poses0=poses0,
             twists0=twists0,
             qpos=noisy_q,
+            qvel=noisy_v,
             qpos0=qpos,
             time=out["time"].astype(dtype),
             s=clean(s, jnp.nan_to_num(s[0])),

@@ -109,11 +109,16 @@ def plots(rows, cfg: StudyConfig, out_dir: str) -> list[str]:
     """PNG per swept factor: median (line) and p90 (dashed) contact-point error against the factor
     (rolling logs: the RMS error over every sample (line) and the RMS Cramér-Rao bound (dotted)),
     one line per level of the next swept factor (others pooled by their median); and the success
-    rate against every noise factor."""
+    rate against every noise factor.  A model-error factor's panel shows it one at a time (the
+    other model errors at 0; its lines are the levels of the next factor that is not a model
+    error) with the noise-only floor (dash-dotted: the cells without model error) beside each
+    line."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from .config import MODEL_FACTORS
 
     names = [k for k in cfg.factors if len(cfg.factors[k]) > 1]
     rolling = cfg.source in ("rolling", "physics")
@@ -125,12 +130,14 @@ def plots(rows, cfg: StudyConfig, out_dir: str) -> list[str]:
         return lv, num
 
     for f in names:
-        others = [g for g in names if g != f]
+        others = [g for g in names if g != f and (f not in MODEL_FACTORS or g not in MODEL_FACTORS)]
         g = others[0] if others else None
         lv, num = xs_of(f)
         fig, axes = plt.subplots(1, 2, figsize=(10, 4))
         for glevel in cfg.factors[g] if g else [None]:
             sel = [r for r in rows if g is None or r[g] == glevel]
+            if f in MODEL_FACTORS:  # one model error at a time: the other model errors at 0
+                sel = [r for r in sel if all(r.get(h, 0.0) == 0 for h in MODEL_FACTORS if h != f)]
             # rolling logs: the RMS error (line) against the RMS Cramér-Rao bound (dotted)
             lo, hi = ("rmse_mm", "crb_rms_mm") if rolling else ("point_err_median_mm", "point_err_p90_mm")
             med = [np.median([r[lo] for r in sel if r[f] == v]) for v in lv]
@@ -145,6 +152,18 @@ def plots(rows, cfg: StudyConfig, out_dir: str) -> list[str]:
             else:
                 axes[0].plot(x, p90, ":" if rolling else "--", color=line.get_color(), alpha=0.6)
             axes[1].plot(x, succ, "o-", color=line.get_color(), label=lab)
+            if f in MODEL_FACTORS:
+                # the noise-only floor: the cells of this line without any model error
+                fl = [r[lo] for r in sel if all(r.get(h, 0.0) == 0 for h in MODEL_FACTORS)]
+                if fl:
+                    axes[0].axhline(
+                        np.median(fl),
+                        color=line.get_color(),
+                        ls="-.",
+                        lw=1,
+                        alpha=0.7,
+                        label="noise only (no model error)" if g is None else f"{lab}: noise only",
+                    )
         for ax in axes:
             if not num:
                 ax.set_xticks(np.arange(len(lv)), [str(v) for v in lv])
