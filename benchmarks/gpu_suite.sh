@@ -38,6 +38,8 @@ step fused64 timeout ${FUSED_S:-470} python3 benchmarks/bench_fused.py --no-pin 
   --dtypes float64 --json "$OUT/gpu_fused64.json" --markdown "$OUT/gpu.md"
 step fused_block timeout ${BLOCK_S:-400} bash -c 'for b in ${BLOCKS:-32 64 256}; do python3 benchmarks/bench_fused.py --no-pin \
   --batches 1048576 --dtypes float32 --kernels pallas --no-identify --block $b | grep -v "^#"; done'
+# issue 45 item 2: what a first call costs, and the persistent cache in a second process
+step cache timeout ${CACHE_S:-300} python3 benchmarks/gpu_cache.py --batch 65536
 # issue 22: where a whole identify's time goes, stage by stage (XLA loop; then the fused kernel)
 step stages timeout 150 python3 benchmarks/profile_stages.py --no-pin --batch 1048576 --kernel xla
 step stages_vmap timeout 150 python3 benchmarks/profile_stages.py --no-pin --batch 1048576 --kernel xla --vmap-finish
