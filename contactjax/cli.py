@@ -1279,6 +1279,13 @@ def build_parser():
     de.add_argument("--seed", type=int, default=0)
     de.add_argument("--out", required=True, metavar="OUT.npz")
     de.set_defaults(func=cmd_design)
+    for q in sub.choices.values():
+        q.add_argument(
+            "--timings",
+            action="store_true",
+            help="print where the time went: per stage wall, tracing, lowering and XLA compile seconds, "
+            "persistent-cache hits and misses, the programs compiled",
+        )
     return p
 
 
@@ -1314,6 +1321,22 @@ def _exit_on_interrupt(command):
     threading.Thread(target=watch, args=(r,), daemon=True, name="contactjax-sigint").start()
 
 
+def _with_timings(args):
+    """``--timings``: the command, then its stage breakdown (:mod:`contactjax.timings`) on stdout."""
+    from . import timings
+
+    age = timings.process_age()
+    with timings.record() as t:
+        if age is not None:
+            t.stages["start (interpreter, CLI)"] = timings.Stage("start (interpreter, CLI)", wall=age)
+        rc = args.func(args)
+    if age is not None:
+        t.total += age
+    print(f"contactjax {args.command}: timings (stages in order; compile seconds as JAX reports them)")
+    print(t.report().replace("(outside any stage)", "other (imports, printing)"))
+    return rc
+
+
 def main(argv=None):
     parser = build_parser()
     try:
@@ -1325,6 +1348,8 @@ def main(argv=None):
         # progress lines reach a pipe (tee, a log file) as they are printed, not at exit
         sys.stdout.reconfigure(line_buffering=True)
     try:
+        if getattr(args, "timings", False):
+            return _with_timings(args)
         return args.func(args)
     except CLIError as e:
         print(f"contactjax {args.command}: error: {e}", file=sys.stderr)

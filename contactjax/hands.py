@@ -26,6 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import timings
 from .geometry import MESH_CONCAVITY_TOL, Capsule, ConvexMesh, Ellipsoid, Sphere, hull_planes
 from .runtime import chunked_vmap
 from .spatial import cross, pose
@@ -301,6 +302,7 @@ class Hand:
         )
 
     @staticmethod
+    @timings.staged("load the model")
     def from_mjcf(path_or_xml, tips) -> Hand:
         """Args:
           path_or_xml: MJCF file path, MJCF string, or a ``mujoco.MjModel``.

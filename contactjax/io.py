@@ -13,9 +13,12 @@ import tempfile
 
 import numpy as np
 
+from . import timings
+
 __all__ = ["load_log", "save_npz", "check_writable", "calibration_dict", "save_calibration", "load_calibration"]
 
 
+@timings.staged("load the log")
 def load_log(
     path, nq: int, nv: int, name: str = "LOG", grasp: int | None = None, velocities=None, rate: float | None = None
 ) -> dict:
@@ -142,6 +145,7 @@ def _open_mode(path):
     os.chmod(path, 0o666 & ~umask)
 
 
+@timings.staged("write")
 def save_npz(path, arrays: dict, name: str = "--out") -> None:
     """Write ``arrays`` to ``path`` atomically (a temporary file in the same folder, then a
     rename), so that an interrupted or failed run leaves nothing half-written."""
@@ -212,6 +216,7 @@ def calibration_dict(cal, hand, logs=(), model=None) -> dict:
     }
 
 
+@timings.staged("write")
 def save_calibration(path, content: dict, name: str = "--out") -> None:
     """Write a calibration file atomically (JSON)."""
     import json

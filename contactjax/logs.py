@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import timings
 from .contact import get_model
 from .solution import Solution, Status
 from .solve import identify, min_samples
@@ -136,7 +137,7 @@ def identify_log(
       ``model_std``.
     """
     from .model_error import ModelUncertainty
-    from .solve import model_sensitivity, with_model_covariance
+    from .solve import with_model_covariance
 
     if model_std is not None:
         if not isinstance(model_std, ModelUncertainty):
@@ -157,18 +158,42 @@ def identify_log(
         raise ValueError(f"window: {K} samples is longer than the log ({T} samples)")
     W = T // K
     dt = jnp.dtype(dtype)
-    poses, twists = hand.log_kinematics(jnp.asarray(qpos, dt), jnp.asarray(qvel, dt))
+    poses, twists = _kinematics(hand, qpos, qvel, dt)
     poses = poses[: W * K].reshape(W, K, n, 4, 4)
     twists = twists[: W * K].reshape(W, K, n, 6)
-    if W == 1:  # one grasp: the per-grasp program (it compiles faster than the batch kernel)
-        sol = jax.tree_util.tree_map(
-            lambda x: x[None],
-            identify(hand.surfaces, poses[0], twists[0], model.free, n_starts=n_starts, keepout=hand.keepout),
-        )
-    else:  # many windows: a batch (identify picks the structure-of-arrays kernel where it applies)
-        sol = identify(hand.surfaces, poses, twists, model.free, n_starts=n_starts, keepout=hand.keepout)
+    with timings.stage("identify"):
+        if W == 1:  # one grasp: the per-grasp program (it compiles faster than the batch kernel)
+            sol = jax.tree_util.tree_map(
+                lambda x: x[None],
+                identify(hand.surfaces, poses[0], twists[0], model.free, n_starts=n_starts, keepout=hand.keepout),
+            )
+        else:  # many windows: a batch (identify picks the structure-of-arrays kernel where it applies)
+            sol = identify(hand.surfaces, poses, twists, model.free, n_starts=n_starts, keepout=hand.keepout)
+        sol = timings.ready(sol)
     sens, names = None, ()
     if sensitivity or (model_std is not None and model_std.any):
+        sens, names = _identify_sensitivity(hand, qpos, qvel, dt, W, K, poses, twists, sol, model, model_std)
+        if model_std is not None and model_std.any:
+            sol = with_model_covariance(sol, sens, model_std)
+        sens = jax.tree_util.tree_map(np.asarray, sens)
+    sol = jax.tree_util.tree_map(np.asarray, sol)
+    return LogIdentification(sol, K, np.arange(W) * K, T - W * K, model.name, sens, tuple(names))
+
+
+def _kinematics(hand, qpos, qvel, dt):
+    """The log's tip poses and twists through MJX, as the stages "MJX model" and "kinematics"."""
+    with timings.stage("MJX model"):
+        hand.mjx_model(dt)
+    with timings.stage("kinematics"):
+        return timings.ready(hand.log_kinematics(jnp.asarray(qpos, dt), jnp.asarray(qvel, dt)))
+
+
+def _identify_sensitivity(hand, qpos, qvel, dt, W, K, poses, twists, sol, model, model_std):
+    """identify_log's sensitivity to the hand model, every tip and offset joint (the stage "model
+    sensitivity"): (Sensitivity, the joints' names)."""
+    from .solve import model_sensitivity
+
+    with timings.stage("model sensitivity"):
         names, _ = hand.offset_joints
         q = jnp.asarray(qpos, dt)[: W * K].reshape(W, K, -1)
         v = jnp.asarray(qvel, dt)[: W * K].reshape(W, K, -1)
@@ -184,11 +209,7 @@ def identify_log(
             sens = model_sensitivity(
                 hand.surfaces, poses, twists, sol, model.free, keepout=hand.keepout, joint_tangents=jt
             )
-        if model_std is not None and model_std.any:
-            sol = with_model_covariance(sol, sens, model_std)
-        sens = jax.tree_util.tree_map(np.asarray, sens)
-    sol = jax.tree_util.tree_map(np.asarray, sol)
-    return LogIdentification(sol, K, np.arange(W) * K, T - W * K, model.name, sens, tuple(names))
+        return timings.ready(sens), names
 
 
 def track_log(
@@ -240,7 +261,7 @@ def track_log(
             f"times: sample times must increase strictly (the observer integrates over them); sample {k + 1} is "
             f"at {float(times[k + 1]):g} s after {float(times[k]):g} s"
         )
-    poses, twists = hand.log_kinematics(jnp.asarray(qpos, dt_), jnp.asarray(qvel, dt_))
+    poses, twists = _kinematics(hand, qpos, qvel, dt_)
     if init is not None:
         u0 = np.asarray(init, float)
         if u0.shape != (n, 2) or not np.all(np.isfinite(u0)) or np.abs(u0).max() > 1e3:
@@ -255,7 +276,8 @@ def track_log(
             raise ValueError(f"init_window: must be at least {need} samples for {n} fingers")
         if init_window > T:
             raise ValueError(f"init_window: {init_window} is longer than the log ({T} samples)")
-        sol0 = identify(hand.surfaces, poses[:init_window], twists[:init_window], keepout=hand.keepout)
+        with timings.stage("identify (start window)"):
+            sol0 = identify(hand.surfaces, poses[:init_window], twists[:init_window], keepout=hand.keepout)
         u0 = np.asarray(sol0.u)
         st = Status(int(sol0.status)).name.lower()
         if not np.all(np.isfinite(u0)):
@@ -267,15 +289,20 @@ def track_log(
         on_init(how)
     times = None if times is None else jnp.asarray(times, dt_)
     kw = dict(dt=dt, weights=ObserverWeights() if weights is None else weights, max_iter=max_iter)
-    est = track(hand.surfaces, poses, twists, times, init=jnp.asarray(u0, dt_), **kw)
+    with timings.stage("track"):
+        est = timings.ready(track(hand.surfaces, poses, twists, times, init=jnp.asarray(u0, dt_), **kw))
     if spec is not None and spec.any:
         from .model_error import variances
         from .observer import model_sensitivity
 
-        jt = None
-        if spec.joint_offset_std > 0:
-            jt = hand.joint_tangents(jnp.asarray(qpos, dt_), jnp.asarray(qvel, dt_))
-        S = model_sensitivity(hand.surfaces, poses, twists, times, init=jnp.asarray(u0, dt_), joint_tangents=jt, **kw)
+        with timings.stage("model sensitivity"):
+            jt = None
+            if spec.joint_offset_std > 0:
+                jt = hand.joint_tangents(jnp.asarray(qpos, dt_), jnp.asarray(qvel, dt_))
+            S = model_sensitivity(
+                hand.surfaces, poses, twists, times, init=jnp.asarray(u0, dt_), joint_tangents=jt, **kw
+            )
+            S = timings.ready(S)
         var = variances(spec, n, S.shape[-1] - 4 * n, S.dtype)
         C = jnp.einsum("tnak,k,tnbk->tnab", S, var, S)
         est = est._replace(point_cov=est.point_cov + C, point_cov_model=C)
@@ -381,29 +408,34 @@ def smooth_log(
     if lag is not None and (int(lag) != lag or lag < 0):
         raise ValueError(f"lag: expected an integer >= 0 samples, got {lag}")
     dt_ = jnp.dtype(dtype)
+    poses, twists = _kinematics(hand, qpos, qvel, dt_)
     qpos, qvel = jnp.asarray(qpos, dt_), jnp.asarray(qvel, dt_)
-    poses, twists = hand.log_kinematics(qpos, qvel)
-    cov = twist_covariance(hand, qpos, qvel_std) if qvel_std > 0 else None
+    with timings.stage("twist covariance"):
+        cov = timings.ready(twist_covariance(hand, qpos, qvel_std)) if qvel_std > 0 else None
     times = None if times is None else jnp.asarray(times, dt_)
     if lag is None:
         jt = None
         if model_std is not None and float(model_std.checked().joint_offset_std) > 0:
             jt = hand.joint_tangents(qpos, qvel)
-        out = smooth(
-            hand.surfaces,
-            poses,
-            twists,
-            times,
-            dt=dt,
-            weights=weights,
-            twist_cov=cov,
-            max_iter=max_iter,
-            model_std=model_std,
-            joint_tangents=jt,
-        )
+        with timings.stage("smooth"):
+            out = smooth(
+                hand.surfaces,
+                poses,
+                twists,
+                times,
+                dt=dt,
+                weights=weights,
+                twist_cov=cov,
+                max_iter=max_iter,
+                model_std=model_std,
+                joint_tangents=jt,
+            )
+            out = jax.tree_util.tree_map(np.asarray, out)
     else:
-        out = fixed_lag(hand.surfaces, poses, twists, times, lag=int(lag), dt=dt, weights=weights, twist_cov=cov)
-    return jax.tree_util.tree_map(np.asarray, out)
+        with timings.stage("fixed-lag smooth"):
+            out = fixed_lag(hand.surfaces, poses, twists, times, lag=int(lag), dt=dt, weights=weights, twist_cov=cov)
+            out = jax.tree_util.tree_map(np.asarray, out)
+    return out
 
 
 class LogCalibration(NamedTuple):

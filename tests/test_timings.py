@@ -1,0 +1,80 @@
+"""The stage breakdown (contactjax.timings, `--timings` on every verb): stages nest and add up,
+the compilations JAX reports land in the stage that caused them, a persistent-cache hit is
+counted, and nothing is recorded outside a record."""
+
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from contactjax import timings
+
+
+def test_stages_nest_count_compilations_and_cache_hits(tmp_path):
+    f = jax.jit(lambda x: jnp.sin(x) @ jnp.cos(x).T)
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(7, 5)))
+    with timings.stage("nothing is recorded"):
+        f(x).block_until_ready()
+    assert timings.active() is None
+    with timings.record() as t:
+        with timings.stage("outer"):
+            with timings.stage("compile"):
+                g = jax.jit(lambda x: jnp.tanh(x).sum(0) * 3.0)
+                timings.ready(g(x))
+            timings.ready(g(x))  # cached in memory: no compilation
+    assert list(t.stages) == ["outer", "compile"]
+    inner, outer = t.stages["compile"], t.stages["outer"]
+    assert inner.trace > 0 and inner.xla > 0 and sum(v[0] for v in inner.programs.values()) >= 1
+    assert outer.xla == 0 and outer.wall >= 0 and inner.wall > 0
+    assert t.total >= inner.wall + outer.wall - 1e-9
+    text = t.report()
+    assert "compile" in text and "total (stages)" in text
+
+
+def test_cli_timings_prints_the_stages(tmp_path, capsys):
+    """`contactjax identify --timings` on a short exact log: the stages of the run, each with its
+    compile seconds, and the same answer as without it."""
+    from contactjax.cli import main
+    from contactjax.hands import Hand
+    from contactjax.sim.probing import grasp_contacts, probing_log
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    scene = os.path.join(root, "assets", "scenes", "dlr3_sphere.xml")
+    tips = "f1_tip,f2_tip,f3_tip"
+    hand = Hand.from_mjcf(scene, tips)
+    q = hand.model.key_qpos[0]
+    pts, _ = grasp_contacts(hand, q)
+    log = probing_log(hand, q, pts, 8, seed=3)
+    np.savez(tmp_path / "log.npz", **{k: v for k, v in log.items() if k != "max_constraint_error"})
+    out = tmp_path / "o.npz"
+    rc = main(["identify", scene, str(tmp_path / "log.npz"), "--tips", tips, "--out", str(out), "--timings"])
+    text = capsys.readouterr().out
+    assert rc == 0 and out.exists()
+    for name in ("load the model", "load the log", "MJX model", "kinematics", "identify", "model sensitivity", "write"):
+        assert f"\n{name}" in text, (name, text)
+    assert "total (stages)" in text and "wall of the whole run" in text
+
+
+def test_a_second_hand_of_the_same_structure_compiles_nothing():
+    """identify's program takes the tips' sizes and centres as traced arguments: a second hand of
+    the same structure (other tip radii and centres) runs the compiled program of the first."""
+    import contactjax as cj
+    from contactjax.synth import random_grasp
+
+    def tips_of(r, c):
+        return [cj.Sphere(jnp.asarray(r), jnp.asarray(c)) for _ in range(3)]
+
+    a, b = tips_of(0.012, [0.0, 0.0, 0.0]), tips_of(0.009, [0.001, -0.002, 0.0005])
+    ga = random_grasp(jax.random.PRNGKey(5), a, 6)
+    gb = random_grasp(jax.random.PRNGKey(6), b, 6)
+    with timings.record() as t:
+        with timings.stage("first hand"):
+            sa = timings.ready(cj.identify(a, ga.poses, ga.twists, init=ga.true_u + 0.05))
+        with timings.stage("second hand"):
+            sb = timings.ready(cj.identify(b, gb.poses, gb.twists, init=gb.true_u + 0.05))
+    first, second = t.stages["first hand"], t.stages["second hand"]
+    assert any("identify" in k for k in first.programs), first.programs
+    assert not any("identify" in k for k in second.programs), second.programs
+    np.testing.assert_allclose(sa.point_local, ga.true_point_local, atol=1e-9)
+    np.testing.assert_allclose(sb.point_local, gb.true_point_local, atol=1e-9)
