@@ -90,10 +90,12 @@ def pytest_configure(config):
 def demo():
     """The paper's section-5 run (simulator + batched observer, one noise seed): shared by the
     tests marked ``xdist_group("observer")`` (test_reproduce, test_observer, the track CLI test),
-    which one worker runs, so it is computed and compiled once."""
+    which one worker runs, so it is computed and compiled once.  The whole-log smoother's rows
+    (started at the observer's trajectory, 1 201 samples: its own compilation) only in the full
+    tier: CI runs the smoother from a start in test_smoother's fixed-lag and sensitivity tests."""
     from contactjax import reproduce
 
-    return reproduce.run(noise_seeds=1)
+    return reproduce.run(noise_seeds=1, smoother=SCALE >= 2)
 
 
 def _compile_log():

@@ -273,6 +273,7 @@ def test_keepout_signed_distance_against_sampled_surfaces(kind):
         np.testing.assert_allclose(np.abs(sd), brute, atol=0.03 * size.max())
 
 
+@full_tier("CI builds every hand's keep-out regions from its MJCF (Hand.from_mjcf) and checks their signed distance")
 def test_keepout_from_the_mjcf_and_the_search(probe):
     """The dlr3 tips' keep-out regions are their distal links (one capsule each, in the tip frame):
     the README log's true contacts lie outside, the back-of-tip minimum deep inside.  A keep-out

@@ -32,10 +32,11 @@ def point_error(sol, g):
 def test_global_recovery_on_random_grasps(model, n):
     """init=None recovers contacts to 1e-6 m on >= 99 % of random well-conditioned grasps,
     or reports the configuration underdetermined where (refined) Table 1 says so."""
-    if (n >= 4 or model == "sliding") and SCALE < 2:
-        # CI-time budget (60-140 s of compilation each): CI runs rolling-twist and rolling (the
-        # closed and the generic residual) at n = 3; sliding shares rolling's generic code path
-        pytest.skip("n >= 4, and sliding, run at CONTACTJAX_TEST_SCALE >= 2 (CI-time budget)")
+    if (n >= 4 or model != "rolling") and SCALE < 2:
+        # CI-time budget (25-140 s of compilation each): CI runs the generic residual (rolling) at
+        # n = 3; sliding shares its code path, and the closed form's global search (rolling-twist)
+        # runs in test_cli's and test_honest's logs
+        pytest.skip("n >= 4, sliding and rolling-twist run at CONTACTJAX_TEST_SCALE >= 2 (CI-time budget)")
     tips = tips_for(n)
     B = batch(40)  # CI size; RESULTS.md records the run at CONTACTJAX_TEST_SCALE=10 (B = 400)
     g = grasps(tips, B, model, seed=100 + n)
@@ -66,6 +67,7 @@ def test_recovery_on_non_spherical_tips(kind):
     assert (point_error(sol, g) < 1e-6).mean() >= 7 / 8
 
 
+@full_tier("CI identifies capsule tips in test_cli's Allegro whole log and test_menagerie's CLI run")
 def test_contacts_at_poles_and_seams():
     """The paper's latitude/longitude chart is singular at its poles; ours is not."""
     sph = cj.Sphere.create(0.012)
@@ -96,7 +98,12 @@ def test_underdetermined_and_degenerate_and_nonfinite():
     sol = cj.identify(tips, rep(g.poses), rep(g.twists), init=g.true_u + 0.05)
     assert int(sol.status) == S.DEGENERATE
     assert np.all(np.isfinite(np.asarray(sol.point)))
-    # NaN in one grasp of a batch: that grasp is flagged and NaN, the others are untouched
+
+
+def test_nan_in_one_grasp_of_a_vmapped_batch_leaves_the_others():
+    """NaN in one grasp of a batch: that grasp is flagged and NaN, the others are untouched, and the
+    gradient through the batch stays finite (NaN-safe math)."""
+    tips = tips_for(3)
     G = grasps(tips, 4, "rolling-twist", seed=4)
     poses = G.poses.at[2, 3, 1, 0, 0].set(jnp.nan)
     f = jax.jit(jax.vmap(lambda p, v: cj.identify(tips, p, v, init=0.3 * jnp.ones((3, 2)))))

@@ -25,17 +25,20 @@ def test_reproduction_converges_and_tracks_rolling(demo, tmp_path):
     # the object's curvature (a 30 mm sphere: 33.3 1/m) was never given; it is learned
     kappa = demo["paper"]["est"].curvature[-1]
     assert np.all(np.abs(kappa - 1 / 0.03) < 6.0)
-    # the whole-log smoother started at the observer's trajectory: on the exact log every sample's
-    # contact within 0.01 mm (the smoother issue's target), also in the first 7.5 s where the
-    # observer is still converging (about 1 mm off)
-    sm = demo["smooth"]["point_err"]  # (levels, T, n)
-    assert sm.shape[0] == len(reproduce.NOISE_LEVELS)
-    assert np.max(sm[0]) < 1e-5, np.max(sm[0])  # m
-    assert np.max(demo["paper"]["point_err"][:300]) > 100 * np.max(sm[0][:300])
-    assert np.all(np.isfinite(sm))
+    # the whole-log smoother started at the observer's trajectory (full tier: the session's demo
+    # runs it at CONTACTJAX_TEST_SCALE >= 2): on the exact log every sample's contact within
+    # 0.01 mm (the smoother issue's target), also in the first 7.5 s where the observer is still
+    # converging (about 1 mm off)
+    if "smooth" in demo:
+        sm = demo["smooth"]["point_err"]  # (levels, T, n)
+        assert sm.shape[0] == len(reproduce.NOISE_LEVELS)
+        assert np.max(sm[0]) < 1e-5, np.max(sm[0])  # m
+        assert np.max(demo["paper"]["point_err"][:300]) > 100 * np.max(sm[0][:300])
+        assert np.all(np.isfinite(sm))
     # the table and the figures are produced
     text = reproduce.table(demo)
-    assert "latitude error at 30 s" in text and "typical" in text and "smoother @30s" in text
+    assert "latitude error at 30 s" in text and "typical" in text
+    assert ("smoother @30s" in text) == ("smooth" in demo)
     paths = reproduce.figures(demo, str(tmp_path))
     assert [os.path.basename(p) for p in paths] == ["fig7_landscape.png", "fig8_latitude.png", "fig9_error.png"]
     assert all(os.path.getsize(p) > 10_000 for p in paths)

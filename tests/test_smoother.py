@@ -71,6 +71,7 @@ def test_exact_recovery_without_an_initial_guess(rolling):
     assert np.all(np.abs(np.asarray(out.curvature)[-1] - 1 / 0.03) < 3.0)
 
 
+@full_tier("CI runs the bound in test_study_rolling's study and the smoother from a start in the fixed-lag test")
 def test_noise_model_and_bound_are_consistent(rolling):
     """The data residual's covariance model (twist noise through de/dV) against a Monte Carlo of the
     residual itself, at the truth; and the bound equals the smoother's own marginal covariance
