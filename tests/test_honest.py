@@ -168,6 +168,7 @@ def test_reported_3_sigma_covers_the_true_point(probe, qvel_std):
     assert med / 1.3 < np.median(d2) < med * 1.3, (np.median(d2), med)
 
 
+@full_tier("every global search refines its runner-up (CI: test_cli's identify runs, test_batch's mixed batch)")
 def test_runner_up_and_ambiguous_follow_their_rule():
     """Low-information grasps (4 samples, 0.1 rad/s twist noise), where the global search finds
     several feasible minima: a returned runner-up is feasible, distinct (a contact more than

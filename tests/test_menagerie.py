@@ -43,7 +43,7 @@ def test_body_names_pick_the_collision_geoms(hand):
     assert sorted(c.name for c in hand.couplings) == ["mf_coupling", "th_coupling"]
 
 
-@full_tier("CI names tips by body in test_cli_identify_on_the_menagerie_style_hand")
+@full_tier("CI names tips by body in test_body_names_pick_the_collision_geoms")
 def test_body_names_give_the_same_contacts_as_geom_names():
     """dlr3: the tip bodies f*_distal hold a link capsule (no collisions) and the tip sphere."""
     scene = os.path.join(ASSETS, "scenes/dlr3_sphere.xml")
@@ -109,6 +109,10 @@ def test_mesh_tip_recovered_on_mujoco_hull_faces_edges_vertices(hand, dtype):
             assert err.max() < 2e-5, (kind, j, err)
 
 
+@full_tier(
+    "CI resolves body-name tips in test_body_names_pick_the_collision_geoms, identifies a mesh tip against "
+    "MuJoCo's hull in test_mesh_tip_recovered_..., and runs the CLI's identify in test_cli"
+)
 def test_cli_identify_on_the_menagerie_style_hand(hand, tmp_path, capsys):
     """The CLI with body-name tips on an exact MuJoCo-C probing log at the scene's grasp."""
     q = hand.model.key_qpos[0]

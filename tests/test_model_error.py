@@ -9,7 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import batch
+from conftest import batch, full_tier
 
 import contactjax as cj
 from contactjax.logs import identify_log
@@ -166,6 +166,10 @@ def test_error_bars_cover_a_model_drawn_from_the_stated_uncertainty(twist_noise)
     assert np.median(along) > 0.2 * spec.tip_radius_std and np.median(bare_sd) < 1e-3 * np.median(along)
 
 
+@full_tier(
+    "CI covers the model's error bars on tips in test_error_bars_cover_a_model_drawn_from_the_stated_uncertainty; "
+    "the joint tangents run in every CLI identify (test_cli)"
+)
 def test_joint_offsets_through_the_hand_cover_the_truth():
     """Joint zeros drawn from 0.5 deg std on a MuJoCo-C probing log of the DLR-like hand (each window
     one draw: the logged angles = the true ones - offset): the error bars with ``model_std`` cover
