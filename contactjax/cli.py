@@ -186,6 +186,13 @@ def _calibrated(args, hand, log):
     return hand, log
 
 
+def _as_typed(args, name: str, old: str) -> str:
+    """The option as the user spelled it: ``old`` (a kept old name of ``name``) where the command
+    line used it, so that a message names what was typed."""
+    argv = getattr(args, "argv", None) or []
+    return old if any(a == old or a.startswith(old + "=") for a in argv) else name
+
+
 def _library_error(e: ValueError, flags: dict):
     """A library ValueError 'name: ...' as a CLI error naming the flag."""
     msg = str(e)
@@ -336,7 +343,7 @@ def cmd_track(args):
     flags = {
         "init": "--init",
         "init_window": "--init-window",
-        "max_iter": "--max-iter",
+        "max_iter": _as_typed(args, "--max-iter", "--iterations"),
         "dt": "--dt",
         "times": "the log's time",
         "model_std": "--model-std",
@@ -432,7 +439,7 @@ def cmd_smooth(args):
                 "lag": "--lag",
                 "qvel_std": "--qvel-std",
                 "dt": "--dt",
-                "max_iter": "--max-iter",
+                "max_iter": _as_typed(args, "--max-iter", "--iterations"),
                 "times": "the log's time",
                 "poses": "the log",
                 "model_std": "--model-std",
@@ -907,7 +914,7 @@ def cmd_design(args):
     checks = [
         ("--m", args.m, 2),
         ("--grasps", args.grasps, 1),
-        ("--max-iter", args.max_iter, 1),
+        (_as_typed(args, "--max-iter", "--steps"), args.max_iter, 1),
         ("--restarts", args.restarts, 1),
         ("--eval-grasps", args.eval_grasps, 0),
     ]
@@ -1343,6 +1350,7 @@ def main(argv=None):
         args = parser.parse_args(argv)
     except SystemExit as e:  # argparse already printed its one-line usage error
         return int(e.code or 0)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
     if argv is None:  # the console script, not a test calling main([...])
         _exit_on_interrupt(args.command)
         # progress lines reach a pipe (tee, a log file) as they are printed, not at exit

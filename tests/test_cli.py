@@ -362,6 +362,7 @@ def test_track_cli(demo, tmp_path, capsys):
     for extra, match in [
         (["--init", "1,2,3"], "--init"),
         (["--max-iter", "0"], "--max-iter"),
+        (["--iterations", "0"], "--iterations"),  # the old name, named as typed
         (["--dt", "-1"], "--dt"),
         (["--meas-std", "0"], "--meas-std"),
         (["--init-window", "100000"], "--init-window"),
@@ -446,6 +447,7 @@ def test_design_cli_bad_arguments(tmp_path, capsys, extra, needle):
         (["--object-curvature", "inf"], "--object-curvature"),
         (["--dtype", "float16"], "--dtype"),
         (["--max-iter", "0"], "--max-iter"),
+        (["--iterations", "0"], "--iterations"),  # the old name, named as typed
         (["--qpos-std", "-1"], "--qpos-std"),
         (["--rate", "40"], "--rate: "),
         (["--diff-window", "3"], "--diff-window must be an integer >= 4"),
