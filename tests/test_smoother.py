@@ -326,7 +326,7 @@ def test_unknown_noise_scales_the_error_bars_to_what_the_data_show(rich_log):
 
 @full_tier(
     "the smoother's IFT through the block-tridiagonal system and two re-smoothings (~150 s); CI keeps "
-    "test_observer's model sensitivity and test_calibrate (the same block elimination with K right-hand sides)"
+    "test_observer's model sensitivity and test_calibration (the same block elimination with K right-hand sides)"
 )
 @pytest.mark.timeout(900)
 def test_model_sensitivity_against_re_smoothing_with_a_wrong_model(rolling, demo):
