@@ -172,7 +172,7 @@ def identify_log(
         sol = timings.ready(sol)
     sens, names = None, ()
     if sensitivity or (model_std is not None and model_std.any):
-        sens, names = _identify_sensitivity(hand, qpos, qvel, dt, W, K, poses, twists, sol, model, model_std)
+        sens, names = _identify_sensitivity(hand, qpos, qvel, dt, W, K, poses, twists, sol, model)
         if model_std is not None and model_std.any:
             sol = with_model_covariance(sol, sens, model_std)
         sens = jax.tree_util.tree_map(np.asarray, sens)
@@ -188,7 +188,7 @@ def _kinematics(hand, qpos, qvel, dt):
         return timings.ready(hand.log_kinematics(jnp.asarray(qpos, dt), jnp.asarray(qvel, dt)))
 
 
-def _identify_sensitivity(hand, qpos, qvel, dt, W, K, poses, twists, sol, model, model_std):
+def _identify_sensitivity(hand, qpos, qvel, dt, W, K, poses, twists, sol, model):
     """identify_log's sensitivity to the hand model, every tip and offset joint (the stage "model
     sensitivity"): (Sensitivity, the joints' names)."""
     from .solve import model_sensitivity

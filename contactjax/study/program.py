@@ -25,6 +25,23 @@ def traced(cell, dtype):
     }
 
 
+def tip_directions(key, n, dtype):
+    """(n, 3) unit vectors: each tip centre's model-error direction, the stream of ``key`` that every
+    source draws it from (a cell without model error draws what it did before)."""
+    import jax
+    import jax.numpy as jnp
+
+    d = jax.random.normal(jax.random.fold_in(key, 0x6D6F), (n, 3), dtype)
+    return d / jnp.sqrt(jnp.sum(d * d, -1, keepdims=True))
+
+
+def joint_draws(key, k, dtype):
+    """(k,) standard normals: each offset joint's model-error draw (its own stream of ``key``)."""
+    import jax
+
+    return jax.random.normal(jax.random.fold_in(key, 0x6A6F), (k,), dtype)
+
+
 def _tip_set(shape, n, r):
     from ..geometry import Capsule, Ellipsoid, Sphere
 
@@ -121,14 +138,12 @@ class Program:
         """The tips as they truly are (the model-error factors; the estimator gets ``tips``): every
         tip grown by tip_radius_error_mm and moved tip_offset_mm in a random direction (its own
         stream, so a cell without model error draws what it did before)."""
-        import jax
         import jax.numpy as jnp
 
         from ..model_error import perturb_tips
 
         n, dtype = len(tips), prm["omega"].dtype
-        d = jax.random.normal(jax.random.fold_in(key, 0x6D6F), (n, 3), dtype)
-        d = d / jnp.sqrt(jnp.sum(d * d, -1, keepdims=True))
+        d = tip_directions(key, n, dtype)
         theta = jnp.concatenate(
             [jnp.full((n,), 1e-3 * prm["tip_radius_error_mm"], dtype), (1e-3 * prm["tip_offset_mm"] * d).reshape(-1)]
         )
@@ -170,9 +185,7 @@ class Program:
         s_true = jnp.stack([t.project(t.center - g.tips[i].center + g.s_true[i]) for i, t in enumerate(true_tips)])
         g = g._replace(s_true=s_true)
         names, adr = hand.offset_joints
-        dq = jnp.deg2rad(prm["joint_offset_deg"]) * jax.random.normal(
-            jax.random.fold_in(key, 0x6A6F), (len(adr),), prm["omega"].dtype
-        )
+        dq = jnp.deg2rad(prm["joint_offset_deg"]) * joint_draws(key, len(adr), prm["omega"].dtype)
         Vo = random_object_twists(ks[1], c["m"], g.centre, prm["omega"], prm["speed"])
         poses, twists, err = hand_measure(
             hand, st, g, Vo, ks[2], prm["qpos_noise"], prm["qvel_noise"], qpos_offset=(adr, -dq)

@@ -99,14 +99,13 @@ class RollingProgram:
         (k,) standard normals (each joint's zero, :attr:`contactjax.hands.Hand.offset_joints`),
         the hand source's streams; the levels scale them in :meth:`estimate`."""
         import jax
-        import jax.numpy as jnp
+
+        from .program import joint_draws, tip_directions
 
         dtype = prm["qvel_noise"].dtype
         key = jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed), idx)
         n, k = len(self.hand.surfaces), len(self.hand.offset_joints[1])
-        d = jax.random.normal(jax.random.fold_in(key, 0x6D6F), (n, 3), dtype)
-        d = d / jnp.sqrt(jnp.sum(d * d, -1, keepdims=True))
-        return d, jax.random.normal(jax.random.fold_in(key, 0x6A6F), (k,), dtype)
+        return tip_directions(key, n, dtype), joint_draws(key, k, dtype)
 
     def _model_view(self, prm, log):
         """What the estimator is given where the hand model is wrong.  The truth (the logs) is made
