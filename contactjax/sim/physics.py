@@ -119,9 +119,6 @@ class PhysicsScene(NamedTuple):
 
         import mujoco
 
-        from ..hands import mjx_device, mjx_module
-
-        mjx = mjx_module()
         m = hand.model
         g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, object_geom)
         if g < 0:
@@ -150,11 +147,7 @@ class PhysicsScene(NamedTuple):
                 m2.geom_solimp[int(gg)] = solimp
         if impratio is not None:
             m2.opt.impratio = impratio
-        dev = mjx_device()
-        mx = mjx.put_model(m2, device=dev)
-        d = mjx.make_data(mx, device=dev).replace(qpos=jax.device_put(m.key_qpos[key], dev))
-        d = jax.jit(mjx.forward)(mx, d)
-        geom = np.asarray(d._impl.contact.geom)
+        geom = _mjx_contact_geoms(m2)
         idx, first = [], []
         for tg in hand.tip_geoms:
             hit = [k for k in range(geom.shape[0]) if set(geom[k].tolist()) == {int(tg), g}]
@@ -200,6 +193,38 @@ class PhysicsScene(NamedTuple):
             m2,
             int(key),
         )
+
+
+def _mjx_contact_geoms(m) -> np.ndarray:
+    """(ncon, 2) geom ids of MJX's contact slots, in MJX's order, for the MuJoCo model ``m``.
+
+    MJX (JAX backend) fills its contacts from a static list: the collision driver's geom-pair
+    groups (one group per collision function and condim, each pair repeated for the function's
+    contact count), concatenated by condim.  That list is read from the driver here without a
+    compiled forward pass (which cost ~4 s of XLA per scene); where the model asks for a broad
+    phase or a contact limit (numerics ``max_geom_pairs`` / ``max_contact_points``) the slots
+    depend on the state, and one forward pass at ``qpos0`` gives them instead.  The rollout's
+    contacts against MuJoCo C (tests/test_physics.py) check the order."""
+    from ..hands import mjx_device, mjx_module
+
+    mjx = mjx_module()
+    try:
+        from mujoco.mjx._src import collision_driver as cd
+
+        static = cd._numeric(m, "max_geom_pairs") < 0 and cd._numeric(m, "max_contact_points") < 0
+    except (ImportError, AttributeError):  # another MJX layout: the forward pass
+        static = False
+    if static:
+        by_condim = {}
+        for key, ids in cd._geom_groups(m).items():
+            g = np.repeat(np.asarray(ids, int)[:, :2], cd._COLLISION_FUNC[key.types].ncon, axis=0)
+            by_condim.setdefault(key.condim, []).append(g)
+        parts = [g for c in sorted(by_condim) for g in by_condim[c]]
+        return np.concatenate(parts) if parts else np.zeros((0, 2), int)
+    dev = mjx_device()
+    mx = mjx.put_model(m, device=dev)
+    d = jax.jit(mjx.forward)(mx, mjx.make_data(mx, device=dev))
+    return np.asarray(d._impl.contact.geom)
 
 
 def rollout(
@@ -260,22 +285,20 @@ def rollout(
         w = ramp * dist.amp * jnp.sin(2 * jnp.pi * dist.freq * t + dist.phase)
         return w.at[:3].add(weight)
 
-    # one trace of MJX's step for both loops (settling and logging): the second call reuses the
-    # first's jaxpr, spliced in (inline: the same program as two separate traces)
-    mjx_step = jax.jit(mjx.step, inline=True)
+    # one loop for settling and logging, so that MJX's step (and the record's forward pass) is in
+    # the program once: K = settle / dt_log blocks of ``sub`` steps at negative times (the wrench's
+    # ramp is zero there: the object's weight alone, as held), then the T logged blocks; the
+    # settling blocks' records are computed and dropped (record does not touch the state)
+    if n_settle % sub:
+        raise ValueError(f"settle: {settle} s is not a multiple of dt_log = {dt_log} s")
+    K = n_settle // sub
 
     def step(d, t):
         xfrc = jnp.zeros((m.nbody, 6), dtype).at[scene.obj_body].set(wrench(t))
         d = d.replace(ctrl=ctrl, xfrc_applied=xfrc)
-        return mjx_step(mx, d)
-
-    def settle_step(d, _):
-        xfrc = jnp.zeros((m.nbody, 6), dtype).at[scene.obj_body, :3].set(weight)
-        return mjx_step(mx, d.replace(ctrl=ctrl, xfrc_applied=xfrc)), None
+        return mjx.step(mx, d)
 
     d0 = mjx.make_data(mx, device=dev).replace(qpos=q0, ctrl=ctrl)
-    d0, _ = jax.lax.scan(settle_step, d0, None, length=n_settle)
-    p_start = d0.xpos[scene.obj_body]
 
     def record(d, t):
         # after mjx.step, d's contacts and poses belong to the state *before* the integration;
@@ -318,7 +341,7 @@ def rollout(
         )
 
     def log_step(d, k):
-        t0 = k * dt_log
+        t0 = (k - K) * dt_log
         rec = record(d, t0)
 
         def inner(d, j):
@@ -327,9 +350,11 @@ def rollout(
         d, _ = jax.lax.scan(inner, d, jnp.arange(sub))
         return d, rec
 
-    # T records from one scan (one trace of record and its MJX forward pass); the last sample's
+    # K + T records from one scan (one trace of record and of MJX's step); the last sample's
     # physics steps run and are discarded (1 / (T - 1) more steps, a smaller program)
-    _, out = jax.lax.scan(log_step, d0, jnp.arange(T))
+    _, out = jax.lax.scan(log_step, d0, jnp.arange(K + T))
+    out = jax.tree_util.tree_map(lambda a: a[K:], out)
+    p_start = out["object_pose"][0, :3, 3]
     moved = jnp.max(jnp.linalg.norm(out["object_pose"][:, :3, 3] - p_start, axis=-1))
     nonfinite = ~(jnp.all(jnp.isfinite(out["qpos"])) & jnp.all(jnp.isfinite(out["qvel"])))
     lost = jnp.any(out["dist"] > 5e-4)
