@@ -8,15 +8,17 @@ os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 
 def _fast_codegen_flag():
     """XLA's CPU codegen without the (newer, MLIR) fusion emitters: identify compiles in well
-    under half the time at -O0 (benchmarks/RESULTS.md, "Test suite").  XLA aborts a process on a flag it does not
-    know, so a throw-away interpreter tries it first (once: the xdist workers and the CLI
-    subprocesses inherit the environment, and the marker)."""
+    under half the time at -O0 (benchmarks/RESULTS.md, "Test suite"); and in one LLVM module, not
+    split for parallel codegen threads that a process pinned to one core cannot use (a quarter less
+    compile time: RESULTS.md, "Parallel codegen on one core").  XLA aborts a process on a flag it
+    does not know, so a throw-away interpreter tries them first (once: the xdist workers and the
+    CLI subprocesses inherit the environment, and the marker)."""
     if os.environ.get("CONTACTJAX_TEST_FLAGS_CHECKED"):
         return
     import subprocess
     import sys
 
-    flag = "--xla_cpu_use_fusion_emitters=false"
+    flag = "--xla_cpu_use_fusion_emitters=false --xla_cpu_parallel_codegen_split_count=1"
     env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " " + flag).strip(), JAX_PLATFORMS="cpu")
     probe = subprocess.run(
         [sys.executable, "-c", "import jax; jax.numpy.zeros(1).block_until_ready()"],
