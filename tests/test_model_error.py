@@ -113,20 +113,26 @@ def _tip_error_grasps(B, spec, twist_noise, seed):
 def test_sensitivity_predicts_the_error_of_a_perturbed_model():
     """The contacts found with the nominal model, minus those found with the true one (the truth on
     exact data), equal -J_theta dtheta to second order in dtheta: at 0.3 mm of size and centre error
-    within 5 % of the error (and the true model recovers the truth)."""
-    spec = cj.ModelUncertainty(3e-4, 3e-4)
-    nom, P, V, U, truth, th = _tip_error_grasps(4, spec, 0.0, seed=int(np.random.default_rng().integers(1 << 20)))
-    sol = cj.identify(nom, P, V, init=U)
-    sens = cj.model_sensitivity(nom, P, V, sol)
-    assert sens.point.shape == (4, 3, 3, 12) and sens.noise_scale.shape == sens.noise_dof.shape == (4,)
-    # exact data: the model's parameters explain the cost (nothing but second order left for noise);
-    # most of their effect on the residual is a shift of the contacts (u absorbs it), so fewer than
-    # 30 - 6 - 12 degrees of freedom go
-    assert np.all(np.asarray(sens.noise_scale) < 1e-3), np.asarray(sens.noise_scale)
-    assert np.all((np.asarray(sens.noise_dof) >= 12) & (np.asarray(sens.noise_dof) < 24))
-    err = np.asarray(sol.point) - truth
-    pred = -np.einsum("bnak,bk->bna", np.asarray(sens.point), th)
-    assert np.linalg.norm(err - pred) < 0.05 * np.linalg.norm(err), (np.linalg.norm(err - pred), np.linalg.norm(err))
+    within 10 % of the error, and the remainder second order (the same draws at half the size:
+    its share of the error about halves).  The true model recovers the truth."""
+    seed = int(np.random.default_rng().integers(1 << 20))
+    rel = []
+    for scale in (1.0, 0.5):
+        spec = cj.ModelUncertainty(3e-4 * scale, 3e-4 * scale)
+        nom, P, V, U, truth, th = _tip_error_grasps(4, spec, 0.0, seed=seed)
+        sol = cj.identify(nom, P, V, init=U)
+        sens = cj.model_sensitivity(nom, P, V, sol)
+        assert sens.point.shape == (4, 3, 3, 12) and sens.noise_scale.shape == sens.noise_dof.shape == (4,)
+        # exact data: the model's parameters explain the cost (nothing but second order left for
+        # noise); most of their effect on the residual is a shift of the contacts (u absorbs it), so
+        # fewer than 30 - 6 - 12 degrees of freedom go
+        assert np.all(np.asarray(sens.noise_scale) < 1e-3), np.asarray(sens.noise_scale)
+        assert np.all((np.asarray(sens.noise_dof) >= 12) & (np.asarray(sens.noise_dof) < 24))
+        err = np.asarray(sol.point) - truth
+        pred = -np.einsum("bnak,bk->bna", np.asarray(sens.point), th)
+        rel.append(np.linalg.norm(err - pred) / np.linalg.norm(err))
+    # measured: 2-5 % at 0.3 mm; a first-order error would not shrink with the draws
+    assert rel[0] < 0.10 and rel[1] < 0.65 * rel[0], (rel, seed)
     # one grasp's sensitivity (per-grasp program) equals the batch's
     one = jax.tree_util.tree_map(lambda x: x[1], sol)
     s1 = cj.model_sensitivity(nom, P[1], V[1], one)
