@@ -215,6 +215,12 @@ def cmd_calibrate(args):
     if not str(args.out).endswith(".json"):
         raise CLIError(f"--out: expected a .json file name, got {args.out}")
     check_writable(args.out, "--out", inputs=[args.model, *args.logs])
+    if args.out_model is not None:
+        if not str(args.out_model).endswith(".xml"):
+            raise CLIError(f"--out-model: expected an .xml file name, got {args.out_model}")
+        check_writable(args.out_model, "--out-model", inputs=[args.model, *args.logs])
+        if not os.path.isfile(args.model):
+            raise CLIError("--out-model: needs MODEL.xml as a file (the corrected model is written from it)")
     params = tuple(p.strip() for p in args.params.split(",") if p.strip())
     spec = _model_std(args)
     if spec is None:
@@ -222,6 +228,17 @@ def cmd_calibrate(args):
     if not (np.isfinite(args.qvel_std) and args.qvel_std > 0):
         raise CLIError(f"--qvel-std must be a positive number (rad/s), got {args.qvel_std}")
     hand = Hand.from_mjcf(args.model, args.tips)
+    if args.out_model is not None and "radius" in params:
+        # MJCF grows spheres, capsules and ellipsoids; a mesh's growth has no MJCF form: refuse now,
+        # not after the calibration has run
+        from .geometry import ConvexMesh
+
+        meshes = [t for t, s in zip(hand.tip_names, hand.surfaces) if isinstance(s, ConvexMesh)]
+        if meshes:
+            raise CLIError(
+                f"--out-model: tips {', '.join(meshes)} are meshes, whose size MJCF cannot change; "
+                f"drop radius from --params, or use --calibration with the original model"
+            )
     logs = []
     for path in args.logs:
         log = load_log(path, hand.nq, hand.nv, name=path, grasp=args.grasp)
@@ -266,6 +283,14 @@ def cmd_calibrate(args):
     print(f"  status {status}, cost {float(r.cost):.1f}, dof {float(r.dof):.0f}")
     save_calibration(args.out, calibration_dict(cal, hand, args.logs, args.model))
     print(f"wrote {args.out}")
+    if args.out_model is not None:
+        from .hands import calibrated_mjcf
+        from .io import load_calibration, write_text
+
+        # through the file just written: the model carries exactly what --calibration would apply
+        theta = load_calibration(args.out, hand, "--out")
+        write_text(args.out_model, calibrated_mjcf(args.model, hand, theta), "--out-model")
+        print(f"wrote {args.out_model} (the model with the calibration applied; it reads the logged angles)")
     return 0
 
 
@@ -1145,6 +1170,12 @@ def build_parser():
     ca.add_argument("logs", metavar="LOG.npz", nargs="+", help="rolling joint logs: qpos (T, nq), qvel (T, nv), time")
     ca.add_argument("--tips", required=True, help="comma-separated fingertips: geom names, body names or #K")
     ca.add_argument("--out", required=True, metavar="calibration.json")
+    ca.add_argument(
+        "--out-model",
+        default=None,
+        metavar="corrected.xml",
+        help="also write the MJCF with the calibration applied (tips moved and grown, joint refs; reads logged angles)",
+    )
     ca.add_argument("--params", default="radius,offset,joint", help="what to estimate (default radius,offset,joint)")
     _model_std_argument(ca, prior=True)
     ca.add_argument("--qvel-std", type=float, default=2e-3, help="joint-velocity noise (rad/s; default 2e-3)")

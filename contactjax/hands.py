@@ -587,3 +587,63 @@ def _geom_kinds_and_poses(m):
     d = mujoco.MjData(m)
     mujoco.mj_kinematics(m, d)
     return kinds, np.array(d.geom_xpos), np.array(d.geom_xmat)
+
+
+def calibrated_mjcf(path, hand: Hand, theta) -> str:
+    """The MJCF of ``path`` with a calibration applied (docs/calibration.md), as one XML string:
+    the model that reads the *logged* angles and has the calibrated tips.
+
+    theta: (4n + k,) in :data:`contactjax.model_error.KINDS` order (:func:`contactjax.io.load_calibration`).
+    Each tip geom is moved by its centre offset (geom frame; a ``fromto`` capsule's two ends move
+    with it) and grown by its size: a sphere's or capsule's radius, every semi-axis of an
+    ellipsoid (exactly :func:`contactjax.model_error.perturb_tip`).  A joint's zero offset (true
+    angle = logged + offset) becomes its ``ref``: MuJoCo turns a hinge or slide joint by qpos -
+    ref, so ref - offset turns it by the true angle.  Keyframes keep their (logged) angles.  Mesh
+    and asset paths are made absolute, so the file may be written anywhere.  MuJoCo's XML writer
+    keeps 6 significant digits: lengths to about 1e-8 m, angles to about 1e-6 rad.  Raises ValueError
+    naming ``--out-model`` for a mesh tip whose size changed (MJCF cannot inflate a mesh)."""
+    import mujoco
+
+    theta = np.asarray(theta, float)
+    n = hand.n
+    names_j, adr = hand.offset_joints
+    if theta.shape != (4 * n + len(adr),):
+        raise ValueError(f"theta: expected {4 * n + len(adr)} parameters, got shape {theta.shape}")
+    spec = mujoco.MjSpec.from_file(str(path))
+    base = os.path.dirname(os.path.abspath(str(path)))
+    for attr in ("meshdir", "texturedir"):
+        d = getattr(spec, attr, "")
+        setattr(spec, attr, os.path.join(base, d) if d else base)
+    spec.compile()  # element ids, to find the tips and joints by id
+    m = hand.model
+    geoms = {int(g.id): g for g in spec.geoms}
+    for i, gid in enumerate(hand.tip_geoms):
+        g = geoms[int(gid)]
+        dr, dc = float(theta[i]), theta[n + 3 * i : n + 3 * i + 3]
+        kind = int(m.geom_type[gid])
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, np.asarray(m.geom_quat[gid], float))
+        shift = R.reshape(3, 3) @ dc  # the offset in the body's frame
+        if np.all(np.isfinite(g.fromto)):
+            g.fromto = np.asarray(g.fromto) + np.concatenate([shift, shift])
+        else:
+            g.pos = np.asarray(g.pos) + shift
+        if dr != 0.0:
+            size = np.array(g.size, float)
+            if kind in (int(mujoco.mjtGeom.mjGEOM_SPHERE), int(mujoco.mjtGeom.mjGEOM_CAPSULE)):
+                size[0] += dr
+            elif kind == int(mujoco.mjtGeom.mjGEOM_ELLIPSOID):
+                size[:3] += dr
+            else:
+                raise ValueError(
+                    f"--out-model: tip {hand.tip_names[i]} is a {_GEOM_NAMES.get(kind, kind)} geom; MJCF cannot "
+                    f"grow it by {dr * 1e3:+.4f} mm (use --calibration with the original model instead)"
+                )
+            g.size = size
+    joints = {int(j.id): j for j in spec.joints}
+    for j, a in enumerate(adr):
+        jid = int(np.flatnonzero(m.jnt_qposadr == a)[0])
+        hinge = int(m.jnt_type[jid]) == int(mujoco.mjtJoint.mjJNT_HINGE)
+        unit = np.degrees(1.0) if hinge and spec.compiler.degree else 1.0  # the spec holds angles as written
+        joints[jid].ref = float(joints[jid].ref) - float(theta[4 * n + j]) * unit
+    return spec.to_xml()

@@ -221,12 +221,18 @@ def save_calibration(path, content: dict, name: str = "--out") -> None:
     """Write a calibration file atomically (JSON)."""
     import json
 
-    text = json.dumps(content, indent=2, allow_nan=False) + "\n"
+    write_text(path, json.dumps(content, indent=2, allow_nan=False) + "\n", name)
+
+
+@timings.staged("write")
+def write_text(path, text: str, name: str = "--out") -> None:
+    """Write a text file atomically (a temporary file in the same folder, then a rename)."""
     folder = os.path.dirname(os.path.abspath(path))
     if not os.path.isdir(folder):
         raise ValueError(f"{name}: folder does not exist: {folder}")
+    suffix = os.path.splitext(str(path))[1]
     try:
-        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=".json")
+        fd, tmp = tempfile.mkstemp(dir=folder, prefix=".tmp-", suffix=suffix)
     except OSError as e:
         raise ValueError(f"{name}: cannot write in {folder} ({e.strerror})") from None
     try:

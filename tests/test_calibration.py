@@ -165,3 +165,37 @@ def test_calibration_file_round_trip(tmp_path):
     save_calibration(f, d)
     json.loads(f.read_text())
     np.testing.assert_allclose(load_calibration(str(f), hand), theta, rtol=1e-12, atol=1e-18)
+
+
+@pytest.mark.parametrize(
+    "extra, needle",
+    [
+        (["--out-model", "corrected.txt"], "--out-model: expected an .xml"),
+        (["--out-model", "/nonexistent/dir/c.xml"], "--out-model: folder does not exist"),
+    ],
+)
+def test_calibrate_out_model_bad_input_fails_before_the_run(tmp_path, capsys, extra, needle):
+    """calibrate's --out-model: a bad name fails at once (one line naming it, exit 2, nothing
+    written), before any log is read or anything compiled."""
+    from contactjax.cli import main
+
+    os.chdir(tmp_path)
+    argv = ["calibrate", DLR, "missing_log.npz", "--tips", TIPS, "--out", "cal.json", *extra]
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and needle in err, err
+    assert os.listdir(tmp_path) == []
+
+
+def test_calibrate_out_model_refuses_mesh_growth_before_the_run(tmp_path, capsys):
+    """A mesh tip's size has no MJCF form: with radius among --params, --out-model is refused
+    before the (minutes-long) calibration runs."""
+    from contactjax.cli import main
+
+    model = os.path.join(os.path.dirname(__file__), "..", "assets", "hands", "menagerie3", "menagerie3.xml")
+    out = str(tmp_path / "cal.json")
+    argv = ["calibrate", model, "missing_log.npz", "--tips", "ff_tip,mf_tip,th_tip", "--out", out]
+    assert main([*argv, "--out-model", str(tmp_path / "c.xml")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--out-model: tips th_tip are meshes" in err and "\n" not in err, err
+    assert os.listdir(tmp_path) == []

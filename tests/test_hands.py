@@ -245,3 +245,90 @@ def test_from_mjcf_bad_models(tmp_path):
     )
     with pytest.raises(ValueError, match="which no joint moves"):
         Hand.from_mjcf(xml, ["a", "b"])
+
+
+_FROMTO_XML = """<mujoco><compiler angle="radian"/><worldbody><body name="palm" pos="0 0 0.2" euler="0.3 0.2 0.1">
+  <joint name="lift" type="slide" axis="0.3 0 1" ref="0.01"/><geom type="box" size="0.05 0.03 0.01"/>
+  <body name="f1" pos="-0.04 0 0.1"><joint name="j1" axis="0 1 0" ref="0.2"/>
+    <geom name="t1" type="capsule" size="0.008" fromto="0 0 0 0.01 0 0.05"/></body>
+  <body name="f2" pos="0 0 0.1"><joint name="j2" axis="1 0 0"/>
+    <geom name="t2" type="ellipsoid" size="0.01 0.012 0.014" pos="0 0.003 0.02" euler="0.4 0 0.2"/></body>
+  <body name="f3" pos="0.04 0 0.1"><joint name="j3" type="slide" axis="0 0 1"/>
+    <geom name="t3" type="sphere" size="0.012" pos="0 0.003 0.02"/></body>
+</body></worldbody></mujoco>"""
+
+
+@pytest.mark.parametrize("which", ["dlr3_sphere", "allegro4_ellipsoid", "fromto"])
+def test_calibrated_mjcf_is_the_calibration_applied(tmp_path, which):
+    """``calibrated_mjcf`` (calibrate's --out-model) against the calibration applied in memory, both
+    through MuJoCo C: at the logged angles the written model's tips lie where the nominal model's
+    tips, grown and moved by theta (:func:`perturb_tips`), lie at the true angles (logged + offset),
+    with the same orientation and size; to the XML writer's 6 significant digits.  Hinges in
+    degrees (dlr3) and radians with a nonzero ref, slides, a fromto capsule, rotated geoms."""
+    from contactjax.hands import calibrated_mjcf
+    from contactjax.model_error import perturb_tips
+
+    if which == "fromto":
+        path = tmp_path / "fromto.xml"
+        path.write_text(_FROMTO_XML)
+        tips = "t1,t2,t3"
+    else:
+        rel, tips = MODELS[which]
+        path = os.path.join(ASSETS, rel)
+    hand = Hand.from_mjcf(str(path), tips)
+    n = hand.n
+    _, adr = hand.offset_joints
+    rng = np.random.default_rng()
+    d = rng.normal(size=(n, 3))
+    theta = np.concatenate(
+        [
+            rng.uniform(-5e-4, 5e-4, n),
+            (5e-4 * d / np.linalg.norm(d, axis=1, keepdims=True)).ravel(),
+            np.radians(0.5) * rng.normal(size=len(adr)),
+        ]
+    )
+    out = tmp_path / "corrected.xml"
+    out.write_text(calibrated_mjcf(str(path), hand, theta))
+    fixed = Hand.from_mjcf(str(out), tips)
+    true_tips = perturb_tips(hand.surfaces, jnp.asarray(theta))
+    for _ in range(3):
+        q, qd = random_config(hand.model, rng)
+        q_true = q.copy()
+        q_true[adr] += theta[4 * n :]
+        P_true, _ = c_oracle(hand, q_true, qd)
+        P_fix, _ = c_oracle(fixed, q, qd)
+        for i in range(n):
+            c_true = P_true[i, :3, :3] @ np.asarray(true_tips[i].center) + P_true[i, :3, 3]
+            c_fix = P_fix[i, :3, :3] @ np.asarray(fixed.surfaces[i].center) + P_fix[i, :3, 3]
+            np.testing.assert_allclose(c_fix, c_true, atol=1e-6, rtol=5e-6)  # 6 digits of a 4 m lever
+            np.testing.assert_allclose(P_fix[i, :3, :3], P_true[i, :3, :3], atol=2e-6, rtol=0)
+            assert abs(float(fixed.surfaces[i].size()) - float(true_tips[i].size())) < 1e-7
+    # without a change nothing moves (the writer's rounding aside)
+    same = Hand.from_mjcf(calibrated_mjcf(str(path), hand, np.zeros_like(theta)), tips)
+    np.testing.assert_allclose(same.model.qpos0, hand.model.qpos0, atol=1e-6)
+
+
+def test_calibrated_mjcf_refuses_to_grow_a_mesh(tmp_path):
+    """MJCF cannot inflate a mesh: a size change of a mesh tip is refused, naming --out-model; a
+    mesh tip's centre offset is written (meshdir made absolute: the file loads from anywhere)."""
+    from contactjax.hands import calibrated_mjcf
+
+    path = os.path.join(ASSETS, "hands/menagerie3/menagerie3.xml")
+    hand = Hand.from_mjcf(path, "ff_tip,mf_tip,th_tip")
+    n = hand.n
+    mesh = [i for i, s in enumerate(hand.surfaces) if isinstance(s, cj.ConvexMesh)]
+    assert mesh, "the asset has a mesh tip"
+    theta = np.zeros(4 * n + len(hand.offset_joints[1]))
+    theta[mesh[0]] = 1e-4
+    with pytest.raises(ValueError, match="--out-model: tip th_tip is a mesh"):
+        calibrated_mjcf(path, hand, theta)
+    theta[mesh[0]] = 0.0
+    theta[n + 3 * mesh[0] : n + 3 * mesh[0] + 3] = [1e-4, -2e-4, 3e-4]
+    out = tmp_path / "corrected.xml"
+    out.write_text(calibrated_mjcf(path, hand, theta))
+    fixed = Hand.from_mjcf(str(out), "ff_tip,mf_tip,th_tip")
+    q = hand.model.key_qpos[0] if hand.model.nkey else hand.model.qpos0
+    P0, _ = c_oracle(hand, q, np.zeros(hand.nv))
+    P1, _ = c_oracle(fixed, q, np.zeros(hand.nv))
+    g = mesh[0]
+    np.testing.assert_allclose(P1[g, :3, 3], P0[g, :3, 3] + P0[g, :3, :3] @ theta[n + 3 * g : n + 3 * g + 3], atol=2e-7)
