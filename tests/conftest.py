@@ -94,7 +94,8 @@ def demo():
     tests marked ``xdist_group("observer")`` (test_reproduce, test_observer, the track CLI test),
     which one worker runs, so it is computed and compiled once.  The whole-log smoother's rows
     (started at the observer's trajectory, 1 201 samples: its own compilation) only in the full
-    tier: CI runs the smoother from a start in test_smoother's fixed-lag and sensitivity tests."""
+    tier: CI runs the smoother's body from its candidates' starts (test_smoother's no-guess recovery)
+    and in fixed_lag's windows."""
     from contactjax import reproduce
 
     return reproduce.run(noise_seeds=1, smoother=SCALE >= 2)
@@ -136,3 +137,28 @@ def _compile_log():
 
 
 _compile_log()
+
+
+#: test files by their fast-tier seconds (CI, 2026-12-25), largest first: xdist hands out tests
+#: in collection order, so the long ones start first and the short ones fill the workers' ends
+#: (collected alphabetically, the studies ran last and left one worker idle)
+_LONGEST_FIRST = (
+    "test_study_physics.py",
+    "test_study_rolling.py",
+    "test_smoother.py",
+    "test_cli.py",
+    "test_identify.py",
+    "test_batch.py",
+    "test_fused.py",
+    "test_honest.py",
+    "test_study.py",
+    "test_design.py",
+    "test_observer.py",
+    "test_physics.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Longest test files first (:data:`_LONGEST_FIRST`), each file's tests in their own order."""
+    rank = {name: i for i, name in enumerate(_LONGEST_FIRST)}
+    items.sort(key=lambda it: rank.get(os.path.basename(str(it.fspath)), len(rank)))

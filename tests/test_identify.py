@@ -219,22 +219,29 @@ def test_covariance_predicts_the_error_scatter():
 
 
 def test_implicit_gradients_match_finite_differences():
+    """Forward (IFT JVP) and reverse (transposed IFT) derivatives of identify's points and normals,
+    in the twists and a tip radius, against central differences of re-solved problems.  Two
+    compiled programs: the JVP (whose primal output gives the re-solves) and the VJP."""
     tips = tips_for(3)
     g = random_grasp(jax.random.PRNGKey(14), tips, 8, twist_noise=0.05)
-    sol0 = cj.identify(tips, g.poses, g.twists, init=g.true_u)
 
-    @jax.jit
     def out(twists, radius):
         t = [cj.Sphere(radius, tips[0].center)] + list(tips[1:])
-        s = cj.identify(t, g.poses, twists, init=sol0.u, max_iter=30, xtol=1e-14, ftol=0.0)
+        s = cj.identify(t, g.poses, twists, init=g.true_u, max_iter=30, xtol=1e-14, ftol=0.0)
         return jnp.concatenate([s.point.reshape(-1), s.normal.reshape(-1)])
 
-    # one compiled forward-mode program serves both tangents (twists and the tip radius)
+    # one compiled forward-mode program serves both tangents (twists and the tip radius), and its
+    # primal output is the re-solved problem
     jvp = jax.jit(lambda t, r, dt, dr: jax.jvp(out, (t, r), (dt, dr)))
     r0 = tips[0].radius
+    zt, zr = jnp.zeros_like(g.twists), jnp.zeros_like(r0)
+
+    def solve(t, r):
+        return jvp(t, r, zt, zr)[0]
+
     rng = np.random.default_rng(0)
     dirn = jnp.asarray(rng.normal(size=g.twists.shape))
-    o0, jd = jvp(g.twists, r0, dirn, jnp.zeros_like(r0))  # forward mode (IFT JVP)
+    o0, jd = jvp(g.twists, r0, dirn, zr)  # forward mode (IFT JVP)
     w = jnp.asarray(rng.normal(size=o0.shape))
     # reverse mode (transposed IFT), one compiled program
     (vjp_t,) = jax.jit(lambda t, w: jax.vjp(lambda t: out(t, r0), t)[1](w))(g.twists, w)
@@ -242,9 +249,9 @@ def test_implicit_gradients_match_finite_differences():
     # central differences of re-solved problems; their error floor (~1e-5 relative) comes from
     # the solver's own precision, so compare relative to the largest derivative
     h = 1e-6
-    fd = (out(g.twists + h * dirn, r0) - out(g.twists - h * dirn, r0)) / (2 * h)
+    fd = (solve(g.twists + h * dirn, r0) - solve(g.twists - h * dirn, r0)) / (2 * h)
     np.testing.assert_allclose(jd, fd, atol=2e-4 * float(jnp.abs(jd).max()))
     assert float(jnp.abs(jd).max()) > 1e-2  # the derivative is not trivially zero
-    _, jr = jvp(g.twists, r0, jnp.zeros_like(dirn), jnp.ones_like(r0))
-    fd = (out(g.twists, r0 + h) - out(g.twists, r0 - h)) / (2 * h)
+    _, jr = jvp(g.twists, r0, zt, jnp.ones_like(r0))
+    fd = (solve(g.twists, r0 + h) - solve(g.twists, r0 - h)) / (2 * h)
     np.testing.assert_allclose(jr, fd, atol=2e-4 * float(jnp.abs(jr).max()))

@@ -71,7 +71,7 @@ def test_exact_recovery_without_an_initial_guess(rolling):
     assert np.all(np.abs(np.asarray(out.curvature)[-1] - 1 / 0.03) < 3.0)
 
 
-@full_tier("CI runs the bound in test_study_rolling's study and the smoother from a start in the fixed-lag test")
+@full_tier("CI runs the bound in test_study_rolling's study, the smoother's body in the no-guess and fixed-lag tests")
 def test_noise_model_and_bound_are_consistent(rolling):
     """The data residual's covariance model (twist noise through de/dV) against a Monte Carlo of the
     residual itself, at the truth; and the bound equals the smoother's own marginal covariance
@@ -245,21 +245,32 @@ def test_bad_input_is_a_clear_error(what, kw, msg):
 
 
 @pytest.mark.timeout(900)  # three smoother programs compile here (about 2 min each on one core)
-def test_fixed_lag_equals_the_smoother_at_full_lag_and_recovers_exact_data(rolling):
-    """lag >= T - 1 is the full smoother; a short lag on exact rolling data recovers every sample
-    (each window conditioned on the estimate just before it)."""
+def _fixed_lag_slice(rolling):
     hand, P, V, times, truth, true_u = rolling
     sl = slice(280, 340)
-    P, V, times, truth, true_u = P[sl], V[sl], times[sl], truth[sl], jnp.asarray(true_u[sl])
-    T = P.shape[0]
-    u0 = true_u + 0.02
     # 1.5 s of one twist direction does not determine the curvature: the object's is given (a weak
     # prior about a flat object moved these contacts 0.2-0.4 mm, even from the truth)
     w = SM.SmootherWeights(object_curvature=1 / 0.03, curvature_std=1.0)
+    return hand, P[sl], V[sl], times[sl], truth[sl], jnp.asarray(true_u[sl]), w
+
+
+@full_tier("the whole-log smoother's own program; CI runs fixed_lag's windows in test_fixed_lag_recovers_exact_data")
+def test_fixed_lag_equals_the_smoother_at_full_lag(rolling):
+    """lag >= T - 1 is the full smoother, bit for bit."""
+    hand, P, V, times, truth, true_u, w = _fixed_lag_slice(rolling)
+    T = P.shape[0]
+    u0 = true_u + 0.02
     full = SM.smooth(hand.surfaces, P, V, times, init=u0, weights=w)
     same = SM.fixed_lag(hand.surfaces, P, V, times, lag=T - 1, init=u0, weights=w)
     for a, b in zip(full, same):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def test_fixed_lag_recovers_exact_data(rolling):
+    """A short lag on exact rolling data recovers every sample (each window conditioned on the
+    estimate just before it)."""
+    hand, P, V, times, truth, true_u, w = _fixed_lag_slice(rolling)
+    T = P.shape[0]
     # the windows' bookkeeping (shift, held sample, output assembly) on exact data from the truth:
     # an off-by-one sample would show as the contact's motion per sample (about 25 um).  (From a
     # 0.02 rad offset, 20 samples of one twist direction do not pin the warm-up: 0.3 mm.)
