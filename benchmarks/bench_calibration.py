@@ -38,7 +38,10 @@ def main():
     ap.add_argument("--noise", default="exact,encoder")
     ap.add_argument("--init", choices=("smooth", "truth"), default="smooth")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--max-iter", type=int, default=40)
+    ap.add_argument("--max-iter", type=int, default=40, help="LM iterations per solve")
+    ap.add_argument("--passes", type=int, default=2, help="relinearizations of the joint kinematics")
+    ap.add_argument("--plant", default="radius,offset,joint", help="which model errors the true hand has")
+    ap.add_argument("--params", default="radius,offset,joint", help="what calibrate_logs estimates")
     ap.add_argument("--json", default=None)
     ap.add_argument("--no-pin", action="store_true")
     a = ap.parse_args()
@@ -69,12 +72,17 @@ def main():
     d = rng.normal(size=(n, 3))
     theta[n : 4 * n] = (0.5e-3 * d / np.linalg.norm(d, axis=1, keepdims=True)).ravel()
     theta[4 * n :] = np.radians(0.5) * rng.normal(size=len(adr))
+    plant = set(a.plant.split(","))
+    theta[:n] *= "radius" in plant
+    theta[n : 4 * n] *= "offset" in plant
+    theta[4 * n :] *= "joint" in plant
     q_off = np.zeros(hand.nq)
     q_off[adr] = theta[4 * n :]
     true_hand = dataclasses.replace(hand, surfaces=perturb_tips(hand.surfaces, jnp.asarray(theta[: 4 * n])), _mjx={})
     print(
         f"# bench_calibration  jax {jax.__version__}  {jax.devices()[0]}  {a.logs} x {a.seconds:g} s logs  "
-        f"init {a.init}  seed {a.seed}  {time.strftime('%Y-%m-%d %H:%M')}",
+        f"init {a.init}  seed {a.seed}  planted {a.plant}  estimated {a.params}  max_iter {a.max_iter}  "
+        f"passes {a.passes}  {time.strftime('%Y-%m-%d %H:%M')}",
         flush=True,
     )
     t0 = time.time()
@@ -97,6 +105,10 @@ def main():
         seconds=a.seconds,
         init=a.init,
         seed=a.seed,
+        max_iter=a.max_iter,
+        passes=a.passes,
+        plant=a.plant,
+        params=a.params,
         device=str(jax.devices()[0]),
         planted=theta.tolist(),
         t_simulate_s=round(t_sim, 1),
@@ -106,7 +118,7 @@ def main():
     for case in a.noise.split(","):
         qs, vs = NOISE[case]
         nrng = np.random.default_rng(a.seed + 7)
-        logs, truth, u_true = [], [], []
+        logs, truth, u_true, world = [], [], [], []
         for sim in sims:
             q = sim["qpos"] - q_off
             v = sim["qvel"]
@@ -117,6 +129,7 @@ def main():
                 v = v + vs * nrng.normal(size=v.shape)
             logs.append((q, v, sim["time"]))
             truth.append(sim["true_point_local"])
+            world.append(sim["true_point"])
             u_true.append(sim["true_u"])
         qvel_std = vs if vs else 1e-5  # exact data: the noise model at a floor
         t0 = time.time()
@@ -127,6 +140,8 @@ def main():
             qvel_std=qvel_std,
             init=u_true if a.init == "truth" else None,
             max_iter=a.max_iter,
+            passes=a.passes,
+            params=tuple(a.params.split(",")),
         )
         t_cal = time.time() - t0
         r = cal.result
@@ -136,8 +151,10 @@ def main():
         # the contacts: calibrated against the smoother given the true hand (same logs, same start)
         pts = np.asarray(r.logs.point_local)
         e_cal = np.linalg.norm(pts - np.stack(truth)[:, : pts.shape[1]], axis=-1)
+        # in the world (where the fingers touch the object): the calibrated model's points
+        w_cal = np.linalg.norm(np.asarray(r.logs.point) - np.stack(world)[:, : pts.shape[1]], axis=-1)
         t0 = time.time()
-        e_ref = []
+        e_ref, w_ref = [], []
         for (q, v, t), tr, u in zip(logs, truth, u_true):
             P, V = true_hand.log_kinematics(jnp.asarray(q + q_off), jnp.asarray(v))
             cov = SM.twist_covariance(true_hand, jnp.asarray(q + q_off), qvel_std)
@@ -150,8 +167,9 @@ def main():
                 twist_cov=cov,
             )
             e_ref.append(np.linalg.norm(np.asarray(ref.point_local) - tr, axis=-1))
+            w_ref.append(np.linalg.norm(np.asarray(ref.point) - world[len(w_ref)], axis=-1))
         t_ref = time.time() - t0
-        e_ref = np.stack(e_ref)
+        e_ref, w_ref = np.stack(e_ref), np.stack(w_ref)
         unit = np.where(np.arange(theta.size) < 4 * n, 1e3, np.degrees(1.0))
         rows = []
         print(
@@ -164,6 +182,8 @@ def main():
             u = "mm" if i < 4 * n else "deg"
             if lost[i]:
                 verdict = "unidentified"
+            elif not est[i]:
+                verdict = "not estimated"
             elif case == "exact":
                 verdict = "ok" if err[i] <= tol[i] else "MISSED"
             else:
@@ -183,6 +203,11 @@ def main():
             f"{e_ref.max() * 1e3:.4f} mm"
         )
         print(
+            f"contacts in the world: median {np.median(w_cal) * 1e3:.4f} mm calibrated, "
+            f"{np.median(w_ref) * 1e3:.4f} mm with the true hand; "
+            f"max {w_cal.max() * 1e3:.4f} / {w_ref.max() * 1e3:.4f} mm"
+        )
+        print(
             f"missed: {sum(x['verdict'] == 'MISSED' for x in rows)} of {int(est.sum())} identified; "
             f"unidentified: {', '.join(cal.unidentified()) or 'none'}"
         )
@@ -199,6 +224,8 @@ def main():
             reference_median_m=med_ref,
             contact_max_m=float(e_cal.max()),
             reference_max_m=float(e_ref.max()),
+            world_median_m=float(np.median(w_cal)),
+            world_reference_median_m=float(np.median(w_ref)),
         )
     if a.json:
         with open(a.json, "w") as f:
