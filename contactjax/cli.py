@@ -283,6 +283,14 @@ def cmd_calibrate(args):
     print(f"  status {status}, cost {float(r.cost):.1f}, dof {float(r.dof):.0f}")
     save_calibration(args.out, calibration_dict(cal, hand, args.logs, args.model))
     print(f"wrote {args.out}")
+    if status != "converged":
+        print(
+            f"contactjax calibrate: did not converge in {int(r.iterations)} iterations (cost {float(r.cost):.1f}, "
+            f"dof {float(r.dof):.0f}): {args.out} is kept for inspection, --calibration refuses it"
+            + (", and --out-model was not written" if args.out_model is not None else ""),
+            file=sys.stderr,
+        )
+        return 1
     if args.out_model is not None:
         from .hands import calibrated_mjcf
         from .io import load_calibration, write_text

@@ -249,8 +249,9 @@ def write_text(path, text: str, name: str = "--out") -> None:
 def load_calibration(path, hand, name: str = "--calibration"):
     """(theta (4n + k,), the tips' and joints' names) from a calibration file for ``hand``, in
     :data:`contactjax.model_error.KINDS` order.  Raises ValueError naming ``name`` and the problem:
-    not JSON, another schema, a tip or joint the hand does not have (or one of its tips missing),
-    a value that is not a finite number."""
+    not JSON, another schema, a calibration that did not converge (``status`` other than
+    ``converged``), a tip or joint the hand does not have (or one of its tips missing), a value
+    that is not a finite number."""
     import json
     import math
 
@@ -263,6 +264,12 @@ def load_calibration(path, hand, name: str = "--calibration"):
         raise ValueError(f"{name}: {path} is not a readable JSON calibration file ({type(e).__name__})") from None
     if not isinstance(d, dict) or d.get("schema") != CALIBRATION_SCHEMA:
         raise ValueError(f"{name}: {path} is not a contactjax calibration file (schema {CALIBRATION_SCHEMA})")
+    status = d.get("status", "converged")
+    if status != "converged":
+        raise ValueError(
+            f"{name}: {path} did not converge (status {status}): its values are not a calibration; "
+            f"calibrate again (more or longer logs, fewer --params)"
+        )
     tips, joints = d.get("tips"), d.get("joints", {})
     if not isinstance(tips, dict) or not isinstance(joints, dict):
         raise ValueError(f"{name}: {path}: 'tips' and 'joints' must be objects")

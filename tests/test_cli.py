@@ -528,6 +528,7 @@ def test_calibration_file_errors_are_one_line(good_log, tmp_path, capsys):
         ({"schema": 1, "tips": dict(list(ok_tips.items())[:2]), "joints": {}}, "missing from the file"),
         ({"schema": 1, "tips": ok_tips, "joints": {"elbow": {"offset": 0.1}}}, "joints ['elbow']"),
         ({"schema": 2, "tips": ok_tips, "joints": {}}, "not a contactjax calibration file"),
+        ({"schema": 1, "tips": ok_tips, "joints": {}, "status": "max_iterations"}, "did not converge"),
         ("not json", "not a readable JSON"),
     ]
     nan_tips = json.loads(json.dumps(ok_tips))
