@@ -481,12 +481,21 @@ class Hand:
         return self._mjx["twist_plan"]
 
     def log_kinematics(self, qpos, qvel, chunk: int = 1024):
-        """poses (T, n, 4, 4), twists (T, n, 6) of a joint log (T, nq), (T, nv), chunked."""
-        chunk = min(chunk, max(1, int(np.shape(qpos)[0])))
+        """poses (T, n, 4, 4), twists (T, n, 6) of a joint log (T, nq), (T, nv), chunked.  A log
+        shorter than ``chunk`` runs padded to its :func:`contactjax.runtime.length_bucket`, so one
+        compiled program serves every length of a bucket."""
+        from .runtime import length_bucket, pad_with_last
+
+        T = max(1, int(np.shape(qpos)[0]))
+        chunk = min(chunk, length_bucket(T))
         key = ("log_kinematics", chunk)  # one jitted program per chunk size, reused across calls
         if key not in self._mjx:
             self._mjx[key] = chunked_vmap(self.tip_kinematics, chunk=chunk)
-        return self._mjx[key](jnp.asarray(qpos), jnp.asarray(qvel))
+        q, v = jnp.asarray(qpos), jnp.asarray(qvel)
+        if T < chunk:
+            q, v = pad_with_last((q, v), chunk)
+        P, V = self._mjx[key](q, v)
+        return P[:T], V[:T]
 
     @property
     def offset_joints(self) -> tuple:

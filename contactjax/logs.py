@@ -161,6 +161,15 @@ def identify_log(
     poses, twists = _kinematics(hand, qpos, qvel, dt)
     poses = poses[: W * K].reshape(W, K, n, 4, 4)
     twists = twists[: W * K].reshape(W, K, n, 6)
+    qw = jnp.asarray(qpos, dt)[: W * K].reshape(W, K, -1)
+    vw = jnp.asarray(qvel, dt)[: W * K].reshape(W, K, -1)
+    if W > 1:
+        # windows are independent problems: run them padded to their count's bucket (copies of
+        # the last window, dropped from the answer), so one compiled program serves every log
+        # length with the same window and bucket
+        from .runtime import length_bucket, pad_with_last
+
+        poses, twists, qw, vw = pad_with_last((poses, twists, qw, vw), length_bucket(W, least=8))
     with timings.stage("identify"):
         if W == 1:  # one grasp: the per-grasp program (it compiles faster than the batch kernel)
             sol = jax.tree_util.tree_map(
@@ -172,12 +181,23 @@ def identify_log(
         sol = timings.ready(sol)
     sens, names = None, ()
     if sensitivity or (model_std is not None and model_std.any):
-        sens, names = _identify_sensitivity(hand, qpos, qvel, dt, W, K, poses, twists, sol, model)
+        sens, names = _identify_sensitivity(hand, qw, vw, poses, twists, sol, model)
         if model_std is not None and model_std.any:
             sol = with_model_covariance(sol, sens, model_std)
-        sens = jax.tree_util.tree_map(np.asarray, sens)
-    sol = jax.tree_util.tree_map(np.asarray, sol)
+        sens = jax.tree_util.tree_map(lambda x: np.asarray(x)[:W], sens)
+    sol = jax.tree_util.tree_map(lambda x: np.asarray(x)[:W], sol)
     return LogIdentification(sol, K, np.arange(W) * K, T - W * K, model.name, sens, tuple(names))
+
+
+_JITTED = {}
+
+
+def _jitted(name, fn, static=()):
+    """One ``jax.jit`` of ``fn`` per process (``static`` argument names), so that a second log of
+    the same shapes runs the compiled program without tracing it again."""
+    if name not in _JITTED:
+        _JITTED[name] = jax.jit(fn, static_argnames=static)
+    return _JITTED[name]
 
 
 def _kinematics(hand, qpos, qvel, dt):
@@ -188,15 +208,15 @@ def _kinematics(hand, qpos, qvel, dt):
         return timings.ready(hand.log_kinematics(jnp.asarray(qpos, dt), jnp.asarray(qvel, dt)))
 
 
-def _identify_sensitivity(hand, qpos, qvel, dt, W, K, poses, twists, sol, model):
+def _identify_sensitivity(hand, q, v, poses, twists, sol, model):
     """identify_log's sensitivity to the hand model, every tip and offset joint (the stage "model
-    sensitivity"): (Sensitivity, the joints' names)."""
+    sensitivity"): (Sensitivity, the joints' names).  q (W, K, nq), v (W, K, nv): the windows'
+    joint samples, as poses and twists (W, K, n, ...)."""
     from .solve import model_sensitivity
 
     with timings.stage("model sensitivity"):
         names, _ = hand.offset_joints
-        q = jnp.asarray(qpos, dt)[: W * K].reshape(W, K, -1)
-        v = jnp.asarray(qvel, dt)[: W * K].reshape(W, K, -1)
+        W = q.shape[0]
         jt = hand.joint_tangents(q, v) if names else None
         if W == 1:
             one = jax.tree_util.tree_map(lambda x: x[0], sol)
@@ -287,10 +307,22 @@ def track_log(
         how = f"identify on the first {init_window} samples (status {st})"
     if on_init is not None:
         on_init(how)
-    times = None if times is None else jnp.asarray(times, dt_)
+    # the observer is causal: the log runs padded to its length bucket (copies of its last sample
+    # after the end, dropped from the answer), so one compiled program serves every length of it
+    from .runtime import length_bucket, pad_with_last
+
+    Tb = length_bucket(T)
+    poses, twists = pad_with_last((poses, twists), Tb)
+    if times is not None:
+        t = np.asarray(times, float)
+        step = t[-1] - t[-2] if T > 1 else dt
+        times = jnp.asarray(np.concatenate([t, t[-1] + step * np.arange(1, Tb - T + 1)]), dt_)
     kw = dict(dt=dt, weights=ObserverWeights() if weights is None else weights, max_iter=max_iter)
     with timings.stage("track"):
-        est = timings.ready(track(hand.surfaces, poses, twists, times, init=jnp.asarray(u0, dt_), **kw))
+        # jitted whole (an eager scan is traced and looked up again on every call)
+        run = _jitted("track", track, ("max_iter",))
+        est = timings.ready(run(hand.surfaces, poses, twists, times, init=jnp.asarray(u0, dt_), **kw))
+        est = jax.tree_util.tree_map(lambda x: x[:T], est)
     if spec is not None and spec.any:
         from .model_error import variances
         from .observer import model_sensitivity
@@ -298,11 +330,12 @@ def track_log(
         with timings.stage("model sensitivity"):
             jt = None
             if spec.joint_offset_std > 0:
-                jt = hand.joint_tangents(jnp.asarray(qpos, dt_), jnp.asarray(qvel, dt_))
+                qp, qv = pad_with_last((jnp.asarray(qpos, dt_), jnp.asarray(qvel, dt_)), Tb)
+                jt = hand.joint_tangents(qp, qv)
             S = model_sensitivity(
                 hand.surfaces, poses, twists, times, init=jnp.asarray(u0, dt_), joint_tangents=jt, **kw
             )
-            S = timings.ready(S)
+            S = timings.ready(S)[:T]
         var = variances(spec, n, S.shape[-1] - 4 * n, S.dtype)
         C = jnp.einsum("tnak,k,tnbk->tnab", S, var, S)
         est = est._replace(point_cov=est.point_cov + C, point_cov_model=C)

@@ -15,7 +15,14 @@ import os
 import jax
 import jax.numpy as jnp
 
-__all__ = ["pin_to_one_core", "chunked_vmap", "enable_compilation_cache", "padded_width", "pad_with_last"]
+__all__ = [
+    "pin_to_one_core",
+    "chunked_vmap",
+    "enable_compilation_cache",
+    "padded_width",
+    "pad_with_last",
+    "length_bucket",
+]
 
 
 def padded_width(B: int, itemsize: int) -> int:
@@ -96,6 +103,17 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     jax.config.update("jax_compilation_cache_dir", path)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
     return path
+
+
+def length_bucket(T: int, least: int = 32) -> int:
+    """The padded length that a log of T samples (or T windows) runs at: the next power of two,
+    at least ``least``.  Programs compile per shape; padding every length of a bucket to one size
+    lets one compiled program serve them all (docs/compile-time.md), at most twice the work."""
+    T = int(T)
+    b = max(int(least), 1)
+    while b < T:
+        b *= 2
+    return b
 
 
 def chunked_vmap(fn, chunk: int = 1024, on_chunk=None):

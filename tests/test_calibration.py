@@ -174,12 +174,12 @@ def test_calibration_file_round_trip(tmp_path):
         (["--out-model", "/nonexistent/dir/c.xml"], "--out-model: folder does not exist"),
     ],
 )
-def test_calibrate_out_model_bad_input_fails_before_the_run(tmp_path, capsys, extra, needle):
+def test_calibrate_out_model_bad_input_fails_before_the_run(tmp_path, capsys, monkeypatch, extra, needle):
     """calibrate's --out-model: a bad name fails at once (one line naming it, exit 2, nothing
     written), before any log is read or anything compiled."""
     from contactjax.cli import main
 
-    os.chdir(tmp_path)
+    monkeypatch.chdir(tmp_path)
     argv = ["calibrate", DLR, "missing_log.npz", "--tips", TIPS, "--out", "cal.json", *extra]
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()

@@ -50,6 +50,26 @@ def test_identify_dlr_windows(tmp_path, capsys):
         np.testing.assert_allclose(r["point_local"][w], a["true_point_local"], atol=1e-6)
         np.testing.assert_allclose(r["normal"][w], a["true_normal"], atol=1e-6)
     assert list(r["tips"]) == DLR_TIPS.split(",")
+    # a log with a third window runs in the same window-count bucket (8): the windows' program
+    # runs from memory and the sensitivity's from the persistent cache (a new Hand traces its
+    # kinematics again, as a new process would), and the padding changes nothing (windows are
+    # independent problems)
+    from contactjax import timings
+
+    _, c = make_log(tmp_path / "c.npz", "dlr3_sphere.xml", DLR_TIPS, 12, seed=3)
+    log3 = {k: np.concatenate([a[k], b[k][:12], c[k]]) for k in ("qpos", "qvel", "time")}
+    np.savez(tmp_path / "log3.npz", **log3)
+    out3 = tmp_path / "out3.npz"
+    argv = ["identify", DLR, str(tmp_path / "log3.npz"), "--tips", DLR_TIPS, "--window", "12"]
+    with timings.record() as t:
+        rc = main([*argv, "--out", str(out3)])
+    assert rc == 0 and "3 window(s) of 12" in capsys.readouterr().out
+    ident, sens = t.stages["identify"], t.stages["model sensitivity"]
+    assert not [k for k in ident.programs if not k.startswith("small")], t.report()
+    assert ident.cache_misses == sens.cache_misses == 0, t.report()
+    r3 = np.load(out3)
+    for f in ("point", "point_cov", "u", "status"):
+        np.testing.assert_array_equal(r3[f][:2], r[f])
 
 
 def test_identify_model_std(tmp_path, capsys):

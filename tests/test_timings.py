@@ -78,3 +78,35 @@ def test_a_second_hand_of_the_same_structure_compiles_nothing():
     assert not any("identify" in k for k in second.programs), second.programs
     np.testing.assert_allclose(sa.point_local, ga.true_point_local, atol=1e-9)
     np.testing.assert_allclose(sb.point_local, gb.true_point_local, atol=1e-9)
+
+
+def test_a_second_log_length_of_the_same_bucket_compiles_nothing():
+    """track_log runs the log padded to its length's bucket (``runtime.length_bucket``): a log of
+    another length in the same bucket runs the compiled programs of the first (kinematics, the
+    observer), and the padding changes nothing: the shorter log's estimates equal the longer's over
+    their common samples, bit for bit (the observer is causal).  identify_log's windows: test_cli's
+    windowed identify."""
+    from contactjax.hands import Hand
+    from contactjax.logs import track_log
+    from contactjax.runtime import length_bucket
+
+    assets = os.path.join(os.path.dirname(__file__), "..", "assets")
+    hand = Hand.from_mjcf(os.path.join(assets, "scenes", "dlr3_sphere.xml"), "f1_tip,f2_tip,f3_tip")
+    with np.load(os.path.join(assets, "logs", "dlr3_sphere_probe.npz")) as z:
+        q, v, u = z["qpos"], z["qvel"], z["true_u"]
+    long_T, short_T = 16, 11
+    assert length_bucket(long_T) == length_bucket(short_T)
+    with timings.record() as first:
+        a, _, _ = track_log(hand, q[:long_T], v[:long_T], init=u)
+    with timings.record() as second:
+        b, _, _ = track_log(hand, q[:short_T], v[:short_T], init=u)
+
+    def programs(t, stages):
+        return {k: c for s in stages for k, c in t.stages[s].programs.items() if not k.startswith("small")}
+
+    stages = ("kinematics", "track")
+    assert all(programs(first, [s]) for s in stages), first.report()  # each compiled the first time
+    assert not programs(second, stages), second.report()
+    for x, y in zip(a, b):
+        if x is not None:
+            np.testing.assert_array_equal(np.asarray(x)[:short_T], np.asarray(y))
