@@ -615,7 +615,7 @@ def calibrated_mjcf(path, hand: Hand, theta) -> str:
 
     theta = np.asarray(theta, float)
     n = hand.n
-    names_j, adr = hand.offset_joints
+    _, adr = hand.offset_joints
     if theta.shape != (4 * n + len(adr),):
         raise ValueError(f"theta: expected {4 * n + len(adr)} parameters, got shape {theta.shape}")
     spec = mujoco.MjSpec.from_file(str(path))

@@ -9,8 +9,8 @@ os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
 def _fast_codegen_flag():
     """XLA's CPU codegen without the (newer, MLIR) fusion emitters: identify compiles in well
     under half the time at -O0 (benchmarks/RESULTS.md, "Test suite"); and in one LLVM module, not
-    split for parallel codegen threads that a process pinned to one core cannot use (a quarter less
-    compile time: RESULTS.md, "Parallel codegen on one core").  XLA aborts a process on a flag it
+    split for parallel codegen threads that a process pinned to one core cannot use (RESULTS.md, "Test
+    suite tiers", 2026-12-25).  XLA aborts a process on a flag it
     does not know, so a throw-away interpreter tries them first (once: the xdist workers and the
     CLI subprocesses inherit the environment, and the marker)."""
     if os.environ.get("CONTACTJAX_TEST_FLAGS_CHECKED"):

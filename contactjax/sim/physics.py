@@ -147,7 +147,7 @@ class PhysicsScene(NamedTuple):
                 m2.geom_solimp[int(gg)] = solimp
         if impratio is not None:
             m2.opt.impratio = impratio
-        geom = _mjx_contact_geoms(m2)
+        geom = _mjx_contact_geoms(m2, m.key_qpos[key])
         idx, first = [], []
         for tg in hand.tip_geoms:
             hit = [k for k in range(geom.shape[0]) if set(geom[k].tolist()) == {int(tg), g}]
@@ -195,7 +195,7 @@ class PhysicsScene(NamedTuple):
         )
 
 
-def _mjx_contact_geoms(m) -> np.ndarray:
+def _mjx_contact_geoms(m, qpos) -> np.ndarray:
     """(ncon, 2) geom ids of MJX's contact slots, in MJX's order, for the MuJoCo model ``m``.
 
     MJX (JAX backend) fills its contacts from a static list: the collision driver's geom-pair
@@ -203,7 +203,7 @@ def _mjx_contact_geoms(m) -> np.ndarray:
     contact count), concatenated by condim.  That list is read from the driver here without a
     compiled forward pass (which cost ~4 s of XLA per scene); where the model asks for a broad
     phase or a contact limit (numerics ``max_geom_pairs`` / ``max_contact_points``) the slots
-    depend on the state, and one forward pass at ``qpos0`` gives them instead.  The rollout's
+    depend on the state, and one forward pass at ``qpos`` (the grasp keyframe) gives them instead.  The rollout's
     contacts against MuJoCo C (tests/test_physics.py) check the order."""
     from ..hands import mjx_device, mjx_module
 
@@ -223,7 +223,8 @@ def _mjx_contact_geoms(m) -> np.ndarray:
         return np.concatenate(parts) if parts else np.zeros((0, 2), int)
     dev = mjx_device()
     mx = mjx.put_model(m, device=dev)
-    d = jax.jit(mjx.forward)(mx, mjx.make_data(mx, device=dev))
+    d = mjx.make_data(mx, device=dev).replace(qpos=jax.device_put(np.asarray(qpos), dev))
+    d = jax.jit(mjx.forward)(mx, d)
     return np.asarray(d._impl.contact.geom)
 
 
