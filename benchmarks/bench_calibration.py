@@ -39,7 +39,6 @@ def main():
     ap.add_argument("--init", choices=("smooth", "truth"), default="smooth")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--max-iter", type=int, default=40, help="LM iterations per solve")
-    ap.add_argument("--passes", type=int, default=2, help="relinearizations of the joint kinematics")
     ap.add_argument("--plant", default="radius,offset,joint", help="which model errors the true hand has")
     ap.add_argument("--params", default="radius,offset,joint", help="what calibrate_logs estimates")
     ap.add_argument("--json", default=None)
@@ -82,7 +81,7 @@ def main():
     print(
         f"# bench_calibration  jax {jax.__version__}  {jax.devices()[0]}  {a.logs} x {a.seconds:g} s logs  "
         f"init {a.init}  seed {a.seed}  planted {a.plant}  estimated {a.params}  max_iter {a.max_iter}  "
-        f"passes {a.passes}  {time.strftime('%Y-%m-%d %H:%M')}",
+        f"{time.strftime('%Y-%m-%d %H:%M')}",
         flush=True,
     )
     t0 = time.time()
@@ -106,7 +105,6 @@ def main():
         init=a.init,
         seed=a.seed,
         max_iter=a.max_iter,
-        passes=a.passes,
         plant=a.plant,
         params=a.params,
         device=str(jax.devices()[0]),
@@ -140,7 +138,6 @@ def main():
             qvel_std=qvel_std,
             init=u_true if a.init == "truth" else None,
             max_iter=a.max_iter,
-            passes=a.passes,
             params=tuple(a.params.split(",")),
         )
         t_cal = time.time() - t0
@@ -154,8 +151,14 @@ def main():
         # in the world (where the fingers touch the object): the calibrated model's points
         w_cal = np.linalg.norm(np.asarray(r.logs.point) - np.stack(world)[:, : pts.shape[1]], axis=-1)
         t0 = time.time()
-        e_ref, w_ref = [], []
+        e_ref, w_ref, w_nom = [], [], []
         for (q, v, t), tr, u in zip(logs, truth, u_true):
+            # the nominal model, uncalibrated: what calibration is measured against
+            P, V = hand.log_kinematics(jnp.asarray(q), jnp.asarray(v))
+            cov = SM.twist_covariance(hand, jnp.asarray(q), qvel_std)
+            init = jnp.asarray(u) if a.init == "truth" else None
+            nom = SM.smooth(hand.surfaces, P, V, jnp.asarray(t), init=init, twist_cov=cov)
+            w_nom.append(np.linalg.norm(np.asarray(nom.point) - world[len(w_nom)], axis=-1))
             P, V = true_hand.log_kinematics(jnp.asarray(q + q_off), jnp.asarray(v))
             cov = SM.twist_covariance(true_hand, jnp.asarray(q + q_off), qvel_std)
             ref = SM.smooth(
@@ -169,15 +172,16 @@ def main():
             e_ref.append(np.linalg.norm(np.asarray(ref.point_local) - tr, axis=-1))
             w_ref.append(np.linalg.norm(np.asarray(ref.point) - world[len(w_ref)], axis=-1))
         t_ref = time.time() - t0
-        e_ref, w_ref = np.stack(e_ref), np.stack(w_ref)
+        e_ref, w_ref, w_nom = np.stack(e_ref), np.stack(w_ref), np.stack(w_nom)
+        post = np.sqrt(np.maximum(np.diag(np.asarray(r.cov)), 0.0))  # the posterior std, unidentified too
         unit = np.where(np.arange(theta.size) < 4 * n, 1e3, np.degrees(1.0))
         rows = []
         print(
             f"\n## {case} (qpos {qs:g} rad, qvel {vs:g} rad/s): {t_cal:.0f} s, status {int(r.status)}, "
             f"{int(r.iterations)} iterations, cost {float(r.cost):.4g}, dof {float(r.dof):.0f}"
         )
-        print("| parameter | planted | estimated | std | error | target | |")
-        print("|---|---:|---:|---:|---:|---:|---|")
+        print("| parameter | planted | estimated | std | posterior std | error | target | |")
+        print("|---|---:|---:|---:|---:|---:|---:|---|")
         for i, name in enumerate(cal.names):
             u = "mm" if i < 4 * n else "deg"
             if lost[i]:
@@ -191,10 +195,19 @@ def main():
             target = f"{tol[i] * unit[i]:.3f}" if case == "exact" else f"{3 * sd[i] * unit[i]:.3f}"
             print(
                 f"| {name} | {theta[i] * unit[i]:+.4f} | {got[i] * unit[i]:+.4f} | {sd[i] * unit[i]:.4f} | "
+                f"{post[i] * unit[i]:.4f} | "
                 f"{err[i] * unit[i]:.4f} {u} | {target} | {verdict} |"
             )
             rows.append(
-                dict(name=name, planted=theta[i], estimated=got[i], std=sd[i], identified=bool(est[i]), verdict=verdict)
+                dict(
+                    name=name,
+                    planted=theta[i],
+                    estimated=got[i],
+                    std=sd[i],
+                    posterior_std=post[i],
+                    identified=bool(est[i]),
+                    verdict=verdict,
+                )
             )
         med_cal, med_ref = float(np.median(e_cal)), float(np.median(e_ref))
         print(
@@ -204,7 +217,8 @@ def main():
         )
         print(
             f"contacts in the world: median {np.median(w_cal) * 1e3:.4f} mm calibrated, "
-            f"{np.median(w_ref) * 1e3:.4f} mm with the true hand; "
+            f"{np.median(w_ref) * 1e3:.4f} mm with the true hand, {np.median(w_nom) * 1e3:.4f} mm with the nominal "
+            f"hand uncalibrated; "
             f"max {w_cal.max() * 1e3:.4f} / {w_ref.max() * 1e3:.4f} mm"
         )
         print(
@@ -226,6 +240,7 @@ def main():
             reference_max_m=float(e_ref.max()),
             world_median_m=float(np.median(w_cal)),
             world_reference_median_m=float(np.median(w_ref)),
+            world_nominal_median_m=float(np.median(w_nom)),
         )
     if a.json:
         with open(a.json, "w") as f:

@@ -11,7 +11,8 @@ trajectory, as one maximum-a-posteriori problem:
 
 r_l: the smoother's residuals of log l (:mod:`contactjax.smoother`: data, convexity, rolling
 process, curvature), with the model perturbed by theta (:func:`contactjax.model_error.perturb_tips`
-for the tips; the joints through the logs' pose and twist tangents d(poses)/dq, d(twists)/dq).
+for the tips; the joints through the hand's exact kinematics at the logged angles plus their
+offsets, evaluated and differentiated inside the solve).
 
 **Normal equations: block arrow.**  Each log's block is the smoother's block-tridiagonal matrix;
 the shared parameters couple the logs through B_l = J_x,l^T J_theta,l.  One Levenberg-Marquardt
@@ -24,11 +25,15 @@ covariance, the contacts' marginal covariances include it.
 **Identifiability.**  Directions of the parameter space that the logs do not inform keep their
 prior: the logs' information relative to the prior's (the Schur complement in prior-normalized
 coordinates, less the prior) is eigen-decomposed, and a direction along which the posterior std
-would stay above ``IDENTIFIED`` x the prior's (the data remove less than three quarters of the
-prior variance) is held at the model's value while the problem is solved again in the informed
-subspace; a parameter that lies mostly (more than half its weight) in such directions is listed
-as unidentified.  On a sphere tip, for instance, the size and the centre's offset along the
-contacts' mean normal move the contacts alike: their combination is fitted, neither alone.
+would stay above ``IDENTIFIED`` x the prior's (the data remove less than 99 % of the prior
+variance) is not informed.  A parameter that lies mostly (more than half its weight) in
+such directions, or whose own posterior std is above ``IDENTIFIED`` x its prior's, is listed as
+unidentified.  The MAP estimate keeps such directions at the prior's mean (in prior-normalized
+coordinates, up to the little the logs say of them); they are not held there exactly, which
+would make the fit a large-residual problem (the model held wrong) that Gauss-Newton steps crawl
+through.  On a sphere tip, for instance, the size and the centre's offset along the contacts'
+mean normal move the contacts alike: their combination is fitted, and split between the two by
+their priors.
 """
 
 from __future__ import annotations
@@ -64,10 +69,13 @@ from .solution import Status
 
 __all__ = ["Calibrated", "calibrate", "IDENTIFIED"]
 
-#: a direction is informed where the posterior std along it is at most this fraction of the prior's
-IDENTIFIED = 0.5
+#: a parameter (a direction) is identified where its posterior std is at most this fraction of the
+#: prior's: the logs removed 99 % of the prior variance, and the value is the logs', not the
+#: prior's (at 0.5 a tip offset "identified" to 0.2 mm of a 1 mm prior on exact data was off by
+#: 0.09 mm: benchmarks/RESULTS.md, "Self-calibration at the issue's scale")
+IDENTIFIED = 0.1
 
-_CAL = lm.LMConfig(max_iter=40, xtol=1e-7, ftol=1e-12, lam0=1e-4)
+_CAL = lm.LMConfig(max_iter=100, xtol=1e-7, ftol=1e-12, lam0=1e-4)
 
 
 class Calibrated(NamedTuple):
@@ -108,9 +116,9 @@ def calibrate(
     curvature0=None,
     weights: SmootherWeights | None = None,
     twist_cov=None,
-    joint_tangents=None,
+    joints=None,
     theta0=None,
-    max_iter: int = 40,
+    max_iter: int = 100,
 ) -> Calibrated:
     """The hand's parameters jointly with L logs' contact trajectories (module docstring).
 
@@ -122,9 +130,13 @@ def calibrate(
       prior_std: (K,) prior std of each parameter (K = 4n + k joints); > 0 where estimated.
       free: optional (K,) bool, the parameters to estimate (default: every one with prior_std > 0).
       weights, twist_cov (L, T, n, 6, 6): the smoother's noise model (:func:`contactjax.smoother.smooth`).
-      joint_tangents: (dposes (k, L, T, n, 4, 4), dtwists (k, L, T, n, 6)) at the joint offsets
-        ``theta0[4n:]`` the poses were computed at (:meth:`contactjax.hands.Hand.joint_tangents`).
-      theta0: optional (K,) start; its joint part is where the poses were computed.
+      joints: optional (kinematics, qpos (L, T, nq), qvel (L, T, nv), addresses (k,)) to estimate
+        k joint zeros: ``kinematics(qpos (T, nq), qvel (T, nv)) -> (poses, twists)`` is the
+        hand's pure-JAX forward kinematics (:meth:`contactjax.hands.Hand.kinematics`; one compiled
+        program per function object), evaluated inside the solve at qpos + the offsets at
+        ``addresses`` (exact kinematics: no linearization about a pass's estimate).  ``poses`` and
+        ``twists`` are then those of the logged angles (only their shapes are used).
+      theta0: optional (K,) start.
       max_iter: LM iterations per solve.
     Returns:
       :class:`Calibrated`.  Raises ValueError naming the argument.
@@ -148,16 +160,22 @@ def calibrate(
     for t in tips:
         perturb_tip(t)
     k = 0
-    jt = None
-    if joint_tangents is not None:
-        dP, dV = (jnp.asarray(x, dtype) for x in joint_tangents)
-        k = dP.shape[0]
-        if dP.shape != (k, L, T, n, 4, 4) or dV.shape != (k, L, T, n, 6):
-            raise ValueError(
-                f"joint_tangents: expected (k, {L}, {T}, {n}, 4, 4) and (k, {L}, {T}, {n}, 6), "
-                f"got {dP.shape} and {dV.shape}"
-            )
-        jt = (jnp.moveaxis(dP, 0, 1), jnp.moveaxis(dV, 0, 1))  # log axis first: vmapped
+    jt, kin, adr = None, None, ()
+    if joints is not None:
+        try:
+            kin, Q, Vq, adr = joints
+        except (TypeError, ValueError):
+            raise ValueError("joints: expected (kinematics, qpos, qvel, addresses)") from None
+        Q, Vq = jnp.asarray(Q, dtype), jnp.asarray(Vq, dtype)
+        adr = tuple(int(a) for a in np.asarray(adr, int).reshape(-1))
+        k = len(adr)
+        if not callable(kin):
+            raise ValueError("joints: the kinematics must be a function (qpos, qvel) -> (poses, twists)")
+        if Q.ndim != 3 or Q.shape[:2] != (L, T) or Vq.ndim != 3 or Vq.shape[:2] != (L, T):
+            raise ValueError(f"joints: expected qpos ({L}, {T}, nq) and qvel ({L}, {T}, nv), got {Q.shape}, {Vq.shape}")
+        if k == 0 or min(adr) < 0 or max(adr) >= Q.shape[2] or len(set(adr)) != k:
+            raise ValueError(f"joints: expected distinct qpos addresses below {Q.shape[2]}, got {adr}")
+        jt = (Q, Vq)
     K = 4 * n + k
     prior = np.asarray(prior_std, float)
     if prior.shape != (K,) or not np.all(np.isfinite(prior)) or np.any(prior < 0):
@@ -177,29 +195,24 @@ def calibrate(
     tc = None if twist_cov is None else jnp.asarray(twist_cov, dtype)
     k0 = jnp.full((L, T, n), weights.object_curvature, dtype) if curvature0 is None else jnp.asarray(curvature0, dtype)
     args = (tips, poses, twists, times, jnp.asarray(init, dtype), k0, wt, tc, jt)
-    lin_at = jnp.asarray(th0, dtype)
     prior_j = jnp.asarray(np.where(prior > 0, prior, 1.0), dtype)
     Pi = np.diag(want.astype(float))
-    out = _calibrate_jit(*args, lin_at, lin_at, prior_j, jnp.asarray(Pi, dtype), int(max_iter))
+    out = _calibrate_jit(*args, jnp.asarray(th0, dtype), prior_j, jnp.asarray(Pi, dtype), int(max_iter), kin, adr)
     # the logs' information relative to the prior, over the asked-for parameters: a direction
     # whose eigenvalue is below 1 / IDENTIFIED^2 - 1 is not informed (posterior std along it
-    # above IDENTIFIED x the prior's)
+    # above IDENTIFIED x the prior's).  Such directions are not held at the model's value: the
+    # MAP keeps them at the prior's mean in prior-normalized coordinates already, up to what the
+    # logs say of them, and holding them exactly made the fit a large-residual problem that the
+    # Gauss-Newton steps crawled through (benchmarks/RESULTS.md, "Self-calibration ...")
     idx = np.flatnonzero(want)
     Fz = np.asarray(out[6])[np.ix_(idx, idx)] - np.eye(idx.size)
     lam, vec = np.linalg.eigh(0.5 * (Fz + Fz.T))
     informed = lam >= 1.0 / IDENTIFIED**2 - 1.0
-    # each parameter's uncertainty: the full posterior's (trade-offs with uninformed directions
-    # included), not the subspace fit's
+    # each parameter's uncertainty: the full posterior's, trade-offs with the uninformed
+    # directions included
     full_std = np.sqrt(np.maximum(np.diag(np.asarray(out[1])), 0.0))
     weight_lost = np.zeros(K)
-    if not informed.all():  # solve again with the uninformed directions held at the model's value
-        Vi = vec[:, informed]
-        Pi = np.zeros((K, K))
-        Pi[np.ix_(idx, idx)] = Vi @ Vi.T
-        weight_lost[idx] = np.sum(vec[:, ~informed] ** 2, axis=1)
-        z0 = Pi @ (np.where(prior > 0, th0 / np.where(prior > 0, prior, 1.0), 0.0))
-        start = np.where(want, z0 * prior, th0)
-        out = _calibrate_jit(*args, jnp.asarray(start, dtype), lin_at, prior_j, jnp.asarray(Pi, dtype), int(max_iter))
+    weight_lost[idx] = np.sum(vec[:, ~informed] ** 2, axis=1)
     lost = want & ((weight_lost > 0.5) | (full_std > IDENTIFIED * prior))
     free_now = want & ~lost
     theta, cov, logs, cost, iters, done, _ = out
@@ -221,14 +234,13 @@ def calibrate(
     )
 
 
-def _model(tips, P, V, dP, dV, theta, th_lin, n):
-    """(tips, poses, twists) of one log under the parameters theta; joints to first order about
-    the offsets th_lin the poses were computed at."""
+def _model(tips, P, V, jq, theta, n, kin, adr):
+    """(tips, poses, twists) of one log under the parameters theta: the joints through the
+    hand's kinematics at the logged angles jq = (qpos (T, nq), qvel (T, nv)) plus their offsets."""
     t = perturb_tips(tips, theta)
-    if dP is not None:
-        dq = theta[4 * n :] - th_lin[4 * n :]
-        P = P + jnp.tensordot(dq, dP, 1)
-        V = V + jnp.tensordot(dq, dV, 1)
+    if kin is not None:
+        Q, Vq = jq
+        P, V = kin(Q.at[:, jnp.asarray(adr)].add(theta[4 * n :]), Vq)
     return t, P, V
 
 
@@ -252,8 +264,8 @@ class _CalState(NamedTuple):
     theta: jax.Array  # (K,)
 
 
-@partial(jax.jit, static_argnums=(13,))
-def _calibrate_jit(tips, poses, twists, times, u0, k0, wt, tc, jt, th0, th_lin, prior, Pi, max_iter):
+@partial(jax.jit, static_argnums=(12, 13, 14))
+def _calibrate_jit(tips, poses, twists, times, u0, k0, wt, tc, jt, th0, prior, Pi, max_iter, kin, adr):
     """The joint solve; Pi (K, K): the projector onto the parameter directions estimated, in
     prior-normalized coordinates z = theta / prior (a diagonal 0/1 matrix for a subset of the
     parameters).  Returns (theta, cov, logs, cost, iterations, done, S_z) with S_z the undamped
@@ -264,7 +276,9 @@ def _calibrate_jit(tips, poses, twists, times, u0, k0, wt, tc, jt, th0, th_lin, 
     dtype = poses.dtype
     nd = jax.lax.stop_gradient(tips)
     size = jnp.stack([t.size() for t in nd]).astype(dtype)
-    anchors = tuple(jax.vmap(jax.vmap(t.anchor_from_u))(u0[..., i, :]) for i, t in enumerate(nd))
+    # anchors on the start's tips: a chart is the surface of the model it is evaluated under
+    t_start = perturb_tips(nd, th0)
+    anchors = tuple(jax.vmap(jax.vmap(t.anchor_from_u))(u0[..., i, :]) for i, t in enumerate(t_start))
     st0 = _CalState(_State(anchors, k0 * size), th0)
     z2 = jnp.zeros((T, n, 2), dtype)
     Kz = jnp.eye(K, dtype=dtype)
@@ -275,15 +289,14 @@ def _calibrate_jit(tips, poses, twists, times, u0, k0, wt, tc, jt, th0, th_lin, 
 
     # the rolling model's angular-velocity weights are held at the run's start, as in the smoother
     # (re-evaluated at every linearization, the objective moved under the LM and it stalled)
-    t_start = perturb_tips(nd, th0)
     pts0 = jax.vmap(lambda *a: _points(t_start, a, z2))(*anchors)  # (L, T, n, 3)
 
     def one_log(st, P, V, t_, c_, dP, dV, p0, theta):
         c = c_ if tc is not None else None
-        dP, dV = (dP, dV) if jt is not None else (None, None)
+        jq = (dP, dV) if jt is not None else None
 
         def data_at(th):
-            tt, PP, VV = _model(tips, P, V, dP, dV, th, th_lin, n)
+            tt, PP, VV = _model(tips, P, V, jq, th, n, kin, adr)
             return tt, PP, _prepare(tt, PP, VV, t_, c, wt, p0)
 
         tt, _, data = data_at(theta)
@@ -336,7 +349,11 @@ def _calibrate_jit(tips, poses, twists, times, u0, k0, wt, tc, jt, th0, th_lin, 
 
     def retract(x: _CalState, delta):
         dx, dth = delta[: L * T * N].reshape(L, T * N), delta[L * T * N :]
-        logs = jax.vmap(lambda st, d: _retract(tips, T, n)(st, d))(x.logs, dx)
+        # the chart steps were linearized on the tips at x.theta: recentred on those tips (the
+        # nominal tips' charts differ from theirs by the size of the model error, and the steps
+        # then missed by that fraction: a crawl at exact data's precision)
+        t_x = perturb_tips(nd, x.theta)
+        logs = jax.vmap(lambda st, d: _retract(t_x, T, n)(st, d))(x.logs, dx)
         return _CalState(logs, x.theta + dth)
 
     scale = jnp.concatenate(
@@ -369,8 +386,8 @@ def _calibrate_jit(tips, poses, twists, times, u0, k0, wt, tc, jt, th0, th_lin, 
     theta = res.x.theta
 
     def per_log(st, P, V, dP, dV, d, c, Y):
-        dP, dV = (dP, dV) if jt is not None else (None, None)
-        tt, PP, _ = _model(tips, P, V, dP, dV, theta, th_lin, n)
+        jq = (dP, dV) if jt is not None else None
+        tt, PP, _ = _model(tips, P, V, jq, theta, n, kin, adr)
         _, Si = _block_solve(d, c, jnp.zeros((T, N), dtype))
         Pm = _marginals(Si, c)
         Pt = jnp.einsum("tak,kj,tbj->tab", Y, cov, Y)  # the parameters' share of each sample's state

@@ -278,7 +278,10 @@ def cmd_calibrate(args):
         )
     lost = cal.unidentified()
     if lost:
-        print(f"  unidentified (the logs do not inform them; held at the model's value): {', '.join(lost)}")
+        why = cal.reasons()
+        print("  unidentified (the logs do not inform them; values are the prior's split of what the logs fix):")
+        for key in lost:
+            print(f"    {key}: {why.get(key, '')}")
     status = "converged" if int(r.status) == 0 else "max_iterations"
     print(f"  status {status}, cost {float(r.cost):.1f}, dof {float(r.dof):.0f}")
     save_calibration(args.out, calibration_dict(cal, hand, args.logs, args.model))

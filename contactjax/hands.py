@@ -417,6 +417,15 @@ class Hand:
             self._mjx[key] = mx
         return self._mjx[key]
 
+    def kinematics(self):
+        """The pure-JAX function ``(qpos (T, nq), qvel (T, nv)) -> (poses (T, n, 4, 4), twists
+        (T, n, 6))`` (:meth:`tip_kinematics` vmapped over samples), one object per hand: jitted
+        code that takes it as a static argument (:func:`contactjax.calibrate`'s ``joints``)
+        compiles once per hand."""
+        if "kinematics" not in self._mjx:
+            self._mjx["kinematics"] = jax.vmap(self.tip_kinematics)
+        return self._mjx["kinematics"]
+
     def tip_kinematics(self, qpos, qvel):
         """Fingertip poses and twists of one configuration, through MJX.
 

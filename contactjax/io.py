@@ -178,7 +178,9 @@ def calibration_dict(cal, hand, logs=(), model=None) -> dict:
     result: per tip ``radius_scale`` (the tip's size times it; the growth in metres as
     ``radius_growth``) and ``offset`` (metres, tip geom frame: the true centre is the model's moved
     by it), per joint ``offset`` (rad: true angle = logged + offset), each with its ``std``; the
-    parameters asked for that the logs do not inform under ``unidentified`` (not fitted: zero)."""
+    parameters asked for that the logs do not inform under ``unidentified`` (their values are the
+    MAP's, what the informed combinations imply with the uninformed directions at the prior's
+    mean; not a measurement of them), each with its reason under ``reasons``."""
     r = cal.result
     n = hand.n
     th, sd, est = (np.asarray(x) for x in (r.theta, r.std, r.estimated))
@@ -208,6 +210,7 @@ def calibration_dict(cal, hand, logs=(), model=None) -> dict:
         "tips": tips,
         "joints": joints,
         "unidentified": cal.unidentified(),
+        "reasons": cal.reasons(),
         "logs": [str(x) for x in logs],
         "segments": [list(s) for s in cal.segments],
         "cost": float(r.cost),

@@ -474,13 +474,38 @@ def smooth_log(
 class LogCalibration(NamedTuple):
     """:func:`calibrate_logs`'s result: ``result`` (:class:`contactjax.calibration.Calibrated`, NumPy),
     ``names`` (K,) each parameter's name (``TIP.radius``, ``TIP.offset.x/y/z``, the joint's name),
-    ``segments`` [(log index, first sample, last sample + 1)] the pieces that were fitted,
-    ``passes`` the joint-kinematics relinearizations run."""
+    ``segments`` [(log index, first sample, last sample + 1)] the pieces that were fitted."""
 
     result: object
     names: tuple
     segments: tuple
-    passes: int
+
+    def reasons(self) -> dict:
+        """Why each entry of :meth:`unidentified` is not identified: ``{key: text}`` with its
+        posterior std against the prior's and the parameter it trades off with most (the largest
+        posterior correlation), e.g. ``"posterior std 0.98 mm, 0.98 of the prior's; correlation
+        -0.97 with f1_tip.offset.x"``."""
+        r = self.result
+        sd, prior, lost = (np.asarray(x) for x in (r.std, r.prior_std, r.unidentified))
+        cov = np.asarray(r.cov)
+        d = np.sqrt(np.maximum(np.diag(cov), 0.0))
+        ok = d > 0
+        corr = np.where(np.outer(ok, ok), cov / np.where(np.outer(ok, ok), np.outer(d, d), 1.0), 0.0)
+        out = {}
+        for i, name in enumerate(self.names):
+            key = name[: -len(".x")] if name.rsplit(".", 1)[-1] in ("x", "y", "z") else name
+            if not lost[i] or key in out:
+                continue
+            joint = not (name.endswith(".radius") or ".offset." in name)
+            unit, f = ("deg", np.degrees(1.0)) if joint else ("mm", 1e3)
+            c = corr[i].copy()
+            c[i] = 0.0
+            text = f"posterior std {d[i] * f:.3g} {unit}, {d[i] / prior[i]:.2f} of the prior's"
+            j = int(np.argmax(np.abs(c)))
+            if abs(c[j]) >= 0.5:
+                text += f"; correlation {c[j]:+.2f} with {self.names[j]}"
+            out[key] = text
+        return out
 
     def unidentified(self) -> list:
         """The parameters asked for that the logs do not inform, as the calibration file names
@@ -501,10 +526,9 @@ def calibrate_logs(
     model_std=None,
     qvel_std: float = 2e-3,
     segment: int | None = None,
-    passes: int = 2,
     weights=None,
     dtype="float64",
-    max_iter: int = 40,
+    max_iter: int = 100,
     init=None,
 ):
     """Self-calibration of a hand from joint logs (:mod:`contactjax.calibration`): tip sizes, tip
@@ -519,8 +543,6 @@ def calibrate_logs(
       qvel_std: rad/s, the joint-velocity noise (:func:`contactjax.smoother.twist_covariance`).
       segment: samples per piece: every log is cut into pieces of this length, the rest of a log
         dropped (default: the shortest log's length).  One compiled program serves every piece.
-      passes: the joint kinematics are relinearized this many times (poses from MuJoCo's
-        kinematics at the current joint offsets, then their tangents there).
       init: optional list of (T, n, 2) starting trajectories, one per log (e.g. a simulator's
         truth in tests); default: the smoother under the nominal model (no guess).
     Returns:
@@ -543,8 +565,6 @@ def calibrate_logs(
             raise ValueError(f"model_std: estimating {p} needs its prior std > 0 (the --model-std key {p}=...)")
     if not (np.isfinite(qvel_std) and qvel_std > 0):
         raise ValueError(f"qvel_std: expected a finite number > 0 rad/s, got {qvel_std}")
-    if int(passes) != passes or passes < 1:
-        raise ValueError(f"passes: expected a positive integer, got {passes}")
     logs = list(logs)
     if not logs:
         raise ValueError("logs: expected at least one log")
@@ -587,47 +607,40 @@ def calibrate_logs(
         + [f"{t}.offset.{c}" for t in hand.tip_names for c in "xyz"]
         + list(names_j)
     )
-    theta = np.zeros(K)
     # the noise model at the logged angles (offsets of tenths of a degree change it little)
     tc = jnp.stack([twist_covariance(hand, jnp.asarray(q, dt_), qvel_std) for q in Q])
-    u0 = curv0 = None
+    kin = [hand.log_kinematics(jnp.asarray(q, dt_), jnp.asarray(v, dt_)) for q, v in zip(Q, W)]
+    poses, twists = jnp.stack([p for p, _ in kin]), jnp.stack([t for _, t in kin])
     if init is not None:
-        u0 = np.stack(U)
-    res = None
-    for _ in range(int(passes)):
-        q_now = Q.copy()
-        q_now[..., adr] += theta[4 * n :]
-        kin = [hand.log_kinematics(jnp.asarray(q, dt_), jnp.asarray(v, dt_)) for q, v in zip(q_now, W)]
-        poses, twists = jnp.stack([p for p, _ in kin]), jnp.stack([t for _, t in kin])
-        if u0 is None:
-            # the nominal model's smoother (no guess) starts every piece
-            sm = jax.jit(jax.vmap(lambda P, V, t, c: smooth_traced(hand.surfaces, P, V, t, c, weights)))(
-                poses, twists, jnp.asarray(TT, dt_), tc
-            )
-            u0, curv0 = np.asarray(sm.u), np.asarray(sm.curvature)
-        jt = hand.joint_tangents(jnp.asarray(q_now, dt_), jnp.asarray(W, dt_)) if "joint" in params else None
-        res = calibrate(
-            hand.surfaces,
-            poses,
-            twists,
-            jnp.asarray(TT, dt_),
-            init=u0,
-            prior_std=prior if jt is not None else prior[: 4 * n],
-            free=free if jt is not None else free[: 4 * n],
-            curvature0=curv0,
-            weights=weights,
-            twist_cov=tc,
-            joint_tangents=jt,
-            theta0=theta if jt is not None else theta[: 4 * n],
-            max_iter=max_iter,
+        u0, curv0 = np.stack(U), None
+    else:
+        # the nominal model's smoother (no guess) starts every piece
+        sm = jax.jit(jax.vmap(lambda P, V, t, c: smooth_traced(hand.surfaces, P, V, t, c, weights)))(
+            poses, twists, jnp.asarray(TT, dt_), tc
         )
-        th = np.asarray(res.theta)
-        theta = th if jt is not None else np.concatenate([th, np.zeros(k)])
-        u0, curv0 = np.asarray(res.logs.u), np.asarray(res.logs.curvature)
-        if jt is None:
-            break  # no joint kinematics to relinearize
+        u0, curv0 = np.asarray(sm.u), np.asarray(sm.curvature)
+    joint = "joint" in params
+    # the joints through the hand's exact kinematics inside the solve (first-order tangents about
+    # a pass's estimate let the steps run degrees outside their validity: RESULTS.md,
+    # "Self-calibration at the issue's scale")
+    joints = (hand.kinematics(), jnp.asarray(Q, dt_), jnp.asarray(W, dt_), adr) if joint and k else None
+    m = K if joints is not None else 4 * n
+    res = calibrate(
+        hand.surfaces,
+        poses,
+        twists,
+        jnp.asarray(TT, dt_),
+        init=u0,
+        prior_std=prior[:m],
+        free=free[:m],
+        curvature0=curv0,
+        weights=weights,
+        twist_cov=tc,
+        joints=joints,
+        max_iter=max_iter,
+    )
     out = jax.tree_util.tree_map(np.asarray, res)
-    if "joint" not in params:  # report the joints as not estimated, at the prior
+    if joints is None:  # report the joints as not estimated, at the prior
         pad = lambda x, fill: np.concatenate([x, np.full(k, fill, x.dtype)])  # noqa: E731
         cov = np.zeros((K, K))
         cov[: 4 * n, : 4 * n] = out.cov
@@ -639,4 +652,4 @@ def calibrate_logs(
             unidentified=pad(out.unidentified, False),
             cov=cov,
         )
-    return LogCalibration(out, names, tuple(pieces), int(passes))
+    return LogCalibration(out, names, tuple(pieces))

@@ -42,10 +42,10 @@ def _true_logs(hand, theta, seconds, seeds, joint_offsets=None):
 @full_tier("the calibration program compiles for about 2 min; CI keeps the file round trip and bad input")
 @pytest.mark.timeout(900)
 def test_planted_tip_sizes_are_recovered():
-    """Two exact 2 s rich logs of a hand whose tips are 0.3 mm larger (exact data: the noise model
+    """Two exact 4 s rich logs of a hand whose tips are 0.3 mm larger (exact data: the noise model
     at a floor of 1e-5 rad/s): calibrate_logs (started from the true trajectories: the smoother's
-    own start has its tests) recovers each size to 0.02 mm, with a posterior std below half its
-    prior and the truth within 3 of it, and the contacts under the calibrated model lie closer to
+    own start has its tests) recovers each size to 0.02 mm, identified (a posterior std below a
+    tenth of its prior) with the truth within 3 of it, and the contacts under the calibrated model lie closer to
     the truth than the nominal model's smoother puts them."""
     from contactjax import smoother as SM
     from contactjax.logs import calibrate_logs
@@ -54,7 +54,7 @@ def test_planted_tip_sizes_are_recovered():
     n = hand.n
     theta = np.zeros(4 * n)
     theta[:n] = np.random.default_rng().uniform(0.2e-3, 0.4e-3, size=n)
-    logs = _true_logs(hand, theta, 2.0, seeds=(31, 32))
+    logs = _true_logs(hand, theta, 4.0, seeds=(31, 32))
     cal = calibrate_logs(
         hand,
         [(q, v, t) for q, v, t, _, _ in logs],
@@ -67,7 +67,7 @@ def test_planted_tip_sizes_are_recovered():
     got, sd = np.asarray(r.theta), np.asarray(r.std)
     assert np.asarray(r.estimated)[:n].all() and cal.unidentified() == [], cal.unidentified()
     assert np.abs(got[:n] - theta[:n]).max() < 2e-5, (got[:n], theta[:n])
-    assert np.all(sd[:n] < 0.5e-3) and np.all(np.abs(got[:n] - theta[:n]) < 3 * sd[:n]), sd[:n]
+    assert np.all(sd[:n] <= 0.1e-3) and np.all(np.abs(got[:n] - theta[:n]) < 3 * sd[:n]), sd[:n]
     assert np.all(got[n:] == 0)  # not asked for: the model's value
     assert cal.names[0] == "f1_tip.radius" and cal.names[n] == "f1_tip.offset.x"
     assert int(r.status) == 0
@@ -153,13 +153,18 @@ def test_calibration_file_round_trip(tmp_path):
     est = np.ones(K, bool)
     lost = np.zeros(K, bool)
     lost[hand.n + 3 : hand.n + 6] = True  # f2_tip's offset
-    r = Calibrated(theta, np.full(K, 1e-5), np.full(K, 1e-3), est & ~lost, lost, np.eye(K), None, 1.0, 10.0, 5, 0)
+    cov = np.diag(np.where(lost, 1e-3, 1e-5) ** 2)
+    cov[hand.n + 3, hand.n + 4] = cov[hand.n + 4, hand.n + 3] = -0.9e-6  # f2 offset x against y
+    r = Calibrated(theta, np.full(K, 1e-5), np.full(K, 1e-3), est & ~lost, lost, cov, None, 1.0, 10.0, 5, 0)
     names = tuple(
         [f"{t}.radius" for t in hand.tip_names] + [f"{t}.offset.{c}" for t in hand.tip_names for c in "xyz"]
     ) + tuple(names_j)
-    cal = LogCalibration(r, names, ((0, 0, 10),), 2)
+    cal = LogCalibration(r, names, ((0, 0, 10),))
     d = calibration_dict(cal, hand, ["a.npz"], DLR)
     assert d["unidentified"] == ["f2_tip.offset"] and d["schema"] == 1 and set(d["tips"]) == set(hand.tip_names)
+    assert d["reasons"] == {
+        "f2_tip.offset": "posterior std 1 mm, 1.00 of the prior's; correlation -0.90 with f2_tip.offset.y"
+    }, d["reasons"]
     assert set(d["joints"]) == set(names_j) and d["status"] == "converged"
     f = tmp_path / "cal.json"
     save_calibration(f, d)
