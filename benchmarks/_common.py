@@ -112,4 +112,4 @@ def identify_batch(tips, poses, twists, init=None, **kw):
     twist, closed form): what the benchmarks call "batch" (the removed ``identify_batch`` alias)."""
     import contactjax as cj
 
-    return cj.identify(tips, poses, twists, "rolling-twist", init, method="closed", solver="batch", **kw)
+    return cj.identify(tips, poses, twists, contact="rolling-twist", init=init, method="closed", solver="batch", **kw)

@@ -73,7 +73,7 @@ def main(argv=None):
 
             def fn(P, V, U):
                 return cj.identify(
-                    tips, P, V, "rolling-twist", U, method="closed", solver="batch", chunk=None
+                    tips, P, V, contact="rolling-twist", init=U, method="closed", solver="batch", chunk=None
                 ).iterations
 
         saved = soa.padded_width, closed.GEMV_BELOW

@@ -89,7 +89,7 @@ def main(argv=None):
         return jax.vmap(lambda s1, st1, p: S._with_runner_up(cfg, tips, s1, st1, None, None, p, keep))(sol, state, p0)
 
     def identify(P, V, U):
-        return cj.identify(tips, P, V, "rolling-twist", U, method="closed", solver="batch", chunk=None)
+        return cj.identify(tips, P, V, contact="rolling-twist", init=U, method="closed", solver="batch", chunk=None)
 
     fns = {k: jax.jit(v) for k, v in zip(STAGES, (prepare, loop, outputs, finish, runner_up, identify))}
     compile_s, args, out = {}, {}, {}

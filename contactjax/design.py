@@ -276,7 +276,7 @@ def evaluate(
             poses, twists, _ = hand_measure(
                 hand, setup, g, jnp.zeros((spec.m, 6), dtype), ks[2], qpos_noise, qvel_noise, qvel=qvel
             )
-            sol = identify(g.tips, poses, twists, "rolling-twist", init, max_iter=max_iter)
+            sol = identify(g.tips, poses, twists, contact="rolling-twist", init=init, max_iter=max_iter)
             pe, _ = contact_errors(g.tips, sol, g.s_true)
             return pe, sol.status, jnp.max(jnp.abs(qvel))
 

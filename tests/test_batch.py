@@ -26,7 +26,7 @@ RT = cj.get_model("rolling-twist")
 
 def identify_batch(tips, poses, twists, init=None, **kw):
     """The structure-of-arrays kernel through the public entry point (rolling with twist, closed form)."""
-    return cj.identify(tips, poses, twists, "rolling-twist", init, method="closed", solver="batch", **kw)
+    return cj.identify(tips, poses, twists, contact="rolling-twist", init=init, method="closed", solver="batch", **kw)
 
 
 def _grasps(tips, n_grasps, seed, m=8, **kw):

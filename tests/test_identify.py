@@ -40,7 +40,7 @@ def test_global_recovery_on_random_grasps(model, n):
     tips = tips_for(n)
     B = batch(40)  # CI size; RESULTS.md records the run at CONTACTJAX_TEST_SCALE=10 (B = 400)
     g = grasps(tips, B, model, seed=100 + n)
-    sol = jax.jit(jax.vmap(lambda p, v: cj.identify(tips, p, v, model)))(g.poses, g.twists)
+    sol = jax.jit(jax.vmap(lambda p, v: cj.identify(tips, p, v, contact=model)))(g.poses, g.twists)
     status = np.asarray(sol.status)
     if cj.solvability(n, model, refined=True) == 3:
         assert (status == S.UNDERDETERMINED).all()
