@@ -518,6 +518,11 @@ class LogCalibration(NamedTuple):
         return out
 
 
+#: rad/s: without a start (``init``), :func:`calibrate_logs` below this joint-velocity noise solves
+#: at it first (the default encoder level)
+START_QVEL_STD = 2e-3
+
+
 def calibrate_logs(
     hand,
     logs,
@@ -625,20 +630,32 @@ def calibrate_logs(
     # "Self-calibration at the scale")
     joints = (hand.kinematics(), jnp.asarray(Q, dt_), jnp.asarray(W, dt_), adr) if joint and k else None
     m = K if joints is not None else 4 * n
-    res = calibrate(
-        hand.surfaces,
-        poses,
-        twists,
-        jnp.asarray(TT, dt_),
-        init=u0,
-        prior_std=prior[:m],
-        free=free[:m],
-        curvature0=curv0,
-        weights=weights,
-        twist_cov=tc,
-        joints=joints,
-        max_iter=max_iter,
-    )
+    # from the nominal model's smoother the start is off by the model's error: below the
+    # encoder-level noise of START_QVEL_STD, a first solve at that level (the same program: the
+    # noise model is traced) brings the trajectories and parameters near, and the solve at the
+    # stated noise continues from there (from the nominal smoother straight at 1e-5 rad/s, two 2 s
+    # logs ran to max_iter with a tip 1.6 mm off: tests/test_calibration.py, end to end)
+    levels = [qvel_std]
+    if init is None and qvel_std < START_QVEL_STD:
+        levels = [START_QVEL_STD, qvel_std]
+    th0 = None
+    for level in levels:
+        res = calibrate(
+            hand.surfaces,
+            poses,
+            twists,
+            jnp.asarray(TT, dt_),
+            init=u0,
+            prior_std=prior[:m],
+            free=free[:m],
+            curvature0=curv0,
+            weights=weights,
+            twist_cov=tc * (level / qvel_std) ** 2,
+            joints=joints,
+            theta0=th0,
+            max_iter=max_iter,
+        )
+        u0, curv0, th0 = np.asarray(res.logs.u), np.asarray(res.logs.curvature), np.asarray(res.theta)
     out = jax.tree_util.tree_map(np.asarray, res)
     if joints is None:  # report the joints as not estimated, at the prior
         pad = lambda x, fill: np.concatenate([x, np.full(k, fill, x.dtype)])  # noqa: E731

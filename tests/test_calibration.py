@@ -204,3 +204,43 @@ def test_calibrate_out_model_refuses_mesh_growth_before_the_run(tmp_path, capsys
     err = capsys.readouterr().err.strip()
     assert "--out-model: tips th_tip are meshes" in err and "\n" not in err, err
     assert os.listdir(tmp_path) == []
+
+
+@full_tier("the CLI's calibration compiles the no-guess smoother and the calibration program (about 4 min)")
+@pytest.mark.timeout(1200)
+def test_calibrate_cli_end_to_end(tmp_path, capsys):
+    """`contactjax calibrate` on two exact 2 s logs of a hand whose tips are 0.3 mm larger and
+    moved 0.3 mm, every tip parameter asked for, the smoother's no-guess start: it converges (exit
+    0), writes a file that load_calibration accepts, lists what the short logs do not inform with
+    a reason for each (printed and in the file), and the corrected MJCF."""
+    import json
+
+    from contactjax.cli import main
+    from contactjax.io import load_calibration
+
+    hand = Hand.from_mjcf(DLR, TIPS)
+    n = hand.n
+    rng = np.random.default_rng()
+    theta = np.zeros(4 * n)
+    theta[:n] = 3e-4
+    d = rng.normal(size=(n, 3))
+    theta[n:] = (3e-4 * d / np.linalg.norm(d, axis=1, keepdims=True)).ravel()
+    paths = []
+    for j, (q, v, t, _, _) in enumerate(_true_logs(hand, theta, 2.0, seeds=(51, 52))):
+        paths.append(str(tmp_path / f"log{j}.npz"))
+        np.savez(paths[-1], qpos=q, qvel=v, time=t)
+    out, xml = tmp_path / "cal.json", tmp_path / "corrected.xml"
+    argv = ["calibrate", DLR, *paths, "--tips", TIPS, "--params", "radius,offset", "--qvel-std", "1e-5"]
+    rc = main([*argv, "--out", str(out)])
+    printed = capsys.readouterr().out
+    assert rc == 0, printed
+    d = json.loads(out.read_text())
+    assert d["status"] == "converged" and d["cost"] < 2 * d["dof"], (d["status"], d["cost"], d["dof"])
+    assert set(d["reasons"]) == set(d["unidentified"]), d["reasons"]
+    for key in d["unidentified"]:
+        assert f"    {key}: posterior std" in printed, printed
+    got = load_calibration(str(out), hand)
+    assert np.all(np.isfinite(got)) and np.all(got[4 * n :] == 0)
+    # offsets only (a sphere's growth has an MJCF form too; the mesh refusal has its own test)
+    assert main([*argv, "--out", str(tmp_path / "cal2.json"), "--out-model", str(xml)]) == 0
+    assert xml.exists() and "f1_tip" in xml.read_text()
