@@ -174,7 +174,9 @@ def identify_log(
         if W == 1:  # one grasp: the per-grasp program (it compiles faster than the batch kernel)
             sol = jax.tree_util.tree_map(
                 lambda x: x[None],
-                identify(hand.surfaces, poses[0], twists[0], contact=model.free, n_starts=n_starts, keepout=hand.keepout),
+                identify(
+                    hand.surfaces, poses[0], twists[0], contact=model.free, n_starts=n_starts, keepout=hand.keepout
+                ),
             )
         else:  # many windows: a batch (identify picks the structure-of-arrays kernel where it applies)
             sol = identify(hand.surfaces, poses, twists, contact=model.free, n_starts=n_starts, keepout=hand.keepout)
