@@ -71,8 +71,7 @@ __all__ = ["Calibrated", "calibrate", "IDENTIFIED"]
 
 #: a parameter (a direction) is identified where its posterior std is at most this fraction of the
 #: prior's: the logs removed 99 % of the prior variance, and the value is the logs', not the
-#: prior's (at 0.5 a tip offset "identified" to 0.2 mm of a 1 mm prior on exact data was off by
-#: 0.09 mm: benchmarks/RESULTS.md, "Self-calibration at the issue's scale")
+#: prior's (why not 0.5: benchmarks/RESULTS.md, "Self-calibration with exact joint kinematics")
 IDENTIFIED = 0.1
 
 _CAL = lm.LMConfig(max_iter=100, xtol=1e-7, ftol=1e-12, lam0=1e-4)

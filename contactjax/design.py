@@ -127,7 +127,7 @@ def keyframe_motion(hand, setup, s0, x, joint_speed):
     ``grasp_centre`` (3,) m and ``grasp_size`` () m (the l of x's [v_centre / l, w])."""
     dtype = jnp.result_type(float)
 
-    @jax.jit  # one program: op by op, the MJX kinematics dispatched ~700 tiny compilations (~20 s)
+    @jax.jit  # one program: op by op, the MJX kinematics dispatched hundreds of tiny compilations
     def at_keyframe(x):
         zero = jnp.zeros((), dtype)
         g0 = hand_grasp(hand, setup, s0, jax.random.PRNGKey(0), zero, zero)  # no jitter: the keyframe

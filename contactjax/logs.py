@@ -635,8 +635,8 @@ def calibrate_logs(
     # from the nominal model's smoother the start is off by the model's error: below the
     # encoder-level noise of START_QVEL_STD, a first solve at that level (the same program: the
     # noise model is traced) brings the trajectories and parameters near, and the solve at the
-    # stated noise continues from there (from the nominal smoother straight at 1e-5 rad/s, two 2 s
-    # logs ran to max_iter with a tip 1.6 mm off: tests/test_calibration.py, end to end)
+    # stated noise continues from there (why: docs/calibration.md, "What it solves";
+    # tests/test_calibration.py::test_calibrate_cli_end_to_end)
     levels = [qvel_std]
     if init is None and qvel_std < START_QVEL_STD:
         levels = [START_QVEL_STD, qvel_std]
