@@ -98,6 +98,24 @@ def test_bad_calibration_input_names_the_argument():
         calibrate_logs(hand, [(bad, v, None)])
     with pytest.raises(ValueError, match="segment"):
         calibrate_logs(hand, [(q, v, None)], segment=20)
+    # the engine's joints: (kinematics, qpos, qvel, addresses), each checked before anything runs
+    from contactjax.calibration import calibrate
+
+    n, (_, adr) = hand.n, hand.offset_joints
+    P, V = hand.log_kinematics(jnp.asarray(q), jnp.asarray(v))
+    args = (hand.surfaces, P[None], V[None], jnp.arange(10.0)[None] * 0.025)
+    kw = dict(init=np.zeros((1, 10, n, 2)), prior_std=np.full(4 * n + len(adr), 1e-3))
+    Q, W = q[None], v[None]
+    for joints, needle in [
+        ((hand.kinematics(), Q, W), "joints: expected"),
+        ((None, Q, W, adr), "joints: the kinematics must be a function"),
+        ((hand.kinematics(), Q[:, :5], W, adr), r"joints: expected qpos \(1, 10, nq\)"),
+        ((hand.kinematics(), Q, W, [adr[0], adr[0]]), "joints: expected distinct qpos addresses"),
+        ((hand.kinematics(), Q, W, [hand.nq]), "joints: expected distinct qpos addresses"),
+    ]:
+        with pytest.raises(ValueError, match=needle):
+            calibrate(*args, joints=joints, **kw)
+    assert hand.kinematics() is hand.kinematics()  # one object per hand: the jit cache holds
 
 
 @full_tier("planted joint zeros with tips, 4 logs; CI keeps the tip-size recovery")
