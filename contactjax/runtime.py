@@ -10,6 +10,7 @@ in chunks (:func:`chunked_vmap`), and (3) lets front ends pin themselves to one 
 
 from __future__ import annotations
 
+import math
 import os
 
 import jax
@@ -105,15 +106,26 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     return path
 
 
-def length_bucket(T: int, least: int = 32) -> int:
+def length_bucket(T: int, least: int = 32, per_octave: int = 1) -> int:
     """The padded length that a log of T samples (or T windows) runs at: the next power of two,
     at least ``least``.  Programs compile per shape; padding every length of a bucket to one size
-    lets one compiled program serve them all (docs/compile-time.md), at most twice the work."""
+    lets one compiled program serve them all (docs/compile-time.md), at most twice the work.
+    ``per_octave`` > 1: that many buckets per doubling (``least`` x 2^(j / per_octave), rounded up
+    to a multiple of 8), for work that grows with the length (at most 2^(1 / per_octave) the work)."""
     T = int(T)
     b = max(int(least), 1)
-    while b < T:
-        b *= 2
-    return b
+    if int(per_octave) < 1:
+        raise ValueError(f"per_octave: expected a positive integer, got {per_octave}")
+    if per_octave == 1:
+        while b < T:
+            b *= 2
+        return b
+    j = 0
+    while True:
+        c = b if j == 0 else -(-math.ceil(b * 2.0 ** (j / per_octave)) // 8) * 8
+        if c >= T:
+            return c
+        j += 1
 
 
 def chunked_vmap(fn, chunk: int = 1024, on_chunk=None):

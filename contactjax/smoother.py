@@ -142,7 +142,9 @@ class Smoothed(NamedTuple):
 class _Data(NamedTuple):
     """The log, centred per sample: R (T, n, 3, 3), d (T, n, 3), V (T, n, 6), omega (T, n, 3)
     fingertip angular velocities, dt (T-1,), ell (), Linv (T, D, D) whitening of the data residual
-    at the start trajectory, Sc (T, n, 6, 6) the twist noise covariance about the centroid."""
+    at the start trajectory, Sc (T, n, 6, 6) the twist noise covariance about the centroid, live
+    (T,) 1 for a logged sample, 0 for one a length bucket padded on before the log (held: its
+    residuals masked, its block the identity; :func:`smooth`)."""
 
     R: jax.Array
     d: jax.Array
@@ -152,6 +154,7 @@ class _Data(NamedTuple):
     ell: jax.Array
     Linv: jax.Array
     Sc: jax.Array
+    live: jax.Array
 
 
 def scaled_to_the_fit(est: Smoothed):
@@ -218,8 +221,9 @@ def _weighted_fit(p, V, ell, Linv):
     return a + B @ w, w
 
 
-def _prepare(tips, poses, twists, times, twist_cov, weights, points0):
-    """Centred data and the data residual's whitening at the start trajectory ``points0`` (T, n, 3)."""
+def _prepare(tips, poses, twists, times, twist_cov, weights, points0, live=None):
+    """Centred data and the data residual's whitening at the start trajectory ``points0`` (T, n, 3);
+    ``live`` (T,): see :class:`_Data` (default every sample)."""
     T, n = poses.shape[:2]
     dtype = poses.dtype
     R, d = poses[..., :3, :3], poses[..., :3, 3]
@@ -238,7 +242,8 @@ def _prepare(tips, poses, twists, times, twist_cov, weights, points0):
     C = jax.vmap(lambda c_: _shift_matrix(c_))(c)  # (T, 6, 6): V_c = X V
     Sc = jnp.einsum("kab,knbc,kdc->knad", C, S, C)
     Linv = jax.vmap(lambda p, v, s: _whitening(p, v, ell, s, weights.meas_std))(p0, V, Sc)
-    return _Data(R, dl, V, twists[..., 3:], dt, ell, Linv, Sc)
+    live = jnp.ones((T,), dtype) if live is None else jnp.asarray(live, dtype)
+    return _Data(R, dl, V, twists[..., 3:], dt, ell, Linv, Sc, live)
 
 
 def _whitening(p, V, ell, Sc, meas_std):
@@ -363,12 +368,24 @@ def _process_projection(tips, data, weights, a_k1, mags, k):
 
 
 def _curvature_terms(tips, data, weights, kappa_scaled):
-    """Residuals of the curvature walk (T-1, n) and prior (n,), linear in the scaled curvature."""
+    """Residuals of the curvature walk (T-1, n) and prior (n,), linear in the scaled curvature;
+    the walk masked over padded intervals, the prior on the first logged sample."""
     size = jnp.stack([t.size() for t in tips]).astype(kappa_scaled.dtype)
     kap = kappa_scaled / size
     walk = (kap[1:] - kap[:-1]) / (weights.curvature_walk * jnp.sqrt(data.dt)[:, None] + 1e-12)
-    prior = (kap[0] - weights.object_curvature) / weights.curvature_std
+    walk = walk * _live_intervals(data)[:, None]
+    prior = (kap[_first_live(data)] - weights.object_curvature) / weights.curvature_std
     return walk, prior
+
+
+def _first_live(data):
+    """Index of the first logged sample (0 unless a length bucket padded samples on before it)."""
+    return jnp.argmax(data.live > 0)
+
+
+def _live_intervals(data):
+    """(T-1,) 1 for an interval between two logged samples, else 0."""
+    return data.live[1:] * data.live[:-1]
 
 
 class _State(NamedTuple):
@@ -401,6 +418,10 @@ def _linearize(tips, data, weights, exact=False):
             return r, J
 
         rd, Jd = jax.vmap(data_k)(ks)  # (T, D), (T, D, 2n)
+        # samples a length bucket padded on are held (their residuals masked, their block the
+        # identity, no coupling): the logged samples' system is the unpadded one
+        live, mi = data.live, _live_intervals(data)
+        rd, Jd = rd * live[:, None], Jd * live[:, None, None]
 
         # the process residual P (bwd(y_k+1) - fwd(y_k)) of each interval k: each half step
         # differentiated alone (3n directions each, not 6n through both), and the forward and
@@ -427,10 +448,11 @@ def _linearize(tips, data, weights, exact=False):
 
         # (T-1, 2n), (T-1, 2n, 3n) twice
         rp, Ja, Jb = jax.vmap(proc_k)(kk, Jf, Jbk, fwd, bwd, mags[: T - 1] + mags[T - 1 :])
+        rp, Ja, Jb = rp * mi[:, None], Ja * mi[:, None, None], Jb * mi[:, None, None]
         walk, prior = _curvature_terms(tips, data, weights, st.kappa)
         size = jnp.stack([t.size() for t in tips]).astype(dtype)
         # curvature residuals are linear in the scaled curvature q = kappa * size
-        cw = 1.0 / ((weights.curvature_walk * jnp.sqrt(data.dt)[:, None] + 1e-12) * size)  # (T-1, n)
+        cw = mi[:, None] / ((weights.curvature_walk * jnp.sqrt(data.dt)[:, None] + 1e-12) * size)  # (T-1, n)
         cp = 1.0 / (weights.curvature_std * size)  # (n,)
 
         D = jnp.zeros((T, N, N), dtype)
@@ -440,7 +462,9 @@ def _linearize(tips, data, weights, exact=False):
         idx = jnp.arange(2 * n, N)
         D = D.at[:-1, idx, idx].add(cw**2)
         D = D.at[1:, idx, idx].add(cw**2)
-        D = D.at[0, idx, idx].add(cp**2)
+        i0 = _first_live(data)
+        D = D.at[i0, idx, idx].add(cp**2)
+        D = D + (1.0 - live)[:, None, None] * jnp.eye(N, dtype=dtype)
         C = jnp.zeros((T - 1, N, N), dtype)
         C = C.at[:].add(jnp.einsum("kri,krj->kij", Ja, Jb))
         C = C.at[:, idx, idx].add(-(cw**2))
@@ -451,7 +475,7 @@ def _linearize(tips, data, weights, exact=False):
         g = g.at[1:].add(jnp.einsum("kri,kr->ki", Jb, rp))
         g = g.at[:-1, 2 * n :].add(-walk * cw)
         g = g.at[1:, 2 * n :].add(walk * cw)
-        g = g.at[0, 2 * n :].add(prior * cp)
+        g = g.at[i0, 2 * n :].add(prior * cp)
         cost = jnp.sum(rd * rd) + jnp.sum(rp * rp) + jnp.sum(walk * walk) + jnp.sum(prior * prior)
         return lm.Linearization(cost, g.reshape(-1), (D, C), None)
 
@@ -692,6 +716,24 @@ def _smooth(tips, poses, twists, times, init, dt, weights, twist_cov, kappa0, ma
         raise ValueError(f"dt: expected a positive number of seconds, got {dt}")
     wt = _traced_weights(weights, dtype)
     tc = None if twist_cov is None else jnp.asarray(twist_cov, dtype)
+    if init is None and kappa0 is None and T > 1:
+        # padded to its length bucket before the first sample (the first pose, zero twists, times
+        # counted back), those samples held, so one compiled program serves every length of it
+        # (docs/compile-time.md)
+        from .runtime import length_bucket
+
+        Tb = length_bucket(T, least=64, per_octave=4)
+        if Tb > T:
+            pad, step = Tb - T, times[1] - times[0]
+            padded = (
+                jnp.concatenate([jnp.repeat(poses[:1], pad, 0), poses]),
+                jnp.concatenate([jnp.zeros((pad,) + twists.shape[1:], dtype), twists]),
+                jnp.concatenate([times[0] - step * jnp.arange(pad, 0, -1, dtype=dtype), times]),
+            )
+            tcp = None if tc is None else jnp.concatenate([jnp.repeat(tc[:1], pad, 0), tc])
+            live = jnp.asarray(T, jnp.int32)
+            out = _smooth_global_jit(tips, *padded, None, wt, tcp, int(max_iter), int(candidates), live)
+            return jax.tree_util.tree_map(lambda x: x[pad:] if x.ndim and x.shape[0] == Tb else x, out)
     if init is None:
         k0 = None if kappa0 is None else jnp.broadcast_to(jnp.asarray(kappa0, dtype), (T, n))
         return _smooth_global_jit(tips, poses, twists, times, k0, wt, tc, int(max_iter), int(candidates))
@@ -730,24 +772,25 @@ def bound_traced(tips, poses, twists, true_u, times, twist_cov=None, weights=Non
     return _bound_jit(tips, poses, twists, times, jnp.asarray(true_u, dtype), kap, wt, tc)
 
 
-def _setup(tips, poses, twists, times, u, kappa, wt, tc):
+def _setup(tips, poses, twists, times, u, kappa, wt, tc, live_T=None):
     """(state at the trajectory u (T, n, 2) and curvature kappa (T, n), centred data with the data
-    residual's whitening there, tip sizes (n,))."""
+    residual's whitening there, tip sizes (n,)); ``live_T``: the logged (last) samples of a padded log."""
     T, n = poses.shape[:2]
     dtype = poses.dtype
     anchors = tuple(jax.vmap(t.anchor_from_u)(u[:, i]) for i, t in enumerate(tips))
     size = jnp.stack([t.size() for t in tips]).astype(dtype)
     pts = _points(tips, anchors, jnp.zeros((T, n, 2), dtype))
-    return _State(anchors, kappa * size), _prepare(tips, poses, twists, times, tc, wt, pts), size
+    live = None if live_T is None else (jnp.arange(T) >= T - live_T).astype(dtype)
+    return _State(anchors, kappa * size), _prepare(tips, poses, twists, times, tc, wt, pts, live), size
 
 
 @partial(jax.jit, static_argnums=(7, 8))
-def _smooth_global_jit(tips, poses, twists, times, kappa0, wt, tc, max_iter, candidates):
+def _smooth_global_jit(tips, poses, twists, times, kappa0, wt, tc, max_iter, candidates, live_T=None):
     """No start given: the candidates of :func:`initial_trajectory`, each smoothed in turn, the
     lowest MAP cost kept (one compiled program, reused by every call of the same shapes).  Every
     candidate gets the whole budget: a candidate the observer started far off settles slowly, and
     a ranking after a few iterations picks wrong ones (DEVELOPMENT.md hazards)."""
-    U, K = initial_trajectory(tips, poses, twists, times, candidates=candidates)  # (C, T, n, ...)
+    U, K = initial_trajectory(tips, poses, twists, times, candidates=candidates, live_T=live_T)  # (C, T, n, ...)
     if kappa0 is not None:
         K = jnp.broadcast_to(kappa0, K.shape)
     # compared by the MAP cost alone: with the whitening at the contacts it is the profile
@@ -756,7 +799,9 @@ def _smooth_global_jit(tips, poses, twists, times, kappa0, wt, tc, max_iter, can
     # one after another (lax.map), not vmapped: each run's while loop stops at its own convergence
     # instead of running as long as the slowest candidate, and the program compiles faster
     # (DEVELOPMENT.md hazards); a batch of logs is vmapped over by the caller
-    runs, cost = jax.lax.map(lambda uk: _smooth_body(tips, poses, twists, times, *uk, wt, tc, max_iter), (U, K))
+    runs, cost = jax.lax.map(
+        lambda uk: _smooth_body(tips, poses, twists, times, *uk, wt, tc, max_iter, live_T=live_T), (U, K)
+    )
     best = jnp.argmin(jnp.where(jnp.isfinite(cost), cost, jnp.inf))
     return jax.tree_util.tree_map(lambda x: x[best], runs)
 
@@ -780,7 +825,7 @@ def _hold_first(lin):
     return held
 
 
-def _smooth_body(tips, poses, twists, times, u0, kappa0, wt, tc, max_iter, hold_first=False):
+def _smooth_body(tips, poses, twists, times, u0, kappa0, wt, tc, max_iter, hold_first=False, live_T=None):
     """One LM run over the trajectory from (u0, kappa0); the data residual is whitened at the
     contacts it is evaluated at, so one run suffices (the weights of the relative angular velocity
     that the rolling model uses are held at the run's start).  Returns (Smoothed, cost):
@@ -789,7 +834,7 @@ def _smooth_body(tips, poses, twists, times, u0, kappa0, wt, tc, max_iter, hold_
     N = 3 * n
     dtype = poses.dtype
     cfg = _LM._replace(max_iter=max_iter)
-    st0, data, size = _setup(tips, poses, twists, times, u0, kappa0, wt, tc)
+    st0, data, size = _setup(tips, poses, twists, times, u0, kappa0, wt, tc, live_T)
     lin = _linearize(tips, data, wt)
     lin = _hold_first(lin) if hold_first else lin
     scale = jnp.tile(jnp.concatenate([jnp.repeat(size, 2), jnp.full((n,), jnp.inf, dtype)]), T)
@@ -813,7 +858,8 @@ def _smooth_body(tips, poses, twists, times, u0, kappa0, wt, tc, max_iter, hold_
     status = jnp.where(res.done, Status.CONVERGED, Status.MAX_ITERATIONS).astype(jnp.int32)
     # residual dimensions minus unknowns: per sample 3(n - 1) data components less the 3 of w, 2n
     # process, n curvature (walk and prior); 3n unknowns per sample
-    dof = jnp.asarray(T * (3 * n - 6) - 2 * n, dtype)
+    # (a padded log: its logged samples only)
+    dof = jnp.asarray((T if live_T is None else live_T) * (3 * n - 6) - 2 * n, dtype)
     return Smoothed(**out, cost=res.cost, iterations=res.iters, status=status, dof=dof), res.cost
 
 
@@ -1063,7 +1109,7 @@ def _bound_jit(tips, poses, twists, times, true_u, kap, wt, tc):
     return _describe(tips, st, poses, _marginals(Si, C))["point_cov"]
 
 
-def initial_trajectory(tips, poses, twists, times, n_starts: int = 32, candidates: int = 1):
+def initial_trajectory(tips, poses, twists, times, n_starts: int = 32, candidates: int = 1, live_T=None):
     """Starting trajectories without any guess: (u0 (C, T, n, 2), kappa0 (C, T, n)), C = candidates.
 
     Windowed identification cannot start a rolling log (the contact moves within a window, and
@@ -1084,7 +1130,12 @@ def initial_trajectory(tips, poses, twists, times, n_starts: int = 32, candidate
     # jitted: both passes share one trace of the observer (tracing it is much of the compile time)
     run = jax.jit(lambda P, V, u, t: track(tips, P, V, t, init=u))
     fwd = jax.vmap(lambda u: run(poses, twists, u, times))(U)  # leading axis: starts
-    score = jnp.median(fwd.cost[:, T // 2 :], axis=1)
+    if live_T is None:
+        score = jnp.median(fwd.cost[:, T // 2 :], axis=1)
+    else:  # a padded log (its last live_T samples logged; traced): the second half of those
+        late = jnp.arange(T) >= T - live_T + live_T // 2
+        c = jnp.where(jnp.isfinite(fwd.cost), fwd.cost, jnp.inf)  # a non-finite run ranks last, as unpadded
+        score = jnp.nanmedian(jnp.where(late[None], c, jnp.nan), axis=1)
     keep = jnp.argsort(jnp.where(jnp.isfinite(score), score, jnp.inf))[: min(candidates, n_starts)]
     # backward: reversed samples, negated twists, mirrored times
     bwd = jax.vmap(lambda u: run(poses[::-1], -twists[::-1], u, -times[::-1]))(fwd.u[keep, -1])

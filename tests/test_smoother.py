@@ -69,6 +69,38 @@ def test_exact_recovery_without_an_initial_guess(rolling):
     assert int(out.status) == 0
     assert np.all(np.isfinite(np.asarray(out.point_cov)))
     assert np.all(np.abs(np.asarray(out.curvature)[-1] - 1 / 0.03) < 3.0)
+    # a log of another length in the same bucket (runtime.length_bucket) runs the compiled
+    # programs of the first, with the same exact answer
+    from contactjax import timings
+    from contactjax.runtime import length_bucket
+
+    T2 = P.shape[0] - 9
+    assert length_bucket(T2, 64, 4) == length_bucket(P.shape[0], 64, 4) > P.shape[0]
+    with timings.record() as t, timings.stage("again"):
+        again = SM.smooth(hand.surfaces, P[:T2], V[:T2], times[:T2], candidates=2)
+    assert not [k for k in t.stages["again"].programs if not k.startswith("small")], t.report()
+    err = np.linalg.norm(np.asarray(again.point_local) - truth[:T2], axis=-1)
+    assert err.max() < 1e-5 and int(again.status) == 0 and again.point_local.shape[0] == T2, err.max()
+    assert float(again.dof) == T2 * (3 * 3 - 6) - 2 * 3
+
+
+@full_tier("compiles the unpadded smoother for a second length (~2 min); CI checks the bucket's reuse and answer")
+def test_a_padded_log_gives_the_unpadded_answer(rolling):
+    """smooth runs a log padded to its length bucket, the padded samples (the hand at rest before
+    the first) held: the same MAP problem over the logged samples.  On a noisy log the answer
+    equals the unpadded program's (smooth_traced does not pad) to the solver's tolerance, with the
+    same cost, dof and error bars."""
+    hand, P, V, times, truth, _ = rolling
+    T = P.shape[0] - 9
+    std = SM.SmootherWeights().twist_std  # the noise the default model assumes
+    noisy = V[:T] + std * jax.random.normal(jax.random.PRNGKey(3), V[:T].shape, V.dtype)
+    a = SM.smooth(hand.surfaces, P[:T], noisy, times[:T], candidates=2)
+    b = jax.jit(lambda P, V, t: SM.smooth_traced(hand.surfaces, P, V, t, candidates=2))(P[:T], noisy, times[:T])
+    assert a.point_local.shape == b.point_local.shape and float(a.dof) == float(b.dof)
+    assert int(a.status) == int(b.status) and int(a.iterations) == int(b.iterations)
+    np.testing.assert_allclose(float(a.cost), float(b.cost), rtol=1e-8)
+    np.testing.assert_allclose(np.asarray(a.point_local), np.asarray(b.point_local), atol=1e-7)
+    np.testing.assert_allclose(np.asarray(a.point_cov), np.asarray(b.point_cov), rtol=1e-3, atol=1e-12)
 
 
 @full_tier("CI runs the bound in test_study_rolling's study, the smoother's body in the no-guess and fixed-lag tests")
