@@ -136,7 +136,7 @@ def calibrate(
         ``addresses`` (exact kinematics: no linearization about a pass's estimate).  ``poses`` and
         ``twists`` are then those of the logged angles (only their shapes are used).
       theta0: optional (K,) start.
-      max_iter: LM iterations per solve.
+      max_iter: LM iterations (the loop stops at convergence).
     Returns:
       :class:`Calibrated`.  Raises ValueError naming the argument.
     """
@@ -266,9 +266,10 @@ class _CalState(NamedTuple):
 @partial(jax.jit, static_argnums=(12, 13, 14))
 def _calibrate_jit(tips, poses, twists, times, u0, k0, wt, tc, jt, th0, prior, Pi, max_iter, kin, adr):
     """The joint solve; Pi (K, K): the projector onto the parameter directions estimated, in
-    prior-normalized coordinates z = theta / prior (a diagonal 0/1 matrix for a subset of the
-    parameters).  Returns (theta, cov, logs, cost, iterations, done, S_z) with S_z the undamped
-    Schur complement in normalized coordinates (the prior's identity included)."""
+    prior-normalized coordinates z = theta / prior (:func:`calibrate` passes the diagonal 0/1
+    matrix of the parameters asked for; the solve takes any orthogonal projector).  Returns
+    (theta, cov, logs, cost, iterations, done, S_z) with S_z the undamped Schur complement in
+    normalized coordinates (the prior's identity included)."""
     L, T, n = poses.shape[:3]
     N = 3 * n
     K = th0.shape[0]

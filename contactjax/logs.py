@@ -473,6 +473,12 @@ def smooth_log(
     return out
 
 
+def _file_key(name):
+    """A parameter's name as the calibration file lists it: ``TIP.offset`` for any of its
+    components, else the name itself."""
+    return name[: -len(".x")] if name.rsplit(".", 1)[-1] in ("x", "y", "z") else name
+
+
 class LogCalibration(NamedTuple):
     """:func:`calibrate_logs`'s result: ``result`` (:class:`contactjax.calibration.Calibrated`, NumPy),
     ``names`` (K,) each parameter's name (``TIP.radius``, ``TIP.offset.x/y/z``, the joint's name),
@@ -488,14 +494,14 @@ class LogCalibration(NamedTuple):
         posterior correlation), e.g. ``"posterior std 0.98 mm, 0.98 of the prior's; correlation
         -0.97 with f1_tip.offset.x"``."""
         r = self.result
-        sd, prior, lost = (np.asarray(x) for x in (r.std, r.prior_std, r.unidentified))
+        prior, lost = np.asarray(r.prior_std), np.asarray(r.unidentified)
         cov = np.asarray(r.cov)
         d = np.sqrt(np.maximum(np.diag(cov), 0.0))
         ok = d > 0
         corr = np.where(np.outer(ok, ok), cov / np.where(np.outer(ok, ok), np.outer(d, d), 1.0), 0.0)
         out = {}
         for i, name in enumerate(self.names):
-            key = name[: -len(".x")] if name.rsplit(".", 1)[-1] in ("x", "y", "z") else name
+            key = _file_key(name)
             if not lost[i] or key in out:
                 continue
             joint = not (name.endswith(".radius") or ".offset." in name)
@@ -514,7 +520,7 @@ class LogCalibration(NamedTuple):
         them: ``TIP.radius``, ``TIP.offset`` (any component) or the joint's name."""
         out = []
         for name, lost in zip(self.names, np.asarray(self.result.unidentified)):
-            key = name[: -len(".x")] if name.rsplit(".", 1)[-1] in ("x", "y", "z") else name
+            key = _file_key(name)
             if lost and key not in out:
                 out.append(key)
         return out

@@ -659,7 +659,11 @@ def smooth(
         ``point_cov_model``.  joint_tangents: (dposes (k, T, n, 4, 4), dtwists (k, T, n, 6)) per
         joint zero (:meth:`contactjax.hands.Hand.joint_tangents`), needed for a joint std.
     Returns:
-      :class:`Smoothed`.  Non-finite samples are not supported yet (ValueError).
+      :class:`Smoothed`.  Non-finite samples are not supported yet (ValueError).  Without
+      ``init`` and ``kappa0`` the log runs padded to its
+      :func:`contactjax.runtime.length_bucket` (four per doubling), the padded samples held, so
+      every length of a bucket reuses one compiled program with the unpadded answer
+      (docs/compile-time.md).
     """
     spec = _model_spec(model_std, joint_tangents, tips)
     est = _smooth(tips, poses, twists, times, init, dt, weights, twist_cov, kappa0, max_iter, candidates)
@@ -1120,7 +1124,9 @@ def initial_trajectory(tips, poses, twists, times, n_starts: int = 32, candidate
     as the global search of :func:`contactjax.identify`), all side by side; the ``candidates`` runs
     whose data mismatch over the second half of the log is smallest are kept; then the observer is
     run backward (time reversed: the same rolling played backwards) from each kept run's final
-    estimate, which gives every sample a converged estimate."""
+    estimate, which gives every sample a converged estimate.  ``live_T`` (traced): only the last
+    live_T samples are logged (a log padded before its start, :func:`smooth`); the ranking uses
+    the second half of those."""
     from .observer import track
     from .solve import _start_anchors
 
