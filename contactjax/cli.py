@@ -136,6 +136,24 @@ def _load_log(args, hand):
     return log
 
 
+def _hand(args, path):
+    """The hand of a verb's MODEL and --tips (--strict-mesh), its notes printed a line each."""
+    from .hands import Hand
+
+    hand = Hand.from_mjcf(path, args.tips, strict_mesh=bool(getattr(args, "strict_mesh", False)))
+    for line in hand.notes:
+        print(f"note: {line}")
+    return hand
+
+
+def _strict_mesh_argument(p):
+    p.add_argument(
+        "--strict-mesh",
+        action="store_true",
+        help="refuse a concave mesh tip (default: use its convex hull, as MuJoCo does, and print its deepest dent)",
+    )
+
+
 def _log_arguments(p):
     """--rate and --diff-window: logs without qvel (or without time); --calibration."""
     p.add_argument(
@@ -207,7 +225,6 @@ def cmd_calibrate(args):
     _start(x64=dtype == "float64")
     import numpy as np
 
-    from .hands import Hand
     from .io import calibration_dict, check_writable, load_log, save_calibration
     from .logs import calibrate_logs
     from .model_error import ModelUncertainty
@@ -227,7 +244,7 @@ def cmd_calibrate(args):
         spec = ModelUncertainty(1e-3, 1e-3, np.radians(1.0))
     if not (np.isfinite(args.qvel_std) and args.qvel_std > 0):
         raise CLIError(f"--qvel-std must be a positive number (rad/s), got {args.qvel_std}")
-    hand = Hand.from_mjcf(args.model, args.tips)
+    hand = _hand(args, args.model)
     if args.out_model is not None and "radius" in params:
         # MJCF grows spheres, capsules and ellipsoids; a mesh's growth has no MJCF form: refuse now,
         # not after the calibration has run
@@ -340,7 +357,6 @@ def cmd_track(args):
     _start(x64=dtype == "float64")
     import numpy as np
 
-    from .hands import Hand
     from .io import save_npz
     from .logs import status_names, track_log
     from .observer import ObserverWeights
@@ -351,7 +367,7 @@ def cmd_track(args):
     if args.meas_std is not None and args.meas_std <= 0:
         raise CLIError("--meas-std must be > 0")
     spec = _model_std(args)
-    hand = Hand.from_mjcf(args.model, args.tips)
+    hand = _hand(args, args.model)
     hand, log = _calibrated(args, hand, _load_log(args, hand))
     T, n = log["qpos"].shape[0], hand.n
     init = None
@@ -434,7 +450,6 @@ def cmd_smooth(args):
     _start(x64=dtype == "float64")
     import numpy as np
 
-    from .hands import Hand
     from .io import save_npz
     from .logs import fit_qvel_std, smooth_log, status_names
     from .smoother import SmootherWeights
@@ -446,7 +461,7 @@ def cmd_smooth(args):
         raise CLIError("--model-std: the fixed-lag smoother (--lag) does not take a model uncertainty yet")
     if args.object_curvature is not None and not np.isfinite(args.object_curvature):
         raise CLIError(f"--object-curvature must be a finite number, got {args.object_curvature}")
-    hand = Hand.from_mjcf(args.model, args.tips)
+    hand = _hand(args, args.model)
     hand, log = _calibrated(args, hand, _load_log(args, hand))
     T, n = log["qpos"].shape[0], hand.n
     stated = args.qvel_std is not None or "qvel_gain" in log
@@ -570,7 +585,6 @@ def cmd_identify(args):
     import numpy as np
 
     from .contact import get_model
-    from .hands import Hand
     from .io import save_npz
     from .logs import identify_log
     from .solution import Status
@@ -585,7 +599,7 @@ def cmd_identify(args):
         raise CLIError("--window must be a positive integer")
     spec = _model_std(args)
     _out_file(args.out, args.log, args.model)
-    hand = Hand.from_mjcf(args.model, args.tips)
+    hand = _hand(args, args.model)
     hand, log = _calibrated(args, hand, _load_log(args, hand))
     T, n = log["qpos"].shape[0], hand.n
     K = T if args.window is None else args.window
@@ -663,7 +677,6 @@ def cmd_simulate(args):
     import jax
     import numpy as np
 
-    from .hands import Hand
     from .io import save_npz
     from .runtime import chunked_vmap
     from .sim.kinematic import RollingScene, paper_motion, resize_grasp, rich_motion, scaled_object, simulate
@@ -693,7 +706,7 @@ def cmd_simulate(args):
     out_dir = os.path.dirname(os.path.abspath(args.out))
     if not os.path.isdir(out_dir):
         raise CLIError(f"--out: folder does not exist: {out_dir}")
-    hand = Hand.from_mjcf(args.scene, args.tips)
+    hand = _hand(args, args.scene)
     if hand.model.nkey < 1:
         raise CLIError(
             f"--scene: {args.scene} has no keyframe (key 0 must be a grasp with every tip touching the object)"
@@ -1118,6 +1131,7 @@ def build_parser():
     )
     _model_std_argument(tr)
     _log_arguments(tr)
+    _strict_mesh_argument(tr)
     tr.set_defaults(func=cmd_track)
 
     so = sub.add_parser(
@@ -1172,6 +1186,7 @@ def build_parser():
     so.add_argument("--grasp", type=int, default=None, help="grasp index of a batched log")
     _model_std_argument(so, note="; not with --lag")
     _log_arguments(so)
+    _strict_mesh_argument(so)
     so.set_defaults(func=cmd_smooth)
 
     ca = sub.add_parser(
@@ -1195,6 +1210,7 @@ def build_parser():
     )
     ca.add_argument("--grasp", type=int, default=None, help="grasp index of batched logs")
     ca.add_argument("--dtype", default="float64")
+    _strict_mesh_argument(ca)
     ca.set_defaults(func=cmd_calibrate)
 
     i = sub.add_parser("identify", help="contact points of a hand's fingertips from a joint log (qpos, qvel)")
@@ -1223,6 +1239,7 @@ def build_parser():
     )
     _model_std_argument(i)
     _log_arguments(i)
+    _strict_mesh_argument(i)
     i.set_defaults(func=cmd_identify)
 
     sm = sub.add_parser("simulate", help="ground-truth logs: fingers rolling on a moved object")
@@ -1262,6 +1279,7 @@ def build_parser():
         "--torque", type=float, default=0.04, help="mjx: max wrench torque per component (N m, default 0.04)"
     )
     sm.add_argument("--out", required=True, metavar="OUT.npz")
+    _strict_mesh_argument(sm)
     sm.set_defaults(func=cmd_simulate)
 
     st = sub.add_parser("study", help="Monte-Carlo sensitivity study over factors from a TOML config")

@@ -38,6 +38,7 @@ __all__ = [
     "ConvexMesh",
     "MESH_ROUNDING",
     "MESH_CONCAVITY_TOL",
+    "HULL_TOL",
     "hull_planes",
     "FunctionSurface",
     "frame_from_partials",
@@ -479,6 +480,10 @@ class Capsule(_ConvexSurface):
 #: hull's size inside the hull (0.05 %: 5 um on a 10 mm tip)
 MESH_ROUNDING = 5e-4
 
+#: a hull's face may cut off a vertex by at most this fraction of the hull's size (a sliver
+#: triangle's normal), and is moved out to support it
+HULL_TOL = 1e-4
+
 #: a mesh is convex enough when none of its vertices lies deeper than this fraction of its size
 #: inside its convex hull (MuJoCo collides with the hull; a deeper dent means the finger's real
 #: surface is not the one the contacts are reported on)
@@ -500,13 +505,13 @@ def hull_planes(vertices, faces):
     flip = h - n @ c < 0  # orient outward (the centroid of a convex hull's vertices is inside)
     n[flip], h[flip] = -n[flip], -h[flip]
     scale = float(np.max(np.linalg.norm(V - c, axis=1), initial=1.0))
-    out_n, out_h = [], []
-    for ni, hi in zip(n, h):
-        if any(float(ni @ nj) > 1 - 1e-9 and abs(hi - hj) < 1e-9 * scale for nj, hj in zip(out_n, out_h)):
-            continue
-        out_n.append(ni)
-        out_h.append(hi)
-    return np.asarray(out_n), np.asarray(out_h)
+    # a plane repeated by coplanar triangles: keep the first (pairwise, in blocks: F can be 1e3-1e4)
+    dup = np.zeros(len(n), bool)
+    for a in range(0, len(n), 1024):
+        same = (n[a : a + 1024] @ n.T > 1 - 1e-9) & (np.abs(h[a : a + 1024, None] - h[None]) < 1e-9 * scale)
+        earlier = np.arange(len(n))[None] < np.arange(a, a + same.shape[0])[:, None]
+        dup[a : a + 1024] = np.any(same & earlier, axis=1)
+    return n[~dup], h[~dup]
 
 
 @_pytree
@@ -564,12 +569,16 @@ class ConvexMesh(_ConvexSurface):
         n, h = hull_planes(V, F)
         c = V.mean(0)
         size = float(np.max(np.linalg.norm(V - c, axis=1)))
-        depth = np.min(h[None] - V @ n.T, axis=1) if len(n) else np.zeros(0)
+        # each face's plane moved out to support the vertices: a sliver triangle's normal is only
+        # as good as its tiny edges, and its own plane then cuts a far vertex off (by 0.2 um on a
+        # Menagerie mesh; faces that cut deeper are not a hull)
+        support = np.max(V @ n.T, axis=0) if len(n) else np.zeros(0)
+        if np.any(support - h > HULL_TOL * size):
+            raise ValueError("faces: the faces are not the convex hull of the vertices (a vertex lies outside a face)")
+        h = np.maximum(h, support)
         inner = float(np.min(h - n @ c)) if len(n) >= 4 else 0.0
         if len(n) < 4 or inner <= 1e-6 * size:
             raise ValueError("vertices: the hull is flat or empty (no interior): not a fingertip")
-        if np.any(depth < -1e-6 * size):
-            raise ValueError("faces: the faces are not the convex hull of the vertices (a vertex lies outside a face)")
         if rounding is None:
             rounding = MESH_ROUNDING * size
         rounding = float(rounding)

@@ -31,7 +31,7 @@ from .geometry import MESH_CONCAVITY_TOL, Capsule, ConvexMesh, Ellipsoid, Sphere
 from .runtime import chunked_vmap
 from .spatial import cross, pose
 
-__all__ = ["Hand", "Coupling", "geom_surface", "load_model", "mesh_hull", "mjx_module"]
+__all__ = ["Hand", "Coupling", "geom_surface", "load_model", "mesh_hull", "mesh_note", "mjx_module"]
 
 _GEOM_NAMES = {
     0: "plane",
@@ -46,8 +46,17 @@ _GEOM_NAMES = {
 }
 
 
-#: geom types a fingertip can be (MuJoCo's mjtGeom numbers)
-TIP_TYPES = (2, 3, 4, 7)
+#: geom types a fingertip can be (MuJoCo's mjtGeom numbers): sphere, capsule, ellipsoid, mesh, and
+#: the flat-sided cylinder and box (as polyhedra, :func:`geom_surface`)
+TIP_TYPES = (2, 3, 4, 7, 5, 6)
+
+#: the round tip types (and meshes), which a body name picks before its boxes and cylinders (a
+#: Menagerie distal body often carries a mesh tip beside a few collision boxes of the phalanx)
+ROUND_TIP_TYPES = (2, 3, 4, 7)
+
+#: sides of the polygon a cylinder tip is approximated by: its radial distance lies within
+#: r (1 - cos(pi / N)) / (1 + cos(pi / N)) of the true radius (6 um on a 10 mm cylinder)
+CYLINDER_SIDES = 64
 
 
 def _geom_label(model, geom: int) -> str:
@@ -57,13 +66,15 @@ def _geom_label(model, geom: int) -> str:
     return repr(name) if name else f"#{geom} (unnamed)"
 
 
-def mesh_hull(model, geom: int, arg: str = "tips"):
+def mesh_hull(model, geom: int, arg: str = "tips", strict: bool = True):
     """The convex hull MuJoCo collides a mesh geom with: (vertices (V, 3), triangles (K, 3),
     concavity), vertices in the geom's frame (MuJoCo stores mesh vertices there), concavity = the
     deepest mesh vertex inside the hull as a fraction of the hull's size.
 
     Raises ValueError naming ``arg`` for a mesh without a hull (MuJoCo computes one for meshes that
-    can collide) or one that is not convex enough (:data:`contactjax.geometry.MESH_CONCAVITY_TOL`).
+    can collide) or, when ``strict``, one that is not convex enough
+    (:data:`contactjax.geometry.MESH_CONCAVITY_TOL`).  Not strict, a concave mesh gives its hull,
+    which is what MuJoCo collides with (:func:`mesh_note` words the dent).
     """
     mesh = int(model.geom_dataid[geom])
     a, nv_ = int(model.mesh_vertadr[mesh]), int(model.mesh_vertnum[mesh])
@@ -86,13 +97,49 @@ def mesh_hull(model, geom: int, arg: str = "tips"):
     size = float(np.max(np.linalg.norm(V - V.mean(0), axis=1)))
     depth = np.min(h[None] - vert @ nrm.T, axis=1)  # each mesh vertex's distance inside the hull
     concavity = float(np.max(depth)) / size
-    if concavity > MESH_CONCAVITY_TOL:
+    if strict and concavity > MESH_CONCAVITY_TOL:
         raise ValueError(
             f"{arg}: mesh geom {_geom_label(model, geom)} is not convex enough: a vertex lies "
             f"{1e3 * concavity * size:.3g} mm inside its convex hull ({100 * concavity:.1f} % of its size; the limit "
-            f"is {100 * MESH_CONCAVITY_TOL:.0f} %, since MuJoCo collides with the hull, not the mesh)"
+            f"is {100 * MESH_CONCAVITY_TOL:.0f} % in strict mode; without it the hull is used, as MuJoCo does)"
         )
     return V, F, concavity
+
+
+def mesh_note(model, geom: int, concavity: float, size: float, label: str = "") -> str:
+    """One line on a concave mesh tip used as its convex hull: the deepest dent, mm and % of size."""
+    who = f"{label!r} (mesh geom {_geom_label(model, geom)})" if label else f"mesh geom {_geom_label(model, geom)}"
+    return (
+        f"tip {who} is not convex: its deepest dent lies {1e3 * concavity * size:.3g} mm inside the convex hull "
+        f"({100 * concavity:.1f} % of its size); MuJoCo collides with the hull, and so the contacts are found on it "
+        f"(--strict-mesh refuses such tips)"
+    )
+
+
+def _box_hull(half):
+    """Vertices (8, 3) and outward triangles (12, 3) of a box of half sizes ``half`` (3,)."""
+    V = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], float) * np.asarray(half)
+    quads = ((0, 1, 3, 2), (4, 6, 7, 5), (0, 4, 5, 1), (2, 3, 7, 6), (0, 2, 6, 4), (1, 5, 7, 3))
+    F = np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))], int)
+    return V, F
+
+
+def _cylinder_hull(r, h, sides=None):
+    """A cylinder of radius r and half length h (axis z) as a prism: vertices (2N, 3), triangles.
+    The polygon's vertices lie at R = 2 r / (1 + cos(pi / N)), so that its radial distance runs
+    from r - e to r + e about the true radius, e = r (1 - cos(pi / N)) / (1 + cos(pi / N))."""
+    N = int(CYLINDER_SIDES if sides is None else sides)
+    R = 2.0 * r / (1.0 + np.cos(np.pi / N))
+    a = 2.0 * np.pi * np.arange(N) / N
+    ring = np.stack([R * np.cos(a), R * np.sin(a)], 1)
+    V = np.vstack([np.c_[ring, np.full(N, -h)], np.c_[ring, np.full(N, h)]])
+    F = []
+    for k in range(N):
+        j = (k + 1) % N
+        F += [(k, j, N + j), (k, N + j, N + k)]
+    F += [(0, k + 1, k) for k in range(1, N - 1)]  # bottom fan (orientation fixed by hull_planes)
+    F += [(N, N + k, N + k + 1) for k in range(1, N - 1)]  # top fan
+    return V, np.asarray(F, int)
 
 
 def is_collision_geom(model, geom: int) -> bool:
@@ -111,10 +158,12 @@ def resolve_tip(model, token: str, arg: str = "tips") -> int:
     """The geom id a ``--tips`` entry names.
 
     Rule, in this order: a geom of that name; ``#K``, geom id K; a body of that name, whose one
-    collision geom (:func:`is_collision_geom`) of a tip type (sphere, ellipsoid, capsule, mesh) it
-    is -- the MuJoCo Menagerie's unnamed fingertip geoms are reached through their tip bodies
-    (``ff_tip``, ...).  ValueError naming ``arg``: no such geom or body; a body with no such geom
-    (its geoms are listed); a body with several (listed, each as ``#K``, to pick one).
+    collision geom (:func:`is_collision_geom`) of a round tip type (sphere, ellipsoid, capsule,
+    mesh) it is, or, where it has none, its one collision box or cylinder -- the MuJoCo
+    Menagerie's unnamed fingertip geoms are reached through their tip bodies (``ff_tip``, ...),
+    and a mesh tip beside the phalanx's collision boxes is the mesh.  ValueError naming ``arg``: no
+    such geom or body; a body with no such geom (its geoms are listed); a body with several
+    (listed, each as ``#K``, to pick one).
     """
     import mujoco
 
@@ -141,7 +190,9 @@ def resolve_tip(model, token: str, arg: str = "tips") -> int:
             f"bodies: {_short_list(bodies)})"
         )
     on_body = [i for i in range(model.ngeom) if int(model.geom_bodyid[i]) == b]
-    cands = [i for i in on_body if is_collision_geom(model, i) and int(model.geom_type[i]) in TIP_TYPES]
+    cands = [i for i in on_body if is_collision_geom(model, i) and int(model.geom_type[i]) in ROUND_TIP_TYPES]
+    if not cands:  # a box or cylinder tip: the body's only flat-sided collision geom
+        cands = [i for i in on_body if is_collision_geom(model, i) and int(model.geom_type[i]) in TIP_TYPES]
 
     def describe(i):
         kind = _GEOM_NAMES.get(int(model.geom_type[i]), int(model.geom_type[i]))
@@ -151,7 +202,8 @@ def resolve_tip(model, token: str, arg: str = "tips") -> int:
 
     if not cands:
         raise ValueError(
-            f"{arg}: body {token!r} has no collision geom of a tip type (sphere, ellipsoid, capsule, mesh); "
+            f"{arg}: body {token!r} has no collision geom of a tip type (sphere, ellipsoid, capsule, mesh, "
+            f"cylinder, box); "
             f"its geoms: {_short_list(describe(i) for i in on_body)}"
         )
     if len(cands) > 1:
@@ -162,27 +214,40 @@ def resolve_tip(model, token: str, arg: str = "tips") -> int:
     return int(cands[0])
 
 
-def geom_surface(model, geom: int, arg: str = "tips"):
-    """Engine surface of a MuJoCo geom (sphere, ellipsoid, capsule, or a mesh as its convex hull,
-    :class:`contactjax.geometry.ConvexMesh`) in the geom's own frame; ValueError naming ``arg`` for
-    any other geom type."""
+def geom_surface(model, geom: int, arg: str = "tips", strict_mesh: bool = False):
+    """Engine surface of a MuJoCo geom in the geom's own frame: sphere, ellipsoid, capsule; a mesh
+    as its convex hull (:class:`contactjax.geometry.ConvexMesh`, what MuJoCo collides with; a
+    concave mesh is refused only with ``strict_mesh``); a box as its six faces and a cylinder as a
+    :data:`CYLINDER_SIDES`-sided prism, both through the same smooth convex surface (edges and
+    corners rounded by :data:`contactjax.geometry.MESH_ROUNDING` of the size).  ValueError naming
+    ``arg`` for any other geom type."""
+    return _geom_surface(model, geom, arg, strict_mesh)[0]
+
+
+def _geom_surface(model, geom: int, arg: str, strict_mesh: bool):
+    """(surface, concavity of a mesh (0 otherwise), the hull's size in metres)."""
     kind = int(model.geom_type[geom])
     size = np.asarray(model.geom_size[geom], float)
     if kind == 2:
-        return Sphere.create(size[0])
+        return Sphere.create(size[0]), 0.0, 0.0
     if kind == 4:
-        return Ellipsoid.create(size[:3])
+        return Ellipsoid.create(size[:3]), 0.0, 0.0
     if kind == 3:
-        return Capsule.create(size[0], size[1])
-    if kind == 7:
-        V, F, _ = mesh_hull(model, geom, arg)
+        return Capsule.create(size[0], size[1]), 0.0, 0.0
+    if kind in (5, 6, 7):
+        if kind == 7:
+            V, F, concavity = mesh_hull(model, geom, arg, strict=strict_mesh)
+        else:
+            V, F = _box_hull(size[:3]) if kind == 6 else _cylinder_hull(size[0], size[1])
+            concavity = 0.0
         try:
-            return ConvexMesh.create(V, F)
+            surf = ConvexMesh.create(V, F)
         except ValueError as e:
-            raise ValueError(f"{arg}: mesh geom {_geom_label(model, geom)}: {e}") from None
+            raise ValueError(f"{arg}: {_GEOM_NAMES[kind]} geom {_geom_label(model, geom)}: {e}") from None
+        return surf, concavity, float(np.max(np.linalg.norm(V - V.mean(0), axis=1)))
     raise ValueError(
         f"{arg}: geom {_geom_label(model, geom)} is a {_GEOM_NAMES.get(kind, kind)}; it must be a sphere, "
-        f"ellipsoid, capsule or (convex) mesh geom"
+        f"ellipsoid, capsule, cylinder, box or mesh geom"
     )
 
 
@@ -257,6 +322,8 @@ class Hand:
       couplings: the model's active joint couplings (:class:`Coupling`).
       keepout: (n,) per tip, the solid geoms on its own link in its frame, where no contact can lie
         (:func:`contactjax.keepout.from_model`; pass to :func:`contactjax.identify` as ``keepout``).
+      notes: lines a user should read before trusting the answers (a concave mesh tip used as its
+        convex hull); the CLI prints them.
     """
 
     model: object
@@ -267,6 +334,7 @@ class Hand:
     tip_dofs: tuple
     couplings: tuple
     keepout: tuple = ()
+    notes: tuple = ()
     _mjx: dict = field(default_factory=dict, repr=False)  # MJX models per dtype, jitted log functions, twist plan
 
     @property
@@ -303,16 +371,20 @@ class Hand:
 
     @staticmethod
     @timings.staged("load the model")
-    def from_mjcf(path_or_xml, tips) -> Hand:
+    def from_mjcf(path_or_xml, tips, *, strict_mesh: bool = False) -> Hand:
         """Args:
           path_or_xml: MJCF file path, MJCF string, or a ``mujoco.MjModel``.
           tips: the fingertips, or one comma-separated string of them; each a geom name, a body
             name (that body's one collision geom of a tip type: :func:`resolve_tip`), or ``#K``
-            (geom id K, for an unnamed geom).  Tip types: sphere, ellipsoid, capsule, convex mesh
-            (:class:`contactjax.geometry.ConvexMesh`, MuJoCo's hull of the mesh).
+            (geom id K, for an unnamed geom).  Tip types: sphere, ellipsoid, capsule, mesh (its
+            convex hull, which MuJoCo collides with: :class:`contactjax.geometry.ConvexMesh`), box
+            and cylinder (:func:`geom_surface`).
+          strict_mesh: refuse a mesh tip whose mesh is not convex (a vertex deeper than
+            :data:`contactjax.geometry.MESH_CONCAVITY_TOL` of its size inside the hull).  Without
+            it such a tip is used as its hull, and ``hand.notes`` has a line on its deepest dent.
         Raises ValueError naming the argument for a model that does not load, an unknown name, a
-        body with no or several candidate geoms, an unsupported geom type, a mesh that is not
-        convex enough, a repeated tip or a tip that no joint moves.
+        body with no or several candidate geoms, an unsupported geom type, a concave mesh (strict
+        only), a repeated tip or a tip that no joint moves.
         """
         import mujoco
 
@@ -324,10 +396,12 @@ class Hand:
             raise ValueError(f"tips: need at least 2 fingertips, got {len(tips)}")
         if len(set(tips)) != len(tips):
             raise ValueError(f"tips: repeated name in {','.join(tips)}")
-        geoms, bodies, surfaces, dofs = [], [], [], []
+        geoms, bodies, surfaces, dofs, notes = [], [], [], [], []
         for t in tips:
             g = resolve_tip(m, t)
-            surf = geom_surface(m, g, "tips")
+            surf, concavity, hull_size = _geom_surface(m, g, "tips", strict_mesh)
+            if concavity > MESH_CONCAVITY_TOL:
+                notes.append(mesh_note(m, g, concavity, hull_size, t))
             b = int(m.geom_bodyid[g])
             chain = []
             bb = b
@@ -376,6 +450,7 @@ class Hand:
             tuple(dofs),
             tuple(couplings),
             from_model(m, geoms, *_geom_kinds_and_poses(m), surfaces),
+            tuple(notes),
         )
 
     # ----------------------------------------------------------------------------------------

@@ -220,7 +220,7 @@ def test_moving_base_gives_the_same_contacts_as_the_fixed_hand():
     "tips,match",
     [
         ("f1_tip,nope", "no geom or body named 'nope'"),
-        ("f1_tip,palm", "is a cylinder"),
+        ("f1_tip,palm", "which no joint moves"),  # a cylinder: a tip type, but on the fixed palm
         ("f1_tip,f1_distal", "names the same geom as 'f1_tip'"),
         ("f1_tip,#999", "is not a geom id"),
         ("f1_tip,f1_tip", "repeated"),

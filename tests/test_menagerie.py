@@ -4,6 +4,7 @@ mesh fingertips against MuJoCo C's own hull, welded tip bodies, visual shells, b
 import os
 
 import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 import pytest
@@ -135,6 +136,8 @@ MESH_XML = """<mujoco><asset><mesh name="m" vertex="{v}"/></asset><worldbody>
 <body name="c" pos="0.2 0 0"><joint axis="1 0 0"/><geom size="0.01"/><geom size="0.01" pos="0 0 0.01"/></body>
 <body name="d" pos="0.3 0 0"><joint axis="1 0 0"/><geom type="box" size="0.01 0.01 0.01"/>
 <geom type="mesh" mesh="m" contype="0" conaffinity="0" group="2"/></body>
+<geom name="floor" type="plane" size="1 1 1"/>
+<body name="e" pos="0.4 0 0"><joint axis="1 0 0"/><geom size="0.01" contype="0" conaffinity="0" group="2"/></body>
 </worldbody></mujoco>"""
 
 
@@ -150,11 +153,11 @@ def _star(dent):
 @pytest.mark.parametrize(
     "tips,dent,match",
     [
-        ("ta,c", 0.0, "body 'c' has 2 collision geoms of a tip type: #2 sphere"),
-        ("ta,d", 0.0, "body 'd' has no collision geom of a tip type"),
+        ("ta,c", 0.0, "body 'c' has 2 collision geoms of a tip type: #3 sphere"),
+        ("ta,e", 0.0, "body 'e' has no collision geom of a tip type"),
         ("ta,b", 0.0, None),
         ("ta,b", 0.004, "is not convex enough: a vertex lies"),
-        ("ta,#4", 0.0, "is a box; it must be a sphere, ellipsoid, capsule or"),
+        ("ta,floor", 0.0, "is a plane; it must be a sphere, ellipsoid, capsule, cylinder, box or mesh"),
         ("ta,zz", 0.0, "no geom or body named 'zz'"),
     ],
 )
@@ -162,31 +165,137 @@ def test_bad_tips(tips, dent, match):
     m = mujoco.MjModel.from_xml_string(MESH_XML.format(v=_star(dent)))
     if match is None:
         h = Hand.from_mjcf(m, tips)
-        assert type(h.surfaces[1]).__name__ == "ConvexMesh"
+        assert type(h.surfaces[1]).__name__ == "ConvexMesh" and h.notes == ()
         return
     with pytest.raises(ValueError, match=match):
-        Hand.from_mjcf(m, tips)
+        Hand.from_mjcf(m, tips, strict_mesh=True)
+
+
+def test_concave_mesh_tip_is_its_hull_with_a_note():
+    """Without strict_mesh a dented mesh is used as its convex hull (what MuJoCo collides with):
+    the surface is the undented mesh's, and one note gives the dent's depth."""
+    dented = Hand.from_mjcf(mujoco.MjModel.from_xml_string(MESH_XML.format(v=_star(0.004))), "ta,b")
+    whole = Hand.from_mjcf(mujoco.MjModel.from_xml_string(MESH_XML.format(v=_star(0.0))), "ta,b")
+    assert len(dented.notes) == 1 and whole.notes == ()
+    assert "'b' (mesh geom #2 (unnamed)) is not convex: its deepest dent lies 2.95 mm" in dented.notes[0], dented.notes
+    # the dented apex is inside the hull: the hull has the other 60 vertices, as the undented cloud less its apex
+    d, w = dented.surfaces[1], whole.surfaces[1]
+    assert d.vertices.shape[0] == 60 and w.vertices.shape[0] == 61
+    assert float(d.g(jnp.asarray([0.0, 0.0, 0.0102 - 0.004]))) < -1e-3  # the dent's vertex lies well inside
+
+
+def test_box_and_cylinder_tips_by_body_name():
+    """A body whose only collision geom is a box is a box tip (six faces, the smooth hull route); a
+    body with a mesh tip beside collision boxes picks the mesh."""
+    m = mujoco.MjModel.from_xml_string(MESH_XML.format(v=_star(0.0)))
+    h = Hand.from_mjcf(m, "ta,d")
+    assert int(m.geom_type[h.tip_geoms[1]]) == int(mujoco.mjtGeom.mjGEOM_BOX)
+    box = h.surfaces[1]
+    assert box.normals.shape == (6, 3) and float(box.deviation()) < 2 * cj.geometry.MESH_ROUNDING * np.sqrt(3) * 0.01
+    # every point of the smooth surface lies within the rounding inside the box, on a face exactly
+    pts = np.asarray(jax.vmap(box.project)(jnp.asarray(np.random.default_rng(0).normal(size=(200, 3)))))
+    inf = np.max(np.abs(pts), axis=1)
+    assert np.all(inf <= 0.01 + 1e-12) and np.all(inf > 0.01 - 1e-5)
+    assert np.abs(np.asarray(box.project(jnp.asarray([0.0, 0.0, 1.0])))[2] - 0.01) < 1e-12
 
 
 def test_resolve_tip_prefers_geom_names():
     m = mujoco.MjModel.from_xml_string(MESH_XML.format(v=_star(0.0)))
-    assert resolve_tip(m, "ta") == 0 and resolve_tip(m, "a") == 0 and resolve_tip(m, "#1") == 1
+    assert resolve_tip(m, "ta") == 1 and resolve_tip(m, "a") == 1 and resolve_tip(m, "#2") == 2  # #0: the floor
 
 
 @pytest.mark.parametrize(
     "tips,dent,needle",
     [
-        ("ta,d", 0.0, "body 'd' has no collision geom of a tip type"),
-        ("ta,b", 0.004, "is not convex enough"),
+        ("ta,e", 0.0, "body 'e' has no collision geom of a tip type"),
+        ("ta,b --strict-mesh", 0.004, "is not convex enough"),
         ("ta,c", 0.0, "name one (a geom name or #K)"),
     ],
 )
 def test_cli_bad_tips_are_one_line(tmp_path, capsys, tips, dent, needle):
     xml = tmp_path / "hand.xml"
     xml.write_text(MESH_XML.format(v=_star(dent)))
-    np.savez(tmp_path / "log.npz", qpos=np.zeros((8, 4)), qvel=np.zeros((8, 4)))
+    np.savez(tmp_path / "log.npz", qpos=np.zeros((8, 5)), qvel=np.zeros((8, 5)))
     out = tmp_path / "out.npz"
-    rc = main(["identify", str(xml), str(tmp_path / "log.npz"), "--tips", tips, "--out", str(out)])
+    tips, *flags = tips.split()
+    rc = main(["identify", str(xml), str(tmp_path / "log.npz"), "--tips", tips, "--out", str(out), *flags])
     err = capsys.readouterr().err
     assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err
     assert not out.exists()
+
+
+def test_cylinder_tip_hugs_the_cylinder():
+    """A cylinder tip is a CYLINDER_SIDES-gon prism whose radial distance straddles the radius: the
+    smooth surface lies within r (1 - cos(pi/N)) / (1 + cos(pi/N)) plus the rounding of it."""
+    from contactjax.hands import CYLINDER_SIDES
+
+    xml = MESH_XML.format(v=_star(0.0)).replace('type="box" size="0.01 0.01 0.01"', 'type="cylinder" size="0.01 0.008"')
+    h = Hand.from_mjcf(mujoco.MjModel.from_xml_string(xml), "ta,d")
+    cyl = h.surfaces[1]
+    assert cyl.normals.shape == (CYLINDER_SIDES + 2, 3)
+    c = np.cos(np.pi / CYLINDER_SIDES)
+    tol = 0.01 * (1 - c) / (1 + c) + float(cyl.deviation())
+    d = np.random.default_rng(1).normal(size=(400, 3))
+    p = np.asarray(jax.vmap(cyl.project)(jnp.asarray(d)))
+    side = np.abs(p[:, 2]) < 0.008 - 1e-3  # away from the rims: on the side
+    assert side.sum() > 100 and np.all(np.abs(np.hypot(p[side, 0], p[side, 1]) - 0.01) <= tol + 1e-12)
+    cap = np.hypot(p[:, 0], p[:, 1]) < 0.01 - 1e-3
+    assert np.all(np.abs(np.abs(p[cap, 2]) - 0.008) < 1e-9)
+
+
+def _flat_tip_hand(tmp_path):
+    """menagerie3 with a box middle tip and a cylinder thumb tip (the rest as shipped)."""
+    base = os.path.join(ASSETS, "hands/menagerie3")
+    xml = open(os.path.join(base, "menagerie3.xml")).read()
+    xml = xml.replace('meshdir="assets"', f'meshdir="{os.path.join(base, "assets")}"')
+    xml = xml.replace('type="sphere" size="0.012"/>', 'type="box" size="0.008 0.01 0.012"/>')
+    xml = xml.replace('type="mesh" mesh="tip_pad"/>', 'type="cylinder" size="0.01 0.008"/>')
+    (tmp_path / "menagerie3.xml").write_text(xml)
+    (tmp_path / "scene.xml").write_text(open(SCENE).read())
+    return Hand.from_mjcf(str(tmp_path / "scene.xml"), TIPS)
+
+
+def _flat_feature(kind, p):
+    """1: a face (the cylinder's side), 2: an edge (a cap), 3: a corner (a rim) of MuJoCo's point."""
+    if kind == "box":
+        return int(np.sum(np.abs(np.abs(p) - np.array([0.008, 0.01, 0.012])) < 1e-9))
+    rim, cap = abs(np.hypot(p[0], p[1]) - 0.01) < 1e-9, abs(abs(p[2]) - 0.008) < 1e-9
+    return 3 if rim and cap else 2 if cap else 1 if rim else 0
+
+
+@full_tier(
+    "CI checks the box and cylinder hulls (test_box_and_cylinder_tips_by_body_name, test_cylinder_tip_hugs_...), "
+    "and identifies the same smooth-hull route on MuJoCo's mesh hull (test_mesh_tip_recovered_...)"
+)
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_box_and_cylinder_tips_recovered_on_mujoco_contacts(tmp_path, dtype):
+    """Exact probing logs whose box (cylinder) tip's contact is MuJoCo C's nearest point to the object
+    on a face, an edge or a corner (the side, a cap or a rim): every contact within 0.05 mm (the
+    issue's target; the smooth surface rounds the edges by 0.05 % of the size)."""
+    hand = _flat_tip_hand(tmp_path)
+    assert [type(s).__name__ for s in hand.surfaces] == ["Capsule", "ConvexMesh", "ConvexMesh"]
+    q = hand.model.key_qpos[0]
+    pts, _ = grasp_contacts(hand, q)
+    tips = cj.geometry.cast_surfaces(hand.surfaces, dtype)
+    keep = jax.tree_util.tree_map(lambda x: np.asarray(x, dtype), hand.keepout)
+    rng = np.random.default_rng(7)
+    for ti, kind in ((1, "box"), (2, "cylinder")):
+        c = np.asarray(hand.surfaces[ti].center, float)
+        base = (pts[ti] - c) / np.linalg.norm(pts[ti] - c)
+        found = {1: [], 2: [], 3: []}
+        for _ in range(200):
+            p = tip_point_toward(hand, q, ti, base + 0.8 * rng.normal(size=3))
+            f = _flat_feature(kind, p)
+            assert f >= 1, (kind, p)  # MuJoCo's point lies on the primitive
+            found[f].append(p)
+        assert all(len(v) >= 2 for v in found.values()), (kind, {k: len(v) for k, v in found.items()})
+        for f, points in found.items():
+            for j, p in enumerate(points[:2]):
+                P0 = pts.copy()
+                P0[ti] = p
+                log = probing_log(hand, q, P0, 16, seed=10 * f + j, project=False)
+                P, V = hand.log_kinematics(np.asarray(log["qpos"], dtype), np.asarray(log["qvel"], dtype))
+                sol = cj.identify(tips, P, V, keepout=keep, max_iter=60)
+                err = np.linalg.norm(np.asarray(sol.point_local, float) - P0, axis=1)
+                assert int(sol.status) in (cj.Status.CONVERGED, cj.Status.INCONSISTENT), (kind, f, j, int(sol.status))
+                assert err.max() < 5e-5, (kind, f, j, err)
