@@ -38,10 +38,16 @@ class Status(enum.IntEnum):
     DEGENERATE = 2  #: J~_c,h rank deficient (e.g. collinear contacts) or too few independent motions
     UNDERDETERMINED = 3  #: Table 1 case 3 for this n and contact model: u cannot be identified
     NONFINITE_INPUT = 4  #: NaN/inf in poses or twists; outputs are NaN
-    INCONSISTENT = 5  #: the contacts cannot all lie on one convex object (a wrong minimum: the back of a tip)
+    #: no convex object touches these contacts, and nothing shows that the data prefer them: a wrong
+    #: minimum (the back of a tip), or a non-convex truth with no convex answer seen beside it
+    INCONSISTENT = 5
     NONFINITE_RESULT = 6  #: finite input, but the cost or the solution overflowed the dtype; outputs are NaN
     AMBIGUOUS = 7  #: converged, but a distinct feasible minimum (``runner_up_*``) explains the data about as well
     INFEASIBLE = 8  #: a contact lies inside its finger's own link (``keepout``, :mod:`contactjax.keepout`)
+    #: the data fit these contacts, and no convex object touches them all: every convex answer the
+    #: search saw costs NONCONVEX_CHI2 noise variances more (``runner_up_*``: the best refined one,
+    #: where there is one).  A non-convex object, several objects, or a tip model that is off
+    NONCONVEX = 9
 
 
 #: the contacts' largest convexity violation (:func:`convexity_violation`, a fraction of their

@@ -264,23 +264,28 @@ def _solve_one(cfg: _Config, tips, poses, twists, init, length_scale, keepout) -
         starts = _start_anchors(nd_tips, cfg.n_starts, p0)
         scfg = cfg.lm._replace(max_iter=cfg.start_iter)
         runs = jax.vmap(lambda anc: _lm(scfg, smodel, smethod, nd_tips, nd_meas, anc))(starts)
-        bad = jax.vmap(lambda anc: _infeasible(nd_tips, anc, p0, keepout))(runs.x)
-        best = _best_start(runs.lin.cost, bad)
+        nonconvex, inside = jax.vmap(lambda anc: _infeasible_parts(nd_tips, anc, p0, keepout))(runs.x)
+        bad = nonconvex | inside
+        dof = _dof(cfg, poses.shape[0], n)
+        best = _best_start(runs.lin.cost, bad, inside, dof)
         alt, has_alt = _runner_up_start(nd_tips, runs.x, runs.lin.cost, bad, best)
         # the winner and the runner-up are refined side by side; the lower refined cost wins
         pair = jax.tree_util.tree_map(lambda a: a[jnp.stack([best, alt])], runs.x)
         if (smodel, smethod) != (cfg.model, cfg.method):
             pair = jax.vmap(lambda anc: _lm(cfg.lm, smodel, smethod, nd_tips, nd_meas, anc).x)(pair)
         states = jax.vmap(refine)(pair)
-        state, alt_state = _order_pair(nd_tips, states, has_alt, p0, keepout)
+        state, alt_state = _order_pair(nd_tips, states, has_alt, p0, keepout, dof)
+        convex_start = _best_feasible_cost(runs.lin.cost, bad)
     else:
         state = refine(tuple(t.anchor_from_u(init[i]) for i, t in enumerate(nd_tips)))
-        alt_state = None
+        alt_state = convex_start = None
     delta = _ift_delta(cfg.model, cfg.method, tips, meas, state.x)
     sol = _finish(
         cfg, tips, poses_c, twists_c, finite, meas, state, delta, _per_sample(cfg, tips, state.x, delta, meas)
     )
-    return _with_runner_up(cfg, nd_tips, sol, state, alt_state, has_alt if init is None else None, p0, keepout)
+    return _with_runner_up(
+        cfg, nd_tips, sol, state, alt_state, has_alt if init is None else None, p0, keepout, convex_start
+    )
 
 
 def _solve_soa(cfg: _Config, tips, poses, twists, init, length_scale, keepout) -> Solution:
@@ -301,9 +306,13 @@ def _solve_soa(cfg: _Config, tips, poses, twists, init, length_scale, keepout) -
             cfg.lm._replace(max_iter=cfg.start_iter), nd_tips, rep, jnp.repeat(floor, S), flat, cfg.rcond_tol
         )
         anc = tuple(jnp.moveaxis(a, -1, 0).reshape((B, S) + a.shape[:-1]) for a in runs.x)  # (B, S, ...)
-        bad = jax.vmap(jax.vmap(lambda a, p: _infeasible(nd_tips, a, p, keepout), (0, None)))(anc, p0)
+        nonconvex, inside = jax.vmap(jax.vmap(lambda a, p: _infeasible_parts(nd_tips, a, p, keepout), (0, None)))(
+            anc, p0
+        )
+        bad = nonconvex | inside
         cost = runs.lin.cost.reshape(B, S)
-        best = jax.vmap(_best_start)(cost, bad)
+        dof = _dof(cfg, poses.shape[1], len(tips))
+        best = jax.vmap(lambda c, b, i: _best_start(c, b, i, dof))(cost, bad, inside)
         alt, has_alt = jax.vmap(lambda a, c, v, b: _runner_up_start(nd_tips, a, c, v, b))(anc, cost, bad, best)
         pick = lambda i: tuple(jnp.moveaxis(a[jnp.arange(B), i], 0, -1) for a in anc)  # noqa: E731
         # the winner and the runner-up of every grasp refined side by side: columns b and B + b
@@ -313,7 +322,8 @@ def _solve_soa(cfg: _Config, tips, poses, twists, init, length_scale, keepout) -
         both = jax.tree_util.tree_map(
             lambda x: jnp.swapaxes(jnp.moveaxis(x, -1, 0).reshape((2, B) + x.shape[:-1]), 0, 1), st
         )
-        state, alt_state = jax.vmap(lambda s2, h, p: _order_pair(nd_tips, s2, h, p, keepout))(both, has_alt, p0)
+        state, alt_state = jax.vmap(lambda s2, h, p: _order_pair(nd_tips, s2, h, p, keepout, dof))(both, has_alt, p0)
+        convex_start = jax.vmap(_best_feasible_cost)(cost, bad)
         st = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), state)  # batch last
     else:
         anchors = tuple(_vmap_last_u(t)(init[:, i]) for i, t in enumerate(nd_tips))
@@ -327,7 +337,9 @@ def _solve_soa(cfg: _Config, tips, poses, twists, init, length_scale, keepout) -
         return jax.vmap(lambda s1, st1, p: _with_runner_up(cfg, nd_tips, s1, st1, None, None, p, keepout))(
             sol, state, p0
         )
-    return jax.vmap(lambda *a: _with_runner_up(cfg, nd_tips, *a, keepout))(sol, state, alt_state, has_alt, p0)
+    return jax.vmap(lambda s1, st1, a1, h1, p, c1: _with_runner_up(cfg, nd_tips, s1, st1, a1, h1, p, keepout, c1))(
+        sol, state, alt_state, has_alt, p0, convex_start
+    )
 
 
 def _points0(tips, anchors):
@@ -353,18 +365,29 @@ def _runner_up_start(tips, x, cost, bad, best):
     return jnp.argmin(jnp.where(ok, cost, jnp.inf)), jnp.any(ok)
 
 
-def _order_pair(tips, states, has_alt, p0, keepout):
+def _order_pair(tips, states, has_alt, p0, keepout, dof):
     """(winner, runner-up) of the two refined candidates (``states`` stacked on a leading axis of
     2): the runner-up takes the lead where it is feasible and its refined cost is lower, since the
-    starts' short runs can rank two basins wrongly."""
-    bad = jax.vmap(lambda a: _infeasible(tips, a, p0, keepout))(states.x)
+    starts' short runs can rank two basins wrongly, and where it is feasible and the winner is not,
+    unless the winner's contacts lie outside the links and undercut it decisively
+    (:func:`_decisive`)."""
+    nonconvex, inside = jax.vmap(lambda a: _infeasible_parts(tips, a, p0, keepout))(states.x)
+    bad = nonconvex | inside
     c = states.lin.cost
-    swap = has_alt & ~bad[1] & (c[1] < c[0])
+    keep_nonconvex = ~inside[0] & _decisive(c[1], c[0], dof)
+    swap = has_alt & ~bad[1] & ((c[1] < c[0]) | (bad[0] & ~keep_nonconvex))
     first = jnp.where(swap, 1, 0)
     return jax.tree_util.tree_map(lambda a: a[first], states), jax.tree_util.tree_map(lambda a: a[1 - first], states)
 
 
-def _with_runner_up(cfg: _Config, tips, sol: Solution, state, alt_state, has_alt, p0, keepout) -> Solution:
+def _best_feasible_cost(cost, bad):
+    """() the lowest short-run cost of the search's feasible starts (inf where none is)."""
+    return jnp.min(jnp.where(~bad & jnp.isfinite(cost), cost, jnp.inf))
+
+
+def _with_runner_up(
+    cfg: _Config, tips, sol: Solution, state, alt_state, has_alt, p0, keepout, convex_start=None
+) -> Solution:
     """The Solution with its runner-up and the AMBIGUOUS test.
 
     The runner-up counts where it exists, its refined contacts are feasible (:func:`_infeasible`),
@@ -375,7 +398,13 @@ def _with_runner_up(cfg: _Config, tips, sol: Solution, state, alt_state, has_alt
     noise).  With no global search (``init`` given) there is no runner-up: NaN and inf.
 
     A converged (or max-iterations) winner with a contact inside its finger's own link
-    (``keepout``) is INFEASIBLE."""
+    (``keepout``) is INFEASIBLE.
+
+    A winner that no convex object touches (INCONSISTENT from :func:`contactjax.solution.finish`)
+    is NONCONVEX where the data prefer it decisively (NONCONVEX_CHI2 noise variances) to every
+    convex answer the search saw: the refined runner-up where it counts, else the best feasible
+    start (``convex_start``, its short-run cost).  INCONSISTENT stays where nothing convex was seen
+    to compare with, or ``init`` was given."""
     n = len(tips)
     dtype = sol.point.dtype
     nan_pts = jnp.full((n, 3), jnp.nan, dtype)
@@ -395,6 +424,10 @@ def _with_runner_up(cfg: _Config, tips, sol: Solution, state, alt_state, has_alt
     sigma2 = jnp.maximum(cb, 0.0) / max(m * rank - 2 * n, 1)
     ambiguous = valid & (ca - cb <= AMBIGUITY_CHI2 * sigma2)
     status = jnp.where(ambiguous & (sol.status == Status.CONVERGED), Status.AMBIGUOUS, sol.status)
+    # no convex object touches the winner's contacts, yet the data reject the best convex answer
+    c_convex = jnp.where(valid, ca, jnp.inf if convex_start is None else convex_start)
+    nonconvex = (sol.status == Status.INCONSISTENT) & jnp.isfinite(c_convex) & (c_convex - cb > NONCONVEX_CHI2 * sigma2)
+    status = jnp.where(nonconvex, Status.NONCONVEX, status)
     world = matvec(p0[:, :3, :3], pa) + p0[:, :3, 3]
     return sol._replace(
         status=status.astype(sol.status.dtype),
@@ -409,6 +442,17 @@ def _with_runner_up(cfg: _Config, tips, sol: Solution, state, alt_state, has_alt
 AMBIGUITY_CHI2 = 9.0
 #: two minima are distinct where some contact differs by more than this fraction of its tip's size.
 DISTINCT = 0.1
+#: a minimum whose contacts no convex object touches beats the best convex one where the convex
+#: one's cost exceeds it by more than this many noise variances (sigma^2 = L / dof): a likelihood
+#: ratio of exp(50).  Under noise the back of the tips fits about as well as the front, within the
+#: ambiguity margin (benchmarks/RESULTS.md, hazards); a non-convex truth on exact data undercuts a
+#: wrong convex minimum by orders of magnitude (the status split, RESULTS "Menagerie tips as published").
+NONCONVEX_CHI2 = 100.0
+
+
+def _dof(cfg: _Config, m: int, n: int) -> int:
+    """Residual degrees of freedom of one grasp's m samples (at least 1): sigma^2 = L / dof."""
+    return max(m * residual_dim(cfg.model, n, cfg.method)[1] - 2 * n, 1)
 
 
 def _infeasible(tips, anchors, poses0, keepout):
@@ -416,13 +460,25 @@ def _infeasible(tips, anchors, poses0, keepout):
     one convex object (:func:`contactjax.solution.convexity_violation` above CONVEX_TOL), or some
     contact lies inside its finger's own link (:mod:`contactjax.keepout`, deeper than KEEPOUT_TOL
     tip sizes)."""
+    nonconvex, inside = _infeasible_parts(tips, anchors, poses0, keepout)
+    return nonconvex | inside
+
+
+def _infeasible_parts(tips, anchors, poses0, keepout):
+    """(no convex object touches the contacts, some contact lies inside its own link): () bools."""
     z = jnp.zeros((2,), poses0.dtype)
     frames = [t.chart_frame(a, z) for t, a in zip(tips, anchors)]
     s = jnp.stack([f[0] for f in frames])
     nrm = jnp.stack([f[1][:, 2] for f in frames])
     R, d = poses0[:, :3, :3], poses0[:, :3, 3]
-    inconsistent = convexity_violation(matvec(R, s) + d, matvec(R, nrm)) > CONVEX_TOL
-    return inconsistent | _inside_link(tips, s, keepout)
+    nonconvex = convexity_violation(matvec(R, s) + d, matvec(R, nrm)) > CONVEX_TOL
+    return nonconvex, _inside_link(tips, s, keepout)
+
+
+def _decisive(c_convex, c_nonconvex, dof):
+    """() bool: the data prefer a non-convex minimum of cost ``c_nonconvex`` to a convex one of cost
+    ``c_convex`` by more than NONCONVEX_CHI2 noise variances (sigma^2 from the non-convex one)."""
+    return c_convex - c_nonconvex > NONCONVEX_CHI2 * jnp.maximum(c_nonconvex, 0.0) / dof
 
 
 def _inside_link(tips, s, keepout):
@@ -434,13 +490,19 @@ def _inside_link(tips, s, keepout):
     return jnp.max(jnp.stack(depths)) > KEEPOUT_TOL
 
 
-def _best_start(cost, bad):
+def _best_start(cost, bad, inside, dof):
     """Index of the global search's winner among S starts: the lowest cost among the feasible
     starts (not ``bad``: :func:`_infeasible`); the lowest cost overall if none is.  Under noise a
-    wrong minimum on the back of the tips can undercut the true one (DEVELOPMENT.md hazards)."""
-    ok = ~bad
-    key = jnp.where(ok & jnp.isfinite(cost), cost, jnp.inf)
-    return jnp.where(jnp.any(ok), jnp.argmin(key), jnp.argmin(cost))
+    wrong minimum on the back of the tips can undercut the true one (DEVELOPMENT.md hazards).  A
+    start whose contacts no convex object touches (but outside the links: not ``inside``) wins
+    where it undercuts the best feasible one decisively (:func:`_decisive`): the data's own
+    minimum, on a non-convex truth."""
+    ok = ~bad & jnp.isfinite(cost)
+    f = jnp.argmin(jnp.where(ok, cost, jnp.inf))
+    allowed = ~inside & jnp.isfinite(cost)
+    b = jnp.argmin(jnp.where(allowed, cost, jnp.inf))
+    take_b = jnp.any(allowed) & jnp.any(ok) & _decisive(cost[f], cost[b], dof)
+    return jnp.where(take_b, b, jnp.where(jnp.any(ok), f, jnp.argmin(cost)))
 
 
 def _vmap_last_u(tip):

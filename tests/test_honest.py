@@ -70,6 +70,61 @@ def test_a_minimum_on_the_back_of_the_tips_is_reported_inconsistent(probe):
     assert err.max() < 1e-6 or int(sol.status) == S.INCONSISTENT, (err, int(sol.status))
 
 
+def _nonconvex_log(hand, sign, m=16):
+    """An exact probing log at the scene's grasp whose first contact is turned 130 deg from the
+    grasp's point on its tip, sideways: the true contacts fit the data, and no convex object
+    touches them all (convexity violation 1.76)."""
+    import mujoco
+
+    from contactjax.sim import grasp_contacts, probing_log
+
+    q = hand.model.key_qpos[0]
+    pts, _ = grasp_contacts(hand, q)
+    d = mujoco.MjData(hand.model)
+    d.qpos[:] = q
+    mujoco.mj_kinematics(hand.model, d)
+    g = hand.tip_geoms[0]
+    r = float(hand.model.geom_size[g][0])
+    ahead = pts[0] / np.linalg.norm(pts[0])
+    side = np.cross(ahead, d.geom_xmat[g].reshape(3, 3).T @ np.array([0.0, 0.0, 1.0]))
+    side /= np.linalg.norm(side)
+    a = np.radians(130.0)
+    pts[0] = r * (np.cos(a) * ahead + sign * np.sin(a) * side)
+    return probing_log(hand, q, pts, m, seed=1)
+
+
+@probe_identify
+@pytest.mark.parametrize("sign", [1, -1])
+def test_a_nonconvex_truth_is_found_and_named(probe, sign):
+    """True contacts that no convex object touches (exact data): the search returns them, NONCONVEX
+    (with an error bar), not a convex wrong minimum.  Before the status split it returned minima
+    6.3 and 11.5 mm off (INCONSISTENT and MAX_ITERATIONS).  Given the truth as init, nothing is
+    compared: INCONSISTENT."""
+    hand = probe[0]
+    log = _nonconvex_log(hand, sign)
+    assert float(convexity_violation(jnp.asarray(log["true_point"]), jnp.asarray(log["true_normal"]))) > 1.5
+    poses, twists = hand.log_kinematics(jnp.asarray(log["qpos"]), jnp.asarray(log["qvel"]))
+    sol = cj.identify(hand.surfaces, poses, twists, keepout=hand.keepout)
+    err = np.linalg.norm(np.asarray(sol.point_local) - log["true_point_local"], axis=-1)
+    assert int(sol.status) == S.NONCONVEX and err.max() < 1e-9, (int(sol.status), err)
+    assert np.all(np.isfinite(np.asarray(sol.point_cov)))
+    fixed = cj.identify(hand.surfaces, poses, twists, keepout=hand.keepout, init=log["true_u"])
+    assert int(fixed.status) == S.INCONSISTENT
+
+
+@full_tier("CI runs the per-grasp search on a non-convex truth (test_a_nonconvex_truth_is_found_and_named)")
+def test_a_nonconvex_truth_in_a_batch(probe):
+    """The batch kernel's search (structure of arrays) gives the same answer and status."""
+    hand = probe[0]
+    logs = [_nonconvex_log(hand, s) for s in (1, -1)]
+    PV = [hand.log_kinematics(g["qpos"], g["qvel"]) for g in logs]
+    P, V = np.stack([np.asarray(p) for p, _ in PV]), np.stack([np.asarray(v) for _, v in PV])
+    sol = cj.identify(hand.surfaces, P, V, keepout=hand.keepout, solver="batch")
+    for b, log in enumerate(logs):
+        err = np.linalg.norm(np.asarray(sol.point_local[b]) - log["true_point_local"], axis=-1)
+        assert int(sol.status[b]) == S.NONCONVEX and err.max() < 1e-9, (b, int(sol.status[b]), err)
+
+
 @probe_identify
 @pytest.mark.parametrize("scale,what", [(1e200, "twists"), (1e300, "twists"), (1e200, "translation")])
 def test_overflowing_finite_input_is_not_converged(probe, scale, what):
