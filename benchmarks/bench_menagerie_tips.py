@@ -103,8 +103,8 @@ def main():
             break
     names = {1: "face", 2: "edge", 3: "vertex"}
     print(f"# probed tip {hand.tip_names[k]}: " + ", ".join(f"{len(v)} {names[f]}" for f, v in sorted(kinds.items())))
-    print("| dtype | where | status | cost | error per tip (mm) | max mm | s |")
-    print("|---|---|---|---:|---|---:|---:|")
+    print("| dtype | where | status | cost | runner-up cost | error per tip (mm) | max mm | s |")
+    print("|---|---|---|---:|---:|---|---:|---:|")
     worst = 0.0
     for dtype in a.dtypes.split(","):
         tipsd = cj.geometry.cast_surfaces(hand.surfaces, dtype)
@@ -123,7 +123,9 @@ def main():
                 worst = max(worst, float(err.max()))
                 st = cj.Status(int(sol.status)).name
                 e = " ".join(f"{x:.4f}" for x in err)
-                print(f"| {dtype} | {names[f]} | {st} | {float(sol.cost):.2e} | {e} | {err.max():.4f} | {dt:.1f} |")
+                ru = float(sol.runner_up_cost)
+                cells = f"{dtype} | {names[f]} | {st} | {float(sol.cost):.2e} | {ru:.2e} | {e} | {err.max():.4f}"
+                print(f"| {cells} | {dt:.1f} |")
     print(f"# worst contact error {worst:.4f} mm (target 0.05)")
 
 

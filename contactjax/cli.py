@@ -642,7 +642,7 @@ def cmd_identify(args):
         )
         for i, name in enumerate(hand.tip_names):
             p = sol.point_local[w, i] * 1e3
-            known = int(sol.status[w]) in (Status.CONVERGED, Status.MAX_ITERATIONS, Status.AMBIGUOUS)
+            known = int(sol.status[w]) in (Status.CONVERGED, Status.MAX_ITERATIONS, Status.AMBIGUOUS, Status.NONCONVEX)
             known = known and np.isfinite(sd[w, i])
             spread = f"+- {sd[w, i]:.2e} mm" if known else f"(no error bar: {Status(int(sol.status[w])).name.lower()})"
             line = f"    {name:<14} point in tip frame [{p[0]:8.3f} {p[1]:8.3f} {p[2]:8.3f}] mm  {spread}"
@@ -651,6 +651,18 @@ def cmd_identify(args):
                 ref = tl[min(starts[w], tl.shape[0] - 1)] if tl.shape[0] > 1 else tl[0]
                 line += f"  (error vs log's truth {np.linalg.norm(sol.point_local[w, i] - ref[i]) * 1e3:.1e} mm)"
             print(line)
+        if int(sol.status[w]) == Status.NONCONVEX:
+            r = sol.runner_up_point_local[w] * 1e3
+            print(
+                "    nonconvex: these contacts fit the data, and no convex object touches them all (a non-convex or "
+                "several objects, or a tip model that is off); every convex answer the search saw fits far worse"
+                + (
+                    f"; the best, cost {sol.runner_up_cost[w]:.2e}, has its points in the tip frames [mm] at "
+                    + ", ".join(f"{nm} [{q[0]:.3f} {q[1]:.3f} {q[2]:.3f}]" for nm, q in zip(hand.tip_names, r))
+                    if np.isfinite(sol.runner_up_cost[w])
+                    else ""
+                )
+            )
         if int(sol.status[w]) == Status.AMBIGUOUS:
             r = sol.runner_up_point_local[w] * 1e3
             print(
@@ -669,6 +681,37 @@ def cmd_identify(args):
         print(f"  note: the last {res.unused} samples do not fill a window and were not used")
     codes = "; ".join(f"{s.value} {s.name.lower()}" for s in Status)
     print(f"wrote {args.out} ({W} windows; status codes: {codes})")
+    return 0
+
+
+def cmd_grasp(args):
+    """A grasp for a scene without one: keyframe 0 with every named tip touching a placed object."""
+    import numpy as np
+
+    from .sim.grasp_scene import make_grasp, parse_object
+
+    obj = parse_object(args.object)
+    at = None
+    if args.at is not None:
+        try:
+            at = [float(v) for v in args.at.split(",")]
+        except ValueError:
+            raise CLIError(f"--at: expected x,y,z in metres, got {args.at!r}") from None
+        if len(at) != 3 or not all(np.isfinite(at)):
+            raise CLIError(f"--at: expected three finite numbers x,y,z (metres), got {args.at!r}")
+    if os.path.abspath(args.out) == os.path.abspath(args.scene):
+        raise CLIError("--out: would overwrite the scene itself; the hand file is never changed")
+    r = make_grasp(args.scene, args.tips, obj, args.out, at=at, name=args.name)
+    x = r["at"]
+    print(f"object {r['name']!r} ({args.object}) at [{x[0]:.4f} {x[1]:.4f} {x[2]:.4f}] m")
+    for t, dist, p in zip(args.tips.split(","), r["distance"], r["points"]):
+        print(f"  {t.strip():<16} touches at [{p[0]:.4f} {p[1]:.4f} {p[2]:.4f}] m (distance {dist:.1e} m)")
+    for line in r["notes"]:
+        print(f"  note: {line}")
+    print(
+        f"wrote {r['out']} (keyframe 0 'grasp'; the hand by reference). Next: contactjax simulate --scene {args.out} "
+        f"--tips {args.tips} --object {r['name']} --out log.npz"
+    )
     return 0
 
 
@@ -1281,6 +1324,26 @@ def build_parser():
     sm.add_argument("--out", required=True, metavar="OUT.npz")
     _strict_mesh_argument(sm)
     sm.set_defaults(func=cmd_simulate)
+
+    gr = sub.add_parser(
+        "grasp", help="a grasp for a scene without one: place an object, close the fingers, write keyframe 0"
+    )
+    gr.add_argument("scene", metavar="SCENE.xml", help="MJCF of the hand (a Menagerie hand file as published)")
+    gr.add_argument(
+        "--tips",
+        required=True,
+        help="comma-separated fingertips: geom names, body names (their collision geom) or #K (geom id)",
+    )
+    gr.add_argument(
+        "--object",
+        default="sphere:0.03",
+        help="sphere:R, box:HX,HY,HZ, cylinder:R,HALF, capsule:R,HALF, ellipsoid:A,B,C (m) or mesh:PATH[:SCALE] "
+        "(default sphere:0.03)",
+    )
+    gr.add_argument("--at", default=None, metavar="X,Y,Z", help="object centre (m; default: found from the tips)")
+    gr.add_argument("--name", default="object", help="name of the object body and geom (default: object)")
+    gr.add_argument("--out", required=True, metavar="SCENE_GRASP.xml")
+    gr.set_defaults(func=cmd_grasp)
 
     st = sub.add_parser("study", help="Monte-Carlo sensitivity study over factors from a TOML config")
     st.add_argument("config", metavar="CONFIG.toml", help="study config (see assets/studies/)")

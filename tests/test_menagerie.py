@@ -299,3 +299,71 @@ def test_box_and_cylinder_tips_recovered_on_mujoco_contacts(tmp_path, dtype):
                 err = np.linalg.norm(np.asarray(sol.point_local, float) - P0, axis=1)
                 assert int(sol.status) in (cj.Status.CONVERGED, cj.Status.INCONSISTENT), (kind, f, j, int(sol.status))
                 assert err.max() < 5e-5, (kind, f, j, err)
+
+
+HAND_FILE = os.path.join(ASSETS, "hands/menagerie3/menagerie3.xml")
+
+
+@pytest.mark.parametrize("obj", ["sphere:0.03", "box:0.02,0.025,0.03"])
+def test_grasp_writes_a_scene_whose_key_0_touches_every_tip(tmp_path, capsys, obj):
+    """`contactjax grasp` on a hand file without object or keyframe: the written scene includes the
+    hand by reference (the file untouched), loads from another folder, and in keyframe 0 every named
+    tip touches the object in MuJoCo C, with no other hand geom inside it."""
+    import hashlib
+
+    before = hashlib.sha256(open(HAND_FILE, "rb").read()).hexdigest()
+    out = tmp_path / "sub" / "scene_grasp.xml"
+    out.parent.mkdir()
+    assert main(["grasp", HAND_FILE, "--tips", TIPS, "--object", obj, "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "touches at" in text and "note:" not in text, text
+    assert hashlib.sha256(open(HAND_FILE, "rb").read()).hexdigest() == before
+    xml = out.read_text()
+    assert "<include file=" in xml and "menagerie3.xml" in xml and "<body name=\"palm\"" not in xml
+    h = Hand.from_mjcf(str(out), TIPS)
+    m = h.model
+    assert mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_KEY, 0) == "grasp"
+    pts, dist = grasp_contacts(h, m.key_qpos[0])
+    assert np.all(np.abs(dist) < 1e-6), dist
+    d = mujoco.MjData(m)
+    d.qpos[:] = m.key_qpos[0]
+    mujoco.mj_forward(m, d)
+    obj_g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "object")
+    ft = np.zeros(6)
+    for g in range(m.ngeom):
+        if g != obj_g and g not in set(h.tip_geoms.tolist()) and (m.geom_contype[g] or m.geom_conaffinity[g]):
+            assert mujoco.mj_geomDistance(m, d, g, obj_g, 0.01, ft) > -1e-4, g
+    # the coupled joints follow their drivers in the key
+    np.testing.assert_allclose(h.coupled_qpos(m.key_qpos[0]), m.key_qpos[0], atol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "extra,needle",
+    [
+        (["--object", "cone:0.03"], "--object: expected sphere:R"),
+        (["--object", "sphere:-1"], "--object: sphere needs 1 positive size"),
+        (["--object", "mesh:/no/such.stl"], "--object: mesh file not found"),
+        (["--at", "0,0"], "--at: expected three finite numbers"),
+        (["--at", "0,0,2"], "cannot reach the object at [0.0, 0.0, 2.0]"),
+        (["--tips", "ff_tip,nope"], "no geom or body named 'nope'"),
+    ],
+)
+def test_grasp_bad_input_is_one_line(tmp_path, capsys, extra, needle):
+    out = tmp_path / "g.xml"
+    args = ["grasp", HAND_FILE, "--tips", TIPS, "--out", str(out)]
+    if "--tips" in extra:
+        args = ["grasp", HAND_FILE, "--out", str(out)]
+    rc = main(args + extra)
+    err = capsys.readouterr().err
+    assert rc == 2 and needle in err and len(err.strip().splitlines()) == 1, err
+    assert not out.exists() and not list(tmp_path.iterdir())
+
+
+@full_tier("CI writes and checks the grasp scene (test_grasp_writes_...); simulate's own tests cover its engine")
+def test_simulate_runs_on_a_written_grasp_scene(tmp_path):
+    out = tmp_path / "scene_grasp.xml"
+    assert main(["grasp", HAND_FILE, "--tips", TIPS, "--out", str(out)]) == 0
+    log = tmp_path / "log.npz"
+    assert main(["simulate", "--scene", str(out), "--tips", TIPS, "--seconds", "1", "--out", str(log)]) == 0
+    r = np.load(log)
+    assert r["qpos"].shape[0] >= 40 and np.all(np.isfinite(r["true_point_local"]))
