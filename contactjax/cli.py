@@ -246,11 +246,9 @@ def cmd_calibrate(args):
         raise CLIError(f"--qvel-std must be a positive number (rad/s), got {args.qvel_std}")
     hand = _hand(args, args.model)
     if args.out_model is not None and "radius" in params:
-        # MJCF grows spheres, capsules and ellipsoids; a mesh's growth has no MJCF form: refuse now,
-        # not after the calibration has run
-        from .geometry import ConvexMesh
-
-        meshes = [t for t, s in zip(hand.tip_names, hand.surfaces) if isinstance(s, ConvexMesh)]
+        # MJCF grows spheres, capsules, ellipsoids, boxes and cylinders; a mesh's growth has no MJCF
+        # form: refuse now, not after the calibration has run
+        meshes = [t for t, g in zip(hand.tip_names, hand.tip_geoms) if int(hand.model.geom_type[g]) == 7]
         if meshes:
             raise CLIError(
                 f"--out-model: tips {', '.join(meshes)} are meshes, whose size MJCF cannot change; "

@@ -689,7 +689,8 @@ def calibrated_mjcf(path, hand: Hand, theta) -> str:
     theta: (4n + k,) in :data:`contactjax.model_error.KINDS` order (:func:`contactjax.io.load_calibration`).
     Each tip geom is moved by its centre offset (geom frame; a ``fromto`` capsule's two ends move
     with it) and grown by its size: a sphere's or capsule's radius, every semi-axis of an
-    ellipsoid (exactly :func:`contactjax.model_error.perturb_tip`).  A joint's zero offset (true
+    ellipsoid, a box's half sizes, a cylinder's radius and half length (exactly
+    :func:`contactjax.model_error.perturb_tip`; a cylinder's prism to 6e-4 of the growth).  A joint's zero offset (true
     angle = logged + offset) becomes its ``ref``: MuJoCo turns a hinge or slide joint by qpos -
     ref, so ref - offset turns it by the true angle.  Keyframes keep their (logged) angles.  Mesh
     and asset paths are made absolute, so the file may be written anywhere.  MuJoCo's XML writer
@@ -727,6 +728,10 @@ def calibrated_mjcf(path, hand: Hand, theta) -> str:
                 size[0] += dr
             elif kind == int(mujoco.mjtGeom.mjGEOM_ELLIPSOID):
                 size[:3] += dr
+            elif kind == int(mujoco.mjtGeom.mjGEOM_BOX):
+                size[:3] += dr  # every face out by dr, as perturb_tip moves a hull's planes
+            elif kind == int(mujoco.mjtGeom.mjGEOM_CYLINDER):
+                size[:2] += dr  # the side (within the prism's 6e-4 of dr) and both caps
             else:
                 raise ValueError(
                     f"--out-model: tip {hand.tip_names[i]} is a {_GEOM_NAMES.get(kind, kind)} geom; MJCF cannot "

@@ -10,12 +10,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import full_tier
+from conftest import SCALE, full_tier
 
 import contactjax as cj
 from contactjax import study
 from contactjax.cli import main
 from contactjax.sim.grasps import load_hand_grasp
+from contactjax.sim.probing import grasp_contacts
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SCENE = os.path.join(ROOT, "assets", "scenes", "dlr3_sphere.xml")
@@ -284,6 +285,49 @@ def test_hand_study_exact_and_noisy(tmp_path):
         assert len(counts) == len(cj.Status) - 1
         assert sum(counts) == round(cfg.grasps * (1 - r["converged_rate"]))
     assert exact["n_max_iterations"] == exact["n_inconsistent"] == 0
+
+
+@pytest.mark.xdist_group("hand_study")
+def test_hand_study_with_a_calibration(tmp_path):
+    """[hand] calibration: the study's hand is the calibrated one (tips grown and moved, a joint
+    zero as its ref), and the keyframe's fingers are re-closed onto the calibrated tips (which no
+    longer touch where the nominal ones did): exact cells are exact, the cell is another cell."""
+    from contactjax.hands import Hand
+
+    nominal = Hand.from_mjcf(SCENE, TIPS)
+    joint = nominal.offset_joints[0][1]
+    cal = {
+        "schema": 1,
+        "status": "converged",
+        "tips": {
+            "f1_tip": {"radius_scale": 1.04, "offset": [3e-4, 0.0, 0.0]},
+            "f2_tip": {"radius_scale": 1.0, "offset": [0.0, -2e-4, 1e-4]},
+            "f3_tip": {"radius_scale": 0.97},
+        },
+        "joints": {joint: {"offset": float(np.radians(0.5))}},
+    }
+    (tmp_path / "cal.json").write_text(json.dumps(cal))
+    raw = {
+        "study": {"source": "hand", "grasps": 16, "chunk": 16},
+        "hand": {"model": SCENE, "tips": TIPS, "calibration": str(tmp_path / "cal.json")},
+        "base": {"m": 8},
+        "factors": {"qvel_noise": [0.0]},
+    }
+    cfg = study.parse_config(raw, "x.toml")
+    plain = study.parse_config({**raw, "hand": {"model": SCENE, "tips": TIPS}}, "x.toml")
+    cell = study.cells(cfg)[0]
+    assert cfg.hash_of(cell) != plain.hash_of(cell)
+    runner = study.Runner(cfg)
+    r0 = float(nominal.surfaces[0].radius)
+    assert np.isclose(float(runner.hand.surfaces[0].radius), 1.04 * r0, rtol=1e-6)
+    assert len(runner.notes) == 1 and "re-closed onto the calibrated tips" in runner.notes[0], runner.notes
+    _, dist = grasp_contacts(runner.hand, runner.setup.q)
+    assert np.abs(dist).max() < 1e-6
+    if SCALE >= 2:  # the cell itself: a second hand-source program (~50 s of compilation; full tier)
+        logs = []
+        rows = study.run_study(cfg, str(tmp_path / "o"), log=logs.append)
+        assert any("note: [hand] calibration" in x for x in logs), logs
+        assert rows[0]["point_err_p90_mm"] < 1e-6 and rows[0]["success_rate"] == 1.0
 
 
 @pytest.mark.xdist_group("hand_study")

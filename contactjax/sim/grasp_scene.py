@@ -29,7 +29,7 @@ import xml.sax.saxutils as su
 
 import numpy as np
 
-__all__ = ["ObjectSpec", "parse_object", "make_grasp"]
+__all__ = ["ObjectSpec", "parse_object", "make_grasp", "close_fingers"]
 
 _SHAPES = {"sphere": 1, "box": 3, "cylinder": 2, "ellipsoid": 3, "capsule": 2}
 
@@ -155,6 +155,59 @@ def _free_name(m, want):
     return name
 
 
+def close_fingers(m, hand, qpos, obj_geom, *, own=None, tol=1e-7, max_iter=200):
+    """qpos (m.nq,) with each tip closed onto geom ``obj_geom`` of model ``m``: per finger, a
+    minimal-norm Gauss-Newton iteration on its own independent hinge and slide joints (``own``:
+    per tip, qpos addresses; default :func:`_own_dofs`) drives the signed distance between the tip
+    geom and the object (``mj_geomDistance``, central differences) to ``tol`` (m), within the joint
+    ranges, the coupled joints following their drivers.  A finger that cannot reach keeps its best
+    try; check the distances after."""
+    import mujoco
+
+    own = _own_dofs(hand, m) if own is None else own
+    lo, hi = np.full(m.nq, -np.inf), np.full(m.nq, np.inf)
+    for j in range(m.njnt):
+        if m.jnt_limited[j] and int(m.jnt_type[j]) in (2, 3):
+            lo[m.jnt_qposadr[j]], hi[m.jnt_qposadr[j]] = m.jnt_range[j]
+    d = mujoco.MjData(m)
+    ft = np.zeros(6)
+    nh = hand.model.nq
+
+    def dist(qq, g):
+        d.qpos[:] = qq
+        mujoco.mj_kinematics(m, d)
+        return mujoco.mj_geomDistance(m, d, int(g), obj_geom, 1.0, ft)
+
+    def couple(qq):
+        qq = qq.copy()
+        qq[:nh] = hand.coupled_qpos(qq[:nh])
+        return qq
+
+    qf = np.array(qpos, float)
+    for g, adr in zip(hand.tip_geoms, own):
+        adr = np.asarray(adr)
+        h = 1e-6
+        for _ in range(max_iter):
+            qf = couple(qf)
+            r = dist(qf, g)
+            if abs(r) < tol:
+                break
+            J = np.zeros(len(adr))
+            for k, a in enumerate(adr):
+                qp, qm = qf.copy(), qf.copy()
+                qp[a] += h
+                qm[a] -= h
+                J[k] = (dist(couple(qp), g) - dist(couple(qm), g)) / (2 * h)
+            nrm = float(J @ J)
+            if nrm < 1e-18:
+                break
+            step = -r * J / nrm  # minimal-norm Gauss-Newton step on the scalar distance
+            step = step * min(1.0, 0.2 / max(np.max(np.abs(step)), 1e-12))  # at most 0.2 rad a step
+            qf[adr] = np.clip(qf[adr] + step, lo[adr], hi[adr])
+        qf = couple(qf)
+    return qf
+
+
 def make_grasp(scene_path, tips, obj: ObjectSpec, out, *, at=None, name="object", tol=1e-7, max_iter=200):
     """Write a grasp scene (module docstring) and return a dict: ``out`` path, ``name`` of the
     object geom (``name``, or ``name2``... where the scene has one already), ``at`` (3,),
@@ -222,16 +275,6 @@ def make_grasp(scene_path, tips, obj: ObjectSpec, out, *, at=None, name="object"
         mujoco.mj_kinematics(m, d)
         return mujoco.mj_geomDistance(m, d, int(g), obj_geom, 1.0, ft)
 
-    def couple(qq):
-        qq = qq.copy()
-        qq[: m0.nq] = hand.coupled_qpos(qq[: m0.nq])
-        return qq
-
-    lo = np.full(m.nq, -np.inf)
-    hi = np.full(m.nq, np.inf)
-    for j in range(m0.njnt):
-        if m0.jnt_limited[j] and int(m0.jnt_type[j]) in (2, 3):
-            lo[m0.jnt_qposadr[j]], hi[m0.jnt_qposadr[j]] = m0.jnt_range[j]
     tip_set = {int(x) for x in hand.tip_geoms}
     others = [
         g
@@ -243,28 +286,7 @@ def make_grasp(scene_path, tips, obj: ObjectSpec, out, *, at=None, name="object"
     ]
 
     def close_all(qf):
-        for g, adr in zip(hand.tip_geoms, own):
-            adr = np.asarray(adr)
-            h = 1e-6
-            for _ in range(max_iter):
-                qf = couple(qf)
-                r = dist(qf, g)
-                if abs(r) < tol:
-                    break
-                J = np.zeros(len(adr))
-                for k, a in enumerate(adr):
-                    qp, qm = qf.copy(), qf.copy()
-                    qp[a] += h
-                    qm[a] -= h
-                    J[k] = (dist(couple(qp), g) - dist(couple(qm), g)) / (2 * h)
-                nrm = float(J @ J)
-                if nrm < 1e-18:
-                    break
-                step = -r * J / nrm  # minimal-norm Gauss-Newton step on the scalar distance
-                step = step * min(1.0, 0.2 / max(np.max(np.abs(step)), 1e-12))  # at most 0.2 rad a step
-                qf[adr] = np.clip(qf[adr] + step, lo[adr], hi[adr])
-            qf = couple(qf)
-        return qf
+        return close_fingers(m, hand, qf, obj_geom, own=own, tol=tol, max_iter=max_iter)
 
     def unreached(qf):
         """(tip index, distance left) of the first tip that does not touch, or None."""

@@ -21,6 +21,7 @@ __all__ = [
     "hand_grasp",
     "hand_measure",
     "load_hand_grasp",
+    "calibrated_scene",
     "motion_twists",
     "random_object_twists",
     "tilted_point",
@@ -149,6 +150,55 @@ def hand_measure(hand, setup, g: HandGrasp, Vo, key, qpos_noise, qvel_noise, qve
     qvel_log = qvel + qvel_noise * jax.random.normal(k2, (m, hand.nv), dtype)
     poses, twists = jax.vmap(hand.tip_kinematics)(qpos_log, qvel_log)
     return poses, twists, err
+
+
+def calibrated_scene(model, tips, calibration, keyframe="grasp", object_geom="object", name="[hand] calibration"):
+    """(MjModel, note): the scene ``model`` (a path) with a calibration file applied
+    (:func:`contactjax.hands.calibrated_mjcf`: tips moved and grown, joint zeros as refs, the model
+    that reads logged angles) and the keyframe's fingers re-closed onto the object
+    (:func:`contactjax.sim.grasp_scene.close_fingers`): the calibrated tips no longer touch where
+    the nominal ones did.  ``note`` is one line on what was applied and how far the fingers moved.
+    ValueError naming ``name`` for a file that is not a calibration of this hand, and naming the
+    keyframe where a finger cannot close onto the object."""
+    import mujoco
+
+    from ..hands import Hand, calibrated_mjcf
+    from ..io import load_calibration
+    from .grasp_scene import close_fingers
+    from .probing import grasp_contacts
+
+    hand = Hand.from_mjcf(model, tips)
+    theta = load_calibration(calibration, hand, name)
+    try:
+        m = mujoco.MjModel.from_xml_string(calibrated_mjcf(model, hand, theta))
+    except ValueError as e:
+        raise ValueError(f"{name}: {e}") from None
+    k = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_KEY, keyframe)
+    obj = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, object_geom)
+    if k < 0 or obj < 0:
+        raise ValueError(f"keyframe: no keyframe {keyframe!r} or object geom {object_geom!r} in {model}")
+    hc = Hand.from_mjcf(m, tips)
+    q0 = np.array(m.key_qpos[k])
+    _, before = grasp_contacts(hc, q0, object_geom)
+    q = close_fingers(m, hc, q0, obj, tol=1e-9)
+    _, after = grasp_contacts(hc, q, object_geom)
+    if np.abs(after).max() > 1e-6:
+        bad = hc.tip_names[int(np.argmax(np.abs(after)))]
+        raise ValueError(
+            f"keyframe: with {calibration} applied, tip {bad} cannot close onto {object_geom!r} from {keyframe!r} "
+            f"({1e3 * float(np.abs(after).max()):.3g} mm left)"
+        )
+    m.key_qpos[k] = q
+    hinge = np.asarray(m.jnt_type)[np.searchsorted(np.asarray(m.jnt_qposadr), np.arange(m.nq), "right") - 1] == 3
+    moved = float(np.degrees(np.abs(q - q0)[hinge].max(initial=0.0)))
+    note = (
+        f"{name} {calibration}: tip sizes {', '.join(f'{x * 1e3:+.3f}' for x in theta[: hand.n])} mm, largest "
+        f"centre offset {np.abs(theta[hand.n : 4 * hand.n]).max() * 1e3:.3f} mm, largest joint offset "
+        f"{np.degrees(np.abs(theta[4 * hand.n :]).max(initial=0.0)):.3f} deg; keyframe {keyframe!r} re-closed onto "
+        f"the calibrated tips (they stood up to {1e3 * float(np.abs(before).max()):.3f} mm off; joints moved by up "
+        f"to {moved:.3f} deg)"
+    )
+    return m, note
 
 
 def load_hand_grasp(model, tips, keyframe="grasp", object_geom="object", names=("keyframe", "tips")):

@@ -141,6 +141,7 @@ class StudyConfig:
     hand_tips: tuple = ()
     hand_keyframe: str = "grasp"
     hand_object: str = "object"
+    hand_calibration: str | None = None
     solver: str = "batch"
     model_errors: str = "crossed"
     path: str = field(default="", compare=False)
@@ -163,6 +164,9 @@ class StudyConfig:
             key["draw"] = "threefry, not partitionable"
         if self.hand_model and self.hand_object != "object":  # the logs' object body (rolling, physics)
             key["object"] = self.hand_object
+        if self.hand_calibration:  # the calibrated hand is another hand
+            with open(self.hand_calibration, "rb") as f:
+                key["calibration"] = hashlib.sha1(f.read()).hexdigest()
         return hashlib.sha1(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -315,11 +319,12 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
         om, sp = factors.get("omega", [base["omega"]]), factors.get("speed", [base["speed"]])
         if any(float(o) == 0 for o in om) and any(float(v) == 0 for v in sp):
             raise config_error("omega = speed = 0 in some cell: its grasps would not move (no information, NaN errors)")
-    hand_model, tips, keyframe, obj = None, (), "grasp", "object"
+    hand_model, tips, keyframe, obj, calibration = None, (), "grasp", "object", None
     if source in ("hand", "rolling", "physics"):
         h = dict(raw.get("hand", {}))
-        if set(h) - {"model", "tips", "keyframe", "object"}:
-            raise config_error(f"[hand] unknown key(s) {sorted(set(h) - {'model', 'tips', 'keyframe', 'object'})}")
+        known = {"model", "tips", "keyframe", "object", "calibration"}
+        if set(h) - known:
+            raise config_error(f"[hand] unknown key(s) {sorted(set(h) - known)}")
         if "model" not in h or "tips" not in h:
             raise config_error("[hand] needs model (MJCF path, relative to the config file) and tips (geom names)")
         hand_model = h["model"]
@@ -334,6 +339,14 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
         for k in ("keyframe", "object"):
             if k in h and not isinstance(h[k], str):
                 raise config_error(f"[hand] {k} = {h[k]!r}: must be a name (a string)")
+        if "calibration" in h:
+            calibration = h["calibration"]
+            if not isinstance(calibration, str):
+                raise config_error(f"[hand] calibration = {calibration!r}: must be a path (a string)")
+            if path and not os.path.isabs(calibration):
+                calibration = os.path.join(os.path.dirname(os.path.abspath(path)), calibration)
+            if not os.path.isfile(calibration):
+                raise config_error(f"[hand] calibration: no such file: {calibration}")
         if path and not os.path.isabs(hand_model):
             hand_model = os.path.join(os.path.dirname(os.path.abspath(path)), hand_model)
         if not os.path.isfile(hand_model):
@@ -366,6 +379,7 @@ def parse_config(raw: dict, path: str = "") -> StudyConfig:
         hand_tips=tips,
         hand_keyframe=keyframe,
         hand_object=obj,
+        hand_calibration=calibration,
         solver=solver,
         model_errors=model_errors,
         path=path,

@@ -72,19 +72,31 @@ class Runner:
         self._progs = {}
         # log_scene: the rolling or physics source's scene (after the hand), for its program
         self.hand = self.setup = self.s0 = self.log_scene = None
+        self.notes = []
+        model = cfg.hand_model
+        if cfg.hand_calibration and cfg.source in ("hand", "rolling", "physics"):
+            from ..sim.grasps import calibrated_scene
+
+            try:
+                model, note = calibrated_scene(
+                    cfg.hand_model, cfg.hand_tips, cfg.hand_calibration, cfg.hand_keyframe, cfg.hand_object
+                )
+            except ValueError as e:
+                raise config_error(f"[hand] {e}") from None
+            self.notes.append(note)
         if cfg.source in ("rolling", "physics"):
             if cfg.source == "rolling":
                 from .rolling import load_rolling_scene as load
             else:
                 from .physics import load_physics_scene as load
             try:
-                self.hand, *self.log_scene = load(cfg.hand_model, cfg.hand_tips, cfg.hand_keyframe, cfg.hand_object)
+                self.hand, *self.log_scene = load(model, cfg.hand_tips, cfg.hand_keyframe, cfg.hand_object)
             except ValueError as e:
                 raise config_error(f"[hand] {e}") from None
         elif cfg.source == "hand":
             try:
                 self.hand, self.setup, self.s0 = load_hand_grasp(
-                    cfg.hand_model, cfg.hand_tips, cfg.hand_keyframe, cfg.hand_object
+                    model, cfg.hand_tips, cfg.hand_keyframe, cfg.hand_object
                 )
             except ValueError as e:
                 raise config_error(f"[hand] {e}") from None
@@ -193,6 +205,8 @@ def run_study(cfg: StudyConfig, out_dir: str, devices=None, progress=None, log=p
     all_cells = cells(cfg)
     # the hand is loaded (and checked) before anything is written: a bad [hand] leaves no folder
     runner = Runner(cfg, devices) if cfg.source in ("hand", "rolling", "physics") else None
+    for note in runner.notes if runner is not None and _is_main() else ():
+        log(f"  note: {note}")
     os.makedirs(os.path.join(out_dir, "cells"), exist_ok=True)
     rows = []
     total = len(all_cells) * cfg.grasps
