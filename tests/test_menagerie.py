@@ -367,3 +367,16 @@ def test_simulate_runs_on_a_written_grasp_scene(tmp_path):
     assert main(["simulate", "--scene", str(out), "--tips", TIPS, "--seconds", "1", "--out", str(log)]) == 0
     r = np.load(log)
     assert r["qpos"].shape[0] >= 40 and np.all(np.isfinite(r["true_point_local"]))
+
+
+def test_mjx_simulate_without_a_collision_function_is_one_line(tmp_path, capsys):
+    """MJX lacks some collision pairs (cylinder-mesh): simulate --engine mjx says so in one line
+    (it raised a KeyError from MJX's driver)."""
+    out = tmp_path / "scene.xml"
+    assert main(["grasp", HAND_FILE, "--tips", TIPS, "--object", "cylinder:0.025,0.02", "--out", str(out)]) == 0
+    capsys.readouterr()
+    log = tmp_path / "log.npz"
+    rc = main(["simulate", "--engine", "mjx", "--scene", str(out), "--tips", TIPS, "--seconds", "1", "--out", str(log)])
+    err = capsys.readouterr().err
+    assert rc == 2 and "MJX has no collision function for a cylinder and a mesh" in err, err
+    assert len(err.strip().splitlines()) == 1 and not log.exists()

@@ -217,6 +217,17 @@ def _mjx_contact_geoms(m, qpos) -> np.ndarray:
     if static:
         by_condim = {}
         for key, ids in cd._geom_groups(m).items():
+            if key.types not in cd._COLLISION_FUNC:
+                import mujoco
+
+                a, b = (int(x) for x in np.asarray(ids, int)[0, :2])
+                kinds = " and a ".join(mujoco.mjtGeom(int(t)).name[7:].lower() for t in key.types)
+                name = lambda g: mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or "(unnamed)"  # noqa: E731
+                labels = ", ".join(f"#{g} {name(g)}" for g in (a, b))
+                raise ValueError(
+                    f"MJX has no collision function for a {kinds} ({labels}), so MJX physics cannot roll this scene "
+                    f"out; the kinematic engine can (--engine kinematic), or exclude the pair (<contact><exclude>)"
+                )
             g = np.repeat(np.asarray(ids, int)[:, :2], cd._COLLISION_FUNC[key.types].ncon, axis=0)
             by_condim.setdefault(key.condim, []).append(g)
         parts = [g for c in sorted(by_condim) for g in by_condim[c]]
