@@ -415,6 +415,11 @@ class Hand:
                     f"tips: {t!r} is on body {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b)!r}, which no "
                     f"joint moves"
                 )
+            if not any(int(m.jnt_type[m.dof_jntid[v]]) in (2, 3) for v in chain):
+                raise ValueError(
+                    f"tips: {t!r} is on body {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b)!r}, which only a free "
+                    f"or ball joint moves: an object, not a finger (a fingertip needs hinge or slide joints)"
+                )
             if g in geoms:
                 raise ValueError(f"tips: {t!r} names the same geom as {tips[geoms.index(g)]!r}")
             geoms.append(g)

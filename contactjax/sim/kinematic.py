@@ -198,6 +198,12 @@ class RollingScene(NamedTuple):
         if obj_surface is None:
             from ..hands import geom_surface
 
+            if int(m.geom_type[g]) in (int(mujoco.mjtGeom.mjGEOM_BOX), int(mujoco.mjtGeom.mjGEOM_CYLINDER)):
+                kind = "box" if int(m.geom_type[g]) == int(mujoco.mjtGeom.mjGEOM_BOX) else "cylinder"
+                raise ValueError(
+                    f"object_geom: {object_geom!r} is a {kind}, whose edges leave rolling undefined: the kinematic "
+                    f"engine needs a smooth object (sphere, ellipsoid, capsule); use --engine mjx"
+                )
             obj_surface = geom_surface(m, g, "object_geom")
         if not isinstance(obj_surface, Sphere) and not all(
             isinstance(t, Sphere) or (isinstance(t, Ellipsoid) and isinstance(obj_surface, Ellipsoid))
