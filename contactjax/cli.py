@@ -1030,7 +1030,7 @@ def cmd_design(args):
     try:
         hand, setup, s0 = load_hand_grasp(args.scene, args.tips, args.keyframe, args.object, ("--keyframe", "--tips"))
     except ValueError as e:
-        raise CLIError(str(e)) from None
+        raise _library_error(e, {"tips": "--tips", "keyframe": "--keyframe"}) from None
     spec = design.DesignSpec(
         m=args.m,
         joint_speed=args.joint_speed,

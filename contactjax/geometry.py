@@ -570,8 +570,8 @@ class ConvexMesh(_ConvexSurface):
         c = V.mean(0)
         size = float(np.max(np.linalg.norm(V - c, axis=1)))
         # each face's plane moved out to support the vertices: a sliver triangle's normal is only
-        # as good as its tiny edges, and its own plane then cuts a far vertex off (by 0.2 um on a
-        # Menagerie mesh; faces that cut deeper are not a hull)
+        # as good as its tiny edges, and its own plane then cuts a far vertex off (the Shadow Hand's
+        # thumb, docs/hands.md); faces that cut deeper than HULL_TOL are not a hull
         support = np.max(V @ n.T, axis=0) if len(n) else np.zeros(0)
         if np.any(support - h > HULL_TOL * size):
             raise ValueError("faces: the faces are not the convex hull of the vertices (a vertex lies outside a face)")

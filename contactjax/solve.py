@@ -420,13 +420,13 @@ def _with_runner_up(
     ca, cb = alt_state.lin.cost, state.lin.cost
     valid = has_alt & feasible & jnp.isfinite(ca) & _apart(tips, pa, pb, DISTINCT) & jnp.isfinite(sol.cost)
     m = sol.object_twist.shape[0]
-    _, rank = residual_dim(cfg.model, n, cfg.method)
-    sigma2 = jnp.maximum(cb, 0.0) / max(m * rank - 2 * n, 1)
+    dof = _dof(cfg, m, n)
+    sigma2 = jnp.maximum(cb, 0.0) / dof
     ambiguous = valid & (ca - cb <= AMBIGUITY_CHI2 * sigma2)
     status = jnp.where(ambiguous & (sol.status == Status.CONVERGED), Status.AMBIGUOUS, sol.status)
     # no convex object touches the winner's contacts, yet the data reject the best convex answer
     c_convex = jnp.where(valid, ca, jnp.inf if convex_start is None else convex_start)
-    nonconvex = (sol.status == Status.INCONSISTENT) & jnp.isfinite(c_convex) & (c_convex - cb > NONCONVEX_CHI2 * sigma2)
+    nonconvex = (sol.status == Status.INCONSISTENT) & jnp.isfinite(c_convex) & _decisive(c_convex, cb, dof)
     status = jnp.where(nonconvex, Status.NONCONVEX, status)
     world = matvec(p0[:, :3, :3], pa) + p0[:, :3, 3]
     return sol._replace(
@@ -448,6 +448,11 @@ DISTINCT = 0.1
 #: ambiguity margin (benchmarks/RESULTS.md, hazards); a non-convex truth on exact data undercuts a
 #: wrong convex minimum by orders of magnitude (the status split, RESULTS "Menagerie tips as published").
 NONCONVEX_CHI2 = 100.0
+#: ... and where the convex one's cost is at least this many times its own: sigma^2 = L / dof holds
+#: for noise, not for a model that misfits (a physics log's contacts moving within the window),
+#: where a minimum on the back of the tips fitted twice as well as the truth
+#: (tests/test_study_physics.py's held cell)
+NONCONVEX_RATIO = 100.0
 
 
 def _dof(cfg: _Config, m: int, n: int) -> int:
@@ -477,8 +482,10 @@ def _infeasible_parts(tips, anchors, poses0, keepout):
 
 def _decisive(c_convex, c_nonconvex, dof):
     """() bool: the data prefer a non-convex minimum of cost ``c_nonconvex`` to a convex one of cost
-    ``c_convex`` by more than NONCONVEX_CHI2 noise variances (sigma^2 from the non-convex one)."""
-    return c_convex - c_nonconvex > NONCONVEX_CHI2 * jnp.maximum(c_nonconvex, 0.0) / dof
+    ``c_convex`` by more than NONCONVEX_CHI2 noise variances (sigma^2 from the non-convex one) and
+    by a factor NONCONVEX_RATIO."""
+    c = jnp.maximum(c_nonconvex, 0.0)
+    return (c_convex - c > NONCONVEX_CHI2 * c / dof) & (c_convex > NONCONVEX_RATIO * c)
 
 
 def _inside_link(tips, s, keepout):

@@ -130,7 +130,7 @@ def _edit(good_log, tmp_path, **changes):
         ("missing_model", "MODEL: no such file"),
         ("missing_log", "LOG: no such file"),
         ("unknown_geom", "no geom or body named 'f9_tip'"),
-        ("box_tip", "is a cylinder; it must be a sphere"),
+        ("fixed_tip", "which no joint moves"),  # the palm: a cylinder, a tip type now, on no joint
         ("qpos_width", "qpos has 18 columns but the model has nq = 19"),
         ("qvel_width", "qvel has 17 columns"),
         ("nan", "non-finite values (first at sample 2, column 4)"),
@@ -160,7 +160,7 @@ def test_identify_bad_input(case, match, good_log, tmp_path, capsys):
         log = str(tmp_path / "nope.npz")
     elif case == "unknown_geom":
         tips = "f1_tip,f9_tip"
-    elif case == "box_tip":
+    elif case == "fixed_tip":
         tips = "f1_tip,palm"
     elif case == "qpos_width":
         log = _edit(good_log, tmp_path, qpos=z["qpos"][:, :-1])
