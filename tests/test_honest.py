@@ -94,7 +94,7 @@ def _nonconvex_log(hand, sign, m=16):
 
 
 @probe_identify
-@pytest.mark.parametrize("sign", [1, -1])
+@pytest.mark.parametrize("sign", [1, pytest.param(-1, marks=full_tier("CI turns the contact one way (sign 1)"))])
 def test_a_nonconvex_truth_is_found_and_named(probe, sign):
     """True contacts that no convex object touches (exact data): the search returns them, NONCONVEX
     (with an error bar), not a convex wrong minimum.  Before the status split it returned minima
