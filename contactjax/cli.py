@@ -184,7 +184,7 @@ def _calibrated(args, hand, log):
     import jax.numpy as jnp
     import numpy as np
 
-    from .io import load_calibration
+    from .io import calibration_summary, load_calibration
     from .model_error import perturb_tips
 
     theta = load_calibration(args.calibration, hand)
@@ -196,11 +196,7 @@ def _calibrated(args, hand, log):
     q = np.array(log["qpos"], float)
     q[..., adr] += theta[4 * n :]
     log["qpos"] = q
-    log["calibration_note"] = (
-        f"  calibration {args.calibration}: tip sizes {', '.join(f'{x * 1e3:+.3f}' for x in theta[:n])} mm, "
-        f"largest tip-centre offset {np.abs(theta[n : 4 * n]).max() * 1e3:.3f} mm, "
-        f"largest joint offset {np.degrees(np.abs(theta[4 * n :]).max(initial=0.0)):.3f} deg"
-    )
+    log["calibration_note"] = f"  calibration {args.calibration}: {calibration_summary(theta, n)}"
     return hand, log
 
 
@@ -684,8 +680,11 @@ def cmd_identify(args):
 
 def cmd_grasp(args):
     """A grasp for a scene without one: keyframe 0 with every named tip touching a placed object."""
+    import re
+
     import numpy as np
 
+    from .io import check_writable
     from .sim.grasp_scene import make_grasp, parse_object
 
     obj = parse_object(args.object)
@@ -697,8 +696,11 @@ def cmd_grasp(args):
             raise CLIError(f"--at: expected x,y,z in metres, got {args.at!r}") from None
         if len(at) != 3 or not all(np.isfinite(at)):
             raise CLIError(f"--at: expected three finite numbers x,y,z (metres), got {args.at!r}")
-    if os.path.abspath(args.out) == os.path.abspath(args.scene):
-        raise CLIError("--out: would overwrite the scene itself; the hand file is never changed")
+    if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_.-]*", args.name):
+        raise CLIError(
+            f"--name: expected a MuJoCo name (letters, digits, _ . -; not starting with a digit), got {args.name!r}"
+        )
+    check_writable(args.out, "--out", inputs=[args.scene])  # the hand file is never changed
     r = make_grasp(args.scene, args.tips, obj, args.out, at=at, name=args.name)
     x = r["at"]
     print(f"object {r['name']!r} ({args.object}) at [{x[0]:.4f} {x[1]:.4f} {x[2]:.4f}] m")

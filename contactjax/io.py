@@ -249,6 +249,17 @@ def write_text(path, text: str, name: str = "--out") -> None:
         raise
 
 
+def calibration_summary(theta, n: int) -> str:
+    """One line on a calibration's parameters theta (4n + k,) (:func:`load_calibration`'s order):
+    the n tip sizes (mm), the largest tip-centre offset (mm) and the largest joint offset (deg)."""
+    theta = np.asarray(theta, float)
+    return (
+        f"tip sizes {', '.join(f'{x * 1e3:+.3f}' for x in theta[:n])} mm, "
+        f"largest tip-centre offset {np.abs(theta[n : 4 * n]).max() * 1e3:.3f} mm, "
+        f"largest joint offset {np.degrees(np.abs(theta[4 * n :]).max(initial=0.0)):.3f} deg"
+    )
+
+
 def load_calibration(path, hand, name: str = "--calibration"):
     """(theta (4n + k,), the tips' and joints' names) from a calibration file for ``hand``, in
     :data:`contactjax.model_error.KINDS` order.  Raises ValueError naming ``name`` and the problem:

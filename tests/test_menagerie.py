@@ -344,6 +344,7 @@ def test_grasp_writes_a_scene_whose_key_0_touches_every_tip(tmp_path, capsys, ob
         (["--object", "sphere:-1"], "--object: sphere needs 1 positive size"),
         (["--object", "mesh:/no/such.stl"], "--object: mesh file not found"),
         (["--at", "0,0"], "--at: expected three finite numbers"),
+        (["--name", 'a"b'], "--name: expected a MuJoCo name"),
         (["--at", "0,0,2"], "cannot reach the object at [0.0, 0.0, 2.0]"),
         (["--tips", "ff_tip,nope"], "no geom or body named 'nope'"),
     ],

@@ -25,6 +25,7 @@ the distance left.  The answer is checked in MuJoCo C: every tip within ``tol`` 
 from __future__ import annotations
 
 import os
+import tempfile
 import xml.sax.saxutils as su
 
 import numpy as np
@@ -220,6 +221,7 @@ def make_grasp(scene_path, tips, obj: ObjectSpec, out, *, at=None, name="object"
     import mujoco
 
     from ..hands import Hand
+    from ..io import write_text
 
     out = os.path.abspath(out)
     out_dir = os.path.dirname(out)
@@ -242,7 +244,7 @@ def make_grasp(scene_path, tips, obj: ObjectSpec, out, *, at=None, name="object"
     d0 = mujoco.MjData(m0)
     d0.qpos[:] = q
     mujoco.mj_kinematics(m0, d0)
-    at_given = at is not None
+    fixed_at = at is not None
     if at is None:
         at = d0.geom_xpos[hand.tip_geoms].mean(0)
     at = np.asarray(at, float).reshape(-1)
@@ -251,9 +253,9 @@ def make_grasp(scene_path, tips, obj: ObjectSpec, out, *, at=None, name="object"
 
     # the scene with the object (no keyframe yet), compiled from a file in the output folder so
     # that relative paths resolve as they will in the written scene
-    tmp = out + ".tmp.xml"
+    fd, tmp = tempfile.mkstemp(dir=out_dir, prefix=".tmp-", suffix=".xml")
     try:
-        with open(tmp, "w") as f:
+        with os.fdopen(fd, "w") as f:
             f.write(_scene_xml(scene_path, out_dir, obj, name, at, None, ()))
         m = mujoco.MjModel.from_xml_path(tmp)
     except Exception as e:  # noqa: BLE001 - MuJoCo's compile errors
@@ -309,8 +311,7 @@ def make_grasp(scene_path, tips, obj: ObjectSpec, out, *, at=None, name="object"
                 deepest = max(deepest, -dg)
         return push, deepest
 
-    fixed_at = at_given
-    for _ in range(30 if not fixed_at else 1):
+    for _ in range(1 if fixed_at else 30):
         qf = close_all(qf)
         push, deepest = penetration(qf)
         if fixed_at or (deepest < 1e-4 and unreached(qf) is None):
@@ -348,8 +349,7 @@ def make_grasp(scene_path, tips, obj: ObjectSpec, out, *, at=None, name="object"
             ctrl[a] = d.actuator_length[a]
             if m.actuator_ctrllimited[a]:
                 ctrl[a] = np.clip(ctrl[a], *m.actuator_ctrlrange[a])
-    with open(out, "w") as f:
-        f.write(_scene_xml(scene_path, out_dir, obj, name, at, qf, ctrl))
+    write_text(out, _scene_xml(scene_path, out_dir, obj, name, at, qf, ctrl))
     check = mujoco.MjModel.from_xml_path(out)  # the written scene loads, and its key 0 is the grasp
     if mujoco.mj_id2name(check, mujoco.mjtObj.mjOBJ_KEY, 0) != "grasp":
         raise RuntimeError("the written scene's keyframe 0 is not the grasp")

@@ -163,7 +163,7 @@ def calibrated_scene(model, tips, calibration, keyframe="grasp", object_geom="ob
     import mujoco
 
     from ..hands import Hand, calibrated_mjcf
-    from ..io import load_calibration
+    from ..io import calibration_summary, load_calibration
     from .grasp_scene import close_fingers
     from .probing import grasp_contacts
 
@@ -189,12 +189,10 @@ def calibrated_scene(model, tips, calibration, keyframe="grasp", object_geom="ob
             f"({1e3 * float(np.abs(after).max()):.3g} mm left)"
         )
     m.key_qpos[k] = q
-    hinge = np.asarray(m.jnt_type)[np.searchsorted(np.asarray(m.jnt_qposadr), np.arange(m.nq), "right") - 1] == 3
-    moved = float(np.degrees(np.abs(q - q0)[hinge].max(initial=0.0)))
+    hinges = [int(m.jnt_qposadr[j]) for j in range(m.njnt) if int(m.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_HINGE)]
+    moved = float(np.degrees(np.abs(q - q0)[hinges].max(initial=0.0)))
     note = (
-        f"{name} {calibration}: tip sizes {', '.join(f'{x * 1e3:+.3f}' for x in theta[: hand.n])} mm, largest "
-        f"centre offset {np.abs(theta[hand.n : 4 * hand.n]).max() * 1e3:.3f} mm, largest joint offset "
-        f"{np.degrees(np.abs(theta[4 * hand.n :]).max(initial=0.0)):.3f} deg; keyframe {keyframe!r} re-closed onto "
+        f"{name} {calibration}: {calibration_summary(theta, hand.n)}; keyframe {keyframe!r} re-closed onto "
         f"the calibrated tips (they stood up to {1e3 * float(np.abs(before).max()):.3f} mm off; joints moved by up "
         f"to {moved:.3f} deg)"
     )
