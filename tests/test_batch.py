@@ -129,6 +129,7 @@ def test_identify_batch_matches_vmapped_identify(mixed_batch):
     np.testing.assert_allclose(sb.object_twist[:8], g.object_twist[:8], atol=1e-10)
 
 
+@full_tier("test_fused's float32 test runs identify in float32 through this XLA loop (and the kernel), field by field")
 def test_identify_batch_float32():
     """float32 end to end on fresh random exact grasps, started 0.1 rad off: the truth to 1e-6 m
     and converged on >= 15 of 16.  (The global search, init=None, runs through the batch path in

@@ -74,7 +74,7 @@ def test_identify_dlr_windows(tmp_path, capsys):
 
 def test_identify_model_std(tmp_path, capsys):
     """--model-std puts the hand model's error into the error bars (point_cov_model written, the
-    bars wider than the noise's alone); a spec without units, a negative std or an unknown key is
+    bars wider than the noise's alone), and --timings prints the stages of that run; a spec without units, a negative std or an unknown key is
     one line naming --model-std, exit 2, nothing written."""
     make_log(tmp_path / "log.npz", "dlr3_sphere.xml", DLR_TIPS, 12, seed=1)
     base = ["identify", DLR, str(tmp_path / "log.npz"), "--tips", DLR_TIPS]
@@ -85,8 +85,14 @@ def test_identify_model_std(tmp_path, capsys):
         assert "--model-std" in err and needle in err and len(err.strip().splitlines()) == 1, err
         assert not bad.exists()
     out = tmp_path / "out.npz"
-    assert main([*base, "--out", str(out), "--model-std", "radius=0.2mm,offset=0.2mm,joint=0.2deg"]) == 0
-    assert "include --model-std" in capsys.readouterr().out
+    # with --timings (contactjax.timings): the run's stages, each with its compile seconds
+    argv = [*base, "--out", str(out), "--model-std", "radius=0.2mm,offset=0.2mm,joint=0.2deg", "--timings"]
+    assert main(argv) == 0
+    text = capsys.readouterr().out
+    assert "include --model-std" in text
+    for name in ("load the model", "load the log", "MJX model", "kinematics", "identify", "model sensitivity", "write"):
+        assert f"\n{name}" in text, (name, text)
+    assert "total (stages)" in text and "wall of the whole run" in text
     r = np.load(out)
     sd_model = np.sqrt(np.trace(r["point_cov_model"][0], axis1=-2, axis2=-1))
     assert np.all(sd_model > 1e-4) and np.all(sd_model < 5e-3), sd_model  # 0.2 mm / 0.2 deg: about a mm

@@ -21,6 +21,7 @@ def tips_for(n, kind="sphere"):
 
 #: the objective as one compiled program per method (op by op it compiles every operation)
 objective = jax.jit(R.objective, static_argnums=(0, 1))
+residual = jax.jit(R.residual, static_argnums=(0, 1))  # one program per call site's shapes (eager: every op)
 
 
 def anchors_of(tips, s):
@@ -100,10 +101,10 @@ def test_residual_zero_at_truth_positive_away_and_matches_oracle(model, kind):
     mdl = cj.get_model(model)
     anc = anchors_of(tips, g.true_point_local)
     z = jnp.zeros((n, 2))
-    e, deficient = R.residual(mdl, "generic", tips, anc, z, meas)
+    e, deficient = residual(mdl, "generic", tips, anc, z, meas)
     assert float(jnp.max(jnp.abs(e))) < 1e-10 and not bool(jnp.any(deficient))
     delta = 2e-3 * jax.random.normal(jax.random.PRNGKey(1), (n, 2))
-    e, _ = R.residual(mdl, "generic", tips, anc, delta, meas)
+    e, _ = residual(mdl, "generic", tips, anc, delta, meas)
     assert float(jnp.sum(e * e)) > 1e-6
     s = jnp.stack([t.chart(a, d) for t, a, d in zip(tips, anc, delta)])
     eo = oracle_residual(model, tips, s, g.poses, g.twists, float(meas.ell))
@@ -173,5 +174,5 @@ def test_collinear_contacts_flag_rank_deficiency():
     anc = anchors_of(tips, g.true_point_local)
     mdl = cj.get_model("rolling-twist")
     for method in ("closed", "generic"):
-        e, deficient = R.residual(mdl, method, tips, anc, jnp.zeros((3, 2)), meas)
+        e, deficient = residual(mdl, method, tips, anc, jnp.zeros((3, 2)), meas)
         assert bool(jnp.all(deficient)) and bool(jnp.all(jnp.isfinite(e)))

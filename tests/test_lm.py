@@ -113,9 +113,14 @@ def test_a_trial_at_the_floor_ends_the_run_in_its_own_loop_step(loop):
     _, lin = _rosenbrock(1.0, 0.0)
     x0 = jnp.asarray([-1.2, 1.0]) + jnp.asarray(rng.normal(scale=0.05, size=2))
     ret = lambda x, d: x + d  # noqa: E731
-    free = [lm.minimize(CFG, lin, ret, x0, jnp.ones(2), steps=k, loop=loop) for k in range(1, 40)]
-    # the first loop step (start included) whose accepted trial is below 1e-12, floor-free
-    j = next(k for k, s in enumerate(free, 1) if float(s.cost) <= 1e-12 and k > 1)
+    # the first loop step (start included) whose accepted trial is below 1e-12, floor-free: runs
+    # of 1, 2, ... steps, up to one step past it (each step count is its own program)
+    free, j = [], None
+    while j is None or len(free) <= j:
+        assert len(free) < 40, "no accepted trial below 1e-12 within 40 steps"
+        free.append(lm.minimize(CFG, lin, ret, x0, jnp.ones(2), steps=len(free) + 1, loop=loop))
+        if j is None and len(free) > 1 and float(free[-1].cost) <= 1e-12:
+            j = len(free)
     floor = 0.5 * (float(free[j - 1].cost) + float(free[j - 2].cost))  # reached first at step j
     assert float(free[j - 2].cost) > floor >= float(free[j - 1].cost)
     at = lm.minimize(CFG, lin, ret, x0, jnp.ones(2), floor=floor, steps=j, loop=loop)

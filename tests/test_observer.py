@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import full_tier
 
 from contactjax import reproduce
 from contactjax.observer import ObserverWeights, observer_init, observer_step, rolling_displacement
@@ -109,6 +110,10 @@ def test_observer_step_float32_at_the_truth(demo, dtype):
     assert np.max(np.linalg.norm(np.asarray(est.point_local) - sim["true_point_local"][k], axis=-1)) < tol
 
 
+@full_tier(
+    "map_tips' regrouping equals the per-tip loop, both ways, in test_geometry; the rolling study's track "
+    "(vectorize_tips=False) and every other track test (True) run the two programs"
+)
 def test_vectorized_tips_give_the_per_tip_observer(demo):
     """``vectorize_tips`` (like tips as one vmapped group) changes the program, not the numbers:
     every field of 40 observer cycles equals the per-tip program's to rounding, for tips whose

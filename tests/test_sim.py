@@ -77,13 +77,17 @@ def test_engine_residual_vanishes_on_each_sample(run):
     the MJX kinematics of the logged qpos/qvel is zero."""
     hand, _, _, _, out = run
     model = cj.get_model("rolling-twist")
-    for k in (0, len(out["time"]) // 2, len(out["time"]) - 1):
-        P, V = hand.tip_kinematics(out["qpos"][k], out["qvel"][k])
+
+    def one(q, qd, s_true):  # one program for the three samples (eager, each op compiles)
+        P, V = hand.tip_kinematics(q, qd)
         meas = prepare(P[None], V[None])
-        anchors = tuple(t.anchor_from_point(jnp.asarray(s)) for t, s in zip(hand.surfaces, out["true_point_local"][k]))
+        anchors = tuple(t.anchor_from_point(s) for t, s in zip(hand.surfaces, s_true))
         e, _ = residual(model, "closed", tuple(hand.surfaces), anchors, jnp.zeros((3, 2)), meas)
-        scale = np.abs(np.asarray(V)).max()
-        assert np.abs(np.asarray(e)).max() < 1e-9 * scale
+        return jnp.abs(e).max(), jnp.abs(V).max()
+
+    ks = np.asarray([0, len(out["time"]) // 2, len(out["time"]) - 1])
+    e, scale = jax.jit(jax.vmap(one))(*(jnp.asarray(out[k][ks]) for k in ("qpos", "qvel", "true_point_local")))
+    assert np.all(np.asarray(e) < 1e-9 * np.asarray(scale)), (e, scale)
 
 
 def test_reversed_motion_returns_to_the_start(run):

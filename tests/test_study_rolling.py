@@ -168,12 +168,13 @@ def test_rolling_model_error_gives_the_estimator_the_erroneous_hand():
     qvel = rng.normal(0, 0.3, (B, T, hand.model.nv))
     kin = jax.jit(jax.vmap(jax.vmap(hand.tip_kinematics)))
     P, V = kin(qpos, qvel)
-    draw = jax.vmap(prog._model_draw, in_axes=(None, 0))
+    draw = jax.jit(jax.vmap(prog._model_draw, in_axes=(None, 0)))
+    view = jax.jit(prog._model_view)  # one program (eager, every op compiles)
     log = dict(poses=P, twists=V, qpos=jnp.asarray(qpos), qvel=jnp.asarray(qvel))
     cell0 = dict(study.cells(cfg)[0])
     log["model_dir"], log["model_z"] = draw(traced(cell0, jnp.float64), jnp.arange(B))
     np.testing.assert_allclose(np.linalg.norm(log["model_dir"], axis=-1), 1.0, rtol=1e-12)
-    tips0, P0, V0, off0 = prog._model_view(traced(cell0, jnp.float64), log)
+    tips0, P0, V0, off0 = view(traced(cell0, jnp.float64), log)
     np.testing.assert_allclose(P0, P, atol=1e-14)
     np.testing.assert_allclose(V0, V, atol=1e-14)
     assert np.all(np.asarray(off0) == 0) and [float(t.radius) for t in tips0] == [
@@ -182,7 +183,7 @@ def test_rolling_model_error_gives_the_estimator_the_erroneous_hand():
     assert plain._model_view(traced(cell0, jnp.float64), log)[3] is None
 
     lv = dict(cell0, tip_radius_error_mm=0.3, tip_offset_mm=0.5, joint_offset_deg=0.4)
-    tips1, P1, V1, off = prog._model_view(traced(lv, jnp.float64), log)
+    tips1, P1, V1, off = view(traced(lv, jnp.float64), log)
     for t, t0 in zip(tips1, hand.surfaces):
         assert float(t.radius) == pytest.approx(float(t0.radius) - 3e-4, abs=1e-15)
         np.testing.assert_array_equal(np.asarray(t.center), np.asarray(t0.center))

@@ -32,28 +32,7 @@ def test_stages_nest_count_compilations_and_cache_hits(tmp_path):
     assert "compile" in text and "total (stages)" in text
 
 
-def test_cli_timings_prints_the_stages(tmp_path, capsys):
-    """`contactjax identify --timings` on a short exact log: the stages of the run, each with its
-    compile seconds, and the same answer as without it."""
-    from contactjax.cli import main
-    from contactjax.hands import Hand
-    from contactjax.sim.probing import grasp_contacts, probing_log
-
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    scene = os.path.join(root, "assets", "scenes", "dlr3_sphere.xml")
-    tips = "f1_tip,f2_tip,f3_tip"
-    hand = Hand.from_mjcf(scene, tips)
-    q = hand.model.key_qpos[0]
-    pts, _ = grasp_contacts(hand, q)
-    log = probing_log(hand, q, pts, 8, seed=3)
-    np.savez(tmp_path / "log.npz", **{k: v for k, v in log.items() if k != "max_constraint_error"})
-    out = tmp_path / "o.npz"
-    rc = main(["identify", scene, str(tmp_path / "log.npz"), "--tips", tips, "--out", str(out), "--timings"])
-    text = capsys.readouterr().out
-    assert rc == 0 and out.exists()
-    for name in ("load the model", "load the log", "MJX model", "kinematics", "identify", "model sensitivity", "write"):
-        assert f"\n{name}" in text, (name, text)
-    assert "total (stages)" in text and "wall of the whole run" in text
+# `--timings` on the CLI: test_cli's test_identify_model_std prints and checks the stages of its run
 
 
 def test_a_second_hand_of_the_same_structure_compiles_nothing():
