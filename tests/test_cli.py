@@ -74,8 +74,9 @@ def test_identify_dlr_windows(tmp_path, capsys):
 
 def test_identify_model_std(tmp_path, capsys):
     """--model-std puts the hand model's error into the error bars (point_cov_model written, the
-    bars wider than the noise's alone), and --timings prints the stages of that run; a spec without units, a negative std or an unknown key is
-    one line naming --model-std, exit 2, nothing written."""
+    bars wider than the noise's alone), and --timings prints the stages of that run; a spec
+    without units, a negative std or an unknown key is one line naming --model-std, exit 2,
+    nothing written."""
     make_log(tmp_path / "log.npz", "dlr3_sphere.xml", DLR_TIPS, 12, seed=1)
     base = ["identify", DLR, str(tmp_path / "log.npz"), "--tips", DLR_TIPS]
     for spec, needle in [("radius=0.5", "unit"), ("joint=-1deg", ">= 0"), ("length=1mm", "KEY one of")]:
