@@ -62,12 +62,16 @@ from .smoother import (
     _prepare,
     _process_residual,
     _retract,
+    _shift_matrix,
     _State,
     _traced_weights,
+    _weighted_fit,
+    _whitening,
 )
 from .solution import Status
+from .spatial import shift_twist
 
-__all__ = ["Calibrated", "calibrate", "IDENTIFIED"]
+__all__ = ["Calibrated", "ProbingContacts", "calibrate", "calibrate_probing", "IDENTIFIED"]
 
 #: a parameter (a direction) is identified where its posterior std is at most this fraction of the
 #: prior's: the logs removed 99 % of the prior variance, and the value is the logs', not the
@@ -203,6 +207,14 @@ def calibrate(
     # MAP keeps them at the prior's mean in prior-normalized coordinates already, up to what the
     # logs say of them, and holding them exactly made the fit a large-residual problem that the
     # Gauss-Newton steps crawled through (benchmarks/RESULTS.md, "Self-calibration ...")
+    dof = L * (T * (3 * n - 6) - 2 * n) - int(round(np.trace(Pi)))
+    return _result(out, want, prior, dof, dtype)
+
+
+def _result(out, want, prior, dof, dtype) -> Calibrated:
+    """:class:`Calibrated` from a joint solve's (theta, cov, logs, cost, iterations, done, S_z):
+    which asked-for parameters the logs inform (module docstring, "Identifiability")."""
+    K = prior.shape[0]
     idx = np.flatnonzero(want)
     Fz = np.asarray(out[6])[np.ix_(idx, idx)] - np.eye(idx.size)
     lam, vec = np.linalg.eigh(0.5 * (Fz + Fz.T))
@@ -217,7 +229,6 @@ def calibrate(
     theta, cov, logs, cost, iters, done, _ = out
     cov = np.asarray(cov)
     std = np.where(free_now, np.maximum(full_std, np.sqrt(np.maximum(np.diag(cov), 0.0))), prior)
-    dof = L * (T * (3 * n - 6) - 2 * n) - int(round(np.trace(Pi)))
     return Calibrated(
         theta=jnp.where(jnp.asarray(want), theta, 0.0),
         std=jnp.asarray(std, dtype),
@@ -258,6 +269,25 @@ def _residuals(tips, data, wt, st: _State, dx):
     return jnp.concatenate([rd.reshape(-1), rp.reshape(-1), walk.reshape(-1), prior.reshape(-1)])
 
 
+def _shared_step(Hd, gt, B, y, Yb, prior, Pi):
+    """The shared parameters' step of a block-arrow system and the blocks' back-substitution.
+
+    Every block l was eliminated for its own right-hand side and its coupling: y_l = H_l^-1 g_l,
+    Yb_l = H_l^-1 B_l (any leading shape, unknowns then K last).  Hd (K, K): the parameters' damped
+    block, gt (K,) their gradient.  The Schur complement S = Hd - sum_l B_l^T Yb_l is solved in
+    prior-normalized coordinates, restricted to the projector Pi (identity elsewhere).  Returns
+    (dtheta (K,), each block's step (y's shape), M, S_z) with M the restricted normalized matrix."""
+    K = Hd.shape[0]
+    Bf, Yf, yf = B.reshape(-1, K), Yb.reshape(-1, K), y.reshape(-1)
+    S = Hd - Bf.T @ Yf
+    rt = -gt + Bf.T @ yf
+    Sz = prior[:, None] * (0.5 * (S + S.T)) * prior[None, :]
+    M = Pi @ Sz @ Pi + (jnp.eye(K, dtype=Hd.dtype) - Pi)
+    dth = prior * jnp.linalg.solve(M, Pi @ (prior * rt))
+    dx = -(y + (Yf @ dth).reshape(y.shape))
+    return dth, dx, M, Sz
+
+
 class _CalState(NamedTuple):
     logs: _State  # leaves with a leading log axis L
     theta: jax.Array  # (K,)
@@ -281,7 +311,6 @@ def _calibrate_jit(tips, poses, twists, times, u0, k0, wt, tc, jt, th0, prior, P
     anchors = tuple(jax.vmap(jax.vmap(t.anchor_from_u))(u0[..., i, :]) for i, t in enumerate(t_start))
     st0 = _CalState(_State(anchors, k0 * size), th0)
     z2 = jnp.zeros((T, n, 2), dtype)
-    Kz = jnp.eye(K, dtype=dtype)
     free = jnp.any(jnp.abs(Pi) > 0, axis=1)
     fmask = free.astype(dtype)
     tc_ = tc if tc is not None else jnp.zeros((L,), dtype)  # a placeholder to vmap over
@@ -335,14 +364,7 @@ def _calibrate_jit(tips, poses, twists, times, u0, k0, wt, tc, jt, th0, prior, P
         rhs = jnp.concatenate([gx[..., None], B.reshape(L, T, N, K)], -1)  # (L, T, N, 1 + K)
         sol = jax.vmap(lambda d, c, b: _block_solve(d, c, b)[0])(Dd, C, rhs)
         y, Yb = sol[..., 0], sol[..., 1:]
-        Bl = B.reshape(L, T, N, K)
-        S = Hd - jnp.einsum("ltnk,ltnj->kj", Bl, Yb)
-        rt = -gt + jnp.einsum("ltnk,ltn->k", Bl, y)
-        # in prior-normalized coordinates, restricted to the estimated subspace (identity elsewhere)
-        Sz = prior[:, None] * (0.5 * (S + S.T)) * prior[None, :]
-        M = Pi @ Sz @ Pi + (Kz - Pi)
-        dth = prior * jnp.linalg.solve(M, Pi @ (prior * rt))
-        dx = -(y + jnp.einsum("ltnk,k->ltn", Yb, dth))
+        dth, dx, M, Sz = _shared_step(Hd, gt, B.reshape(L, T, N, K), y, Yb, prior, Pi)
         if ret_cov:
             return M, Sz, Yb
         return jnp.concatenate([dx.reshape(-1), dth])
@@ -405,3 +427,282 @@ def _calibrate_jit(tips, poses, twists, times, u0, k0, wt, tc, jt, th0, prior, P
         point_cov_model=pcm,
     )
     return theta, cov, logs, res.cost, res.iters, res.done, Sz
+
+
+# --- probing logs ---------------------------------------------------------------------------------
+
+
+class ProbingContacts(NamedTuple):
+    """Each probing log's contacts under the calibrated model (leading axis L): u (L, n, 2),
+    point_local (L, n, 3) tip frames, point and normal (L, n, 3) world at the log's first sample,
+    point_cov (L, n, 3, 3) world (the log's own noise and the parameters' uncertainty),
+    point_cov_model (L, n, 3, 3) the parameters' part, cost (L,) each log's whitened data cost,
+    dof (L,) its residual dimensions minus its contacts' unknowns."""
+
+    u: jax.Array
+    point_local: jax.Array
+    point: jax.Array
+    normal: jax.Array
+    point_cov: jax.Array
+    point_cov_model: jax.Array
+    cost: jax.Array
+    dof: jax.Array
+
+
+def calibrate_probing(
+    tips,
+    poses,
+    twists,
+    *,
+    init,
+    prior_std,
+    free=None,
+    weights: SmootherWeights | None = None,
+    twist_cov=None,
+    joints=None,
+    theta0=None,
+    max_iter: int = 100,
+) -> Calibrated:
+    """The hand's parameters jointly with L probing logs' contacts (eq. 9 per log, shared model).
+
+    A probing log holds one grasp while the object makes m test motions: one contact per tip,
+    fixed on tip and object (the paper's identification, :func:`contactjax.identify`).  Grasps at
+    different configurations and contact points share the tips and joint zeros, so the logs
+    together determine them where they excite them:
+
+        min over (delta_1 .. delta_L, theta)  sum_l sum_k |r_lk(delta_l, theta)|^2 + sum_j (theta_j / prior_j)^2
+
+    r_lk: sample k's rolling-with-twist residual (w eliminated by generalized least squares,
+    whitened by the joint-velocity noise's covariance at the start: the smoother's data term,
+    :mod:`contactjax.smoother`), under the tips perturbed by theta and the poses and twists of the
+    logged angles plus the joint offsets (``joints``).  The normal equations are block arrow with
+    2n x 2n blocks, solved through the one LM core with :func:`calibrate`'s Schur complement;
+    identifiability as there (module docstring).
+
+    Args:
+      tips: n >= 3 fingertip surfaces (the nominal model).  poses (L, m, n, 4, 4), twists (L, m,
+        n, 6): the logs (one length; m >= 2).  init (L, n, 2): each log's starting contacts (e.g.
+        ``u`` of :func:`contactjax.identify` under the nominal model).
+      prior_std, free, theta0, max_iter: as :func:`calibrate`.
+      weights: :class:`contactjax.smoother.SmootherWeights` (its twist_std where no twist_cov,
+        and meas_std).  twist_cov (L, m, n, 6, 6): the twists' noise covariance
+        (:func:`contactjax.smoother.twist_covariance`).
+      joints: optional (kinematics, qpos (L, m, nq), qvel (L, m, nv), addresses (k,)), as
+        :func:`calibrate`.
+    Returns:
+      :class:`Calibrated` whose ``logs`` is a :class:`ProbingContacts`.  Raises ValueError naming
+      the argument.
+    """
+    weights = _check_weights(SmootherWeights() if weights is None else weights)
+    tips = tuple(tips)
+    poses = jnp.asarray(poses)
+    dtype = jnp.result_type(poses.dtype, float)
+    poses, twists = poses.astype(dtype), jnp.asarray(twists, dtype)
+    if poses.ndim != 5 or poses.shape[-2:] != (4, 4):
+        raise ValueError(f"poses: expected shape (L, m, n, 4, 4), got {poses.shape}")
+    L, m, n = poses.shape[:3]
+    if len(tips) != n or n < 3:
+        raise ValueError(f"tips: need n >= 3 fingertip surfaces matching the logs' {n} fingers, got {len(tips)}")
+    if m < 2:
+        raise ValueError(f"poses: a probing log needs m >= 2 samples, got {m}")
+    if twists.shape != (L, m, n, 6):
+        raise ValueError(f"twists: expected shape {(L, m, n, 6)}, got {twists.shape}")
+    if np.shape(init) != (L, n, 2):
+        raise ValueError(f"init: expected shape {(L, n, 2)}, got {np.shape(init)}")
+    for t in tips:
+        perturb_tip(t)
+    k, jt, kin, adr = 0, None, None, ()
+    if joints is not None:
+        try:
+            kin, Q, Vq, adr = joints
+        except (TypeError, ValueError):
+            raise ValueError("joints: expected (kinematics, qpos, qvel, addresses)") from None
+        Q, Vq = jnp.asarray(Q, dtype), jnp.asarray(Vq, dtype)
+        adr = tuple(int(a) for a in np.asarray(adr, int).reshape(-1))
+        k = len(adr)
+        if not callable(kin):
+            raise ValueError("joints: the kinematics must be a function (qpos, qvel) -> (poses, twists)")
+        if Q.ndim != 3 or Q.shape[:2] != (L, m) or Vq.ndim != 3 or Vq.shape[:2] != (L, m):
+            raise ValueError(f"joints: expected qpos ({L}, {m}, nq) and qvel ({L}, {m}, nv), got {Q.shape}, {Vq.shape}")
+        if k == 0 or min(adr) < 0 or max(adr) >= Q.shape[2] or len(set(adr)) != k:
+            raise ValueError(f"joints: expected distinct qpos addresses below {Q.shape[2]}, got {adr}")
+        jt = (Q, Vq)
+    K = 4 * n + k
+    prior = np.asarray(prior_std, float)
+    if prior.shape != (K,) or not np.all(np.isfinite(prior)) or np.any(prior < 0):
+        raise ValueError(f"prior_std: expected {K} finite standard deviations >= 0, got shape {prior.shape}")
+    want = prior > 0 if free is None else np.asarray(free, bool)
+    if want.shape != (K,):
+        raise ValueError(f"free: expected {K} booleans, got shape {want.shape}")
+    if np.any(want & ~(prior > 0)):
+        raise ValueError("prior_std: every estimated parameter needs a prior std > 0")
+    th0 = np.zeros(K) if theta0 is None else np.asarray(theta0, float)
+    if th0.shape != (K,) or not np.all(np.isfinite(th0)):
+        raise ValueError(f"theta0: expected {K} finite numbers, got shape {th0.shape}")
+    if int(max_iter) < 1:
+        raise ValueError(f"max_iter: expected a positive integer, got {max_iter}")
+    if twist_cov is not None and np.shape(twist_cov) != (L, m, n, 6, 6):
+        raise ValueError(f"twist_cov: expected shape {(L, m, n, 6, 6)}, got {np.shape(twist_cov)}")
+    tips = cast_surfaces(tips, dtype)
+    wt = _traced_weights(weights, dtype)
+    tc = None if twist_cov is None else jnp.asarray(twist_cov, dtype)
+    prior_j = jnp.asarray(np.where(prior > 0, prior, 1.0), dtype)
+    Pi = np.diag(want.astype(float))
+    out = _probing_jit(
+        tips, poses, twists, jnp.asarray(init, dtype), wt, tc, jt, jnp.asarray(th0, dtype), prior_j,
+        jnp.asarray(Pi, dtype), int(max_iter), kin, adr,
+    )  # fmt: skip
+    D = 3 * (n - 1)
+    dof = L * (m * (D - 3) - 2 * n) - int(round(np.trace(Pi)))
+    return _result(out, want, prior, dof, dtype)
+
+
+def _probe_data(P, V, ell=None):
+    """(R (m, n, 3, 3), origins about each sample's centroid (m, n, 3), twists about it (m, n, 6),
+    ell) of one probing log; ``ell`` given: held (the start's)."""
+    R, d = P[..., :3, :3], P[..., :3, 3]
+    c = jnp.mean(d, axis=1)
+    dl = d - c[:, None]
+    if ell is None:
+        ell = jnp.sqrt(jnp.mean(jnp.sum(dl * dl, -1)))
+        ell = jnp.where(ell > 0, ell, 1.0)
+    return R, dl, shift_twist(V, c[:, None]), ell, c
+
+
+@partial(jax.jit, static_argnums=(10, 11, 12))
+def _probing_jit(tips, poses, twists, u0, wt, tc, jt, th0, prior, Pi, max_iter, kin, adr):
+    """:func:`calibrate_probing`'s joint solve; returns what :func:`_result` takes."""
+    L, m, n = poses.shape[:3]
+    N = 2 * n
+    K = th0.shape[0]
+    dtype = poses.dtype
+    nd = jax.lax.stop_gradient(tips)
+    size = jnp.stack([t.size() for t in nd]).astype(dtype)
+    t_start = perturb_tips(nd, th0)
+    anchors0 = tuple(jax.vmap(t.anchor_from_u)(u0[:, i]) for i, t in enumerate(t_start))
+    free = jnp.any(jnp.abs(Pi) > 0, axis=1)
+    fmask = free.astype(dtype)
+    jt_ = jt if jt is not None else (jnp.zeros((L,), dtype), jnp.zeros((L,), dtype))
+    z2 = jnp.zeros((n, 2), dtype)
+
+    def model(P, V, jq, th):
+        return _model(tips, P, V, jq, th, n, kin, adr)
+
+    def world(tt, P, anchors, delta):
+        s = jnp.stack([t.chart(a, dl) for t, a, dl in zip(tt, anchors, delta)])  # (n, 3) tip frames
+        return s, jnp.einsum("mnij,nj->mni", P[..., :3, :3], s) + P[..., :3, 3]
+
+    # the whitening and the length scale at the start (held: the objective does not move under
+    # the LM, as in the smoother)
+    def start_data(P, V, c_, dP, dV, anc):
+        jq = (dP, dV) if jt is not None else None
+        tt, PP, VV = model(P, V, jq, th0)
+        R, dl, Vc, ell, cen = _probe_data(PP, VV)
+        s, _ = world(tt, PP, anc, z2)
+        p0 = jnp.einsum("mnij,nj->mni", R, s) + dl
+        if tc is None:
+            S = jnp.broadcast_to(jnp.eye(6, dtype=dtype) * wt.twist_std**2, (m, n, 6, 6))
+        else:
+            S = c_
+        X = jax.vmap(_shift_matrix)(cen)
+        Sc = jnp.einsum("kab,knbc,kdc->knad", X, S, X)
+        Linv = jax.vmap(lambda p, v, sc: _whitening(p, v, ell, sc, wt.meas_std))(p0, Vc, Sc)
+        return ell, Linv
+
+    tc_ = tc if tc is not None else jnp.zeros((L,), dtype)
+    ells, Linvs = jax.vmap(start_data)(poses, twists, tc_, *jt_, anchors0)
+
+    def res(P, V, jq, ell, Linv, anchors, delta, th):
+        tt, PP, VV = model(P, V, jq, th)
+        R, dl, Vc, _, _ = _probe_data(PP, VV, ell)
+        s = jnp.stack([t.chart(a, d_) for t, a, d_ in zip(tt, anchors, delta)])
+        p = jnp.einsum("mnij,nj->mni", R, s) + dl
+        return jax.vmap(lambda pk, vk, Lk: _weighted_fit(pk, vk, ell, Lk)[0])(p, Vc, Linv).reshape(-1)
+
+    def one_log(anchors, P, V, dP, dV, ell, Linv, theta):
+        jq = (dP, dV) if jt is not None else None
+        f = lambda d, th: res(P, V, jq, ell, Linv, anchors, d.reshape(n, 2), th)  # noqa: E731
+        zx = jnp.zeros((N,), dtype)
+        r0 = f(zx, theta)
+        Jd = jax.jacfwd(f, argnums=0)(zx, theta)
+        Jt = jax.jacfwd(f, argnums=1)(zx, theta) * fmask
+        return r0 @ r0, Jd.T @ Jd, Jd.T @ r0, Jd.T @ Jt, Jt.T @ Jt, Jt.T @ r0
+
+    def linearize(x: _CalState):
+        cost_l, H, gd, B, Ht, gt = jax.vmap(one_log, in_axes=(0, 0, 0, 0, 0, 0, 0, None))(
+            x.logs, poses, twists, *jt_, ells, Linvs, x.theta
+        )
+        pr = fmask / prior**2
+        g_th = (jnp.sum(gt, 0) + pr * x.theta) * fmask
+        Hth = jnp.sum(Ht, 0) + jnp.diag(pr)
+        cost = jnp.sum(cost_l) + jnp.sum(pr * x.theta**2)
+        return lm.Linearization(cost, jnp.concatenate([gd.reshape(-1), g_th]), (H, B, Hth), cost_l)
+
+    def schur(A, g, lam, ret_cov=False):
+        H, B, Hth = A
+        Dm = lm.marquardt_diagonal(
+            _CAL, jnp.concatenate([jnp.diagonal(H, axis1=-2, axis2=-1).reshape(-1), jnp.diagonal(Hth)])
+        )
+        Hd = H + jax.vmap(jnp.diag)(lam * Dm[: L * N].reshape(L, N))
+        Htd = Hth + jnp.diag(lam * Dm[L * N :])
+        gx, gt = g[: L * N].reshape(L, N), g[L * N :]
+        sol = jnp.linalg.solve(Hd, jnp.concatenate([gx[..., None], B], -1))  # (L, N, 1 + K)
+        y, Yb = sol[..., 0], sol[..., 1:]
+        dth, dx, M, Sz = _shared_step(Htd, gt, B, y, Yb, prior, Pi)
+        if ret_cov:
+            return M, Sz, Yb
+        return jnp.concatenate([dx.reshape(-1), dth])
+
+    def retract(x: _CalState, delta):
+        dx, dth = delta[: L * N].reshape(L, n, 2), delta[L * N :]
+        t_x = perturb_tips(nd, x.theta)  # the steps were linearized on the tips at x.theta
+        logs = tuple(jax.vmap(t.recenter)(a, dx[:, i]) for i, (t, a) in enumerate(zip(t_x, x.logs)))
+        return _CalState(logs, x.theta + dth)
+
+    scale = jnp.concatenate([jnp.tile(jnp.repeat(size, 2), L), jnp.where(free, prior, jnp.inf)])
+    start_A = (
+        jnp.broadcast_to(jnp.eye(N, dtype=dtype), (L, N, N)),
+        jnp.zeros((L, N, K), dtype),
+        jnp.eye(K, dtype=dtype),
+    )
+    out = lm.minimize(
+        _CAL._replace(max_iter=max_iter),
+        linearize,
+        retract,
+        _CalState(anchors0, th0),
+        scale,
+        damped_solve=lambda A, g, lam: schur(A, g, lam),
+        start_A=start_A,
+        loop="while",
+    )
+    H, B, _ = out.lin.A
+    M, Sz, Yb = schur(out.lin.A, out.lin.g, jnp.asarray(0.0, dtype), ret_cov=True)
+    cov = prior[:, None] * (Pi @ jnp.linalg.inv(M) @ Pi) * prior[None, :]
+    theta = out.x.theta
+    tt = perturb_tips(nd, theta)
+
+    def contacts(anchors, P, V, dP, dV, Hl, Y):
+        jq = (dP, dV) if jt is not None else None
+
+        def pts(d, th):
+            t_, PP, _ = model(P, V, jq, th)
+            return world(t_, PP, anchors, d.reshape(n, 2))[1][0]  # (n, 3) world, first sample
+
+        zx = jnp.zeros((N,), dtype)
+        Gd = jax.jacfwd(pts, argnums=0)(zx, theta)  # (n, 3, N)
+        Gt = jax.jacfwd(pts, argnums=1)(zx, theta)  # (n, 3, K)
+        Gm = Gt - jnp.einsum("naj,jk->nak", Gd, Y)  # the contact's move with theta, its chart re-fitted
+        noise = jnp.einsum("naj,jk,nbk->nab", Gd, jnp.linalg.inv(Hl), Gd)
+        pcm = jnp.einsum("naj,jk,nbk->nab", Gm, cov, Gm)
+        _, PP, _ = model(P, V, jq, theta)
+        sf = [t.chart_frame(a, jnp.zeros((2,), dtype)) for t, a in zip(tt, anchors)]
+        s = jnp.stack([p for p, _ in sf])
+        nrm = jnp.einsum("nij,nj->ni", PP[0, :, :3, :3], jnp.stack([F[:, 2] for _, F in sf]))
+        u = jnp.stack([t.to_u(si) for t, si in zip(tt, s)])
+        return u, s, pts(zx, theta), nrm, noise + pcm, pcm
+
+    u, s, p, nrm, pc, pcm = jax.vmap(contacts)(out.x.logs, poses, twists, *jt_, H, Yb)
+    cost_l = out.lin.aux
+    D = 3 * (n - 1)
+    logs = ProbingContacts(u, s, p, nrm, pc, pcm, cost_l, jnp.full((L,), m * (D - 3) - 2 * n, dtype))
+    return theta, cov, logs, out.cost, out.iters, out.done, Sz

@@ -543,6 +543,7 @@ def calibrate_logs(
     dtype="float64",
     max_iter: int = 100,
     init=None,
+    probing: bool = False,
 ):
     """Self-calibration of a hand from joint logs (:mod:`contactjax.calibration`): tip sizes, tip
     centres and joint zeros, jointly with every log's contacts.
@@ -557,7 +558,12 @@ def calibrate_logs(
       segment: samples per piece: every log is cut into pieces of this length, the rest of a log
         dropped (default: the shortest log's length).  One compiled program serves every piece.
       init: optional list of (T, n, 2) starting trajectories, one per log (e.g. a simulator's
-        truth in tests); default: the smoother under the nominal model (no guess).
+        truth in tests); default: the smoother under the nominal model (no guess).  With
+        ``probing``: (n, 2) contacts per log; default: :func:`contactjax.identify` under the
+        nominal model (global search).
+      probing: the logs are probing windows (one grasp held, test motions about it: the
+        identification's data, :func:`contactjax.calibration.calibrate_probing`), each piece one
+        window; else rolling logs through the smoother (:func:`contactjax.calibration.calibrate`).
     Returns:
       :class:`LogCalibration`.  Raises ValueError naming the argument.
     """
@@ -604,7 +610,7 @@ def calibrate_logs(
             W.append(v[s0 : s0 + seg])
             TT.append(t[s0 : s0 + seg])
             if init is not None:
-                U.append(np.asarray(init[j], float)[s0 : s0 + seg])
+                U.append(np.asarray(init[j], float) if probing else np.asarray(init[j], float)[s0 : s0 + seg])
     if not pieces:
         raise ValueError(f"segment: {seg} samples is longer than every log")
     Q, W, TT = np.stack(Q), np.stack(W), np.stack(TT)
@@ -624,6 +630,11 @@ def calibrate_logs(
     tc = jnp.stack([twist_covariance(hand, jnp.asarray(q, dt_), qvel_std) for q in Q])
     kin = [hand.log_kinematics(jnp.asarray(q, dt_), jnp.asarray(v, dt_)) for q, v in zip(Q, W)]
     poses, twists = jnp.stack([p for p, _ in kin]), jnp.stack([t for _, t in kin])
+    if probing:
+        return _calibrate_probing_logs(
+            hand, poses, twists, tc, Q, W, U if init is not None else None, prior, free, names, pieces, params,
+            qvel_std, weights, max_iter, dt_,
+        )  # fmt: skip
     if init is not None:
         u0, curv0 = np.stack(U), None
     else:
@@ -665,16 +676,66 @@ def calibrate_logs(
         )
         u0, curv0, th0 = np.asarray(res.logs.u), np.asarray(res.logs.curvature), np.asarray(res.theta)
     out = jax.tree_util.tree_map(np.asarray, res)
-    if joints is None:  # report the joints as not estimated, at the prior
-        pad = lambda x, fill: np.concatenate([x, np.full(k, fill, x.dtype)])  # noqa: E731
-        cov = np.zeros((K, K))
-        cov[: 4 * n, : 4 * n] = out.cov
-        out = out._replace(
-            theta=pad(out.theta, 0.0),
-            std=pad(out.std, spec[2]),
-            prior_std=pad(out.prior_std, spec[2]),
-            estimated=pad(out.estimated, False),
-            unidentified=pad(out.unidentified, False),
-            cov=cov,
+    if joints is None:
+        out = _joints_at_the_prior(out, k, prior[4 * n :])
+    return LogCalibration(out, names, tuple(pieces))
+
+
+def _joints_at_the_prior(out, k, prior_j):
+    """A calibration of the tips alone (NumPy) padded with k joints, not estimated, at the prior."""
+    K0 = out.theta.shape[0]
+    pad = lambda x, fill: np.concatenate([x, np.asarray(fill, x.dtype) * np.ones(k, x.dtype)])  # noqa: E731
+    cov = np.zeros((K0 + k, K0 + k))
+    cov[:K0, :K0] = out.cov
+    return out._replace(
+        theta=pad(out.theta, 0.0),
+        std=pad(out.std, prior_j),
+        prior_std=pad(out.prior_std, prior_j),
+        estimated=pad(out.estimated, False),
+        unidentified=pad(out.unidentified, False),
+        cov=cov,
+    )
+
+
+def _calibrate_probing_logs(hand, poses, twists, tc, Q, W, U, prior, free, names, pieces, params, qvel_std, weights,
+                            max_iter, dt_):  # fmt: skip
+    """:func:`calibrate_logs` for probing windows: each piece's contacts from identify under the
+    nominal model (or ``U``), then the joint solve (at START_QVEL_STD first where the stated noise
+    is below it, as for rolling logs)."""
+    from .calibration import calibrate_probing
+    from .solve import identify
+
+    n = hand.n
+    names_j, adr = hand.offset_joints
+    k = len(adr)
+    K = 4 * n + k
+    if U is not None:
+        u0 = np.stack(U)
+        if u0.shape != (len(pieces), n, 2):
+            raise ValueError(f"init: expected one ({n}, 2) start per probing log, got {u0.shape[1:]}")
+    else:
+        run = jax.jit(lambda P, V: identify(hand.surfaces, P, V, keepout=hand.keepout).u)
+        u0 = np.stack([np.asarray(run(P, V)) for P, V in zip(poses, twists)])
+    joints = (hand.kinematics(), jnp.asarray(Q, dt_), jnp.asarray(W, dt_), adr) if "joint" in params and k else None
+    m = K if joints is not None else 4 * n
+    levels = [qvel_std] if (U is not None or qvel_std >= START_QVEL_STD) else [START_QVEL_STD, qvel_std]
+    th0 = None
+    for level in levels:
+        res = calibrate_probing(
+            hand.surfaces,
+            poses,
+            twists,
+            init=u0,
+            prior_std=prior[:m],
+            free=free[:m],
+            weights=weights,
+            twist_cov=tc * (level / qvel_std) ** 2,
+            joints=joints,
+            theta0=th0,
+            max_iter=max_iter,
         )
+        u0, th0 = np.asarray(res.logs.u), np.asarray(res.theta)
+    out = jax.tree_util.tree_map(np.asarray, res)
+    if joints is None:
+        out = _joints_at_the_prior(out, k, prior[4 * n :] if k else np.zeros(0))
     return LogCalibration(out, names, tuple(pieces))

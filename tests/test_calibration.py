@@ -262,3 +262,115 @@ def test_calibrate_cli_end_to_end(tmp_path, capsys):
     # offsets only (a sphere's growth has an MJCF form too; the mesh refusal has its own test)
     assert main([*argv, "--out", str(tmp_path / "cal2.json"), "--out-model", str(xml)]) == 0
     assert xml.exists() and "f1_tip" in xml.read_text()
+
+
+# --- probing logs (calibration.calibrate_probing) ---------------------------------------------
+
+
+def _planted(hand, rng, kinds, size=0.5e-3):
+    """theta (KINDS order) with every tip's size off by U(-size, size), every centre moved by size
+    in a random direction and every joint's zero off by N(0, 0.5 deg), for the kinds asked."""
+    n, (_, adr) = hand.n, hand.offset_joints
+    theta = np.zeros(4 * n + len(adr))
+    if "radius" in kinds:
+        theta[:n] = rng.uniform(-size, size, n)
+    if "offset" in kinds:
+        d = rng.normal(size=(n, 3))
+        theta[n : 4 * n] = (size * d / np.linalg.norm(d, axis=1, keepdims=True)).ravel()
+    if "joint" in kinds:
+        theta[4 * n :] = np.radians(0.5) * rng.normal(size=len(adr))
+    return theta
+
+
+@pytest.mark.timeout(600)
+def test_probing_logs_recover_planted_tips():
+    """Five exact probing logs (10 test motions each) at fresh random grasps, made by a hand whose
+    tips are off the model by up to 0.5 mm in size and 0.5 mm in centre: calibrate_probing, given
+    the nominal tips and a start at the nominal tips' nearest points, recovers every size and
+    centre component to 0.5 um and every world contact to 0.05 um, converged, none unidentified.
+    (A vague prior, 10 mm: the MAP's pull toward the model, (posterior / prior std)^2 of the
+    error, is then far below the tolerance; at a 1 mm prior it is about a micrometre.)"""
+    from contactjax import smoother as SM
+    from contactjax.calibration import calibrate_probing
+    from contactjax.sim.probing import planted_probing_logs
+
+    hand = Hand.from_mjcf(DLR, TIPS)
+    n = hand.n
+    seed = int(np.random.default_rng().integers(1 << 20))
+    theta = _planted(hand, np.random.default_rng(seed), ("radius", "offset"))
+    logs = planted_probing_logs(hand, theta, 5, 10, seed=seed)
+    P, V = zip(*[hand.log_kinematics(jnp.asarray(g["qpos"]), jnp.asarray(g["qvel"])) for g in logs])
+    near = lambda t, s: np.asarray(t.to_u(t.project(jnp.asarray(s))))  # noqa: E731
+    init = np.stack([[near(t, s) for t, s in zip(hand.surfaces, g["true_point_local"])] for g in logs])
+    # exact data: the noise model at a floor (what is identified is relative to it)
+    tc = jnp.stack([SM.twist_covariance(hand, jnp.asarray(g["qpos"]), 1e-5) for g in logs])
+    cal = calibrate_probing(
+        hand.surfaces, jnp.stack(P), jnp.stack(V), init=init, prior_std=np.full(4 * n, 1e-2), twist_cov=tc
+    )
+    assert int(cal.status) == 0 and not np.asarray(cal.unidentified).any() and np.asarray(cal.estimated).all()
+    np.testing.assert_allclose(np.asarray(cal.theta), theta[: 4 * n], atol=5e-7, err_msg=f"seed {seed}")
+    world = np.linalg.norm(np.asarray(cal.logs.point) - np.stack([g["true_point"] for g in logs]), axis=-1)
+    assert world.max() < 5e-8, (seed, world.max())
+    # the exact data fit far inside the noise model's 1e-5 rad/s: chi-square well below its dof
+    assert float(cal.cost) < 0.01 * float(cal.dof) and np.all(np.isfinite(np.asarray(cal.logs.point_cov)))
+
+
+@full_tier("the joints' program compiles for about 2 min; CI keeps the tips' recovery from probing logs")
+@pytest.mark.timeout(1800)
+def test_probing_logs_recover_planted_joint_zeros_and_name_what_they_cannot():
+    """Six exact probing logs (12 motions each), tips and every joint zero planted, through
+    calibrate_logs(probing=True) from identify's global search under the nominal model: each
+    finger's distal (DIP) zero and its tip's centre along the distal link move the contact alike,
+    so they are listed unidentified with that trade-off as the reason; every other parameter lies
+    within 0.01 mm / 0.01 deg of the truth, and every world contact within 1 um."""
+    from contactjax.logs import calibrate_logs
+    from contactjax.sim.probing import planted_probing_logs
+
+    hand = Hand.from_mjcf(DLR, TIPS)
+    n, (names_j, _) = hand.n, hand.offset_joints
+    theta = _planted(hand, np.random.default_rng(0), ("radius", "offset", "joint"))
+    logs = planted_probing_logs(hand, theta, 6, 12, seed=1)
+    cal = calibrate_logs(
+        hand,
+        [(g["qpos"], g["qvel"], None) for g in logs],
+        probing=True,
+        qvel_std=1e-5,
+        model_std=ModelUncertainty(1e-3, 1e-3, np.radians(1.0)),
+        max_iter=60,
+    )
+    r = cal.result
+    assert int(r.status) == 0
+    lost = set(cal.unidentified())
+    dips = {nm for nm in names_j if nm.endswith("dip")}
+    assert dips <= lost and lost <= dips | {f"{t}.offset" for t in TIPS.split(",")}, lost
+    why = cal.reasons()
+    assert all("correlation" in why[d] and "offset" in why[d] for d in dips), why
+    est = np.asarray(r.estimated)
+    tol = np.where(np.arange(theta.size) < 4 * n, 1e-5, np.radians(0.01))
+    err = np.abs(np.asarray(r.theta) - theta)
+    assert est.sum() >= theta.size - 2 * n and np.all(err[est] < tol[est]), [
+        (nm, e) for nm, e, ok in zip(cal.names, err, est) if ok and e >= tol[list(cal.names).index(nm)]
+    ]
+    world = np.linalg.norm(np.asarray(r.logs.point) - np.stack([g["true_point"] for g in logs]), axis=-1)
+    assert world.max() < 1e-6, world.max()
+
+
+def test_probing_calibration_bad_input_names_the_argument():
+    from contactjax.calibration import calibrate_probing
+
+    hand = Hand.from_mjcf(DLR, TIPS)
+    n = hand.n
+    P = jnp.broadcast_to(jnp.eye(4), (2, 5, n, 4, 4))
+    V = jnp.zeros((2, 5, n, 6))
+    kw = dict(init=np.zeros((2, n, 2)), prior_std=np.full(4 * n, 1e-3))
+    for call, needle in [
+        (lambda: calibrate_probing(hand.surfaces, P[:, :1], V[:, :1], **kw), "m >= 2"),
+        (lambda: calibrate_probing(hand.surfaces, P, V[..., :5], **kw), "twists"),
+        (lambda: calibrate_probing(hand.surfaces[:2], P, V, **kw), "tips"),
+        (lambda: calibrate_probing(hand.surfaces, P, V, init=np.zeros((3, n, 2)), prior_std=kw["prior_std"]), "init"),
+        (lambda: calibrate_probing(hand.surfaces, P, V, init=kw["init"], prior_std=np.full(3, 1e-3)), "prior_std"),
+        (lambda: calibrate_probing(hand.surfaces, P, V, twist_cov=np.zeros((2, 5, n, 6)), **kw), "twist_cov"),
+        (lambda: calibrate_probing(hand.surfaces, P, V, max_iter=0, **kw), "max_iter"),
+    ]:
+        with pytest.raises(ValueError, match=needle):
+            call()

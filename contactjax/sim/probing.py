@@ -29,6 +29,7 @@ __all__ = [
     "coupled_qpos_traced",
     "finger_dofs",
     "grasp_contacts",
+    "planted_probing_logs",
     "tip_point_toward",
     "probing_log",
     "tip_contact_frames",
@@ -382,3 +383,75 @@ def traced_qvel(hand, setup, q, s_local, Vo, kin=None):
     qvel = a @ E.T
     err = jnp.max(jnp.stack([safe_norm(qvel @ Jp.T - b) for Jp, b in rows]), 0)
     return qvel, poses, err
+
+
+def planted_probing_logs(
+    hand,
+    theta,
+    count,
+    m,
+    *,
+    seed=0,
+    qpos_jitter=0.05,
+    point_jitter_deg=40.0,
+    qpos_noise=0.0,
+    qvel_noise=0.0,
+    omega=0.5,
+    speed=0.02,
+):
+    """Probing logs made by the true hand of a model that is off by ``theta``: the truth of a
+    self-calibration study (:func:`contactjax.calibration.calibrate_probing`).
+
+    The true tips are the model's perturbed by theta (:func:`contactjax.model_error.perturb_tips`:
+    n sizes, 3n centre offsets), the true joint angles the logged ones plus theta's joint offsets
+    (:attr:`contactjax.hands.Hand.offset_joints`).  Each of ``count`` grasps jitters the keyframe's
+    independent chain joints by ``qpos_jitter`` (rad, Gaussian) and moves every contact of the
+    keyframe (:func:`grasp_contacts`) up to ``point_jitter_deg`` over its true tip; then ``m``
+    exact test motions (:func:`probing_log`, NumPy seed ``seed + i``) and encoder noise on the
+    logged angles and velocities.
+
+    Args:
+      hand: the model (:class:`contactjax.hands.Hand`, keyframe 0 a grasp).  theta: (4n + k,) in
+        :data:`contactjax.model_error.KINDS` order (m, m, rad).
+    Returns:
+      list of ``count`` dicts: ``qpos`` (m, nq) the logged angles, ``qvel`` (m, nv), ``time``,
+      ``true_point_local`` (n, 3) on the true tips, ``true_point`` (n, 3) world, ``true_u``.
+    """
+    import dataclasses
+
+    import jax
+    import jax.numpy as jnp
+
+    from ..model_error import perturb_tips
+    from .grasps import tilted_point
+
+    n = hand.n
+    _, adr = hand.offset_joints
+    theta = np.asarray(theta, float)
+    if theta.shape != (4 * n + len(adr),):
+        raise ValueError(f"theta: expected {4 * n + len(adr)} parameters, got shape {theta.shape}")
+    true_tips = perturb_tips(hand.surfaces, jnp.asarray(theta[: 4 * n]))
+    truth = dataclasses.replace(hand, surfaces=true_tips, _mjx={})
+    q_off = np.zeros(hand.nq)
+    q_off[adr] = theta[4 * n :]
+    q0 = hand.coupled_qpos(hand.model.key_qpos[0])
+    s0, _ = grasp_contacts(hand, q0)
+    setup = ProbeSetup(hand, q0)
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(count):
+        q = q0.copy()
+        q[setup.free_qpos] += qpos_jitter * rng.normal(size=len(setup.free_qpos))
+        key = jax.random.PRNGKey(seed * 1000 + i)
+        tilt = np.radians(point_jitter_deg) * np.sqrt(rng.uniform(size=n))
+        keys = jax.random.split(key, n)
+        pts = np.stack(
+            [np.asarray(tilted_point(t, jnp.asarray(s0[j]), float(tilt[j]), keys[j])) for j, t in enumerate(true_tips)]
+        )
+        log = probing_log(
+            truth, q, pts, m, seed=seed + i, omega=omega, speed=speed, qpos_noise=qpos_noise, qvel_noise=qvel_noise
+        )
+        log["qpos"] = log["qpos"] - q_off  # logged = true - offset
+        log.pop("max_constraint_error")
+        out.append(log)
+    return out
