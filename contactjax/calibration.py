@@ -71,7 +71,15 @@ from .smoother import (
 from .solution import Status
 from .spatial import shift_twist
 
-__all__ = ["Calibrated", "ProbingContacts", "calibrate", "calibrate_probing", "IDENTIFIED"]
+__all__ = [
+    "Calibrated",
+    "ProbingContacts",
+    "calibrate",
+    "calibrate_probing",
+    "probing_residual",
+    "probing_whitening",
+    "IDENTIFIED",
+]
 
 #: a parameter (a direction) is identified where its posterior std is at most this fraction of the
 #: prior's: the logs removed 99 % of the prior variance, and the value is the logs', not the
@@ -557,6 +565,30 @@ def calibrate_probing(
     return _result(out, want, prior, dof, dtype)
 
 
+def probing_whitening(tips, poses, twists, twist_cov, anchors, meas_std):
+    """(ell, L^-1 (m, D, D)) of one probing log at the contacts ``anchors`` (n chart anchors):
+    the length scale and each sample's whitening of the data residual at fixed w, from the
+    twists' noise covariance (m, n, 6, 6) (the smoother's data term, :mod:`contactjax.smoother`)."""
+    R, dl, Vc, ell, cen = _probe_data(poses, twists)
+    s = jnp.stack([t.chart(a, jnp.zeros((2,), dl.dtype)) for t, a in zip(tips, anchors)])
+    p0 = jnp.einsum("mnij,nj->mni", R, s) + dl
+    X = jax.vmap(_shift_matrix)(cen)
+    Sc = jnp.einsum("kab,knbc,kdc->knad", X, twist_cov, X)
+    return ell, jax.vmap(lambda p, v, sc: _whitening(p, v, ell, sc, meas_std))(p0, Vc, Sc)
+
+
+def probing_residual(tips, poses, twists, ell, Linv, anchors, delta):
+    """Whitened residual (m D,) of one probing log (poses (m, n, 4, 4), twists (m, n, 6)) at the
+    contacts ``delta`` (n, 2) about ``anchors``: each sample's rolling-with-twist residual with its
+    relative angular velocity eliminated by generalized least squares (chi-square with m (D - 3)
+    degrees of freedom at the truth, D = 3 (n - 1)), ``ell`` and ``Linv`` from
+    :func:`probing_whitening` (held over a solve)."""
+    R, dl, Vc, _, _ = _probe_data(poses, twists, ell)
+    s = jnp.stack([t.chart(a, d_) for t, a, d_ in zip(tips, anchors, delta)])
+    p = jnp.einsum("mnij,nj->mni", R, s) + dl
+    return jax.vmap(lambda pk, vk, Lk: _weighted_fit(pk, vk, ell, Lk)[0])(p, Vc, Linv).reshape(-1)
+
+
 def _probe_data(P, V, ell=None):
     """(R (m, n, 3, 3), origins about each sample's centroid (m, n, 3), twists about it (m, n, 6),
     ell) of one probing log; ``ell`` given: held (the start's)."""
@@ -583,7 +615,6 @@ def _probing_jit(tips, poses, twists, u0, wt, tc, jt, th0, prior, Pi, max_iter, 
     free = jnp.any(jnp.abs(Pi) > 0, axis=1)
     fmask = free.astype(dtype)
     jt_ = jt if jt is not None else (jnp.zeros((L,), dtype), jnp.zeros((L,), dtype))
-    z2 = jnp.zeros((n, 2), dtype)
 
     def model(P, V, jq, th):
         return _model(tips, P, V, jq, th, n, kin, adr)
@@ -597,27 +628,15 @@ def _probing_jit(tips, poses, twists, u0, wt, tc, jt, th0, prior, Pi, max_iter, 
     def start_data(P, V, c_, dP, dV, anc):
         jq = (dP, dV) if jt is not None else None
         tt, PP, VV = model(P, V, jq, th0)
-        R, dl, Vc, ell, cen = _probe_data(PP, VV)
-        s, _ = world(tt, PP, anc, z2)
-        p0 = jnp.einsum("mnij,nj->mni", R, s) + dl
-        if tc is None:
-            S = jnp.broadcast_to(jnp.eye(6, dtype=dtype) * wt.twist_std**2, (m, n, 6, 6))
-        else:
-            S = c_
-        X = jax.vmap(_shift_matrix)(cen)
-        Sc = jnp.einsum("kab,knbc,kdc->knad", X, S, X)
-        Linv = jax.vmap(lambda p, v, sc: _whitening(p, v, ell, sc, wt.meas_std))(p0, Vc, Sc)
-        return ell, Linv
+        S = jnp.broadcast_to(jnp.eye(6, dtype=dtype) * wt.twist_std**2, (m, n, 6, 6)) if tc is None else c_
+        return probing_whitening(tt, PP, VV, S, anc, wt.meas_std)
 
     tc_ = tc if tc is not None else jnp.zeros((L,), dtype)
     ells, Linvs = jax.vmap(start_data)(poses, twists, tc_, *jt_, anchors0)
 
     def res(P, V, jq, ell, Linv, anchors, delta, th):
         tt, PP, VV = model(P, V, jq, th)
-        R, dl, Vc, _, _ = _probe_data(PP, VV, ell)
-        s = jnp.stack([t.chart(a, d_) for t, a, d_ in zip(tt, anchors, delta)])
-        p = jnp.einsum("mnij,nj->mni", R, s) + dl
-        return jax.vmap(lambda pk, vk, Lk: _weighted_fit(pk, vk, ell, Lk)[0])(p, Vc, Linv).reshape(-1)
+        return probing_residual(tt, PP, VV, ell, Linv, anchors, delta)
 
     def one_log(anchors, P, V, dP, dV, ell, Linv, theta):
         jq = (dP, dV) if jt is not None else None

@@ -255,21 +255,30 @@ def cmd_calibrate(args):
         log = load_log(path, hand.nq, hand.nv, name=path, grasp=args.grasp)
         logs.append((log["qpos"], log["qvel"], log.get("time")))
     print(
-        f"contactjax calibrate: {hand.n} tips ({', '.join(hand.tip_names)}), {len(logs)} log(s), "
+        f"contactjax calibrate: {hand.n} tips ({', '.join(hand.tip_names)}), {len(logs)} "
+        f"{'probing' if args.probing else 'rolling'} log(s), "
         f"estimating {', '.join(params)}; prior std radius {spec[0] * 1e3:g} mm, offset {spec[1] * 1e3:g} mm, "
         f"joint {np.degrees(spec[2]):g} deg; {dtype}"
     )
     t0 = time.time()
     try:
         cal = calibrate_logs(
-            hand, logs, params=params, model_std=spec, qvel_std=args.qvel_std, segment=args.segment, dtype=dtype
+            hand,
+            logs,
+            params=params,
+            model_std=spec,
+            qvel_std=args.qvel_std,
+            segment=args.segment,
+            dtype=dtype,
+            probing=args.probing,
         )
     except ValueError as e:
         raise _library_error(
             e, {"params": "--params", "model_std": "--model-std", "segment": "--segment", "qvel_std": "--qvel-std"}
         ) from None
     seg = cal.segments[0][2] - cal.segments[0][1]
-    print(f"  {len(cal.segments)} piece(s) of {seg} samples, {time.time() - t0:.1f} s (compilation included)")
+    what = "probing window(s)" if args.probing else "piece(s)"
+    print(f"  {len(cal.segments)} {what} of {seg} samples, {time.time() - t0:.1f} s (compilation included)")
     r = cal.result
     th, sd, est = (np.asarray(x) for x in (r.theta, r.std, r.estimated))
     n = hand.n
@@ -1233,10 +1242,17 @@ def build_parser():
     so.set_defaults(func=cmd_smooth)
 
     ca = sub.add_parser(
-        "calibrate", help="the hand's tip sizes, tip centres and joint zeros from rolling logs (self-calibration)"
+        "calibrate",
+        help="the hand's tip sizes, tip centres and joint zeros from rolling or probing logs (self-calibration)",
     )
     ca.add_argument("model", metavar="MODEL.xml", help="MJCF model of the hand (and scene)")
-    ca.add_argument("logs", metavar="LOG.npz", nargs="+", help="rolling joint logs: qpos (T, nq), qvel (T, nv), time")
+    ca.add_argument("logs", metavar="LOG.npz", nargs="+", help="joint logs: qpos (T, nq), qvel (T, nv), time")
+    ca.add_argument(
+        "--probing",
+        action="store_true",
+        help="the logs are probing windows (one grasp held, test motions about it; each --segment piece one "
+        "window), identified as identify does; default: rolling logs through the smoother",
+    )
     ca.add_argument("--tips", required=True, help="comma-separated fingertips: geom names, body names or #K")
     ca.add_argument("--out", required=True, metavar="calibration.json")
     ca.add_argument(

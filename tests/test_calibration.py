@@ -374,3 +374,39 @@ def test_probing_calibration_bad_input_names_the_argument():
     ]:
         with pytest.raises(ValueError, match=needle):
             call()
+
+
+@full_tier("the CLI's probing calibration compiles identify's global search and the solve (about 1 min)")
+@pytest.mark.timeout(1200)
+def test_calibrate_cli_probing_logs(tmp_path, capsys):
+    """`contactjax calibrate --probing` on five exact probing logs of a hand whose tips are off by
+    up to 0.5 mm: exit 0, the tips' sizes and centres in the file within 0.01 mm of the truth
+    (or listed unidentified), the joints not estimated; the printed line names the probing logs."""
+    import json
+
+    from contactjax.cli import main
+    from contactjax.io import load_calibration
+    from contactjax.sim.probing import planted_probing_logs
+
+    hand = Hand.from_mjcf(DLR, TIPS)
+    n = hand.n
+    theta = _planted(hand, np.random.default_rng(4), ("radius", "offset"))
+    paths = []
+    for j, g in enumerate(planted_probing_logs(hand, theta, 5, 12, seed=9)):
+        paths.append(str(tmp_path / f"probe{j}.npz"))
+        np.savez(paths[-1], qpos=g["qpos"], qvel=g["qvel"], time=g["time"])
+    out = tmp_path / "cal.json"
+    argv = ["calibrate", DLR, *paths, "--tips", TIPS, "--probing", "--params", "radius,offset", "--qvel-std", "1e-5"]
+    rc = main([*argv, "--out", str(out)])
+    printed = capsys.readouterr().out
+    assert rc == 0 and "5 probing log(s)" in printed and "5 probing window(s) of 12 samples" in printed, printed
+    d = json.loads(out.read_text())
+    assert d["status"] == "converged", d
+    got = load_calibration(str(out), hand)
+    lost = set(d["unidentified"])
+    for i, t in enumerate(TIPS.split(",")):
+        if f"{t}.radius" not in lost:
+            assert abs(got[i] - theta[i]) < 1e-5, (t, got[i], theta[i])
+        if f"{t}.offset" not in lost:
+            np.testing.assert_allclose(got[n + 3 * i : n + 3 * i + 3], theta[n + 3 * i : n + 3 * i + 3], atol=1e-5)
+    assert np.all(got[4 * n :] == 0)
