@@ -168,10 +168,34 @@ def calibrate(
         raise ValueError(f"times: expected strictly increasing sample times of shape {(L, T)}, got {times.shape}")
     if np.shape(init) != (L, T, n, 2):
         raise ValueError(f"init: expected shape {(L, T, n, 2)}, got {np.shape(init)}")
+    jt, kin, adr, K, prior, want, th0 = _checked_model_args(
+        tips, joints, prior_std, free, theta0, max_iter, n, (L, T), dtype
+    )
+    tips = cast_surfaces(tips, dtype)
+    wt = _traced_weights(weights, dtype)
+    tc = None if twist_cov is None else jnp.asarray(twist_cov, dtype)
+    k0 = jnp.full((L, T, n), weights.object_curvature, dtype) if curvature0 is None else jnp.asarray(curvature0, dtype)
+    args = (tips, poses, twists, times, jnp.asarray(init, dtype), k0, wt, tc, jt)
+    prior_j = jnp.asarray(np.where(prior > 0, prior, 1.0), dtype)
+    Pi = np.diag(want.astype(float))
+    out = _calibrate_jit(*args, jnp.asarray(th0, dtype), prior_j, jnp.asarray(Pi, dtype), int(max_iter), kin, adr)
+    # the logs' information relative to the prior, over the asked-for parameters: a direction
+    # whose eigenvalue is below 1 / IDENTIFIED^2 - 1 is not informed (posterior std along it
+    # above IDENTIFIED x the prior's).  Such directions are not held at the model's value: the
+    # MAP keeps them at the prior's mean in prior-normalized coordinates already, up to what the
+    # logs say of them, and holding them exactly made the fit a large-residual problem that the
+    # Gauss-Newton steps crawled through (benchmarks/RESULTS.md, "Self-calibration ...")
+    dof = L * (T * (3 * n - 6) - 2 * n) - int(round(np.trace(Pi)))
+    return _result(out, want, prior, dof, dtype)
+
+
+def _checked_model_args(tips, joints, prior_std, free, theta0, max_iter, n, LT, dtype):
+    """The arguments :func:`calibrate` and :func:`calibrate_probing` share, checked (ValueError
+    naming the argument): (joints' (qpos, qvel) or None, kinematics, addresses, K, prior (K,),
+    the asked-for mask (K,), theta0 (K,)).  LT: the logs' (L, samples)."""
     for t in tips:
         perturb_tip(t)
-    k = 0
-    jt, kin, adr = None, None, ()
+    k, jt, kin, adr = 0, None, None, ()
     if joints is not None:
         try:
             kin, Q, Vq, adr = joints
@@ -182,7 +206,8 @@ def calibrate(
         k = len(adr)
         if not callable(kin):
             raise ValueError("joints: the kinematics must be a function (qpos, qvel) -> (poses, twists)")
-        if Q.ndim != 3 or Q.shape[:2] != (L, T) or Vq.ndim != 3 or Vq.shape[:2] != (L, T):
+        if Q.ndim != 3 or Q.shape[:2] != LT or Vq.ndim != 3 or Vq.shape[:2] != LT:
+            L, T = LT
             raise ValueError(f"joints: expected qpos ({L}, {T}, nq) and qvel ({L}, {T}, nv), got {Q.shape}, {Vq.shape}")
         if k == 0 or min(adr) < 0 or max(adr) >= Q.shape[2] or len(set(adr)) != k:
             raise ValueError(f"joints: expected distinct qpos addresses below {Q.shape[2]}, got {adr}")
@@ -201,22 +226,7 @@ def calibrate(
         raise ValueError(f"theta0: expected {K} finite numbers, got shape {th0.shape}")
     if int(max_iter) < 1:
         raise ValueError(f"max_iter: expected a positive integer, got {max_iter}")
-    tips = cast_surfaces(tips, dtype)
-    wt = _traced_weights(weights, dtype)
-    tc = None if twist_cov is None else jnp.asarray(twist_cov, dtype)
-    k0 = jnp.full((L, T, n), weights.object_curvature, dtype) if curvature0 is None else jnp.asarray(curvature0, dtype)
-    args = (tips, poses, twists, times, jnp.asarray(init, dtype), k0, wt, tc, jt)
-    prior_j = jnp.asarray(np.where(prior > 0, prior, 1.0), dtype)
-    Pi = np.diag(want.astype(float))
-    out = _calibrate_jit(*args, jnp.asarray(th0, dtype), prior_j, jnp.asarray(Pi, dtype), int(max_iter), kin, adr)
-    # the logs' information relative to the prior, over the asked-for parameters: a direction
-    # whose eigenvalue is below 1 / IDENTIFIED^2 - 1 is not informed (posterior std along it
-    # above IDENTIFIED x the prior's).  Such directions are not held at the model's value: the
-    # MAP keeps them at the prior's mean in prior-normalized coordinates already, up to what the
-    # logs say of them, and holding them exactly made the fit a large-residual problem that the
-    # Gauss-Newton steps crawled through (benchmarks/RESULTS.md, "Self-calibration ...")
-    dof = L * (T * (3 * n - 6) - 2 * n) - int(round(np.trace(Pi)))
-    return _result(out, want, prior, dof, dtype)
+    return jt, kin, adr, K, prior, want, th0
 
 
 def _result(out, want, prior, dof, dtype) -> Calibrated:
@@ -517,38 +527,9 @@ def calibrate_probing(
         raise ValueError(f"twists: expected shape {(L, m, n, 6)}, got {twists.shape}")
     if np.shape(init) != (L, n, 2):
         raise ValueError(f"init: expected shape {(L, n, 2)}, got {np.shape(init)}")
-    for t in tips:
-        perturb_tip(t)
-    k, jt, kin, adr = 0, None, None, ()
-    if joints is not None:
-        try:
-            kin, Q, Vq, adr = joints
-        except (TypeError, ValueError):
-            raise ValueError("joints: expected (kinematics, qpos, qvel, addresses)") from None
-        Q, Vq = jnp.asarray(Q, dtype), jnp.asarray(Vq, dtype)
-        adr = tuple(int(a) for a in np.asarray(adr, int).reshape(-1))
-        k = len(adr)
-        if not callable(kin):
-            raise ValueError("joints: the kinematics must be a function (qpos, qvel) -> (poses, twists)")
-        if Q.ndim != 3 or Q.shape[:2] != (L, m) or Vq.ndim != 3 or Vq.shape[:2] != (L, m):
-            raise ValueError(f"joints: expected qpos ({L}, {m}, nq) and qvel ({L}, {m}, nv), got {Q.shape}, {Vq.shape}")
-        if k == 0 or min(adr) < 0 or max(adr) >= Q.shape[2] or len(set(adr)) != k:
-            raise ValueError(f"joints: expected distinct qpos addresses below {Q.shape[2]}, got {adr}")
-        jt = (Q, Vq)
-    K = 4 * n + k
-    prior = np.asarray(prior_std, float)
-    if prior.shape != (K,) or not np.all(np.isfinite(prior)) or np.any(prior < 0):
-        raise ValueError(f"prior_std: expected {K} finite standard deviations >= 0, got shape {prior.shape}")
-    want = prior > 0 if free is None else np.asarray(free, bool)
-    if want.shape != (K,):
-        raise ValueError(f"free: expected {K} booleans, got shape {want.shape}")
-    if np.any(want & ~(prior > 0)):
-        raise ValueError("prior_std: every estimated parameter needs a prior std > 0")
-    th0 = np.zeros(K) if theta0 is None else np.asarray(theta0, float)
-    if th0.shape != (K,) or not np.all(np.isfinite(th0)):
-        raise ValueError(f"theta0: expected {K} finite numbers, got shape {th0.shape}")
-    if int(max_iter) < 1:
-        raise ValueError(f"max_iter: expected a positive integer, got {max_iter}")
+    jt, kin, adr, K, prior, want, th0 = _checked_model_args(
+        tips, joints, prior_std, free, theta0, max_iter, n, (L, m), dtype
+    )
     if twist_cov is not None and np.shape(twist_cov) != (L, m, n, 6, 6):
         raise ValueError(f"twist_cov: expected shape {(L, m, n, 6, 6)}, got {np.shape(twist_cov)}")
     tips = cast_surfaces(tips, dtype)
