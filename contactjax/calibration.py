@@ -48,6 +48,7 @@ import numpy as np
 from . import lm
 from .geometry import cast_surfaces
 from .model_error import perturb_tip, perturb_tips
+from .residual import prepare
 from .smoother import (
     Smoothed,
     SmootherWeights,
@@ -69,7 +70,6 @@ from .smoother import (
     _whitening,
 )
 from .solution import Status
-from .spatial import shift_twist
 
 __all__ = [
     "Calibrated",
@@ -550,36 +550,25 @@ def probing_whitening(tips, poses, twists, twist_cov, anchors, meas_std):
     """(ell, L^-1 (m, D, D)) of one probing log at the contacts ``anchors`` (n chart anchors):
     the length scale and each sample's whitening of the data residual at fixed w, from the
     twists' noise covariance (m, n, 6, 6) (the smoother's data term, :mod:`contactjax.smoother`)."""
-    R, dl, Vc, ell, cen = _probe_data(poses, twists)
-    s = jnp.stack([t.chart(a, jnp.zeros((2,), dl.dtype)) for t, a in zip(tips, anchors)])
-    p0 = jnp.einsum("mnij,nj->mni", R, s) + dl
-    X = jax.vmap(_shift_matrix)(cen)
+    d = prepare(poses, twists)  # centred about each sample's centroid (residual.prepare)
+    s = jnp.stack([t.chart(a, jnp.zeros((2,), d.d.dtype)) for t, a in zip(tips, anchors)])
+    p0 = jnp.einsum("mnij,nj->mni", d.R, s) + d.d
+    X = jax.vmap(_shift_matrix)(d.center)
     Sc = jnp.einsum("kab,knbc,kdc->knad", X, twist_cov, X)
-    return ell, jax.vmap(lambda p, v, sc: _whitening(p, v, ell, sc, meas_std))(p0, Vc, Sc)
+    return d.ell, jax.vmap(lambda p, v, sc: _whitening(p, v, d.ell, sc, meas_std))(p0, d.V, Sc)
 
 
 def probing_residual(tips, poses, twists, ell, Linv, anchors, delta):
     """Whitened residual (m D,) of one probing log (poses (m, n, 4, 4), twists (m, n, 6)) at the
-    contacts ``delta`` (n, 2) about ``anchors``: each sample's rolling-with-twist residual with its
-    relative angular velocity eliminated by generalized least squares (chi-square with m (D - 3)
-    degrees of freedom at the truth, D = 3 (n - 1)), ``ell`` and ``Linv`` from
-    :func:`probing_whitening` (held over a solve)."""
-    R, dl, Vc, _, _ = _probe_data(poses, twists, ell)
+    contacts ``delta`` (n, 2) about ``anchors``: each sample's rolling-with-twist residual (eq. 7,
+    the closed form of :mod:`contactjax.residual`) with its relative angular velocity eliminated by
+    generalized least squares, so that its sum of squares is eq. 9's L weighted by the noise
+    (chi-square with m (D - 3) degrees of freedom at the truth, D = 3 (n - 1)); ``ell`` and
+    ``Linv`` from :func:`probing_whitening` (held over a solve)."""
+    d = prepare(poses, twists, ell)
     s = jnp.stack([t.chart(a, d_) for t, a, d_ in zip(tips, anchors, delta)])
-    p = jnp.einsum("mnij,nj->mni", R, s) + dl
-    return jax.vmap(lambda pk, vk, Lk: _weighted_fit(pk, vk, ell, Lk)[0])(p, Vc, Linv).reshape(-1)
-
-
-def _probe_data(P, V, ell=None):
-    """(R (m, n, 3, 3), origins about each sample's centroid (m, n, 3), twists about it (m, n, 6),
-    ell) of one probing log; ``ell`` given: held (the start's)."""
-    R, d = P[..., :3, :3], P[..., :3, 3]
-    c = jnp.mean(d, axis=1)
-    dl = d - c[:, None]
-    if ell is None:
-        ell = jnp.sqrt(jnp.mean(jnp.sum(dl * dl, -1)))
-        ell = jnp.where(ell > 0, ell, 1.0)
-    return R, dl, shift_twist(V, c[:, None]), ell, c
+    p = jnp.einsum("mnij,nj->mni", d.R, s) + d.d
+    return jax.vmap(lambda pk, vk, Lk: _weighted_fit(pk, vk, ell, Lk)[0])(p, d.V, Linv).reshape(-1)
 
 
 @partial(jax.jit, static_argnums=(10, 11, 12))
@@ -601,8 +590,9 @@ def _probing_jit(tips, poses, twists, u0, wt, tc, jt, th0, prior, Pi, max_iter, 
         return _model(tips, P, V, jq, th, n, kin, adr)
 
     def world(tt, P, anchors, delta):
+        """World contact points (n, 3) at the log's first sample."""
         s = jnp.stack([t.chart(a, dl) for t, a, dl in zip(tt, anchors, delta)])  # (n, 3) tip frames
-        return s, jnp.einsum("mnij,nj->mni", P[..., :3, :3], s) + P[..., :3, 3]
+        return jnp.einsum("nij,nj->ni", P[0, :, :3, :3], s) + P[0, :, :3, 3]
 
     # the whitening and the length scale at the start (held: the objective does not move under
     # the LM, as in the smoother)
@@ -623,9 +613,9 @@ def _probing_jit(tips, poses, twists, u0, wt, tc, jt, th0, prior, Pi, max_iter, 
         jq = (dP, dV) if jt is not None else None
         f = lambda d, th: res(P, V, jq, ell, Linv, anchors, d.reshape(n, 2), th)  # noqa: E731
         zx = jnp.zeros((N,), dtype)
-        r0 = f(zx, theta)
-        Jd = jax.jacfwd(f, argnums=0)(zx, theta)
-        Jt = jax.jacfwd(f, argnums=1)(zx, theta) * fmask
+        # both Jacobians and the residual from one evaluation (the kinematics run once per step)
+        (Jd, Jt), r0 = jax.jacfwd(lambda d, th: (f(d, th),) * 2, argnums=(0, 1), has_aux=True)(zx, theta)
+        Jt = Jt * fmask
         return r0 @ r0, Jd.T @ Jd, Jd.T @ r0, Jd.T @ Jt, Jt.T @ Jt, Jt.T @ r0
 
     def linearize(x: _CalState):
@@ -686,7 +676,7 @@ def _probing_jit(tips, poses, twists, u0, wt, tc, jt, th0, prior, Pi, max_iter, 
 
         def pts(d, th):
             t_, PP, _ = model(P, V, jq, th)
-            return world(t_, PP, anchors, d.reshape(n, 2))[1][0]  # (n, 3) world, first sample
+            return world(t_, PP, anchors, d.reshape(n, 2))
 
         zx = jnp.zeros((N,), dtype)
         Gd = jax.jacfwd(pts, argnums=0)(zx, theta)  # (n, 3, N)

@@ -703,21 +703,18 @@ def _calibrate_probing_logs(hand, poses, twists, tc, Q, W, U, prior, free, names
     nominal model (or ``U``), then the joint solve (at START_QVEL_STD first where the stated noise
     is below it, as for rolling logs)."""
     from .calibration import calibrate_probing
-    from .solve import identify
 
     n = hand.n
-    names_j, adr = hand.offset_joints
+    _, adr = hand.offset_joints
     k = len(adr)
-    K = 4 * n + k
     if U is not None:
         u0 = np.stack(U)
         if u0.shape != (len(pieces), n, 2):
             raise ValueError(f"init: expected one ({n}, 2) start per probing log, got {u0.shape[1:]}")
-    else:
-        run = jax.jit(lambda P, V: identify(hand.surfaces, P, V, keepout=hand.keepout).u)
-        u0 = np.stack([np.asarray(run(P, V)) for P, V in zip(poses, twists)])
+    else:  # every window at once: identify's batch (the windows are independent problems)
+        u0 = np.asarray(identify(hand.surfaces, poses, twists, keepout=hand.keepout).u)
     joints = (hand.kinematics(), jnp.asarray(Q, dt_), jnp.asarray(W, dt_), adr) if "joint" in params and k else None
-    m = K if joints is not None else 4 * n
+    m = 4 * n + k if joints is not None else 4 * n
     levels = [qvel_std] if (U is not None or qvel_std >= START_QVEL_STD) else [START_QVEL_STD, qvel_std]
     th0 = None
     for level in levels:
@@ -737,5 +734,5 @@ def _calibrate_probing_logs(hand, poses, twists, tc, Q, W, U, prior, free, names
         u0, th0 = np.asarray(res.logs.u), np.asarray(res.theta)
     out = jax.tree_util.tree_map(np.asarray, res)
     if joints is None:
-        out = _joints_at_the_prior(out, k, prior[4 * n :] if k else np.zeros(0))
+        out = _joints_at_the_prior(out, k, prior[4 * n :])
     return LogCalibration(out, names, tuple(pieces))
