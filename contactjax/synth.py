@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 
 from .contact import get_model
-from .geometry import cast_surfaces
+from .geometry import cast_surfaces, map_tips
 from .spatial import adjoint, pose, safe_normalize, tangent_basis
 
 __all__ = ["Grasp", "random_grasp", "rotation_exp", "tips_on_object"]
@@ -80,13 +80,12 @@ def tips_on_object(key, tips, true_points_local, object_radius, spread=1.0, coll
         contact_w = object_radius * dirs
         obj_normal = dirs
     spins = jax.random.uniform(k3, (n,), dtype, -jnp.pi, jnp.pi)
-    poses = []
-    for i, tip in enumerate(tips):
-        s = true_points_local[i]
-        nu = tip_normal(tip, s)
-        R = rotation_exp(obj_normal[i] * spins[i]) @ _rot_to(nu, -obj_normal[i])
-        poses.append(pose(R, contact_w[i] - R @ s))
-    return jnp.stack(poses)
+
+    def place(tip, s, on, c, spin):
+        R = rotation_exp(on * spin) @ _rot_to(tip_normal(tip, s), -on)
+        return pose(R, c - R @ s)
+
+    return map_tips(place, tips, true_points_local, obj_normal, contact_w, spins)
 
 
 def tip_normal(tip, s):
@@ -140,12 +139,10 @@ def random_grasp(
     keys = jax.random.split(key, 8)
     if true_u is None:
         dirs = safe_normalize(jax.random.normal(keys[0], (n, 3), dtype))
-        s_true = jnp.stack(
-            [tip.anchor_point(tip.anchor_from_point(tip.project(_far(tip, dirs[i])))) for i, tip in enumerate(tips)]
-        )
+        s_true = map_tips(lambda tip, d: tip.anchor_point(tip.anchor_from_point(tip.project(_far(tip, d)))), tips, dirs)
     else:
-        s_true = jnp.stack([tip.point(jnp.asarray(true_u[i], dtype)) for i, tip in enumerate(tips)])
-    u_true = jnp.stack([tip.to_u(s_true[i]) for i, tip in enumerate(tips)])
+        s_true = map_tips(lambda tip, u: tip.point(u), tips, jnp.asarray(true_u, dtype))
+    u_true = map_tips(lambda tip, s: tip.to_u(s), tips, s_true)
     base = tips_on_object(keys[1], tips, s_true, object_radius, collinear=collinear)
 
     rj, tj = pose_jitter
@@ -170,15 +167,13 @@ def random_grasp(
         Jc = adjoint(Tc)[:, list(model.free)]
         return Jc @ vck, Tc[:3, 3], Tc[:3, 2]
 
-    twists, pts, nrm = [], [], []
-    for i, tip in enumerate(tips):
-        JV, pw, nw = jax.vmap(lambda Tk, vck: finger(Tk, tip, s_true[i], vck))(poses[:, i], vc[:, i])
-        twists.append(Vo - JV)
-        pts.append(pw)
-        nrm.append(nw)
-    twists = jnp.stack(twists, 1)
-    true_point = jnp.stack(pts, 1)
-    true_normal = jnp.stack(nrm, 1)
+    def one_tip(tip, s, Tk, vck):  # Tk (m, 4, 4), vck (m, k): one tip's samples
+        JV, pw, nw = jax.vmap(lambda T, v: finger(T, tip, s, v))(Tk, vck)
+        return Vo - JV, pw, nw
+
+    # one vmap over the tips of one kind (map_tips): a Python loop unrolled the generator n times
+    per_tip = map_tips(one_tip, tips, s_true, jnp.swapaxes(poses, 0, 1), jnp.swapaxes(vc, 0, 1))
+    twists, true_point, true_normal = (jnp.swapaxes(a, 0, 1) for a in per_tip)
 
     noisy_twists = twists + twist_noise * jax.random.normal(keys[7], twists.shape, dtype) * jnp.asarray(
         [v_scale / omega_scale] * 3 + [1.0] * 3, dtype

@@ -314,8 +314,10 @@ def rollout(
 
     def record(d, t):
         # after mjx.step, d's contacts and poses belong to the state *before* the integration;
-        # one forward pass makes them those of the logged (qpos, qvel)
-        d = mjx.forward(mx, d)
+        # the position stage makes them those of the logged (qpos, qvel): the poses, the bodies'
+        # com frames (for mjx.jac) and the contacts, not the whole forward pass (its constraint
+        # solve is the larger part of the program, and record reads no force)
+        d = mjx.collision(mx, mjx.com_pos(mx, mjx.kinematics(mx, d)))
         c = d._impl.contact
         pts, nrm, loc, us, dists, slips, opts = [], [], [], [], [], [], []
         Ro, xo = d.geom_xmat[scene.obj_geom], d.geom_xpos[scene.obj_geom]
