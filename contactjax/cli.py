@@ -1019,9 +1019,17 @@ def cmd_design(args):
         ("--restarts", args.restarts, 1),
         ("--eval-grasps", args.eval_grasps, 0),
     ]
+    if args.target not in ("contacts", "calibration"):
+        raise CLIError(f"--target must be contacts or calibration, got {args.target!r}")
+    calibration = args.target == "calibration"
+    checks += [("--logs", args.logs, 1), ("--eval-trials", args.eval_trials, 0)]
     for name, v, lo in checks:
         if v < lo:
             raise CLIError(f"{name} must be an integer >= {lo}, got {v}")
+    if args.qvel_noise is None:
+        args.qvel_noise = 2e-3 if calibration else 3e-3
+    if calibration and not args.qvel_noise > 0:
+        raise CLIError(f"--qvel-noise must be > 0 for --target calibration (its noise model), got {args.qvel_noise}")
     for name, v in (("--joint-speed", args.joint_speed), ("--lr", args.lr)):
         if not (v > 0 and math.isfinite(v)):
             raise CLIError(f"{name} must be a finite positive number, got {v}")
@@ -1042,6 +1050,20 @@ def cmd_design(args):
         hand, setup, s0 = load_hand_grasp(args.scene, args.tips, args.keyframe, args.object, ("--keyframe", "--tips"))
     except ValueError as e:
         raise _library_error(e, {"tips": "--tips", "keyframe": "--keyframe"}) from None
+    extra = {}
+    if calibration:
+        if args.criterion != "a":
+            raise CLIError("--criterion: --target calibration is A-optimal only (leave --criterion at a)")
+        ms = _model_std(args)
+        if ms is None:
+            ms = design.DesignSpec().model_std
+        extra = dict(
+            target="calibration",
+            logs=args.logs,
+            params=tuple(p.strip() for p in args.params.split(",") if p.strip()),
+            model_std=tuple(ms),
+            qvel_std=args.qvel_noise,
+        )
     spec = design.DesignSpec(
         m=args.m,
         joint_speed=args.joint_speed,
@@ -1049,11 +1071,24 @@ def cmd_design(args):
         qpos_jitter=args.qpos_jitter,
         point_jitter_deg=args.point_jitter_deg,
         criterion=args.criterion,
+        **extra,
     )
+    if calibration:
+        try:
+            design.calibration_prior(hand, spec)
+        except ValueError as e:
+            raise _library_error(e, {"params": "--params", "model_std": "--model-std", "logs": "--logs"}) from None
     print(
         f"contactjax design: {args.m} probing motions for {hand.n} tips ({', '.join(hand.tip_names)}), RMS joint speed "
         f"{args.joint_speed:g} rad/s, criterion {'A-optimal' if args.criterion == 'a' else 'D-optimal'}, "
         f"{args.grasps} design grasps"
+        + (
+            f"; for calibration of {','.join(spec.params)} from {spec.logs} probing logs (prior std radius "
+            f"{spec.model_std[0] * 1e3:g} mm, offset {spec.model_std[1] * 1e3:g} mm, joint "
+            f"{math.degrees(spec.model_std[2]):g} deg; qvel noise {spec.qvel_std:g} rad/s)"
+            if calibration
+            else ""
+        )
     )
     t0 = time.time()
     res = design.design(
@@ -1079,10 +1114,13 @@ def cmd_design(args):
         history=h,
         criterion_random=res["criterion_random"],
         tips=np.asarray(hand.tip_names),
+        target=np.asarray(args.target),
         joint_speed=np.asarray(args.joint_speed),
         **design.keyframe_motion(hand, setup, s0, res["x"], args.joint_speed),
     )
-    if args.eval_grasps:
+    if calibration and args.eval_trials:
+        _design_calibration_check(args, hand, setup, s0, spec, res["x"], out)
+    elif args.eval_grasps and not calibration:
         t1 = time.time()
         print(
             f"  Monte-Carlo check: {args.eval_grasps} held-out grasps, qpos noise {args.qpos_noise:g} rad, qvel noise "
@@ -1124,6 +1162,54 @@ def cmd_design(args):
     )
     print(f"wrote {args.out} (motion, object_twist, qvel at the keyframe, history, eval_*) and {fig}")
     return 0
+
+
+def _design_calibration_check(args, hand, setup, s0, spec, x, out):
+    """``contactjax design --target calibration``'s Monte-Carlo check: self-calibration from
+    probing logs with the designed and with random motions (:func:`contactjax.design.evaluate_calibration`);
+    prints a table per parameter kind and adds ``eval_*`` to ``out``."""
+    import numpy as np
+
+    from . import design
+
+    t1 = time.time()
+    print(
+        f"  Monte-Carlo check: {args.eval_trials} true hands drawn from the prior, {spec.logs} held-out probing logs "
+        f"each, qpos noise {args.qpos_noise:g} rad, qvel noise {args.qvel_noise:g} rad/s"
+    )
+    ev = design.evaluate_calibration(
+        hand, setup, s0, spec, x, trials=args.eval_trials, qpos_noise=args.qpos_noise, qvel_noise=args.qvel_noise,
+        seed=args.seed + 1, progress=_Progress("calibrating"),
+    )  # fmt: skip
+    free, prior, n = ev["free"], ev["prior"], hand.n
+    kinds = [("radius", slice(0, n), 1e3, "mm"), ("offset", slice(n, 4 * n), 1e3, "mm"),
+             ("joint", slice(4 * n, prior.size), math.degrees(1.0), "deg")]  # fmt: skip
+    print(f"  {'motions':<10} {'median |err| / prior':>21} " + " ".join(f"{k + ' ' + u:>12}" for k, _, _, u in kinds)
+          + f" {'identified':>11}")  # fmt: skip
+    med = {}
+    for arm in ("designed", "random"):
+        e = ev[f"err_{arm}"]
+        med[arm] = float(np.median((e / prior)[:, free]))
+        cols = []
+        for _, sl, unit, _ in kinds:
+            f = free[sl]
+            cols.append(f"{np.median(e[:, sl][:, f]) * unit:>12.4f}" if f.any() else f"{'-':>12}")
+        ident = float(np.mean(ev[f"estimated_{arm}"][:, free].sum(1)))
+        print(f"  {arm:<10} {med[arm]:>21.3f} " + " ".join(cols) + f" {ident:>11.1f}")
+        for k in ("err", "std", "estimated", "status"):
+            out[f"eval_{k}_{arm}"] = ev[f"{k}_{arm}"]
+    out.update(eval_prior=prior, eval_free=free, eval_theta=ev["theta"])
+    out["ratio"] = np.asarray(med["random"] / med["designed"])
+    print(
+        f"  median parameter error ratio random / designed: {out['ratio']:.2f}x ({time.time() - t1:.0f} s; "
+        f"'identified': posterior std below {_identified_fraction()} of the prior's)"
+    )
+
+
+def _identified_fraction():
+    from .calibration import IDENTIFIED
+
+    return f"{IDENTIFIED:g}"
 
 
 def build_parser():
@@ -1418,9 +1504,32 @@ def build_parser():
     )
     de.add_argument("--restarts", type=int, default=2)
     de.add_argument("--lr", type=float, default=0.05)
+    de.add_argument(
+        "--target",
+        default="contacts",
+        help="contacts (each grasp's contact points, default) or calibration (the hand model's parameters "
+        "from --logs probing logs: self-calibration's information)",
+    )
+    de.add_argument("--logs", type=int, default=8, help="calibration: probing logs (one grasp each; default 8)")
+    de.add_argument("--params", default="radius,offset,joint", help="calibration: what is estimated")
+    de.add_argument(
+        "--model-std",
+        default=None,
+        metavar="SPEC",
+        help="calibration: the prior std of the model's errors (default radius=0.5mm,offset=0.5mm,joint=0.5deg; "
+        "units required: m/mm/um, rad/mrad/deg)",
+    )
     de.add_argument("--eval-grasps", type=int, default=1024, help="Monte-Carlo check size (0: skip)")
+    de.add_argument(
+        "--eval-trials", type=int, default=8, help="calibration's check: true hands drawn from the prior (0: skip)"
+    )
     de.add_argument("--qpos-noise", type=float, default=5e-5, help="check: encoder noise on qpos (rad)")
-    de.add_argument("--qvel-noise", type=float, default=3e-3, help="check: noise on qvel (rad/s)")
+    de.add_argument(
+        "--qvel-noise",
+        type=float,
+        default=None,
+        help="check: noise on qvel (rad/s; default 3e-3, calibration 2e-3); calibration: also the design's noise model",
+    )
     de.add_argument("--init-error-deg", type=float, default=10.0, help="check: identify's initial-guess error (deg)")
     de.add_argument("--seed", type=int, default=0)
     de.add_argument("--out", required=True, metavar="OUT.npz")

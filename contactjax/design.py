@@ -32,13 +32,22 @@ import jax.numpy as jnp
 import numpy as np
 
 from .contact import get_model
+from .geometry import cast_surfaces
+from .model_error import KINDS
 from .residual import prepare, residual
 from .sim.grasps import HandGrasp, contact_errors, hand_grasp, hand_measure, motion_twists, tilted_point
 from .sim.probing import tip_jacobians, traced_qvel
 from .solution import information_inverse as _spd_inverse
 
 __all__ = [
+    "CalibrationGrasp",
     "DesignSpec",
+    "calibration_criterion",
+    "calibration_grasp",
+    "calibration_grasps",
+    "calibration_information",
+    "calibration_prior",
+    "evaluate_calibration",
     "information",
     "criterion",
     "criterion_functions",
@@ -54,7 +63,15 @@ __all__ = [
 class DesignSpec(NamedTuple):
     """What to design for (numbers; the hand, its ProbeSetup and keyframe contacts s0 are passed
     beside it).  joint_speed: rad/s RMS budget.  max_joint_speed: rad/s per-joint bound (0: none).
-    qpos_jitter: rad, point_jitter_deg: the grasp distribution about the keyframe."""
+    qpos_jitter: rad, point_jitter_deg: the grasp distribution about the keyframe.
+
+    target: ``"contacts"`` (each grasp's contact points: the criterion above) or
+    ``"calibration"`` (the hand model's parameters from ``logs`` probing logs, one per grasp, each
+    with the m motions: :func:`calibration_information`).  For calibration: ``params``, the kinds
+    estimated (of :data:`contactjax.model_error.KINDS`); ``model_std`` (m, m, rad), their prior std
+    (the criterion is A-optimal in prior-normalized coordinates with the prior included, so a
+    direction that no motion informs costs every design the same); ``qvel_std`` (rad/s), the
+    joint-velocity noise that whitens the residuals."""
 
     m: int = 6
     joint_speed: float = 0.2
@@ -62,6 +79,11 @@ class DesignSpec(NamedTuple):
     qpos_jitter: float = 0.05
     point_jitter_deg: float = 15.0
     criterion: str = "a"
+    target: str = "contacts"
+    logs: int = 8
+    params: tuple = ("radius", "offset", "joint")
+    model_std: tuple = (5e-4, 5e-4, 0.008726646259971648)
+    qvel_std: float = 2e-3
 
 
 def _budget_qvel(hand, setup, g: HandGrasp, x, joint_speed, kin=None):
@@ -95,9 +117,157 @@ def information(hand, setup, g: HandGrasp, x, joint_speed):
     return Jd.T @ Jd, qvel
 
 
+# --- motions that calibrate the hand model ---------------------------------------------------------
+
+
+def calibration_prior(hand, spec: DesignSpec):
+    """(prior std (K,), estimated (K,) bool) of the hand model's parameters in
+    :data:`contactjax.model_error.KINDS` order (n sizes, 3n offsets, k joint zeros), from the
+    spec's ``model_std`` and ``params``; a ValueError naming the field otherwise."""
+    params = tuple(spec.params)
+    if not params or any(p not in KINDS for p in params):
+        raise ValueError(f"params: expected some of {', '.join(KINDS)}, got {','.join(map(str, params))}")
+    std = tuple(float(v) for v in spec.model_std)
+    if len(std) != 3 or not all(np.isfinite(v) and v >= 0 for v in std):
+        raise ValueError(f"model_std: expected three finite stds >= 0 (m, m, rad), got {spec.model_std}")
+    for p, v in zip(KINDS, std):
+        if p in params and not v > 0:
+            raise ValueError(f"model_std: designing for {p} needs its prior std > 0")
+    if not (np.isfinite(spec.qvel_std) and spec.qvel_std > 0):
+        raise ValueError(f"qvel_std: expected a finite number > 0 rad/s, got {spec.qvel_std}")
+    if int(spec.logs) < 1:
+        raise ValueError(f"logs: expected at least one probing log, got {spec.logs}")
+    n, k = hand.n, len(hand.offset_joints[1])
+    counts = (n, 3 * n, k)
+    prior = np.concatenate([np.full(c, v) for c, v in zip(counts, std)])
+    free = np.concatenate([np.full(c, kind in params) for c, kind in zip(counts, KINDS)])
+    return prior, free
+
+
+class CalibrationGrasp(NamedTuple):
+    """What calibration's criterion needs of one design grasp, none of it dependent on the motion
+    (so the criterion and its gradient never run through MJX).
+
+    At one configuration the probing residual of a sample is linear in its joint velocities, and
+    the joint velocities are linear in the motion parameters x_k (6,) (before the budget's scale):
+    each sample's Jacobians are D x_k and T x_k.
+
+    g: the :class:`HandGrasp`.  A (nv, 6): joint velocities per unit x (the budget's scale aside).
+    D (R, 2n, 6): d(whitened residual of one sample) / d(chart coordinates), per unit x.
+    T (R, K, 6): the same per model parameter (KINDS order: sizes, centre offsets, joint zeros).
+    """
+
+    g: HandGrasp
+    A: jax.Array
+    D: jax.Array
+    T: jax.Array
+
+
+def calibration_grasp(hand, setup, g: HandGrasp, qvel_std) -> CalibrationGrasp:
+    """:class:`CalibrationGrasp` of one design grasp (traced; vmap it over grasps).
+
+    The residual is calibration's (:func:`contactjax.calibration.probing_residual`: each sample's
+    rolling-with-twist residual of eq. 7, w eliminated by generalized least squares, whitened by
+    ``qvel_std`` rad/s on every joint velocity), under the tips perturbed by theta
+    (:func:`contactjax.model_error.perturb_tips`) and the joints' zeros moved by theta's offsets:
+    the tips' poses and twist Jacobians at q + offsets, by MJX."""
+    from .calibration import probing_residual, probing_whitening
+    from .model_error import perturb_tips
+
+    n = hand.n
+    _, adr = hand.offset_joints
+    adr = jnp.asarray(adr)
+    k = adr.shape[0]
+    K = 4 * n + k
+    dtype = g.poses.dtype
+    poses, J = tip_jacobians(hand, g.q)
+    e = jnp.eye(6, dtype=dtype)
+
+    def qvel_of(x):  # (6,) -> (nv,): linear (the contacts roll with the object)
+        return traced_qvel(hand, setup, g.q, g.s_true, motion_twists(x[None], g.centre, g.ell), kin=(poses, J))[0][0]
+
+    A = jax.vmap(qvel_of, out_axes=-1)(e)  # (nv, 6)
+
+    def kin_at(dq):  # the tips at the joints' zeros moved by dq (k,)
+        return tip_jacobians(hand, g.q.at[adr].add(dq))
+
+    dP, dJ = jax.jacfwd(kin_at)(jnp.zeros((k,), dtype))  # (n, 4, 4, k), (n, 6, nv, k)
+    anchors = tuple(t.anchor_from_point(g.s_true[i]) for i, t in enumerate(g.tips))
+    S = qvel_std**2 * jnp.einsum("niv,njv->nij", J, J)
+    V0 = jnp.einsum("niv,v->ni", J, A[:, 0] + A[:, 4])
+    # the whitening holds the residual's covariance at the contacts (the twists enter e linearly:
+    # it does not depend on the motion)
+    ell, Linv = jax.lax.stop_gradient(probing_whitening(g.tips, poses[None], V0[None], S[None], anchors, 0.0))
+
+    def r(delta, th, x):  # one sample's whitened residual (R,) at chart coordinates delta, model theta
+        P = poses + jnp.einsum("nabj,j->nab", dP, th[4 * n :])
+        Jt = J + jnp.einsum("nivj,j->niv", dJ, th[4 * n :])
+        V = jnp.einsum("niv,v->ni", Jt, A @ x)
+        return probing_residual(perturb_tips(g.tips, th), P[None], V[None], ell, Linv, anchors, delta.reshape(n, 2))
+
+    z, th0 = jnp.zeros((2 * n,), dtype), jnp.zeros((K,), dtype)
+    D = jax.vmap(lambda x: jax.jacfwd(r, 0)(z, th0, x), out_axes=-1)(e)  # (R, 2n, 6)
+    T = jax.vmap(lambda x: jax.jacfwd(r, 1)(z, th0, x), out_axes=-1)(e)  # (R, K, 6)
+    return CalibrationGrasp(g, A, D, T)
+
+
+def calibration_grasps(hand, setup, grasps: HandGrasp, spec: DesignSpec) -> CalibrationGrasp:
+    """:class:`CalibrationGrasp` of a batch of design grasps (one jitted program, cached per hand)."""
+    key = ("calibration_grasps", id(hand), id(setup))
+    if key not in _FUNCS:
+        _FUNCS[key] = (jax.jit(jax.vmap(lambda g, s: calibration_grasp(hand, setup, g, s), (0, None))), hand, setup)
+    return _FUNCS[key][0](grasps, jnp.asarray(spec.qvel_std, grasps.poses.dtype))
+
+
+def calibration_information(hand, setup, cg: CalibrationGrasp, x, spec: DesignSpec):
+    """Fisher information F (K, K) of the hand model's parameters from one probing log at grasp
+    ``cg`` with the motions x (m, 6) at the joint-speed budget, the log's contacts marginalized;
+    and the joint velocities (m, nv).
+
+    With J_d, J_t the stacked samples' Jacobians in the contacts' chart coordinates and in theta
+    (whitened: unit noise), F = J_t^T J_t - J_t^T J_d (J_d^T J_d)^-1 J_d^T J_t: the Schur
+    complement that :func:`contactjax.calibration.calibrate_probing` accumulates over its logs."""
+    chain = jnp.asarray(setup.chain_dofs)
+    qv = x @ cg.A.T  # (m, nv) before the budget
+    ms = jnp.mean(qv[:, chain] ** 2)
+    scale = spec.joint_speed / jnp.sqrt(jnp.where(ms > 0, ms, 1.0))
+    Jd = scale * jnp.einsum("rai,mi->mra", cg.D, x).reshape(-1, cg.D.shape[1])
+    Jt = scale * jnp.einsum("rai,mi->mra", cg.T, x).reshape(-1, cg.T.shape[1])
+    N = Jd.T @ Jd
+    N = N + (jnp.finfo(x.dtype).eps * jnp.trace(N) + jnp.finfo(x.dtype).tiny) * jnp.eye(N.shape[0], dtype=x.dtype)
+    B = Jd.T @ Jt
+    F = Jt.T @ Jt - B.T @ jnp.linalg.solve(N, B)
+    return 0.5 * (F + F.T), qv * scale
+
+
+def calibration_criterion(hand, setup, grasps: CalibrationGrasp, x, spec: DesignSpec):
+    """log trace of the estimated parameters' posterior covariance in prior-normalized
+    coordinates, (I + diag(s) F diag(s))^-1 with F ``spec.logs`` times the mean information of one
+    log over the design grasps and s the prior std (the linearised expected sum of squared
+    normalized errors, eq. 9's Cramér-Rao bound with the prior); and the joint-speed penalty."""
+    prior, free = calibration_prior(hand, spec)
+    idx = np.flatnonzero(free)
+    F, qvel = jax.vmap(lambda c: calibration_information(hand, setup, c, x, spec))(grasps)
+    s = jnp.asarray(prior[idx], x.dtype)
+    Fz = spec.logs * s[:, None] * jnp.mean(F, 0)[np.ix_(idx, idx)] * s[None, :]
+    M = jnp.eye(idx.size, dtype=x.dtype) + Fz
+    c = jnp.log(jnp.trace(jnp.linalg.inv(M)))
+    pen = 0.0
+    if spec.max_joint_speed > 0:
+        pen = jnp.mean(jax.nn.relu(jnp.abs(qvel) / spec.max_joint_speed - 1.0) ** 2)
+    return c, pen
+
+
 def criterion(hand, setup, grasps: HandGrasp, x, spec: DesignSpec):
     """The design criterion (a scalar to minimise) averaged over a batch of grasps (leading axis
-    of every ``grasps`` leaf), with the joint-speed bound's penalty."""
+    of every ``grasps`` leaf), with the joint-speed bound's penalty.  For ``spec.target ==
+    "calibration"`` the grasps are :class:`CalibrationGrasp` and the criterion
+    :func:`calibration_criterion`'s."""
+    if spec.target == "calibration":
+        c, pen = calibration_criterion(hand, setup, grasps, x, spec)
+        return c + 10.0 * pen
+    if spec.target != "contacts":
+        raise ValueError(f"target: {spec.target!r} (use 'contacts' or 'calibration')")
 
     def one(g):
         I, qvel = information(hand, setup, g, x, spec.joint_speed)
@@ -188,10 +358,16 @@ def design(hand, setup, s0, spec: DesignSpec, *, grasps=32, max_iter=300, restar
     """
     import optax
 
+    if spec.target == "calibration":
+        calibration_prior(hand, spec)  # the spec's errors now, not after the grasps' compilation
+    elif spec.target != "contacts":
+        raise ValueError(f"target: {spec.target!r} (use 'contacts' or 'calibration')")
     dtype = jnp.result_type(float)
     key = jax.random.PRNGKey(seed)
     kg, kx = jax.random.split(key)
     G = design_grasps(hand, setup, s0, spec, kg, grasps)
+    if spec.target == "calibration":  # what the criterion needs of each grasp, once (MJX-free after)
+        G = calibration_grasps(hand, setup, G, spec)
     f, vg = criterion_functions(hand, setup, spec)
     opt = optax.adam(lr)
 
@@ -306,7 +482,10 @@ def report_figure(out: dict, path: str, title: str = "") -> str:
     for c in np.atleast_1d(out["criterion_random"]):
         axes[0].axhline(c, color="gray", ls=":", lw=0.8)
     axes[0].set_xlabel("Adam step")
-    axes[0].set_ylabel("mean log trace(I^-1)  (random motions: dotted)")
+    axes[0].set_ylabel(
+        ("log trace(posterior cov / prior)" if str(out.get("target", "contacts")) == "calibration" else
+         "mean log trace(I^-1)") + "  (random motions: dotted)"
+    )  # fmt: skip
     axes[0].legend(fontsize=8)
     x = np.asarray(out["motion"])
     im = axes[1].imshow(x.T, cmap="RdBu_r", vmin=-np.abs(x).max(), vmax=np.abs(x).max(), aspect="auto")
@@ -314,7 +493,17 @@ def report_figure(out: dict, path: str, title: str = "") -> str:
     axes[1].set_xlabel("motion k")
     axes[1].set_title("designed motion (unit RMS; scaled to the budget per grasp)", fontsize=9)
     fig.colorbar(im, ax=axes[1])
-    if has_eval:
+    if has_eval and "eval_prior" in out:  # calibration: each estimated parameter's error over its prior std
+        free, prior = np.asarray(out["eval_free"]), np.asarray(out["eval_prior"])
+        for name, col in (("designed", "C0"), ("random", "C3")):
+            e = np.sort((np.asarray(out[f"eval_err_{name}"]) / prior)[:, free].ravel())
+            axes[2].plot(e, np.linspace(0, 1, e.size), color=col, label=f"{name}: median {np.median(e):.3f}")
+        axes[2].set_xscale("log")
+        axes[2].set_xlabel("|calibrated - true parameter| / prior std (held-out hands, same noise and budget)")
+        axes[2].set_ylabel("fraction of parameters")
+        axes[2].legend(fontsize=8)
+        axes[2].grid(alpha=0.3)
+    elif has_eval:
         for name, col in (("designed", "C0"), ("random", "C3"), ("random_translation", "C1")):
             if f"eval_err_{name}" not in out:
                 continue
@@ -330,3 +519,129 @@ def report_figure(out: dict, path: str, title: str = "") -> str:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def evaluate_calibration(
+    hand,
+    setup,
+    s0,
+    spec: DesignSpec,
+    x,
+    *,
+    trials=8,
+    qpos_noise=0.0,
+    qvel_noise=None,
+    seed=1,
+    max_iter=40,
+    progress=None,
+):
+    """Monte-Carlo check of a motion designed for calibration against random motions of the same
+    budget: self-calibration from probing logs (:func:`contactjax.calibration.calibrate_probing`).
+
+    Each trial draws a true hand (every estimated parameter from its prior, ``spec.model_std``),
+    ``spec.logs`` held-out grasps about the keyframe (drawn like the design grasps; their contacts
+    on the true tips) and one probing log per grasp made by the true hand: the designed motion
+    ``x`` at every grasp, or a fresh random motion per grasp, both at the joint-speed budget, with
+    the same encoder noise draws (``qpos_noise`` rad on the chain joints, ``qvel_noise`` rad/s,
+    default ``spec.qvel_std``).  The calibration is given the nominal hand, the logged angles
+    (true angle - offset), the stated noise, and each log's start at the nominal tips' points
+    nearest the true contacts (the same for both arms: the check is of the information, not of
+    the global search).
+
+    Returns dict: per arm (``designed``, ``random``) ``err_<arm>`` (trials, K) |estimate - truth|
+    (m, m, rad), ``std_<arm>`` (trials, K) the reported std, ``estimated_<arm>`` (trials, K) bool
+    (asked for and identified), ``status_<arm>`` (trials,); and ``prior`` (K,), ``free`` (K,),
+    ``theta`` (trials, K) the planted errors.
+    """
+    from .calibration import calibrate_probing
+    from .logs import START_QVEL_STD
+    from .model_error import perturb_tips
+    from .smoother import twist_covariance
+
+    dtype = jnp.result_type(float)
+    n, L = hand.n, spec.logs
+    _, adr = hand.offset_joints
+    prior, free = calibration_prior(hand, spec)
+    K = prior.size
+    qvel_noise = spec.qvel_std if qvel_noise is None else float(qvel_noise)
+    xd = jnp.asarray(x, dtype)
+    kinematics = hand.kinematics()
+    joints_on = "joint" in spec.params and len(adr) > 0
+    m_par = K if joints_on else 4 * n
+
+    @jax.jit
+    def logs(key, theta):
+        """Logged qpos (2, L, m, nq), qvel (2, L, m, nv) of both arms, and the starts (L, n, 2)."""
+        true_tips = perturb_tips(cast_surfaces(hand.surfaces, dtype), theta[: 4 * n])
+
+        def one(k):
+            ks = jax.random.split(k, 4)
+            g = hand_grasp(
+                hand, setup, s0, ks[0], jnp.asarray(spec.qpos_jitter, dtype), jnp.asarray(spec.point_jitter_deg, dtype)
+            )
+            s_true = jnp.stack([t.project(g.s_true[i]) for i, t in enumerate(true_tips)])  # on the true tips
+            gt = g._replace(s_true=s_true, tips=true_tips)
+            start = jnp.stack([t.to_u(t.project(s_true[i])) for i, t in enumerate(g.tips)])
+            xr = random_motions(ks[1], spec.m, dtype)
+
+            def arm(xm):  # the true hand executes the motion; the encoders log it (same noise draws)
+                qvel, _ = _budget_qvel(hand, setup, gt, xm, spec.joint_speed)
+                kq, kv = jax.random.split(ks[2])
+                q = jnp.broadcast_to(g.q, (spec.m, hand.nq)).at[:, jnp.asarray(adr)].add(-theta[4 * n :])
+                dq = qpos_noise * jax.random.normal(kq, (spec.m, len(setup.chain_qpos)), dtype)
+                q = q.at[:, jnp.asarray(setup.chain_qpos)].add(dq)
+                return q, qvel + qvel_noise * jax.random.normal(kv, qvel.shape, dtype)
+
+            (qd, vd), (qr, vr) = arm(xd), arm(xr)
+            return jnp.stack([qd, qr]), jnp.stack([vd, vr]), start
+
+        Q, W, U = jax.vmap(one)(jax.random.split(key, L))
+        return jnp.swapaxes(Q, 0, 1), jnp.swapaxes(W, 0, 1), U
+
+    @jax.jit
+    def measured(Q, W):  # (L, m, ...) -> the logs' poses, twists and twist covariances
+        P, V = jax.vmap(kinematics)(Q, W)
+        tc = jax.vmap(lambda q: twist_covariance(hand, q, max(qvel_noise, 1e-6)))(Q)
+        return P, V, tc
+
+    levels = [max(qvel_noise, 1e-6)] if qvel_noise >= START_QVEL_STD else [START_QVEL_STD, max(qvel_noise, 1e-6)]
+    rng = np.random.default_rng(seed)
+    arms = ("designed", "random")
+    out = {f"{k}_{a}": [] for k in ("err", "std", "estimated", "status") for a in arms}
+    out["theta"] = []
+    for t in range(trials):
+        theta = np.where(free, prior * rng.normal(size=K), 0.0)
+        out["theta"].append(theta)
+        Q, W, U = logs(jax.random.PRNGKey(seed * 7919 + t), jnp.asarray(theta, dtype))
+        for a, name in enumerate(arms):
+            P, V, tc = measured(Q[a], W[a])
+            u0, th0 = U, None
+            for level in levels:
+                cal = calibrate_probing(
+                    hand.surfaces,
+                    P,
+                    V,
+                    init=u0,
+                    prior_std=prior[:m_par],
+                    free=free[:m_par],
+                    twist_cov=tc * (level / max(qvel_noise, 1e-6)) ** 2,
+                    joints=(kinematics, Q[a], W[a], adr) if joints_on else None,
+                    theta0=th0,
+                    max_iter=max_iter,
+                )
+                u0, th0 = cal.logs.u, cal.theta
+            th = np.zeros(K)
+            th[:m_par] = np.asarray(cal.theta)
+            sd = prior.copy()
+            sd[:m_par] = np.asarray(cal.std)
+            est = np.zeros(K, bool)
+            est[:m_par] = np.asarray(cal.estimated)
+            out[f"err_{name}"].append(np.abs(th - theta))
+            out[f"std_{name}"].append(sd)
+            out[f"estimated_{name}"].append(est)
+            out[f"status_{name}"].append(int(cal.status))
+        if progress is not None:
+            progress(t + 1, trials)
+    res = {k: np.asarray(v) for k, v in out.items()}
+    res.update(prior=prior, free=free)
+    return res
