@@ -19,6 +19,11 @@ def main():
     ap.add_argument("--batches", default="64,512")
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--dtype", default="float32")
+    ap.add_argument(
+        "--solves",
+        default="scan,reduction",
+        help="the block solves to compare in this run (smoother.BLOCK_SOLVE: scan, reduction)",
+    )
     a = ap.parse_args()
     import jax
     import jax.numpy as jnp
@@ -46,24 +51,34 @@ def main():
     k0 = jnp.full((T, n), 1 / 0.03, dt)
     wt = S.SmootherWeights(*[jnp.asarray(x, dt) for x in S.SmootherWeights()])
     truth = sim["true_point_local"]
-    run = jax.jit(jax.vmap(lambda tw: S._smooth_body(tips, poses, tw, times, u0, k0, wt, cov, 30)[0].point_local))
     print(
         f"# gpu_smooth  jax {jax.__version__}  {jax.devices()[0]}  T={T}  {a.dtype}  {time.strftime('%Y-%m-%d %H:%M')}"
     )
-    print(f"{'batch':>7}{'compile s':>11}{'run s':>8}{'logs/s':>9}{'median mm':>11}")
+    print(f"{'solve':>10}{'batch':>7}{'compile s':>11}{'run s':>8}{'logs/s':>9}{'median mm':>11}{'iterations':>11}")
     for B in [int(b) for b in a.batches.split(",")]:
         rng = np.random.default_rng(B)
         qv = sim["qvel"][None] + 2e-3 * rng.normal(size=(B,) + sim["qvel"].shape)
         tw = jax.vmap(lambda v: hand.log_kinematics(qpos, v)[1])(jnp.asarray(qv, dt))
-        t0 = time.time()
-        comp = run.lower(tw).compile()
-        tc = time.time() - t0
-        jax.block_until_ready(comp(tw))
-        t0 = time.time()
-        pts = jax.block_until_ready(comp(tw))
-        tr = time.time() - t0
-        e = np.linalg.norm(np.asarray(pts, np.float64) - truth[None], axis=-1) * 1e3
-        print(f"{B:>7}{tc:>11.1f}{tr:>8.2f}{B / tr:>9.1f}{np.median(e):>11.4f}", flush=True)
+        for solve in a.solves.split(","):  # the baseline and the change, same batch, same run
+            S.BLOCK_SOLVE = solve  # read when the program is traced
+
+            def body(tw):
+                est = S._smooth_body(tips, poses, tw, times, u0, k0, wt, cov, 30)[0]
+                return est.point_local, est.iterations
+
+            run = jax.jit(jax.vmap(body))
+            t0 = time.time()
+            comp = run.lower(tw).compile()
+            tc = time.time() - t0
+            jax.block_until_ready(comp(tw))
+            t0 = time.time()
+            pts, its = jax.block_until_ready(comp(tw))
+            tr = time.time() - t0
+            e = np.linalg.norm(np.asarray(pts, np.float64) - truth[None], axis=-1) * 1e3
+            print(
+                f"{solve:>10}{B:>7}{tc:>11.1f}{tr:>8.2f}{B / tr:>9.1f}{np.median(e):>11.4f}{np.median(its):>11.0f}",
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

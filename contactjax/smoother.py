@@ -52,6 +52,7 @@ contact point.
 
 from __future__ import annotations
 
+import os
 from functools import partial
 from typing import NamedTuple
 
@@ -517,6 +518,66 @@ def _block_solve(D, C, b):
     return jnp.concatenate([xs, xT[None]], 0), Si
 
 
+def _mv(A, x):
+    """A @ x for a batch of blocks A (..., N, N) and vectors x (..., N) or matrices x (..., N, K)."""
+    return (A @ x[..., None])[..., 0] if x.ndim == A.ndim - 1 else A @ x
+
+
+def _reduction_solve(D, C, b):
+    """x with H x = b for the block-tridiagonal SPD H (diagonal blocks D (T, N, N), upper blocks C
+    (T-1, N, N)), b (T, N) or (T, N, K), by block cyclic reduction: each level eliminates the
+    odd-indexed blocks at once (their Schur complement keeps the even ones block tridiagonal and
+    SPD), so the depth is 2 log2(T) vectorized levels instead of :func:`_block_solve`'s 2 T
+    sequential scan steps; about twice the flops.  The levels are a Python recursion because
+    their sizes halve (static shapes): 11 levels for T = 1 201."""
+    T = D.shape[0]
+    if T == 1:
+        return _mv(_inverse(D[0]), b[0])[None]
+    if T == 2:  # eliminate block 0 (a padded 2 would reduce to 2 again)
+        D0i = _inverse(D[0])
+        G = jnp.swapaxes(C[0], -1, -2) @ D0i
+        x1 = _mv(_inverse(D[1] - G @ C[0]), b[1] - _mv(G, b[0]))
+        return jnp.stack([_mv(D0i, b[0] - _mv(C[0], x1)), x1])
+    if T % 2 == 0:  # one decoupled identity block at the end: every odd block gets two neighbours
+        N = D.shape[1]
+        D = jnp.concatenate([D, jnp.eye(N, dtype=D.dtype)[None]], 0)
+        C = jnp.concatenate([C, jnp.zeros((1, N, N), C.dtype)], 0)
+        b = jnp.concatenate([b, jnp.zeros((1,) + b.shape[1:], b.dtype)], 0)
+    De, Do, be, bo = D[0::2], D[1::2], b[0::2], b[1::2]
+    Cl, Cr = C[0::2], C[1::2]  # odd block i's coupling to its left (2i) and right (2i + 2) neighbour
+    Doi = jax.vmap(_inverse)(Do)
+    ClT = jnp.swapaxes(Cl, -1, -2)
+    CrT = jnp.swapaxes(Cr, -1, -2)
+    Gl, Gr = Cl @ Doi, CrT @ Doi  # (K, N, N)
+    D2 = De.at[:-1].add(-Gl @ ClT).at[1:].add(-Gr @ Cr)
+    b2 = be.at[:-1].add(-_mv(Gl, bo)).at[1:].add(-_mv(Gr, bo))
+    xe = _reduction_solve(D2, -Gl @ Cr, b2)
+    xo = _mv(Doi, bo - _mv(ClT, xe[:-1]) - _mv(Cr, xe[1:]))
+    x = jnp.stack([xe[:-1], xo], 1).reshape((-1,) + xe.shape[1:])
+    return jnp.concatenate([x, xe[-1:]], 0)[:T]
+
+
+#: how the LM steps solve the block-tridiagonal normal equations: ``"scan"`` (block elimination,
+#: 2 T sequential steps) or ``"reduction"`` (cyclic reduction, 2 log2 T vectorized levels: for a
+#: GPU, where the scan's tiny sequential steps bound the smoother over many logs; not yet measured
+#: there, so ``"auto"`` is the scan for now).  Read when a program is traced;
+#: ``$CONTACTJAX_BLOCK_SOLVE`` sets it for a process (``benchmarks/gpu_smooth.py`` compares both).
+BLOCK_SOLVE = os.environ.get("CONTACTJAX_BLOCK_SOLVE", "auto")
+
+
+def _solve_blocks(D, C, b):
+    """x with H x = b (block tridiagonal; :func:`_block_solve`'s arguments), by the method
+    :data:`BLOCK_SOLVE` names."""
+    method = BLOCK_SOLVE
+    if method == "auto":
+        method = "scan"
+    if method == "reduction":
+        return _reduction_solve(D, C, b)
+    if method != "scan":
+        raise ValueError(f"BLOCK_SOLVE: {method!r} (use auto, scan or reduction)")
+    return _block_solve(D, C, b)[0]
+
+
 def _marginals(Si, C):
     """Diagonal blocks P_k (T, N, N) of H^-1 from the eliminated blocks' inverses S_k^-1 and the
     upper blocks C_k: P_T = S_T^-1, P_k = S_k^-1 + G_k P_k+1 G_k^T with G_k = S_k^-1 C_k."""
@@ -540,8 +601,7 @@ def _damped_block_solve(cfg, T, N):
         Dm = lm.marquardt_diagonal(cfg, diag).reshape(T, N)
         idx = jnp.arange(N)
         Dd = D.at[:, idx, idx].add(lam * Dm)
-        x, _ = _block_solve(Dd, C, -g.reshape(T, N))
-        return x.reshape(-1)
+        return _solve_blocks(Dd, C, -g.reshape(T, N)).reshape(-1)
 
     return solve
 

@@ -48,6 +48,32 @@ def test_block_solve_and_marginals_match_dense_algebra():
         np.testing.assert_allclose(P[k], Hi[k * N : (k + 1) * N, k * N : (k + 1) * N], rtol=1e-8, atol=1e-12)
 
 
+def _random_system(rng, T, N):
+    """A random SPD block-tridiagonal system built as J^T J (the smoother's normal equations' shape)."""
+    J = rng.normal(size=(T, 3 * N, N)), rng.normal(size=(T - 1, 2 * N, N)), rng.normal(size=(T - 1, 2 * N, N))
+    D = np.einsum("kri,krj->kij", J[0], J[0])
+    D[:-1] += np.einsum("kri,krj->kij", J[1], J[1])
+    D[1:] += np.einsum("kri,krj->kij", J[2], J[2])
+    return D, np.einsum("kri,krj->kij", J[1], J[2])
+
+
+@pytest.mark.parametrize("T", [1, 2, 5, 8, 45])
+def test_cyclic_reduction_solves_the_block_tridiagonal_system(T):
+    """The GPU's block solve (cyclic reduction: log-depth levels) against dense algebra and the
+    sequential scan, for odd and even lengths (padded per level) and vector and matrix right sides."""
+    rng = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
+    N = 3
+    D, C = _random_system(rng, T, N)
+    H = _dense(D, C)
+    solve = jax.jit(SM._reduction_solve)
+    for b in (rng.normal(size=(T, N)), rng.normal(size=(T, N, 2))):
+        x = np.asarray(solve(jnp.asarray(D), jnp.asarray(C), jnp.asarray(b)))
+        want = np.linalg.solve(H, b.reshape(T * N, -1)).reshape(b.shape)
+        np.testing.assert_allclose(x, want, rtol=1e-9, atol=1e-12)
+        xs, _ = SM._block_solve(jnp.asarray(D), jnp.asarray(C), jnp.asarray(b))
+        np.testing.assert_allclose(x, np.asarray(xs), rtol=1e-9, atol=1e-12)
+
+
 @pytest.fixture(scope="module")
 def rolling(demo):
     """The demo's 30 s paper-motion log (exact rolling, 1 200 samples) and its truth."""
