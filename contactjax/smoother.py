@@ -523,6 +523,19 @@ def _mv(A, x):
     return (A @ x[..., None])[..., 0] if x.ndim == A.ndim - 1 else A @ x
 
 
+def _batch_spd_inverse(A):
+    """Inverses of a batch of SPD blocks A (K, N, N) by one batched Cholesky (cuSOLVER on a GPU:
+    one call per level, where the unrolled factorization of :func:`_inverse` made cyclic
+    reduction's program 4.7x slower to compile, RESULTS.md), floored at eps x the largest diagonal
+    entry of each block (the unrolled form's floor)."""
+    N = A.shape[-1]
+    eye = jnp.eye(N, dtype=A.dtype)
+    big = jnp.max(jnp.diagonal(A, axis1=-2, axis2=-1), -1)
+    L = jnp.linalg.cholesky(A + (jnp.finfo(A.dtype).eps * big)[:, None, None] * eye)
+    Li = jax.scipy.linalg.solve_triangular(L, jnp.broadcast_to(eye, A.shape), lower=True)
+    return jnp.swapaxes(Li, -1, -2) @ Li
+
+
 def _reduction_solve(D, C, b):
     """x with H x = b for the block-tridiagonal SPD H (diagonal blocks D (T, N, N), upper blocks C
     (T-1, N, N)), b (T, N) or (T, N, K), by block cyclic reduction: each level eliminates the
@@ -532,11 +545,11 @@ def _reduction_solve(D, C, b):
     their sizes halve (static shapes): 11 levels for T = 1 201."""
     T = D.shape[0]
     if T == 1:
-        return _mv(_inverse(D[0]), b[0])[None]
+        return _mv(_batch_spd_inverse(D[:1])[0], b[0])[None]
     if T == 2:  # eliminate block 0 (a padded 2 would reduce to 2 again)
-        D0i = _inverse(D[0])
+        D0i = _batch_spd_inverse(D[:1])[0]
         G = jnp.swapaxes(C[0], -1, -2) @ D0i
-        x1 = _mv(_inverse(D[1] - G @ C[0]), b[1] - _mv(G, b[0]))
+        x1 = _mv(_batch_spd_inverse((D[1] - G @ C[0])[None])[0], b[1] - _mv(G, b[0]))
         return jnp.stack([_mv(D0i, b[0] - _mv(C[0], x1)), x1])
     if T % 2 == 0:  # one decoupled identity block at the end: every odd block gets two neighbours
         N = D.shape[1]
@@ -545,7 +558,7 @@ def _reduction_solve(D, C, b):
         b = jnp.concatenate([b, jnp.zeros((1,) + b.shape[1:], b.dtype)], 0)
     De, Do, be, bo = D[0::2], D[1::2], b[0::2], b[1::2]
     Cl, Cr = C[0::2], C[1::2]  # odd block i's coupling to its left (2i) and right (2i + 2) neighbour
-    Doi = jax.vmap(_inverse)(Do)
+    Doi = _batch_spd_inverse(Do)
     ClT = jnp.swapaxes(Cl, -1, -2)
     CrT = jnp.swapaxes(Cr, -1, -2)
     Gl, Gr = Cl @ Doi, CrT @ Doi  # (K, N, N)
@@ -558,10 +571,11 @@ def _reduction_solve(D, C, b):
 
 
 #: how the LM steps solve the block-tridiagonal normal equations: ``"scan"`` (block elimination,
-#: 2 T sequential steps) or ``"reduction"`` (cyclic reduction, 2 log2 T vectorized levels: for a
-#: GPU, where the scan's tiny sequential steps bound the smoother over many logs; not yet measured
-#: there, so ``"auto"`` is the scan for now).  Read when a program is traced;
-#: ``$CONTACTJAX_BLOCK_SOLVE`` sets it for a process (``benchmarks/gpu_smooth.py`` compares both).
+#: 2 T sequential steps), ``"reduction"`` (cyclic reduction, 2 log2 T vectorized levels) or
+#: ``"auto"``: the reduction on a GPU, where the scan's tiny sequential steps bound the smoother
+#: over many logs (2.3-3.1x the logs/s at the same compile time, RESULTS.md), the scan elsewhere.
+#: Read when a program is traced; ``$CONTACTJAX_BLOCK_SOLVE`` sets it for a process
+#: (``benchmarks/gpu_smooth.py`` compares both in one run).
 BLOCK_SOLVE = os.environ.get("CONTACTJAX_BLOCK_SOLVE", "auto")
 
 
@@ -570,7 +584,7 @@ def _solve_blocks(D, C, b):
     :data:`BLOCK_SOLVE` names."""
     method = BLOCK_SOLVE
     if method == "auto":
-        method = "scan"
+        method = "reduction" if jax.default_backend() == "gpu" else "scan"
     if method == "reduction":
         return _reduction_solve(D, C, b)
     if method != "scan":

@@ -74,6 +74,22 @@ def test_cyclic_reduction_solves_the_block_tridiagonal_system(T):
         np.testing.assert_allclose(x, np.asarray(xs), rtol=1e-9, atol=1e-12)
 
 
+def test_block_solve_choice(monkeypatch):
+    """smoother.BLOCK_SOLVE picks the LM steps' solve (auto: the reduction on a GPU only); an
+    unknown name is an error naming it."""
+    rng = np.random.default_rng()
+    D, C = _random_system(rng, 6, 3)
+    b = rng.normal(size=(6, 3))
+    want = np.linalg.solve(_dense(D, C), b.reshape(-1)).reshape(b.shape)
+    for method in ("scan", "reduction", "auto"):
+        monkeypatch.setattr(SM, "BLOCK_SOLVE", method)
+        x = SM._solve_blocks(jnp.asarray(D), jnp.asarray(C), jnp.asarray(b))
+        np.testing.assert_allclose(np.asarray(x), want, rtol=1e-9, atol=1e-12)
+    monkeypatch.setattr(SM, "BLOCK_SOLVE", "lu")
+    with pytest.raises(ValueError, match="BLOCK_SOLVE"):
+        SM._solve_blocks(jnp.asarray(D), jnp.asarray(C), jnp.asarray(b))
+
+
 @pytest.fixture(scope="module")
 def rolling(demo):
     """The demo's 30 s paper-motion log (exact rolling, 1 200 samples) and its truth."""
