@@ -9,7 +9,9 @@ posterior of every tip size, tip-centre offset and joint zero of the dlr3 hand, 
 0.5 mm / 0.5 deg, from L probing logs of m motions at grasps about the keyframe), then
 :func:`contactjax.design.evaluate_calibration`: ``--trials`` true hands drawn from the prior, L
 held-out grasps each, one probing log per grasp with the designed motion or a fresh random one
-(same noise draws), calibrated by :func:`contactjax.calibration.calibrate_probing`.  Reports the
+(same noise draws), calibrated by :func:`contactjax.calibration.calibrate_probing`.  With
+``--pool P`` the designed arm's L grasps are chosen too (:func:`contactjax.design.choose_calibration_grasps`,
+from P candidates) and the linearised column is that of the random grasps.  Reports the
 criterion (log trace of the normalized posterior covariance), the linearised median posterior
 std, and the measured median |error| / prior std over the estimated parameters, per arm, and
 their ratio; per kind in mm / deg; and calibrate_probing's reported std against the truth (the
@@ -35,6 +37,9 @@ def main():
     ap.add_argument("--joint-speed", type=float, default=0.2)
     ap.add_argument("--qpos-noise", type=float, default=5e-5)
     ap.add_argument("--qvel-noise", type=float, default=2e-3)
+    ap.add_argument(
+        "--pool", type=int, default=0, help="choose the logs' grasps too, from this many candidates (0: random grasps)"
+    )
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
     ap.add_argument("--no-pin", action="store_true")
@@ -68,8 +73,17 @@ def main():
         )
         t0 = time.time()
         res = design.design(hand, setup, s0, spec, grasps=a.grasps, max_iter=300, restarts=4, seed=a.seed)
-        t_design = time.time() - t0
         x = res["x"]
+        chosen = None
+        if a.pool:
+            ch = design.choose_calibration_grasps(hand, setup, s0, spec, x, pool=a.pool, seed=a.seed)
+            x, chosen = ch["x"], ch["grasps"]
+            print(
+                f"L={L:4d}: grasps chosen from {a.pool}: criterion {ch['criterion_pool']:.3f} (pool mean) -> "
+                f"{np.array2string(ch['criterion'], precision=3)} per round",
+                flush=True,
+            )
+        t_design = time.time() - t0
         # the linearised posterior std at fresh grasps (the criterion's own model), both arms
         G = design.design_grasps(hand, setup, s0, spec, jax.random.PRNGKey(a.seed + 77), a.grasps)
         CG = design.calibration_grasps(hand, setup, G, spec)
@@ -86,7 +100,7 @@ def main():
         bar = tqdm(total=a.trials, desc=f"L={L} Monte-Carlo", leave=False)
         t1 = time.time()
         ev = design.evaluate_calibration(
-            hand, setup, s0, spec, x, trials=a.trials, qpos_noise=a.qpos_noise, qvel_noise=a.qvel_noise,
+            hand, setup, s0, spec, x, trials=a.trials, grasps=chosen, qpos_noise=a.qpos_noise, qvel_noise=a.qvel_noise,
             seed=a.seed + 1, max_iter=100, progress=lambda i, k: bar.update(1),
         )  # fmt: skip
         bar.close()

@@ -1022,7 +1022,15 @@ def cmd_design(args):
     if args.target not in ("contacts", "calibration"):
         raise CLIError(f"--target must be contacts or calibration, got {args.target!r}")
     calibration = args.target == "calibration"
-    checks += [("--logs", args.logs, 1), ("--eval-trials", args.eval_trials, 0)]
+    checks += [
+        ("--logs", args.logs, 1),
+        ("--eval-trials", args.eval_trials, 0),
+        ("--choose-grasps", args.choose_grasps, 0),
+    ]
+    if args.choose_grasps and not calibration:
+        raise CLIError("--choose-grasps: only with --target calibration (the probing logs' grasps)")
+    if calibration and 0 < args.choose_grasps < args.logs:
+        raise CLIError(f"--choose-grasps must be at least --logs ({args.logs}) candidates, got {args.choose_grasps}")
     for name, v, lo in checks:
         if v < lo:
             raise CLIError(f"{name} must be an integer >= {lo}, got {v}")
@@ -1109,6 +1117,18 @@ def cmd_design(args):
         f"{h[res['best_restart'], -1]:.2f}"
         f" (restart {res['best_restart']}; {time.time() - t0:.0f} s)"
     )
+    chosen = None
+    if calibration and args.choose_grasps:
+        t1 = time.time()
+        ch = design.choose_calibration_grasps(
+            hand, setup, s0, spec, res["x"], pool=args.choose_grasps, max_iter=args.max_iter, lr=args.lr,
+            seed=args.seed, progress=_Progress("choosing grasps"),
+        )  # fmt: skip
+        res["x"], chosen = ch["x"], ch["grasps"]
+        print(
+            f"  grasps: {spec.logs} chosen of {args.choose_grasps} candidates, criterion {ch['criterion_pool']:.2f} "
+            f"(the candidates' mean) -> {ch['criterion'][-1]:.2f} ({time.time() - t1:.0f} s)"
+        )
     out = dict(
         motion=res["x"],
         history=h,
@@ -1118,8 +1138,10 @@ def cmd_design(args):
         joint_speed=np.asarray(args.joint_speed),
         **design.keyframe_motion(hand, setup, s0, res["x"], args.joint_speed),
     )
+    if chosen is not None:
+        out.update(grasp_qpos=np.asarray(chosen.q), grasp_points_local=np.asarray(chosen.s_true))
     if calibration and args.eval_trials:
-        _design_calibration_check(args, hand, setup, s0, spec, res["x"], out)
+        _design_calibration_check(args, hand, setup, s0, spec, res["x"], out, chosen)
     elif args.eval_grasps and not calibration:
         t1 = time.time()
         print(
@@ -1164,7 +1186,7 @@ def cmd_design(args):
     return 0
 
 
-def _design_calibration_check(args, hand, setup, s0, spec, x, out):
+def _design_calibration_check(args, hand, setup, s0, spec, x, out, chosen=None):
     """``contactjax design --target calibration``'s Monte-Carlo check: self-calibration from
     probing logs with the designed and with random motions (:func:`contactjax.design.evaluate_calibration`);
     prints a table per parameter kind and adds ``eval_*`` to ``out``."""
@@ -1178,8 +1200,8 @@ def _design_calibration_check(args, hand, setup, s0, spec, x, out):
         f"each, qpos noise {args.qpos_noise:g} rad, qvel noise {args.qvel_noise:g} rad/s"
     )
     ev = design.evaluate_calibration(
-        hand, setup, s0, spec, x, trials=args.eval_trials, qpos_noise=args.qpos_noise, qvel_noise=args.qvel_noise,
-        seed=args.seed + 1, progress=_Progress("calibrating"),
+        hand, setup, s0, spec, x, trials=args.eval_trials, grasps=chosen, qpos_noise=args.qpos_noise,
+        qvel_noise=args.qvel_noise, seed=args.seed + 1, progress=_Progress("calibrating"),
     )  # fmt: skip
     free, prior, n = ev["free"], ev["prior"], hand.n
     kinds = [("radius", slice(0, n), 1e3, "mm"), ("offset", slice(n, 4 * n), 1e3, "mm"),
@@ -1221,9 +1243,9 @@ def build_parser():
     d.add_argument(
         "--no-smoother",
         action="store_true",
-        help="leave out the whole-log smoother's rows (it compiles for about 2 min on one core)",
+        help="leave out the whole-log smoother's rows (its own compilation, minutes on a CPU: docs/compile-time.md)",
     )
-    d.add_argument("--rich", action="store_true", help="also run a richer probing motion (adds about 40 s)")
+    d.add_argument("--rich", action="store_true", help="also run a richer probing motion (its own compilation)")
     d.set_defaults(func=cmd_demo)
 
     tr = sub.add_parser("track", help="online observer (sec. 4): contact estimates at every sample of a joint log")
@@ -1520,6 +1542,13 @@ def build_parser():
         "units required: m/mm/um, rad/mrad/deg)",
     )
     de.add_argument("--eval-grasps", type=int, default=1024, help="Monte-Carlo check size (0: skip)")
+    de.add_argument(
+        "--choose-grasps",
+        type=int,
+        default=0,
+        metavar="POOL",
+        help="calibration: choose the --logs grasps too, from POOL candidates about the keyframe (0: random grasps)",
+    )
     de.add_argument(
         "--eval-trials", type=int, default=8, help="calibration's check: true hands drawn from the prior (0: skip)"
     )

@@ -47,6 +47,7 @@ __all__ = [
     "calibration_grasps",
     "calibration_information",
     "calibration_prior",
+    "choose_calibration_grasps",
     "evaluate_calibration",
     "information",
     "criterion",
@@ -401,6 +402,70 @@ def design(hand, setup, s0, spec: DesignSpec, *, grasps=32, max_iter=300, restar
     )
 
 
+def choose_calibration_grasps(
+    hand, setup, s0, spec: DesignSpec, x, *, pool=128, rounds=2, max_iter=200, lr=0.05, seed=0, progress=None
+):
+    """The probing logs' grasps, chosen with the motion: ``spec.logs`` of ``pool`` candidates about
+    the keyframe, for calibration (``spec.target == "calibration"``).
+
+    Alternates ``rounds`` times: a greedy choice of the grasps (each step adds the candidate that
+    lowers :func:`calibration_criterion` of the chosen set the most, their informations summed,
+    at the current motion), then Adam on the motion for the chosen set (from the current one).
+
+    Args:
+      x: (m, 6) the starting motion (e.g. :func:`design`'s ``x``).  pool: candidate grasps.
+    Returns:
+      dict: ``grasps`` the chosen :class:`HandGrasp` (leading axis ``spec.logs``; ``tips`` dropped),
+      ``index`` (logs,) into the pool, ``x`` (m, 6) the motion for them (unit RMS), ``criterion``
+      (rounds,) after each round, ``criterion_pool`` the pool's mean criterion at the start motion.
+    """
+    import optax
+
+    if spec.target != "calibration":
+        raise ValueError(f"target: choosing grasps is for target='calibration', got {spec.target!r}")
+    prior, free = calibration_prior(hand, spec)
+    L = int(spec.logs)
+    if int(pool) < L:
+        raise ValueError(f"pool: expected at least spec.logs = {L} candidate grasps, got {pool}")
+    dtype = jnp.result_type(float)
+    G = design_grasps(hand, setup, s0, spec, jax.random.PRNGKey(seed + 31), int(pool))
+    CG = calibration_grasps(hand, setup, G, spec)
+    info = jax.jit(jax.vmap(lambda c, x: calibration_information(hand, setup, c, x, spec)[0], (0, None)))
+    f, vg = criterion_functions(hand, setup, spec)
+    idx_free = np.flatnonzero(free)
+    sf = prior[idx_free]
+    x = _unit(jnp.asarray(x, dtype))
+    c_pool = float(f(x, CG))
+
+    def trace_of(Fsum):  # the criterion of a set whose informations sum to Fsum (no penalty)
+        M = np.eye(idx_free.size) + sf[:, None] * Fsum[np.ix_(idx_free, idx_free)] * sf[None, :]
+        return float(np.trace(np.linalg.inv(M)))
+
+    opt = optax.adam(lr)
+    hist, chosen = [], []
+    for r in range(int(rounds)):
+        F = np.asarray(info(CG, x))  # (pool, K, K) at the current motion
+        chosen, acc = [], np.zeros_like(F[0])
+        for _ in range(L):
+            rest = [i for i in range(F.shape[0]) if i not in chosen]
+            best = min(rest, key=lambda i: trace_of(acc + F[i]))
+            chosen.append(best)
+            acc = acc + F[best]
+        sub = jax.tree_util.tree_map(lambda a: a[np.asarray(chosen)], CG)  # logs x mean = the chosen sum
+        st = opt.init(x)
+        for i in range(int(max_iter)):
+            _, gr = vg(x, sub)
+            upd, st = opt.update(gr, st, x)
+            x = _unit(optax.apply_updates(x, upd))
+            if progress is not None:
+                progress(r * max_iter + i + 1, rounds * max_iter)
+        hist.append(float(f(x, sub)))
+    grasps = jax.tree_util.tree_map(lambda a: a[np.asarray(chosen)], G._replace(tips=()))
+    return dict(
+        grasps=grasps, index=np.asarray(chosen), x=np.asarray(x), criterion=np.asarray(hist), criterion_pool=c_pool
+    )
+
+
 ARMS = ("designed", "random", "random_translation")
 
 
@@ -529,6 +594,7 @@ def evaluate_calibration(
     x,
     *,
     trials=8,
+    grasps=None,
     qpos_noise=0.0,
     qvel_noise=None,
     seed=1,
@@ -546,7 +612,8 @@ def evaluate_calibration(
     default ``spec.qvel_std``).  The calibration is given the nominal hand, the logged angles
     (true angle - offset), the stated noise, and each log's start at the nominal tips' points
     nearest the true contacts (the same for both arms: the check is of the information, not of
-    the global search).
+    the global search).  ``grasps``: the designed arm's ``spec.logs`` grasps (a batched
+    :class:`HandGrasp`, e.g. :func:`choose_calibration_grasps`'); default, the random arm's.
 
     Returns dict: per arm (``designed``, ``random``) ``err_<arm>`` (trials, K) |estimate - truth|
     (m, m, rad), ``std_<arm>`` (trials, K) the reported std, ``estimated_<arm>`` (trials, K) bool
@@ -568,35 +635,44 @@ def evaluate_calibration(
     kinematics = hand.kinematics()
     joints_on = "joint" in spec.params and len(adr) > 0
     m_par = K if joints_on else 4 * n
+    chosen = None
+    if grasps is not None:
+        chosen = jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype), grasps._replace(tips=()))
+        if chosen.q.shape != (L, hand.nq):
+            raise ValueError(f"grasps: expected spec.logs = {L} grasps of q ({hand.nq},), got {chosen.q.shape}")
 
     @jax.jit
-    def logs(key, theta):
-        """Logged qpos (2, L, m, nq), qvel (2, L, m, nv) of both arms, and the starts (L, n, 2)."""
+    def logs(key, theta, chosen):
+        """Logged qpos (2, L, m, nq), qvel (2, L, m, nv) and starts (2, L, n, 2) of both arms."""
         true_tips = perturb_tips(cast_surfaces(hand.surfaces, dtype), theta[: 4 * n])
 
-        def one(k):
+        def one(k, gc):
             ks = jax.random.split(k, 4)
-            g = hand_grasp(
+            gr = hand_grasp(
                 hand, setup, s0, ks[0], jnp.asarray(spec.qpos_jitter, dtype), jnp.asarray(spec.point_jitter_deg, dtype)
             )
-            s_true = jnp.stack([t.project(g.s_true[i]) for i, t in enumerate(true_tips)])  # on the true tips
-            gt = g._replace(s_true=s_true, tips=true_tips)
-            start = jnp.stack([t.to_u(t.project(s_true[i])) for i, t in enumerate(g.tips)])
+            gd = (
+                gr
+                if gc is None
+                else gr._replace(q=gc.q, s_true=gc.s_true, poses=gc.poses, centre=gc.centre, ell=gc.ell)
+            )
             xr = random_motions(ks[1], spec.m, dtype)
 
-            def arm(xm):  # the true hand executes the motion; the encoders log it (same noise draws)
+            def arm(g, xm):  # the true hand executes the motion; the encoders log it (same noise draws)
+                s_true = jnp.stack([t.project(g.s_true[i]) for i, t in enumerate(true_tips)])  # on the true tips
+                gt = g._replace(s_true=s_true, tips=true_tips)
+                start = jnp.stack([t.to_u(t.project(s_true[i])) for i, t in enumerate(g.tips)])
                 qvel, _ = _budget_qvel(hand, setup, gt, xm, spec.joint_speed)
                 kq, kv = jax.random.split(ks[2])
                 q = jnp.broadcast_to(g.q, (spec.m, hand.nq)).at[:, jnp.asarray(adr)].add(-theta[4 * n :])
                 dq = qpos_noise * jax.random.normal(kq, (spec.m, len(setup.chain_qpos)), dtype)
                 q = q.at[:, jnp.asarray(setup.chain_qpos)].add(dq)
-                return q, qvel + qvel_noise * jax.random.normal(kv, qvel.shape, dtype)
+                return q, qvel + qvel_noise * jax.random.normal(kv, qvel.shape, dtype), start
 
-            (qd, vd), (qr, vr) = arm(xd), arm(xr)
-            return jnp.stack([qd, qr]), jnp.stack([vd, vr]), start
+            return tuple(jnp.stack(a) for a in zip(arm(gd, xd), arm(gr, xr)))
 
-        Q, W, U = jax.vmap(one)(jax.random.split(key, L))
-        return jnp.swapaxes(Q, 0, 1), jnp.swapaxes(W, 0, 1), U
+        Q, W, U = jax.vmap(one)(jax.random.split(key, L), chosen)
+        return jnp.swapaxes(Q, 0, 1), jnp.swapaxes(W, 0, 1), jnp.swapaxes(U, 0, 1)
 
     @jax.jit
     def measured(Q, W):  # (L, m, ...) -> the logs' poses, twists and twist covariances
@@ -612,10 +688,10 @@ def evaluate_calibration(
     for t in range(trials):
         theta = np.where(free, prior * rng.normal(size=K), 0.0)
         out["theta"].append(theta)
-        Q, W, U = logs(jax.random.PRNGKey(seed * 7919 + t), jnp.asarray(theta, dtype))
+        Q, W, U = logs(jax.random.PRNGKey(seed * 7919 + t), jnp.asarray(theta, dtype), chosen)
         for a, name in enumerate(arms):
             P, V, tc = measured(Q[a], W[a])
-            u0, th0 = U, None
+            u0, th0 = U[a], None
             for level in levels:
                 cal = calibrate_probing(
                     hand.surfaces,

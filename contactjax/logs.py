@@ -361,8 +361,8 @@ def fit_qvel_std(hand, qpos, qvel, times=None, *, qvel_std: float = 2e-3, max_re
     """The smoother on a log whose joint-velocity noise is not known: start from ``qvel_std``,
     and while the fit's a-posteriori variance factor f = cost / dof exceeds 1.2, scale the noise
     by sqrt(f) and smooth again (a variance-component estimate: the data term carries the noise,
-    the process and curvature priors do not, so a single rescaling of the bars undershoots; on
-    a 4 s log with 5x the assumed noise it left the bars 1.9x too small).  The last fit's
+    the process and curvature priors do not, so a single rescaling of the bars undershoots:
+    benchmarks/RESULTS.md, "The noise level from the log").  The last fit's
     remaining factor (>= 1) then scales its point covariances
     (:func:`contactjax.smoother.scaled_to_the_fit`), so the answer never claims less than the data
     show.  Each refit reuses the first run's compiled program (the noise is a traced number).

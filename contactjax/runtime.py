@@ -86,7 +86,8 @@ def enable_compilation_cache(path: str | None = None) -> str | None:
     """Keep XLA's compiled programs on disk so that a second run skips compilation.
 
     contactjax's programs are large unrolled element-wise code: an ``identify`` call compiles for
-    15-40 s on one core and then runs in milliseconds, so front ends (CLI, scripts) turn this on.
+    tens of seconds on a CPU core and then runs in milliseconds (benchmarks/RESULTS.md), so front
+    ends (CLI, scripts) turn this on.
     Folder: ``path``, else ``$CONTACTJAX_CACHE``, else ``~/.cache/contactjax/xla``.  Set
     ``CONTACTJAX_NO_CACHE=1`` to skip.  Returns the folder used, or None.
     """

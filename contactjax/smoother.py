@@ -526,7 +526,7 @@ def _mv(A, x):
 def _batch_spd_inverse(A):
     """Inverses of a batch of SPD blocks A (K, N, N) by one batched Cholesky (cuSOLVER on a GPU:
     one call per level, where the unrolled factorization of :func:`_inverse` made cyclic
-    reduction's program 4.7x slower to compile, RESULTS.md), floored at eps x the largest diagonal
+    reduction's program several times slower to compile: benchmarks/RESULTS.md), floored at eps x the largest diagonal
     entry of each block (the unrolled form's floor)."""
     N = A.shape[-1]
     eye = jnp.eye(N, dtype=A.dtype)
@@ -573,7 +573,7 @@ def _reduction_solve(D, C, b):
 #: how the LM steps solve the block-tridiagonal normal equations: ``"scan"`` (block elimination,
 #: 2 T sequential steps), ``"reduction"`` (cyclic reduction, 2 log2 T vectorized levels) or
 #: ``"auto"``: the reduction on a GPU, where the scan's tiny sequential steps bound the smoother
-#: over many logs (2.3-3.1x the logs/s at the same compile time, RESULTS.md), the scan elsewhere.
+#: over many logs (benchmarks/RESULTS.md, "The GPU smoother's block solve"), the scan elsewhere.
 #: Read when a program is traced; ``$CONTACTJAX_BLOCK_SOLVE`` sets it for a process
 #: (``benchmarks/gpu_smooth.py`` compares both in one run).
 BLOCK_SOLVE = os.environ.get("CONTACTJAX_BLOCK_SOLVE", "auto")

@@ -533,8 +533,8 @@ def _identify_jit(cfg: _Config, path: str, tips, poses, twists, init, chunk, len
 
 def _blocked(block, chunk, poses, twists, init):
     """``block`` over blocks of ``chunk`` grasps one after another (``lax.map``): the working set of
-    a block stays in cache (on one CPU core a structure-of-arrays block of 32 768 grasps ran ~3x
-    slower per grasp than one of 4 096) and XLA's CPU runtime sees bounded batches (the stall
+    a block stays in cache (large structure-of-arrays blocks run slower per grasp on a CPU core:
+    benchmarks/RESULTS.md, the batch-width hazard) and XLA's CPU runtime sees bounded batches (the stall
     hazard, DEVELOPMENT.md).  The fewest blocks of at most ``chunk`` grasps, all of one size (one
     program), the batch padded with copies of its last grasp: 600 grasps in blocks of 512 run as
     two blocks of 300, not of 512."""

@@ -156,6 +156,22 @@ def test_calibration_criterion_gradient_budget_and_design(calibration_problem):
     assert res["history"][0, -1] < res["criterion_random"][0] - 0.05, res["history"][0, [0, -1]]
 
 
+def test_choose_calibration_grasps(calibration_problem):
+    """The logs' grasps chosen greedily from a pool, the motion refined for them: the chosen set's
+    criterion is below the pool's mean at the start motion; a bad pool or target is refused."""
+    hand, setup, s0, spec, G, CG = calibration_problem
+    spec2 = spec._replace(logs=2)
+    x = design.random_motions(jax.random.PRNGKey(4), spec.m)
+    ch = design.choose_calibration_grasps(hand, setup, s0, spec2, x, pool=3, rounds=1, max_iter=10)
+    assert ch["grasps"].q.shape == (2, hand.nq) and ch["grasps"].s_true.shape == (2, hand.n, 3)
+    assert len(set(ch["index"].tolist())) == 2 and ch["x"].shape == (spec.m, 6)
+    assert np.isfinite(ch["criterion"]).all() and ch["criterion"][-1] < ch["criterion_pool"], ch
+    with pytest.raises(ValueError, match="pool"):
+        design.choose_calibration_grasps(hand, setup, s0, spec2, x, pool=1)
+    with pytest.raises(ValueError, match="target"):
+        design.choose_calibration_grasps(hand, setup, s0, spec2._replace(target="contacts"), x)
+
+
 @pytest.mark.parametrize(
     "change, match",
     [
@@ -188,15 +204,16 @@ def test_design_cli_for_calibration(tmp_path, capsys, trials):
     --eval-trials, the Monte-Carlo check calibrates held-out hands with both arms (the designed
     arm's median error no larger than random's: the linearised gain is 1.1-1.6x, RESULTS.md)."""
     out = str(tmp_path / "d.npz")
-    args = ["design", "--scene", SCENE, "--tips", TIPS, "--target", "calibration", "--m", "4", "--logs", "4",
-            "--grasps", "3", "--max-iter", "40", "--restarts", "1",
+    args = ["design", "--scene", SCENE, "--tips", TIPS, "--target", "calibration", "--m", "4", "--logs", "3",
+            "--grasps", "3", "--max-iter", "40", "--restarts", "1", "--choose-grasps", "3",
             "--model-std", "radius=0.5mm,offset=0.5mm,joint=0.5deg", "--eval-trials", str(trials),
             "--out", out]  # fmt: skip
     assert main(args) == 0
     text = capsys.readouterr().out
-    assert "for calibration of radius,offset,joint from 4 probing logs" in text
+    assert "for calibration of radius,offset,joint from 3 probing logs" in text and "3 chosen of 3" in text
     with np.load(out) as z:
         assert z["motion"].shape == (4, 6) and str(z["target"]) == "calibration"
+        assert z["grasp_qpos"].shape[0] == 3 and z["grasp_points_local"].shape == (3, 3, 3)
         assert z["history"][0, -1] < z["criterion_random"][0], text
         if trials:
             K = z["eval_prior"].shape[0]
@@ -213,6 +230,8 @@ def test_design_cli_calibration_bad_input(tmp_path, capsys):
         (["--target", "calibration", "--model-std", "radius=0.5"], "--model-std"),
         (["--target", "calibration", "--logs", "0"], "--logs"),
         (["--target", "calibration", "--criterion", "d"], "--criterion"),
+        (["--target", "calibration", "--logs", "4", "--choose-grasps", "2"], "--choose-grasps"),
+        (["--choose-grasps", "8"], "--choose-grasps"),
     ]:
         assert main(base + extra) == 2, extra
         err = capsys.readouterr().err

@@ -201,7 +201,7 @@ def _mjx_contact_geoms(m, qpos) -> np.ndarray:
     MJX (JAX backend) fills its contacts from a static list: the collision driver's geom-pair
     groups (one group per collision function and condim, each pair repeated for the function's
     contact count), concatenated by condim.  That list is read from the driver here without a
-    compiled forward pass (which cost ~4 s of XLA per scene); where the model asks for a broad
+    compiled forward pass (seconds of XLA per scene); where the model asks for a broad
     phase or a contact limit (numerics ``max_geom_pairs`` / ``max_contact_points``) the slots
     depend on the state, and one forward pass at ``qpos`` (the grasp keyframe) gives them instead.  The rollout's
     contacts against MuJoCo C (tests/test_physics.py) check the order."""
