@@ -354,9 +354,11 @@ def _calibrate_jit(tips, poses, twists, times, u0, k0, wt, tc, jt, th0, prior, P
             return _residuals(tt_, data_, wt, st, dx)
 
         zx = jnp.zeros((T * N,), dtype)
-        r0 = res(zx, theta)
-        Jt = jax.jacfwd(res, argnums=1)(zx, theta) * fmask  # (R, K); fixed parameters: no column
-        _, vjp = jax.vjp(lambda dx: res(dx, theta), zx)
+        # the residual comes with its theta-Jacobian (one forward pass, has_aux) and the vjp reuses
+        # the data at theta: the kinematics run once per linearization for each, not once per use
+        Jt, r0 = jax.jacfwd(lambda th: (res(zx, th),) * 2, has_aux=True)(theta)
+        Jt = Jt * fmask  # (R, K); fixed parameters: no column
+        _, vjp = jax.vjp(lambda dx: _residuals(tt, data, wt, st, dx), zx)
         B = jax.vmap(lambda col: vjp(col)[0], in_axes=1, out_axes=-1)(Jt)  # (T N, K)
         return lin, B, Jt.T @ Jt, Jt.T @ r0
 
