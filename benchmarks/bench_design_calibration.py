@@ -20,16 +20,18 @@ median of |error| / std, 0.674 for a calibrated error bar, and the fraction with
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import time
+
+from _common import parser, start
 
 ASSETS = os.path.join(os.path.dirname(__file__), "..", "assets")
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = parser()
+    ap.description = __doc__.split("\n")[0]
     ap.add_argument("--m", type=int, default=16)
     ap.add_argument("--logs", default="8,32")
     ap.add_argument("--trials", type=int, default=16)
@@ -41,16 +43,13 @@ def main():
         "--pool", type=int, default=0, help="choose the logs' grasps too, from this many candidates (0: random grasps)"
     )
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json", default=None)
-    ap.add_argument("--no-pin", action="store_true")
     a = ap.parse_args()
-    if not a.no_pin:
-        from contactjax.runtime import pin_to_one_core
-
-        pin_to_one_core(0)
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
+    jax, _ = start(
+        a,
+        "bench_design_calibration",
+        f"  m {a.m}  logs {a.logs}  trials {a.trials}  pool {a.pool}  budget {a.joint_speed} rad/s  noise "
+        f"{a.qpos_noise} rad / {a.qvel_noise} rad/s  seed {a.seed}",
+    )
     import jax.numpy as jnp
     import numpy as np
     from tqdm import tqdm
@@ -60,12 +59,6 @@ def main():
 
     hand, setup, s0 = load_hand_grasp(os.path.join(ASSETS, "scenes", "dlr3_sphere.xml"), "f1_tip,f2_tip,f3_tip")
     n = hand.n
-    print(
-        f"# bench_design_calibration  jax {jax.__version__}  {jax.devices()[0]}  m {a.m}  logs {a.logs}  trials "
-        f"{a.trials}  budget {a.joint_speed} rad/s  noise {a.qpos_noise} rad / {a.qvel_noise} rad/s  seed {a.seed}  "
-        f"{time.strftime('%Y-%m-%d %H:%M')}",
-        flush=True,
-    )
     rows = []
     for L in [int(v) for v in a.logs.split(",")]:
         spec = design.DesignSpec(

@@ -532,6 +532,19 @@ def evaluate(
     return {k: np.asarray(v) for k, v in run(keys).items()}
 
 
+def _cdf_panel(ax, errs: dict, unit: str, what: str, ylabel: str):
+    """Empirical CDFs of each arm's errors (log x axis), the medians in the legend."""
+    colours = {"designed": "C0", "random": "C3", "random_translation": "C1"}
+    for name, e in errs.items():
+        e = np.sort(np.ravel(e))
+        ax.plot(e, np.linspace(0, 1, e.size), color=colours[name], label=f"{name}: median {np.median(e):.3f}{unit}")
+    ax.set_xscale("log")
+    ax.set_xlabel(f"{what}\n(held-out, same noise and budget)")
+    ax.set_ylabel(ylabel)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+
+
 def report_figure(out: dict, path: str, title: str = "") -> str:
     """PNG: criterion per Adam step (every restart), the designed motion's parameters, and the
     Monte-Carlo error distributions of designed vs random motions (when ``out`` has them)."""
@@ -549,7 +562,7 @@ def report_figure(out: dict, path: str, title: str = "") -> str:
     axes[0].set_xlabel("Adam step")
     axes[0].set_ylabel(
         ("log trace(posterior cov / prior)" if str(out.get("target", "contacts")) == "calibration" else
-         "mean log trace(I^-1)") + "  (random motions: dotted)"
+         "mean log trace(I^-1)") + "\n(random motions: dotted)"
     )  # fmt: skip
     axes[0].legend(fontsize=8)
     x = np.asarray(out["motion"])
@@ -560,25 +573,12 @@ def report_figure(out: dict, path: str, title: str = "") -> str:
     fig.colorbar(im, ax=axes[1])
     if has_eval and "eval_prior" in out:  # calibration: each estimated parameter's error over its prior std
         free, prior = np.asarray(out["eval_free"]), np.asarray(out["eval_prior"])
-        for name, col in (("designed", "C0"), ("random", "C3")):
-            e = np.sort((np.asarray(out[f"eval_err_{name}"]) / prior)[:, free].ravel())
-            axes[2].plot(e, np.linspace(0, 1, e.size), color=col, label=f"{name}: median {np.median(e):.3f}")
-        axes[2].set_xscale("log")
-        axes[2].set_xlabel("|calibrated - true parameter| / prior std (held-out hands, same noise and budget)")
-        axes[2].set_ylabel("fraction of parameters")
-        axes[2].legend(fontsize=8)
-        axes[2].grid(alpha=0.3)
+        errs = {a: (np.asarray(out[f"eval_err_{a}"]) / prior)[:, free] for a in ("designed", "random")}
+        _cdf_panel(axes[2], errs, "", "|calibrated - true parameter| / prior std", "fraction of parameters")
     elif has_eval:
-        for name, col in (("designed", "C0"), ("random", "C3"), ("random_translation", "C1")):
-            if f"eval_err_{name}" not in out:
-                continue
-            e = np.sort(np.asarray(out[f"eval_err_{name}"]).ravel() * 1e3)
-            axes[2].plot(e, np.linspace(0, 1, e.size), color=col, label=f"{name}: median {np.median(e):.3f} mm")
-        axes[2].set_xscale("log")
-        axes[2].set_xlabel("contact-point error [mm] (held-out grasps, same noise and budget)")
-        axes[2].set_ylabel("fraction of contacts")
-        axes[2].legend(fontsize=8)
-        axes[2].grid(alpha=0.3)
+        arms = ("designed", "random", "random_translation")
+        errs = {a: np.asarray(out[f"eval_err_{a}"]) * 1e3 for a in arms if f"eval_err_{a}" in out}
+        _cdf_panel(axes[2], errs, " mm", "contact-point error [mm]", "fraction of contacts")
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
