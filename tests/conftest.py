@@ -59,6 +59,23 @@ def full_tier(why: str):
     return pytest.mark.skipif(SCALE < 2, reason=f"full tier (CONTACTJAX_TEST_SCALE >= 2): {why}")
 
 
+def compiled_programs(*stages):
+    r"""{name: [compilations, XLA s]} of the programs the given :class:`contactjax.timings.Stage`\ s
+    compiled, less the host's eager glue: the lumped "small" ones and those named after a single
+    jax.lax / jax.numpy operation (an eager op on a loaded machine can pass the report's 0.1 s line,
+    which made "compiles nothing" checks flaky).  The library's own programs keep their names."""
+    import jax.numpy as jnp
+
+    eager = set(dir(jax.lax)) | set(dir(jnp))
+    out = {}
+    for st in stages:
+        for k, v in st.programs.items():
+            if k.startswith("small") or (k.startswith("jit(") and k[4:-1] in eager):
+                continue
+            out[k] = v
+    return out
+
+
 def _compilation_cache(config):
     """One XLA compilation cache per test session, shared by the xdist workers: a program that
     two tests (or workers) compile is compiled once.  The controller makes the folder (a fresh

@@ -6,7 +6,7 @@ import os
 
 import numpy as np
 import pytest
-from conftest import full_tier
+from conftest import compiled_programs, full_tier
 
 from contactjax.cli import main
 from contactjax.hands import Hand
@@ -65,7 +65,7 @@ def test_identify_dlr_windows(tmp_path, capsys):
         rc = main([*argv, "--out", str(out3)])
     assert rc == 0 and "3 window(s) of 12" in capsys.readouterr().out
     ident, sens = t.stages["identify"], t.stages["model sensitivity"]
-    assert not [k for k in ident.programs if not k.startswith("small")], t.report()
+    assert not compiled_programs(ident), t.report()
     assert ident.cache_misses == sens.cache_misses == 0, t.report()
     r3 = np.load(out3)
     for f in ("point", "point_cov", "u", "status"):

@@ -319,7 +319,7 @@ def test_grasp_writes_a_scene_whose_key_0_touches_every_tip(tmp_path, capsys, ob
     assert "touches at" in text and "note:" not in text, text
     assert hashlib.sha256(open(HAND_FILE, "rb").read()).hexdigest() == before
     xml = out.read_text()
-    assert "<include file=" in xml and "menagerie3.xml" in xml and "<body name=\"palm\"" not in xml
+    assert "<include file=" in xml and "menagerie3.xml" in xml and '<body name="palm"' not in xml
     h = Hand.from_mjcf(str(out), TIPS)
     m = h.model
     assert mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_KEY, 0) == "grasp"

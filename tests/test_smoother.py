@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import full_tier
+from conftest import compiled_programs, full_tier
 
 from contactjax import smoother as SM
 from contactjax.hands import Hand
@@ -120,7 +120,7 @@ def test_exact_recovery_without_an_initial_guess(rolling):
     assert length_bucket(T2, 64, 4) == length_bucket(P.shape[0], 64, 4) > P.shape[0]
     with timings.record() as t, timings.stage("again"):
         again = SM.smooth(hand.surfaces, P[:T2], V[:T2], times[:T2], candidates=2)
-    assert not [k for k in t.stages["again"].programs if not k.startswith("small")], t.report()
+    assert not compiled_programs(t.stages["again"]), t.report()
     err = np.linalg.norm(np.asarray(again.point_local) - truth[:T2], axis=-1)
     assert err.max() < 1e-5 and int(again.status) == 0 and again.point_local.shape[0] == T2, err.max()
     assert float(again.dof) == T2 * (3 * 3 - 6) - 2 * 3

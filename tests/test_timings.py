@@ -7,6 +7,7 @@ import os
 import jax
 import jax.numpy as jnp
 import numpy as np
+from conftest import compiled_programs
 
 from contactjax import timings
 
@@ -81,7 +82,7 @@ def test_a_second_log_length_of_the_same_bucket_compiles_nothing():
         b, _, _ = track_log(hand, q[:short_T], v[:short_T], init=u)
 
     def programs(t, stages):
-        return {k: c for s in stages for k, c in t.stages[s].programs.items() if not k.startswith("small")}
+        return compiled_programs(*(t.stages[s] for s in stages))
 
     stages = ("kinematics", "track")
     assert all(programs(first, [s]) for s in stages), first.report()  # each compiled the first time
