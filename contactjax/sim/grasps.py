@@ -9,6 +9,7 @@ log is mapped to the tips through MJX - the path of a real joint log.  All trace
 
 from __future__ import annotations
 
+import os
 from typing import NamedTuple
 
 import jax
@@ -199,11 +200,32 @@ def calibrated_scene(model, tips, calibration, keyframe="grasp", object_geom="ob
     return m, note
 
 
+_LOADED: dict = {}
+
+
 def load_hand_grasp(model, tips, keyframe="grasp", object_geom="object", names=("keyframe", "tips")):
     """(hand, ProbeSetup, s0): a hand at a keyframe grasp, with the keyframe's contact points s0
     (n, 3) in the tip frames.  ValueError naming the argument when the keyframe is missing or a
     tip does not touch the object; ``names`` are the keyframe's and the tips' argument names as the
-    caller spells them (``("--keyframe", "--tips")`` for the CLI)."""
+    caller spells them (``("--keyframe", "--tips")`` for the CLI).
+
+    A model file loaded again in one process (same path, size and modification time, same tips,
+    keyframe and object) returns the same objects: the Hand's compiled kinematics and the programs
+    cached per hand (:func:`contactjax.design.criterion_functions`) serve every caller."""
+    key = None
+    if isinstance(model, (str, os.PathLike)) and os.path.isfile(model):
+        st = os.stat(model)
+        tip_key = tips if isinstance(tips, str) else tuple(tips)
+        key = (os.path.abspath(model), st.st_size, st.st_mtime_ns, tip_key, keyframe, object_geom)
+        if key in _LOADED:
+            return _LOADED[key]
+    out = _load_hand_grasp(model, tips, keyframe, object_geom, names)
+    if key is not None:
+        _LOADED[key] = out
+    return out
+
+
+def _load_hand_grasp(model, tips, keyframe, object_geom, names):
     import mujoco
 
     from ..hands import Hand
