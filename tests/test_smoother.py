@@ -277,8 +277,12 @@ def test_convexity_residual_is_zero_on_one_convex_object_and_its_maximum_is_the_
     rng = np.random.default_rng()
     for n in (2, 3, 5):
         c, R = rng.normal(size=3) * 0.05, rng.uniform(0.01, 0.1)
-        dirs = rng.normal(size=(n, 3))
-        dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+        while True:  # contacts at least 30 deg apart: two close ones barely violate when flipped
+            dirs = rng.normal(size=(n, 3))  # (the violation of a pair at angle a is 2 sin(a / 2))
+            dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+            cos = dirs @ dirs.T - 2 * np.eye(n)
+            if cos.max() < np.cos(np.radians(30)):
+                break
         p, inward = c + R * dirs, -dirs
         r = np.asarray(SM._convexity_residual(jnp.asarray(p), jnp.asarray(inward)))
         assert r.shape == (n * (n - 1),) and np.all(r == 0.0)
