@@ -17,32 +17,26 @@ contacts under the nominal and the calibrated model.
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import time
+
+from _common import parser, start
 
 ASSETS = os.path.join(os.path.dirname(__file__), "..", "assets")
 NOISE = {"exact": (0.0, 0.0), "encoder": (5e-5, 2e-3)}
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = parser()
+    ap.description = __doc__.split("\n")[0]
     ap.add_argument("--logs", type=int, default=8)
     ap.add_argument("--m", type=int, default=16, help="test motions per probing log (part 1)")
     ap.add_argument("--noise", default="exact,encoder")
     ap.add_argument("--params", default="radius,offset,joint")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--json", default=None)
-    ap.add_argument("--no-pin", action="store_true")
     a = ap.parse_args()
-    if not a.no_pin:
-        from contactjax.runtime import pin_to_one_core
-
-        pin_to_one_core(0)
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
+    jax, _ = start(a, "bench_calibration_probing", f"  {a.logs} probing logs  params {a.params}  seed {a.seed}")
     import numpy as np
 
     from contactjax import ModelUncertainty
@@ -54,11 +48,6 @@ def main():
     n = hand.n
     jnames, adr = hand.offset_joints
     params = tuple(a.params.split(","))
-    print(
-        f"# bench_calibration_probing  jax {jax.__version__}  {jax.devices()[0]}  {a.logs} probing logs  "
-        f"params {a.params}  seed {a.seed}  {time.strftime('%Y-%m-%d %H:%M')}",
-        flush=True,
-    )
     report = dict(logs=a.logs, m=a.m, seed=a.seed, params=a.params, device=str(jax.devices()[0]), cases={})
     rng = np.random.default_rng(a.seed)
     theta = np.zeros(4 * n + len(adr))
