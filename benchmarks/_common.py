@@ -113,3 +113,17 @@ def identify_batch(tips, poses, twists, init=None, **kw):
     import contactjax as cj
 
     return cj.identify(tips, poses, twists, contact="rolling-twist", init=init, method="closed", solver="batch", **kw)
+
+
+def planted_theta(rng, n: int, k: int):
+    """Issue 42's planted model error (4n + k,) in contactjax.model_error.KINDS order: every tip's
+    size off by U(-0.5, 0.5) mm, every tip centre moved 0.5 mm in a random direction, every joint
+    zero off by N(0, 0.5 deg); drawn from the NumPy generator ``rng`` in that order."""
+    import numpy as np
+
+    theta = np.zeros(4 * n + k)
+    theta[:n] = rng.uniform(-0.5e-3, 0.5e-3, n)
+    d = rng.normal(size=(n, 3))
+    theta[n : 4 * n] = (0.5e-3 * d / np.linalg.norm(d, axis=1, keepdims=True)).ravel()
+    theta[4 * n :] = np.radians(0.5) * rng.normal(size=k)
+    return theta

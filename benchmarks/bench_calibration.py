@@ -27,6 +27,8 @@ import json
 import os
 import time
 
+from _common import planted_theta
+
 ASSETS = os.path.join(os.path.dirname(__file__), "..", "assets")
 NOISE = {"exact": (0.0, 0.0), "encoder": (5e-5, 2e-3)}
 
@@ -66,11 +68,7 @@ def main():
     n = hand.n
     jnames, adr = hand.offset_joints
     rng = np.random.default_rng(a.seed)
-    theta = np.zeros(4 * n + len(adr))
-    theta[:n] = rng.uniform(-0.5e-3, 0.5e-3, n)
-    d = rng.normal(size=(n, 3))
-    theta[n : 4 * n] = (0.5e-3 * d / np.linalg.norm(d, axis=1, keepdims=True)).ravel()
-    theta[4 * n :] = np.radians(0.5) * rng.normal(size=len(adr))
+    theta = planted_theta(rng, n, len(adr))
     plant = set(a.plant.split(","))
     theta[:n] *= "radius" in plant
     theta[n : 4 * n] *= "offset" in plant

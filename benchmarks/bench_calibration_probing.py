@@ -21,7 +21,7 @@ import json
 import os
 import time
 
-from _common import parser, start
+from _common import parser, planted_theta, start
 
 ASSETS = os.path.join(os.path.dirname(__file__), "..", "assets")
 NOISE = {"exact": (0.0, 0.0), "encoder": (5e-5, 2e-3)}
@@ -50,11 +50,7 @@ def main():
     params = tuple(a.params.split(","))
     report = dict(logs=a.logs, m=a.m, seed=a.seed, params=a.params, device=str(jax.devices()[0]), cases={})
     rng = np.random.default_rng(a.seed)
-    theta = np.zeros(4 * n + len(adr))
-    theta[:n] = rng.uniform(-0.5e-3, 0.5e-3, n)
-    d = rng.normal(size=(n, 3))
-    theta[n : 4 * n] = (0.5e-3 * d / np.linalg.norm(d, axis=1, keepdims=True)).ravel()
-    theta[4 * n :] = np.radians(0.5) * rng.normal(size=len(adr))
+    theta = planted_theta(rng, n, len(adr))
     report["planted"] = theta.tolist()
     unit = np.where(np.arange(theta.size) < 4 * n, 1e3, np.degrees(1.0))
     for case in a.noise.split(","):
