@@ -45,6 +45,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import block_tridiagonal as BT
 from . import lm
 from .geometry import cast_surfaces
 from .model_error import perturb_tip, perturb_tips
@@ -52,13 +53,11 @@ from .residual import prepare
 from .smoother import (
     Smoothed,
     SmootherWeights,
-    _block_solve,
     _check_weights,
     _curvature_terms,
     _data_residual,
     _describe,
     _linearize,
-    _marginals,
     _points,
     _prepare,
     _process_residual,
@@ -68,6 +67,7 @@ from .smoother import (
     _traced_weights,
     _weighted_fit,
     _whitening,
+    block_method,
 )
 from .solution import Status
 
@@ -382,7 +382,7 @@ def _calibrate_jit(tips, poses, twists, times, u0, k0, wt, tc, jt, th0, prior, P
         Hd = Hth + jnp.diag(lam * Dm[L * T * N :])
         gx, gt = g[: L * T * N].reshape(L, T, N), g[L * T * N :]
         rhs = jnp.concatenate([gx[..., None], B.reshape(L, T, N, K)], -1)  # (L, T, N, 1 + K)
-        sol = jax.vmap(lambda d, c, b: _block_solve(d, c, b)[0])(Dd, C, rhs)
+        sol = jax.vmap(lambda d, c, b: BT.solve(d, c, b, block_method()))(Dd, C, rhs)
         y, Yb = sol[..., 0], sol[..., 1:]
         dth, dx, M, Sz = _shared_step(Hd, gt, B.reshape(L, T, N, K), y, Yb, prior, Pi)
         if ret_cov:
@@ -430,8 +430,7 @@ def _calibrate_jit(tips, poses, twists, times, u0, k0, wt, tc, jt, th0, prior, P
     def per_log(st, P, V, dP, dV, d, c, Y):
         jq = (dP, dV) if jt is not None else None
         tt, PP, _ = _model(tips, P, V, jq, theta, n, kin, adr)
-        _, Si = _block_solve(d, c, jnp.zeros((T, N), dtype))
-        Pm = _marginals(Si, c)
+        Pm = BT.marginals(d, c, block_method())
         Pt = jnp.einsum("tak,kj,tbj->tab", Y, cov, Y)  # the parameters' share of each sample's state
         a = _describe(tt, st, PP, Pm + Pt)
         b = _describe(tt, st, PP, Pt)

@@ -60,9 +60,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import block_tridiagonal as BT
 from . import lm
 from .geometry import cast_surfaces
-from .linalg import cholesky, forward_substitution, small_spd_inverse, spd_solve
+from .linalg import cholesky, forward_substitution, spd_solve
 from .model_error import ModelUncertainty, checked_joint_tangents, perturb_tip, perturb_tips, variances
 from .observer import rolling_displacement
 from .residual import closed_residual
@@ -81,6 +82,8 @@ __all__ = [
     "bound_traced",
     "initial_trajectory",
     "twist_covariance",
+    "BLOCK_SOLVE",
+    "block_method",
 ]
 
 
@@ -483,129 +486,25 @@ def _linearize(tips, data, weights, exact=False):
     return lin
 
 
-def _inverse(A):
-    """A^-1 of a small SPD block: one LAPACK call unbatched, unrolled Cholesky under vmap."""
-    return small_spd_inverse(A, jnp.finfo(A.dtype).eps)[0]
-
-
-def _block_solve(D, C, b):
-    """x with H x = b for the block-tridiagonal H (diagonal blocks D (T, N, N), upper blocks C
-    (T-1, N, N)) by block elimination (forward and back ``lax.scan``: O(T)); also the inverses
-    S_k^-1 (T, N, N) of the eliminated diagonal blocks, for :func:`_marginals`."""
-    S0i = _inverse(D[0])
-    if D.shape[0] == 1:
-        return (S0i @ b[0])[None], S0i[None]
-
-    def fwd(carry, inp):
-        Si_prev, y_prev = carry
-        Dk, Ck_prev, bk = inp
-        G = Si_prev @ Ck_prev  # S_{k-1}^-1 C_{k-1}
-        Si = _inverse(Dk - Ck_prev.T @ G)
-        yk = bk - G.T @ y_prev
-        return (Si, yk), (Si, yk)
-
-    _, (Si, y) = jax.lax.scan(fwd, (S0i, b[0]), (D[1:], C, b[1:]))
-    Si = jnp.concatenate([S0i[None], Si], 0)
-    y = jnp.concatenate([b[0][None], y], 0)
-
-    def bwd(x_next, inp):
-        Sik, yk, Ck = inp
-        xk = Sik @ (yk - Ck @ x_next)
-        return xk, xk
-
-    xT = Si[-1] @ y[-1]
-    _, xs = jax.lax.scan(bwd, xT, (Si[:-1], y[:-1], C), reverse=True)
-    return jnp.concatenate([xs, xT[None]], 0), Si
-
-
-def _mv(A, x):
-    """A @ x for a batch of blocks A (..., N, N) and vectors x (..., N) or matrices x (..., N, K)."""
-    return (A @ x[..., None])[..., 0] if x.ndim == A.ndim - 1 else A @ x
-
-
-def _batch_spd_inverse(A):
-    """Inverses of a batch of SPD blocks A (K, N, N) by one batched Cholesky (cuSOLVER on a GPU:
-    one call per level, where the unrolled factorization of :func:`_inverse` made cyclic
-    reduction's program several times slower to compile: benchmarks/RESULTS.md), floored at eps x the largest diagonal
-    entry of each block (the unrolled form's floor)."""
-    N = A.shape[-1]
-    eye = jnp.eye(N, dtype=A.dtype)
-    big = jnp.max(jnp.diagonal(A, axis1=-2, axis2=-1), -1)
-    L = jnp.linalg.cholesky(A + (jnp.finfo(A.dtype).eps * big)[:, None, None] * eye)
-    Li = jax.scipy.linalg.solve_triangular(L, jnp.broadcast_to(eye, A.shape), lower=True)
-    return jnp.swapaxes(Li, -1, -2) @ Li
-
-
-def _reduction_solve(D, C, b):
-    """x with H x = b for the block-tridiagonal SPD H (diagonal blocks D (T, N, N), upper blocks C
-    (T-1, N, N)), b (T, N) or (T, N, K), by block cyclic reduction: each level eliminates the
-    odd-indexed blocks at once (their Schur complement keeps the even ones block tridiagonal and
-    SPD), so the depth is 2 log2(T) vectorized levels instead of :func:`_block_solve`'s 2 T
-    sequential scan steps; about twice the flops.  The levels are a Python recursion because
-    their sizes halve (static shapes): 11 levels for T = 1 201."""
-    T = D.shape[0]
-    if T == 1:
-        return _mv(_batch_spd_inverse(D[:1])[0], b[0])[None]
-    if T == 2:  # eliminate block 0 (a padded 2 would reduce to 2 again)
-        D0i = _batch_spd_inverse(D[:1])[0]
-        G = jnp.swapaxes(C[0], -1, -2) @ D0i
-        x1 = _mv(_batch_spd_inverse((D[1] - G @ C[0])[None])[0], b[1] - _mv(G, b[0]))
-        return jnp.stack([_mv(D0i, b[0] - _mv(C[0], x1)), x1])
-    if T % 2 == 0:  # one decoupled identity block at the end: every odd block gets two neighbours
-        N = D.shape[1]
-        D = jnp.concatenate([D, jnp.eye(N, dtype=D.dtype)[None]], 0)
-        C = jnp.concatenate([C, jnp.zeros((1, N, N), C.dtype)], 0)
-        b = jnp.concatenate([b, jnp.zeros((1,) + b.shape[1:], b.dtype)], 0)
-    De, Do, be, bo = D[0::2], D[1::2], b[0::2], b[1::2]
-    Cl, Cr = C[0::2], C[1::2]  # odd block i's coupling to its left (2i) and right (2i + 2) neighbour
-    Doi = _batch_spd_inverse(Do)
-    ClT = jnp.swapaxes(Cl, -1, -2)
-    CrT = jnp.swapaxes(Cr, -1, -2)
-    Gl, Gr = Cl @ Doi, CrT @ Doi  # (K, N, N)
-    D2 = De.at[:-1].add(-Gl @ ClT).at[1:].add(-Gr @ Cr)
-    b2 = be.at[:-1].add(-_mv(Gl, bo)).at[1:].add(-_mv(Gr, bo))
-    xe = _reduction_solve(D2, -Gl @ Cr, b2)
-    xo = _mv(Doi, bo - _mv(ClT, xe[:-1]) - _mv(Cr, xe[1:]))
-    x = jnp.stack([xe[:-1], xo], 1).reshape((-1,) + xe.shape[1:])
-    return jnp.concatenate([x, xe[-1:]], 0)[:T]
-
-
-#: how the LM steps solve the block-tridiagonal normal equations: ``"scan"`` (block elimination,
-#: 2 T sequential steps), ``"reduction"`` (cyclic reduction, 2 log2 T vectorized levels) or
-#: ``"auto"``: the reduction on a GPU, where the scan's tiny sequential steps bound the smoother
-#: over many logs (benchmarks/RESULTS.md, "The GPU smoother's block solve"), the scan elsewhere.
-#: Read when a program is traced; ``$CONTACTJAX_BLOCK_SOLVE`` sets it for a process
-#: (``benchmarks/gpu_smooth.py`` compares both in one run).
+#: how the LM steps and the marginals solve the block-tridiagonal normal equations
+#: (:mod:`contactjax.block_tridiagonal`): ``"scan"`` (block elimination, 2 T sequential steps),
+#: ``"reduction"`` (cyclic reduction, 2 log2 T vectorized levels) or ``"auto"``: the reduction on a
+#: GPU, where the scan's tiny sequential steps bound the smoother over many logs
+#: (benchmarks/RESULTS.md, "The GPU smoother's block solve"), the scan elsewhere.  Read when a
+#: program is traced; ``$CONTACTJAX_BLOCK_SOLVE`` sets it for a process (``benchmarks/gpu_smooth.py``
+#: compares both in one run).
 BLOCK_SOLVE = os.environ.get("CONTACTJAX_BLOCK_SOLVE", "auto")
 
 
-def _solve_blocks(D, C, b):
-    """x with H x = b (block tridiagonal; :func:`_block_solve`'s arguments), by the method
-    :data:`BLOCK_SOLVE` names."""
+def block_method() -> str:
+    """The :mod:`contactjax.block_tridiagonal` method that :data:`BLOCK_SOLVE` names on this backend
+    (ValueError for an unknown name)."""
     method = BLOCK_SOLVE
     if method == "auto":
         method = "reduction" if jax.default_backend() == "gpu" else "scan"
-    if method == "reduction":
-        return _reduction_solve(D, C, b)
-    if method != "scan":
-        raise ValueError(f"BLOCK_SOLVE: {method!r} (use auto, scan or reduction)")
-    return _block_solve(D, C, b)[0]
-
-
-def _marginals(Si, C):
-    """Diagonal blocks P_k (T, N, N) of H^-1 from the eliminated blocks' inverses S_k^-1 and the
-    upper blocks C_k: P_T = S_T^-1, P_k = S_k^-1 + G_k P_k+1 G_k^T with G_k = S_k^-1 C_k."""
-    if Si.shape[0] == 1:
-        return Si
-
-    def bwd(P_next, inp):
-        Sik, Ck = inp
-        G = Sik @ Ck
-        Pk = Sik + G @ P_next @ G.T
-        return Pk, Pk
-
-    _, Ps = jax.lax.scan(bwd, Si[-1], (Si[:-1], C), reverse=True)
-    return jnp.concatenate([Ps, Si[-1][None]], 0)
+    if method not in BT.METHODS:
+        raise ValueError(f"BLOCK_SOLVE: {method!r} (use auto, {', '.join(BT.METHODS)})")
+    return method
 
 
 def _damped_block_solve(cfg, T, N):
@@ -615,7 +514,7 @@ def _damped_block_solve(cfg, T, N):
         Dm = lm.marquardt_diagonal(cfg, diag).reshape(T, N)
         idx = jnp.arange(N)
         Dd = D.at[:, idx, idx].add(lam * Dm)
-        return _solve_blocks(Dd, C, -g.reshape(T, N)).reshape(-1)
+        return BT.solve(Dd, C, -g.reshape(T, N), block_method()).reshape(-1)
 
     return solve
 
@@ -931,8 +830,7 @@ def _smooth_body(tips, poses, twists, times, u0, kappa0, wt, tc, max_iter, hold_
     )
     # marginal covariances from the undamped information of the linearization at the result
     D, C = res.lin.A
-    _, Si = _block_solve(D, C, jnp.zeros((T, N), dtype))
-    out = _describe(tips, res.x, poses, _marginals(Si, C))
+    out = _describe(tips, res.x, poses, BT.marginals(D, C, block_method()))
     status = jnp.where(res.done, Status.CONVERGED, Status.MAX_ITERATIONS).astype(jnp.int32)
     # residual dimensions minus unknowns: per sample 3(n - 1) data components less the 3 of w, 2n
     # process, n curvature (walk and prior); 3n unknowns per sample
@@ -1140,7 +1038,7 @@ def _model_sensitivity_jit(tips, poses, twists, times, u, curvature, wt, tc, jt)
     D, C = grad(th0).A
     E = jnp.eye(K, dtype=dtype)
     G = jax.vmap(lambda e: jax.jvp(lambda th: grad(th).g, (th0,), (e,))[1], out_axes=-1)(E)  # (T N, K)
-    dx, _ = _block_solve(D, C, -G.reshape(T, N, K))  # (T, N, K)
+    dx = BT.solve(D, C, -G.reshape(T, N, K), block_method())  # (T, N, K)
     ddelta = dx[:, : 2 * n].reshape(T, n, 2, K)
 
     def point(dl, theta):
@@ -1183,8 +1081,7 @@ def _bound_jit(tips, poses, twists, times, true_u, kap, wt, tc):
     T, n = poses.shape[:2]
     st, data, _ = _setup(tips, poses, twists, times, true_u, kap, wt, tc)
     D, C = _linearize(tips, data, wt, exact=True)(st).A
-    _, Si = _block_solve(D, C, jnp.zeros((T, 3 * n), poses.dtype))
-    return _describe(tips, st, poses, _marginals(Si, C))["point_cov"]
+    return _describe(tips, st, poses, BT.marginals(D, C, block_method()))["point_cov"]
 
 
 def initial_trajectory(tips, poses, twists, times, n_starts: int = 32, candidates: int = 1, live_T=None):

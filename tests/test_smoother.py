@@ -1,6 +1,6 @@
-"""The whole-log smoother (contactjax.smoother): block-tridiagonal algebra against dense linear algebra,
-exact recovery from no initial guess on a rolling log, the data-noise model against a Monte Carlo of
-the residual and the bound against the smoother's own covariance, and bad input."""
+"""The whole-log smoother (contactjax.smoother): exact recovery from no initial guess on a rolling log,
+the data-noise model against a Monte Carlo of the residual and the bound against the smoother's own
+covariance, the block-solve choice, and bad input (the block-tridiagonal algebra: test_block_tridiagonal)."""
 
 import os
 
@@ -30,64 +30,17 @@ def _dense(D, C):
     return H
 
 
-def test_block_solve_and_marginals_match_dense_algebra():
-    rng = np.random.default_rng()
-    T, N = 7, 5
-    J = rng.normal(size=(T, 3 * N, N)), rng.normal(size=(T - 1, 2 * N, N)), rng.normal(size=(T - 1, 2 * N, N))
-    D = np.einsum("kri,krj->kij", J[0], J[0])
-    D[:-1] += np.einsum("kri,krj->kij", J[1], J[1])
-    D[1:] += np.einsum("kri,krj->kij", J[2], J[2])
-    C = np.einsum("kri,krj->kij", J[1], J[2])
-    b = rng.normal(size=(T, N))
-    x, Si = SM._block_solve(jnp.asarray(D), jnp.asarray(C), jnp.asarray(b))
-    H = _dense(D, C)
-    np.testing.assert_allclose(np.asarray(x).reshape(-1), np.linalg.solve(H, b.reshape(-1)), rtol=1e-9, atol=1e-12)
-    P = np.asarray(SM._marginals(Si, jnp.asarray(C)))
-    Hi = np.linalg.inv(H)
-    for k in range(T):
-        np.testing.assert_allclose(P[k], Hi[k * N : (k + 1) * N, k * N : (k + 1) * N], rtol=1e-8, atol=1e-12)
-
-
-def _random_system(rng, T, N):
-    """A random SPD block-tridiagonal system built as J^T J (the smoother's normal equations' shape)."""
-    J = rng.normal(size=(T, 3 * N, N)), rng.normal(size=(T - 1, 2 * N, N)), rng.normal(size=(T - 1, 2 * N, N))
-    D = np.einsum("kri,krj->kij", J[0], J[0])
-    D[:-1] += np.einsum("kri,krj->kij", J[1], J[1])
-    D[1:] += np.einsum("kri,krj->kij", J[2], J[2])
-    return D, np.einsum("kri,krj->kij", J[1], J[2])
-
-
-@pytest.mark.parametrize("T", [1, 2, 5, 8, 45])
-def test_cyclic_reduction_solves_the_block_tridiagonal_system(T):
-    """The GPU's block solve (cyclic reduction: log-depth levels) against dense algebra and the
-    sequential scan, for odd and even lengths (padded per level) and vector and matrix right sides."""
-    rng = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
-    N = 3
-    D, C = _random_system(rng, T, N)
-    H = _dense(D, C)
-    solve = jax.jit(SM._reduction_solve)
-    for b in (rng.normal(size=(T, N)), rng.normal(size=(T, N, 2))):
-        x = np.asarray(solve(jnp.asarray(D), jnp.asarray(C), jnp.asarray(b)))
-        want = np.linalg.solve(H, b.reshape(T * N, -1)).reshape(b.shape)
-        np.testing.assert_allclose(x, want, rtol=1e-9, atol=1e-12)
-        xs, _ = SM._block_solve(jnp.asarray(D), jnp.asarray(C), jnp.asarray(b))
-        np.testing.assert_allclose(x, np.asarray(xs), rtol=1e-9, atol=1e-12)
-
-
 def test_block_solve_choice(monkeypatch):
-    """smoother.BLOCK_SOLVE picks the LM steps' solve (auto: the reduction on a GPU only); an
-    unknown name is an error naming it."""
-    rng = np.random.default_rng()
-    D, C = _random_system(rng, 6, 3)
-    b = rng.normal(size=(6, 3))
-    want = np.linalg.solve(_dense(D, C), b.reshape(-1)).reshape(b.shape)
-    for method in ("scan", "reduction", "auto"):
+    """smoother.BLOCK_SOLVE picks the block-tridiagonal method of the LM steps and the marginals
+    (auto: the reduction on a GPU only); an unknown name is an error naming it."""
+    for method in ("scan", "reduction"):
         monkeypatch.setattr(SM, "BLOCK_SOLVE", method)
-        x = SM._solve_blocks(jnp.asarray(D), jnp.asarray(C), jnp.asarray(b))
-        np.testing.assert_allclose(np.asarray(x), want, rtol=1e-9, atol=1e-12)
+        assert SM.block_method() == method
+    monkeypatch.setattr(SM, "BLOCK_SOLVE", "auto")
+    assert SM.block_method() == ("reduction" if jax.default_backend() == "gpu" else "scan")
     monkeypatch.setattr(SM, "BLOCK_SOLVE", "lu")
     with pytest.raises(ValueError, match="BLOCK_SOLVE"):
-        SM._solve_blocks(jnp.asarray(D), jnp.asarray(C), jnp.asarray(b))
+        SM.block_method()
 
 
 @pytest.fixture(scope="module")
