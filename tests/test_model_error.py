@@ -209,3 +209,55 @@ def test_joint_offsets_through_the_hand_cover_the_truth():
     assert abs(np.median(d2) / CHI2_3_MEDIAN - 1) < 0.3, np.median(d2)
     s = res.sensitivity_summary(hand.tip_names)
     assert s["joint"] > 0 and s["joint_name"] in names and s["radius"] > 0.5  # a radius error moves a contact ~1:1
+
+
+@full_tier(
+    "the smoother's model sensitivity compiles for about 3 min on one core; CI covers the model's error bars "
+    "on identify (test_error_bars_cover_a_model_drawn_from_the_stated_uncertainty)"
+)
+@pytest.mark.timeout(1500)
+def test_smoothed_error_bars_cover_a_model_drawn_from_the_stated_uncertainty():
+    """smooth(model_std=...) on rolling logs made with the true hand (the kinematic simulator,
+    4 rich motions of 2 s), the smoother given a hand whose tip sizes and centres are off by draws
+    from the stated std (0.5 mm) and joint-velocity noise of 2e-3 rad/s (its model given): over
+    256 logs (64 draws of the model and the noise per motion) the reported 3-sigma regions hold
+    >= 97 % of the true contacts and the median squared Mahalanobis distance is within 30 % of
+    chi^2_3's (neither inflated nor deflated).  The noise part alone does not cover them."""
+    from contactjax import smoother as SM
+    from contactjax.hands import Hand
+    from contactjax.sim.kinematic import RollingScene, rich_motion, simulate
+
+    hand = Hand.from_mjcf(os.path.join(ASSETS, "scenes", "dlr3_sphere.xml"), "f1_tip,f2_tip,f3_tip")
+    n, sv = hand.n, 2e-3
+    spec = cj.ModelUncertainty(5e-4, 5e-4)
+    scene = RollingScene.from_hand(hand)
+    run = jax.jit(lambda q, mo: simulate(scene, q, mo, 2.0))
+    rng = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
+    d2, d2_noise, statuses = [], [], []
+    for seed in rng.integers(0, 2**31, size=4):
+        sim = jax.tree_util.tree_map(
+            np.asarray, run(jnp.asarray(hand.model.key_qpos[0]), rich_motion(2.0, seed=int(seed)))
+        )
+        # the first samples dropped: the simulator's stabilization closes the keyframe's gap
+        q, v, t, u = (sim[k][4:] for k in ("qpos", "qvel", "time", "true_u"))
+        assert np.abs(sim["gap"][4:]).max() < 1e-7
+        P, _ = hand.log_kinematics(jnp.asarray(q), jnp.asarray(v))
+        R, d = np.asarray(P)[..., :3, :3], np.asarray(P)[..., :3, 3]
+        truth = np.einsum("tnij,tnj->tni", R, sim["true_point_local"][4:]) + d
+        tc = SM.twist_covariance(hand, jnp.asarray(q), sv)
+        for _ in range(batch(32)):
+            theta = np.concatenate([rng.normal(size=n), rng.normal(size=3 * n)]) * 5e-4
+            nominal = perturb_tips(hand.surfaces, jnp.asarray(-theta))  # the truth is the nominal moved by theta
+            _, Vn = hand.log_kinematics(jnp.asarray(q), jnp.asarray(v + sv * rng.normal(size=v.shape)))
+            est = SM.smooth(nominal, P, Vn, jnp.asarray(t), init=jnp.asarray(u), model_std=spec, twist_cov=tc)
+            e = np.asarray(est.point) - truth
+            C, Cm = np.asarray(est.point_cov), np.asarray(est.point_cov_model)
+            d2.append(_mahalanobis(e, C).ravel())
+            noise = C - Cm + 1e-12 * np.eye(3)  # rank 2 (the tangent plane): regularized along the normal
+            d2_noise.append(_mahalanobis(e, noise).ravel())
+            statuses.append(int(est.status))
+    d2, d2_noise = np.concatenate(d2), np.concatenate(d2_noise)
+    assert np.mean(np.asarray(statuses) == cj.Status.CONVERGED) > 0.95
+    assert (d2 < CHI2_3_3SIGMA).mean() >= 0.97, (d2 < CHI2_3_3SIGMA).mean()
+    assert abs(np.median(d2) / CHI2_3_MEDIAN - 1) < 0.3, np.median(d2)
+    assert (d2_noise < CHI2_3_3SIGMA).mean() < 0.5, (d2_noise < CHI2_3_3SIGMA).mean()
