@@ -2,7 +2,7 @@
 budget (issue 42 item 4): the criterion and a Monte-Carlo of calibrate_probing.
 
     python benchmarks/bench_design_calibration.py [--m 16] [--logs 8,32] [--trials 16] [--grasps 32]
-        [--joint-speed 0.2] [--qpos-noise 5e-5] [--qvel-noise 2e-3] [--seed 0] [--json out.json]
+        [--joint-speed 0.2] [--qpos-noise 5e-5] [--qvel-noise 2e-3] [--seed 0] [--max-iter 100] [--json out.json]
 
 For each ``--logs`` L: :func:`contactjax.design.design` with ``target="calibration"`` (A-optimal
 posterior of every tip size, tip-centre offset and joint zero of the dlr3 hand, prior 0.5 mm /
@@ -43,12 +43,15 @@ def main():
         "--pool", type=int, default=0, help="choose the logs' grasps too, from this many candidates (0: random grasps)"
     )
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--max-iter", type=int, default=100, help="calibrate_probing's iteration budget per pass in the Monte-Carlo"
+    )
     a = ap.parse_args()
     jax, _ = start(
         a,
         "bench_design_calibration",
-        f"  m {a.m}  logs {a.logs}  trials {a.trials}  pool {a.pool}  budget {a.joint_speed} rad/s  noise "
-        f"{a.qpos_noise} rad / {a.qvel_noise} rad/s  seed {a.seed}",
+        f"  m {a.m}  logs {a.logs}  trials {a.trials}  pool {a.pool}  max_iter {a.max_iter}  budget {a.joint_speed} "
+        f"rad/s  noise {a.qpos_noise} rad / {a.qvel_noise} rad/s  seed {a.seed}",
     )
     import jax.numpy as jnp
     import numpy as np
@@ -94,7 +97,7 @@ def main():
         t1 = time.time()
         ev = design.evaluate_calibration(
             hand, setup, s0, spec, x, trials=a.trials, grasps=chosen, qpos_noise=a.qpos_noise, qvel_noise=a.qvel_noise,
-            seed=a.seed + 1, max_iter=100, progress=lambda i, k: bar.update(1),
+            seed=a.seed + 1, max_iter=a.max_iter, progress=lambda i, k: bar.update(1),
         )  # fmt: skip
         bar.close()
         row = dict(

@@ -1,11 +1,15 @@
 """The smoother batched over logs (vmap), for accelerators: logs per second after compilation.
 
-    python benchmarks/gpu_smooth.py [--batches 64,512] [--seconds 30] [--dtype float32]
+    python benchmarks/gpu_smooth.py [--batches 64,512] [--seconds 30] [--dtype float32] [--profile]
 
 One exact rolling log from the kinematic simulator (dlr3 hand, 30 mm sphere, 25 ms samples);
 B copies with independent joint-velocity noise (2e-3 rad/s); the smoother (``smooth._smooth_body``,
 two LM runs, started from the truth: the global stage is not part of this number) vmapped over the
 B logs in one program.  Prints compile and run wall times, logs/s and the median contact error.
+``--profile``: instead, each stage of one LM iteration in its own program over the same batch
+(the linearization, the damped block solve and the marginals by each method, the retraction, and
+the description at the answer), each timed after its compilation, and the whole
+run at 1 and 4 iterations with the last of ``--solves`` (the loop's per-iteration cost is the slope).
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ def main():
     ap.add_argument("--batches", default="64,512")
     ap.add_argument("--seconds", type=float, default=30.0)
     ap.add_argument("--dtype", default="float32")
+    ap.add_argument("--profile", action="store_true", help="time each stage of an LM iteration (module docstring)")
     ap.add_argument(
         "--solves",
         default="scan,reduction",
@@ -59,6 +64,9 @@ def main():
         rng = np.random.default_rng(B)
         qv = sim["qvel"][None] + 2e-3 * rng.normal(size=(B,) + sim["qvel"].shape)
         tw = jax.vmap(lambda v: hand.log_kinematics(qpos, v)[1])(jnp.asarray(qv, dt))
+        if a.profile:
+            _profile(S, tips, poses, tw, times, u0, k0, wt, cov, B, a.solves.split(","))
+            continue
         for solve in a.solves.split(","):  # the baseline and the change, same batch, same run
             S.BLOCK_SOLVE = solve  # read when the program is traced
 
@@ -79,6 +87,78 @@ def main():
                 f"{solve:>10}{B:>7}{tc:>11.1f}{tr:>8.2f}{B / tr:>9.1f}{np.median(e):>11.4f}{np.median(its):>11.0f}",
                 flush=True,
             )
+
+
+def _timed(fn, *args, reps=3):
+    """(compile s, best run s of ``reps``) of jit(fn) on args."""
+    import time
+
+    import jax
+
+    t0 = time.time()
+    comp = jax.jit(fn).lower(*args).compile()
+    tc = time.time() - t0
+    jax.block_until_ready(comp(*args))
+    best = float("inf")
+    for _ in range(reps):
+        t0 = time.time()
+        jax.block_until_ready(comp(*args))
+        best = min(best, time.time() - t0)
+    return tc, best
+
+
+def _profile(S, tips, poses, tw, times, u0, k0, wt, cov, B, solves):
+    """Each stage of one LM iteration over the batch, in its own program (module docstring)."""
+    import jax
+    import jax.numpy as jnp
+
+    T, n = u0.shape[:2]
+    N = 3 * n
+    dt = poses.dtype
+
+    def setup(tw):
+        st, data, _ = S._setup(tips, poses, tw, times, u0, k0, wt, cov)
+        return st, data
+
+    st, data = jax.jit(jax.vmap(setup))(tw)
+    lin_one = lambda st, data: S._linearize(tips, data, wt)(st)  # noqa: E731
+    rows = [("setup (whitening, data)", *_timed(jax.vmap(setup), tw))]
+    rows.append(("linearize", *_timed(jax.vmap(lin_one), st, data)))
+    L = jax.jit(jax.vmap(lin_one))(st, data)
+    cfg = S._LM._replace(max_iter=30)
+    for solve in solves:
+        S.BLOCK_SOLVE = solve
+        ds = S._damped_block_solve(cfg, T, N)
+        rows.append(
+            (f"damped solve ({solve})", *_timed(jax.vmap(lambda A, g: ds(A, g, jnp.asarray(1e-3, dt))), L.A, L.g))
+        )
+    delta = jnp.zeros((B, T * N), dt) + 1e-6
+    rows.append(("retract", *_timed(jax.vmap(S._retract(tips, T, n)), st, delta)))
+
+    from contactjax import block_tridiagonal as BT
+
+    for solve in solves:
+        rows.append((f"marginals ({solve})", *_timed(jax.vmap(lambda A, m=solve: BT.marginals(*A, m)), L.A)))
+    Pm = jax.jit(jax.vmap(lambda A: BT.marginals(*A, solves[-1])))(L.A)
+    rows.append(
+        (
+            "describe",
+            *_timed(
+                jax.vmap(lambda st, p, P: S._describe(tips, st, p, P)),
+                st,
+                jnp.broadcast_to(poses, (B,) + poses.shape),
+                Pm,
+            ),
+        )
+    )
+    S.BLOCK_SOLVE = solves[-1]  # the whole run with the last solve named
+    for it in (1, 4):
+        run = jax.vmap(lambda tw, it=it: S._smooth_body(tips, poses, tw, times, u0, k0, wt, cov, it)[0].point_local)
+        rows.append((f"whole run, {it} iteration(s), {solves[-1]}", *_timed(run, tw)))
+    print(f"# profile  batch {B}  T {T}")
+    print(f"{'stage':<44}{'compile s':>10}{'run ms':>10}{'ms/log':>10}")
+    for name, tc, tr in rows:
+        print(f"{name:<44}{tc:>10.1f}{1e3 * tr:>10.2f}{1e3 * tr / B:>10.4f}", flush=True)
 
 
 if __name__ == "__main__":
