@@ -61,6 +61,7 @@ def main(argv=None):
     import contactjax as cj
     from contactjax import batch, fused, lm, solve
     from contactjax.closed import default_rcond_tol
+    from contactjax.residual import cost_floor
 
     if a.block:
         fused.BLOCK = a.block
@@ -92,8 +93,8 @@ def main(argv=None):
 
             def prep(p, v, u):
                 meas = jax.vmap(lambda p1, v1: solve._prepare(tips, p1, v1, None)[3])(p, v)
-                anchors = tuple(solve._vmap_last_u(t)(u[:, i]) for i, t in enumerate(tips))
-                return batch.soa(meas), jax.vmap(solve._floor)(meas), anchors
+                anchors = batch.anchors_from_u(tips, u)
+                return batch.soa(meas), jax.vmap(cost_floor)(meas), anchors
 
             prep = jax.jit(prep)
             data, floor, anc = jax.block_until_ready(prep(P, V, U))

@@ -50,6 +50,7 @@ def main(argv=None):
     from contactjax import batch as soa
     from contactjax import closed
     from contactjax import solve as S
+    from contactjax.residual import cost_floor
     from contactjax.runtime import padded_width
 
     N = 3
@@ -63,10 +64,10 @@ def main(argv=None):
         cfg, tips_, _ = S._configure(tips, P[0], V[0], "rolling-twist", "closed", U[0], 10, 32, 12, None, None)
         if a.what == "loop":
             _, _, _, meas = jax.vmap(lambda p, v: S._prepare(tips_, p, v, None))(P, V)
-            args = (soa.soa(meas), jax.vmap(S._floor)(meas), U)
+            args = (soa.soa(meas), jax.vmap(cost_floor)(meas), U)
 
             def fn(data, floor, U):
-                anchors = tuple(S._vmap_last_u(t)(U[:, i]) for i, t in enumerate(tips_))
+                anchors = soa.anchors_from_u(tips_, U)
                 return soa.minimize(cfg.lm, tips_, data, floor, anchors, cfg.rcond_tol).iters
         else:
             args = (P, V, U)

@@ -53,6 +53,7 @@ def main(argv=None):
     from contactjax import batch as soa
     from contactjax import fused
     from contactjax import solve as S
+    from contactjax.residual import cost_floor
 
     if a.block:
         fused.BLOCK = a.block
@@ -68,10 +69,10 @@ def main(argv=None):
 
     def prepare(P, V):
         finite, pc, vc, meas = jax.vmap(lambda p, v: S._prepare(tips, p, v, None))(P, V)
-        return finite, pc, vc, meas, soa.soa(meas), jax.vmap(S._floor)(meas)
+        return finite, pc, vc, meas, soa.soa(meas), jax.vmap(cost_floor)(meas)
 
     def loop(data, floor, U):
-        anchors = tuple(S._vmap_last_u(t)(U[:, i]) for i, t in enumerate(tips))
+        anchors = soa.anchors_from_u(tips, U)
         st = soa.minimize(cfg.lm, tips, data, floor, anchors, cfg.rcond_tol)
         return jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), st)
 

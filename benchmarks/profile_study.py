@@ -84,13 +84,13 @@ def main(argv=None):
     idx = jnp.arange(B, dtype=jnp.int32)
 
     def draw(prm, idx):
-        return jax.vmap(prog._measure, in_axes=(None, 0))(prm, idx)
+        return jax.vmap(prog.measure, in_axes=(None, 0))(prm, idx)
 
     def identify(prm, meas):
-        return prog._identify(prog._tips(prm), meas["poses"], meas["twists"], meas.get("init"))
+        return prog._identify(prog.tips(prm), meas["poses"], meas["twists"], meas.get("init"))
 
     def errors(prm, sol, s_true):
-        tips = prog._tips(prm)
+        tips = prog.tips(prm)
         return jax.vmap(lambda sl, st: contact_errors(tips, sl, st))(sol, s_true)
 
     stages = {}
@@ -101,10 +101,10 @@ def main(argv=None):
     sol = stages["identify"][0](prm, meas)
     stages["errors"] = (jax.jit(errors).lower(prm, sol, meas["s_true"]).compile(), (prm, sol, meas["s_true"]))
     stages["chunk"] = (jax.jit(prog).lower(prm, idx).compile(), (prm, idx))
-    if a.default_draw:  # the study's draw without its threefry setting (Program._measure sets it)
+    if a.default_draw:  # the study's draw without its threefry setting (Program.measure sets it)
 
         def default_draw(prm, idx):
-            return jax.vmap(lambda i: prog._synth(prm, prog._key(i)))(idx)
+            return jax.vmap(lambda i: prog.synth(prm, prog._key(i)))(idx)
 
         with jax.threefry_partitionable(True):
             stages["draw, default threefry"] = (jax.jit(default_draw).lower(prm, idx).compile(), (prm, idx))

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from . import closed, fused, lm
 from .runtime import pad_with_last, padded_width
 
-__all__ = ["SoAData", "soa", "linearize", "minimize", "kernel_for", "closed_outputs"]
+__all__ = ["SoAData", "soa", "anchors_from_u", "linearize", "minimize", "kernel_for", "closed_outputs"]
 
 
 class SoAData(NamedTuple):
@@ -45,6 +45,12 @@ def soa(meas) -> SoAData:
         jnp.transpose(meas.V, (2, 3, 1, 0)),
         meas.ell,
     )
+
+
+def anchors_from_u(tips, u):
+    """The chart anchors of global parameters u (B, n, 2), batch last: a tuple of n (..., B)
+    arrays, as :func:`minimize` takes them."""
+    return tuple(jnp.moveaxis(jax.vmap(t.anchor_from_u)(u[:, i]), 0, -1) for i, t in enumerate(tips))
 
 
 def _vmap_last(f):

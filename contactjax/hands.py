@@ -569,6 +569,12 @@ class Hand:
             self._mjx["twist_plan"] = (mask, hinge) if ok else None
         return self._mjx["twist_plan"]
 
+    @property
+    def twists_from_axes(self) -> bool:
+        """True where hinges and slides alone move the tips: :meth:`tip_kinematics` takes the twists
+        from the joints' world axes; False where a ball or free joint moves a tip (MJX's Jacobians)."""
+        return self._twist_plan() is not None
+
     def log_kinematics(self, qpos, qvel, chunk: int = 1024):
         """poses (T, n, 4, 4), twists (T, n, 6) of a joint log (T, nq), (T, nv), chunked.  A log
         shorter than ``chunk`` runs padded to its :func:`contactjax.runtime.length_bucket`, so one

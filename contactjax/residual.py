@@ -42,6 +42,8 @@ from .spatial import cross, matvec, shift_twist, unstack3
 __all__ = [
     "Measurements",
     "prepare",
+    "data_energy",
+    "cost_floor",
     "contact_geometry",
     "residual",
     "residual_dim",
@@ -79,6 +81,19 @@ def prepare(poses, twists, length_scale=None):
         ell = jnp.asarray(length_scale, d.dtype)
     V = shift_twist(twists, c[:, None, :])
     return Measurements(R, dl, V, c, ell)
+
+
+def data_energy(meas: Measurements):
+    """() the sum over the samples of |W Delta v|^2 (eq. 6, weighted: the fingertip twists'
+    differences to finger 1's, linear parts over the length scale): the scale of L for this grasp."""
+    dv = meas.V[:, 1:] - meas.V[:, :1]
+    return jnp.sum(dv[..., :3] ** 2) / meas.ell**2 + jnp.sum(dv[..., 3:] ** 2)
+
+
+def cost_floor(meas: Measurements):
+    """() the cost L at which the residual is rounding noise: (10 eps)^2 times :func:`data_energy`
+    (the floor that :func:`contactjax.lm.floor_reached` and :func:`contactjax.batch.minimize` take)."""
+    return (10 * jnp.finfo(meas.d.dtype).eps) ** 2 * data_energy(meas)
 
 
 def residual_dim(model: ContactModel, n: int, method: str) -> tuple[int, int]:

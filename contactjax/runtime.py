@@ -23,6 +23,7 @@ __all__ = [
     "padded_width",
     "pad_with_last",
     "length_bucket",
+    "blocked_map",
 ]
 
 
@@ -153,3 +154,31 @@ def chunked_vmap(fn, chunk: int = 1024, on_chunk=None):
         return jax.tree_util.tree_map(lambda *ys: jnp.concatenate(ys, 0), *outs)
 
     return run
+
+
+def blocked_map(fn, chunk, *args):
+    """``fn(*args)`` over blocks of at most ``chunk`` along the leading axis, one after another
+    (``lax.map``): a block's working set stays in cache (large structure-of-arrays blocks run
+    slower per grasp on a CPU core: benchmarks/RESULTS.md, the batch-width hazard) and XLA's CPU
+    runtime sees bounded batches (the stall hazard, DEVELOPMENT.md).  The fewest blocks, all of
+    one size (one program), the batch padded with copies of its last entry and the result trimmed:
+    600 entries in blocks of 512 run as two blocks of 300.  ``None`` arguments are passed as they
+    are; ``chunk`` None: one call.  Returns ``fn``'s pytree with the leading axis of the args."""
+    live = [i for i, a in enumerate(args) if a is not None]
+    B = args[live[0]].shape[0]
+    if chunk is None or B <= chunk:
+        return fn(*args)
+    nb = -(-B // chunk)
+    size = -(-B // nb)
+
+    def blocks(x):
+        return pad_with_last(x, nb * size).reshape((nb, size) + x.shape[1:])
+
+    def one(xs):
+        full = list(args)
+        for i, x in zip(live, xs):
+            full[i] = x
+        return fn(*full)
+
+    out = jax.lax.map(one, tuple(blocks(args[i]) for i in live))
+    return jax.tree_util.tree_map(lambda x: x.reshape((nb * size,) + x.shape[2:])[:B], out)

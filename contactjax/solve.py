@@ -41,10 +41,19 @@ from .geometry import cast_surfaces
 from .keepout import KEEPOUT_TOL, Primitive, depth
 from .linalg import spd_solve
 from .model_error import ModelUncertainty, perturb_tip, perturb_tips, variances
-from .residual import closed_residual, contact_geometry, object_twist, prepare, residual, residual_dim
-from .runtime import pad_with_last
+from .residual import (
+    closed_residual,
+    contact_geometry,
+    cost_floor,
+    data_energy,
+    object_twist,
+    prepare,
+    residual,
+    residual_dim,
+)
+from .runtime import blocked_map
 from .solution import CONVEX_TOL, Solution, Status, convexity_violation, finish_batch
-from .spatial import cross, matvec, safe_normalize
+from .spatial import cross, matvec, rigidity_error, safe_normalize
 
 __all__ = ["Status", "Solution", "identify", "min_samples"]
 
@@ -115,17 +124,6 @@ def _step_scale(tips, dtype):
     return jnp.repeat(jnp.stack([t.size() for t in tips]).astype(dtype), 2)
 
 
-def _data_energy(meas):
-    """Sum over samples of |W Delta v|^2 (eq. 6, weighted): the scale of L for this grasp."""
-    dv = meas.V[:, 1:] - meas.V[:, :1]
-    return jnp.sum(dv[..., :3] ** 2) / meas.ell**2 + jnp.sum(dv[..., 3:] ** 2)
-
-
-def _floor(meas):
-    """Cost at which the residual is rounding noise: (10 eps)^2 times the weighted data energy."""
-    return (10 * jnp.finfo(meas.d.dtype).eps) ** 2 * _data_energy(meas)
-
-
 def _lm(cfg: lm.LMConfig, model, method, tips, meas, anchors) -> lm.LMState:
     """One grasp's Levenberg-Marquardt run (fixed count, masked: vmap-safe)."""
     return lm.minimize(
@@ -134,7 +132,7 @@ def _lm(cfg: lm.LMConfig, model, method, tips, meas, anchors) -> lm.LMState:
         _retract(tips),
         anchors,
         _step_scale(tips, meas.d.dtype),
-        floor=_floor(meas),
+        floor=cost_floor(meas),
     )
 
 
@@ -218,7 +216,7 @@ def _finish(
     _, rank = residual_dim(cfg.model, n, cfg.method)
     nd_tips, nd_meas = jax.lax.stop_gradient((tips, meas))
     size = jnp.min(jnp.stack([t.size() for t in nd_tips]))
-    energy = jax.vmap(_data_energy)(nd_meas) if batch else _data_energy(nd_meas)
+    energy = jax.vmap(data_energy)(nd_meas) if batch else data_energy(nd_meas)
     last = (lambda x: jnp.moveaxis(x, 0, -1)) if batch else (lambda x: x)
     cost, Vo = per_sample
     return finish_batch(
@@ -294,7 +292,7 @@ def _solve_soa(cfg: _Config, tips, poses, twists, init, length_scale, keepout) -
     finite, poses_c, twists_c, meas = jax.vmap(lambda p, v: _prepare(tips, p, v, length_scale))(poses, twists)
     nd_tips, nd_meas = jax.lax.stop_gradient((tips, meas))
     data = soa.soa(nd_meas)
-    floor = jax.vmap(_floor)(nd_meas)
+    floor = jax.vmap(cost_floor)(nd_meas)
     p0 = jax.lax.stop_gradient(poses_c[:, 0])
     if init is None:
         # identify's global search with all B * n_starts start problems side by side
@@ -326,7 +324,7 @@ def _solve_soa(cfg: _Config, tips, poses, twists, init, length_scale, keepout) -
         convex_start = jax.vmap(_best_feasible_cost)(cost, bad)
         st = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, -1), state)  # batch last
     else:
-        anchors = tuple(_vmap_last_u(t)(init[:, i]) for i, t in enumerate(nd_tips))
+        anchors = soa.anchors_from_u(nd_tips, init)
         st = soa.minimize(cfg.lm, nd_tips, data, floor, anchors, cfg.rcond_tol)
         state = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, -1, 0), st)  # batch first
         alt_state = has_alt = None
@@ -512,11 +510,6 @@ def _best_start(cost, bad, inside, dof):
     return jnp.where(take_b, b, jnp.where(jnp.any(ok), f, jnp.argmin(cost)))
 
 
-def _vmap_last_u(tip):
-    """u (B, 2) -> anchors batch last."""
-    return lambda u: jnp.moveaxis(jax.vmap(tip.anchor_from_u)(u), 0, -1)
-
-
 @partial(jax.jit, static_argnums=(0, 1, 6))
 def _identify_jit(cfg: _Config, path: str, tips, poses, twists, init, chunk, length_scale, keepout):
     if path == "one":
@@ -528,30 +521,7 @@ def _identify_jit(cfg: _Config, path: str, tips, poses, twists, init, chunk, len
             lambda p, v, i: _solve_one(cfg, tips, p, v, i, length_scale, keepout),
             in_axes=(0, 0, None if init is None else 0),
         )
-    return _blocked(block, chunk, poses, twists, init)
-
-
-def _blocked(block, chunk, poses, twists, init):
-    """``block`` over blocks of ``chunk`` grasps one after another (``lax.map``): the working set of
-    a block stays in cache (large structure-of-arrays blocks run slower per grasp on a CPU core:
-    benchmarks/RESULTS.md, the batch-width hazard) and XLA's CPU runtime sees bounded batches (the stall
-    hazard, DEVELOPMENT.md).  The fewest blocks of at most ``chunk`` grasps, all of one size (one
-    program), the batch padded with copies of its last grasp: 600 grasps in blocks of 512 run as
-    two blocks of 300, not of 512."""
-    B = poses.shape[0]
-    if chunk is None or B <= chunk:
-        return block(poses, twists, init)
-    nb = -(-B // chunk)
-    size = -(-B // nb)
-
-    def blocks(x):
-        return pad_with_last(x, nb * size).reshape((nb, size) + x.shape[1:])
-
-    if init is None:
-        out = jax.lax.map(lambda a: block(*a, None), (blocks(poses), blocks(twists)))
-    else:
-        out = jax.lax.map(lambda a: block(*a), (blocks(poses), blocks(twists), blocks(init)))
-    return jax.tree_util.tree_map(lambda x: x.reshape((nb * size,) + x.shape[2:])[:B], out)
+    return blocked_map(block, chunk, poses, twists, init)
 
 
 SOLVERS = ("auto", "batch", "vmap")
@@ -1006,6 +976,9 @@ def _keepout(keepout, n, dtype):
     return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), keepout)
 
 
+_rigidity_jit = jax.jit(rigidity_error)
+
+
 def _check_rigid(poses):
     """ValueError naming ``poses`` where a pose is not a rigid transform (rotation block not
     orthonormal, or last row not [0 0 0 1]): the residual assumes rigid fingertip frames, and a
@@ -1015,7 +988,7 @@ def _check_rigid(poses):
         return
     tol = 1e-3 if poses.dtype == jnp.float64 else 1e-2
     try:
-        err = float(_rigidity(poses))
+        err = float(_rigidity_jit(poses))
     except jax.errors.ConcretizationTypeError:  # constant poses inside a caller's jit: skipped
         return
     if err > tol:
@@ -1023,25 +996,6 @@ def _check_rigid(poses):
             f"poses: not rigid transforms (max |R^T R - I| or last-row error {err:.3g} > {tol:g}): each pose "
             "must be a rotation and a translation, [[R, d], [0 0 0 1]]"
         )
-
-
-@jax.jit
-def _rigidity(poses):
-    """() the largest rigidity error over all finite poses (NaN and inf entries count as 0)."""
-    p = poses.astype(jnp.result_type(poses.dtype, jnp.float32)).reshape(-1, 16).T  # (16, N)
-    # one row per matrix entry, (R^T R)_ij = sum_k R_ki R_kj row by row: vectorized over the
-    # poses (on the (..., 4, 4) layout each entry is a strided, scalar read, and this check cost
-    # a large share of a batch identify's time)
-    e = lambda r, c: p[4 * r + c]  # noqa: E731
-    err = jnp.zeros_like(p[0])
-    for i in range(3):
-        for j in range(i + 1):
-            g = e(0, i) * e(0, j) + e(1, i) * e(1, j) + e(2, i) * e(2, j)
-            err = jnp.maximum(err, jnp.abs(g - (1.0 if i == j else 0.0)))
-    for c in range(4):
-        err = jnp.maximum(err, jnp.abs(e(3, c) - (1.0 if c == 3 else 0.0)))
-    # a non-finite pose is the NONFINITE_INPUT status, and must not hide a bad pose elsewhere
-    return jnp.max(jnp.where(jnp.isfinite(err), err, 0.0), initial=0.0)
 
 
 def _validate(tips, poses, twists, model, init):

@@ -30,6 +30,7 @@ __all__ = [
     "scale3",
     "unstack3",
     "tangent_basis",
+    "rigidity_error",
 ]
 
 
@@ -148,3 +149,23 @@ def tangent_basis3(n):
     a = -1.0 / (sign + n[2])
     b = n[0] * n[1] * a
     return (1.0 + sign * n[0] * n[0] * a, sign * b, -sign * n[0]), (b, sign + n[1] * n[1] * a, -n[1])
+
+
+def rigidity_error(poses):
+    """() the largest rigidity error of the finite poses (..., 4, 4): max |R^T R - I| over the
+    rotation blocks and the last rows' distance from [0 0 0 1]; NaN and inf entries count as 0 (a
+    non-finite pose is identify's NONFINITE_INPUT status, and must not hide a bad pose elsewhere)."""
+    p = poses.astype(jnp.result_type(poses.dtype, jnp.float32)).reshape(-1, 16).T  # (16, N)
+    # one row per matrix entry, (R^T R)_ij = sum_k R_ki R_kj row by row: vectorized over the
+    # poses (on the (..., 4, 4) layout each entry is a strided, scalar read, and this check cost
+    # a large share of a batch identify's time)
+    e = lambda r, c: p[4 * r + c]  # noqa: E731
+    err = jnp.zeros_like(p[0])
+    for i in range(3):
+        for j in range(i + 1):
+            g = e(0, i) * e(0, j) + e(1, i) * e(1, j) + e(2, i) * e(2, j)
+            err = jnp.maximum(err, jnp.abs(g - (1.0 if i == j else 0.0)))
+    for c in range(4):
+        err = jnp.maximum(err, jnp.abs(e(3, c) - (1.0 if c == 3 else 0.0)))
+    # a non-finite pose is the NONFINITE_INPUT status, and must not hide a bad pose elsewhere
+    return jnp.max(jnp.where(jnp.isfinite(err), err, 0.0), initial=0.0)

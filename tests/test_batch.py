@@ -38,8 +38,8 @@ def test_linearization_matches_autodiff():
     """cost = L (eq. 9) and g = grad L / 2 exactly; Kaufman's Gauss-Newton matrix equals the
     exact J^T J at the truth of exact data and stays within O(residual) of it elsewhere.
     Mixed tip shapes (sphere, ellipsoid, capsule): the chart columns come from each surface.
-    64 grasps, so that the sums over samples take the matrix-vector path of
-    closed._sum_samples, as identify's blocks do (float64 only, for the compile budget; float32
+    64 grasps, so that the sums over samples take their matrix-vector path (contactjax.closed),
+    as identify's blocks do (float64 only, for the compile budget; float32
     runs end to end below.)"""
     dt = jnp.dtype("float64")
     tips64 = [cj.Sphere.create(0.011), cj.Ellipsoid.create((0.009, 0.012, 0.014)), cj.Capsule.create(0.009, 0.01)]
@@ -145,53 +145,12 @@ def test_identify_batch_float32():
     assert (np.asarray(sol.status)[err < 1e-6] == cj.Status.CONVERGED).all()
 
 
-@pytest.mark.parametrize("B,chunk", [(12, 5), (7, 3), (600, 512), (1024, 512), (5, 8), (9, None)])
-def test_blocks_are_balanced_and_padded(B, chunk):
-    """solve._blocked: the fewest blocks of at most ``chunk`` grasps, all of one size, the last
-    padded with copies of the final grasp and trimmed; the result is the block function's on the
-    whole batch, in order."""
-    from contactjax.solve import _blocked
-
-    sizes = []
-
-    def block(p, v, i):
-        sizes.append(p.shape[0])
-        return {"a": p.sum((1, 2)) + v[:, 0], "b": p[:, :1] * 2.0 if i is None else p[:, :1] + i[:, None, None]}
-
-    rng = np.random.default_rng()
-    p, v, i = (jnp.asarray(rng.normal(size=s)) for s in ((B, 2, 3), (B, 4), (B,)))
-    for init in (None, i):
-        sizes.clear()
-        out = _blocked(block, chunk, p, v, init)
-        ref = block(p, v, init)
-        for k in ref:
-            np.testing.assert_allclose(np.asarray(out[k]), np.asarray(ref[k]), rtol=1e-12, atol=1e-12)
-        nb = 1 if chunk is None or B <= chunk else -(-B // chunk)
-        assert sizes[0] == -(-B // nb) and (chunk is None or sizes[0] <= chunk), sizes
-
-
 def _one_nan_one_scaled():
     """Identity poses but for one NaN entry (grasp 0) and one pose scaled by 1.1 (grasp 3)."""
     p = np.array(np.broadcast_to(np.eye(4), (4, 8, 3, 4, 4)))
     p[0, 2, 1, 0, 3] = np.nan
     p[3, 5, 2, :3, :3] *= 1.1
     return p
-
-
-def test_rigidity_skips_non_finite_poses():
-    """The rigidity check's error ignores NaN/inf poses (their grasps get the NONFINITE_INPUT
-    status) but still sees every other pose; float32 and float64, any leading shape."""
-    from contactjax.solve import _rigidity
-
-    for dt in (np.float32, np.float64):
-        p = np.array(np.broadcast_to(np.eye(4), (5, 7, 2, 4, 4)), dt)
-        p[1, 3, 0, 1, 2] = np.nan
-        p[2, 0, 1, 0, 0] = np.inf
-        assert float(_rigidity(p)) == 0.0
-        p[4, 6, 1, 3, 1] = 0.25  # last row not [0 0 0 1]
-        assert abs(float(_rigidity(p)) - 0.25) < 1e-6
-        q = np.array(_one_nan_one_scaled(), dt).reshape(-1, 4, 4)
-        assert abs(float(_rigidity(q)) - 0.21) < 1e-5  # 1.1^2 - 1
 
 
 @pytest.mark.parametrize(
@@ -252,7 +211,7 @@ def test_compaction_gives_every_grasp_the_same_steps():
     (52 / COMPACT_DIV = 6 columns): several rounds run, and some grasps end at the limit (8
     iterations; the noisy grasps need 7-15: with 12 of them and a limit of 10 a fresh draw once
     finished every grasp, so the path that ends unfinished grasps went untested)."""
-    from contactjax.solve import _floor
+    from contactjax.residual import cost_floor
 
     tips = [cj.Sphere.create(0.012) for _ in range(3)]
     seed = int(np.random.default_rng().integers(1 << 30))
@@ -264,7 +223,7 @@ def test_compaction_gives_every_grasp_the_same_steps():
     @jax.jit
     def both(poses, twists, u0):
         meas = jax.vmap(R.prepare)(poses, twists)
-        data, floor = B.soa(meas), jax.vmap(_floor)(meas)
+        data, floor = B.soa(meas), jax.vmap(cost_floor)(meas)
         anchors = tuple(jnp.moveaxis(jax.vmap(t.anchor_from_u)(u0[:, i]), 0, -1) for i, t in enumerate(tips))
         return [B.minimize(cfg, tips, data, floor, anchors, 1e-5, compact=c) for c in (False, True)]
 
@@ -293,7 +252,7 @@ def test_padding_and_matrix_vector_sums_change_nothing_but_rounding():
     linearization and the whole LM loop agree to rounding, the iteration counts but for a grasp
     at its rounding floor, and the padding is gone from every leaf of the result."""
     from contactjax import closed
-    from contactjax.solve import _floor
+    from contactjax.residual import cost_floor
 
     tips = [cj.Sphere.create(0.012) for _ in range(3)]
     seed = int(np.random.default_rng().integers(1 << 30))
@@ -304,7 +263,7 @@ def test_padding_and_matrix_vector_sums_change_nothing_but_rounding():
     @jax.jit
     def variants(poses, twists, u0):
         meas = jax.vmap(R.prepare)(poses, twists)
-        data, floor = B.soa(meas), jax.vmap(_floor)(meas)
+        data, floor = B.soa(meas), jax.vmap(cost_floor)(meas)
         anchors = tuple(jnp.moveaxis(jax.vmap(t.anchor_from_u)(u0[:, i]), 0, -1) for i, t in enumerate(tips))
         out = {}
         for name, pad, gemv in (("chosen", True, True), ("plain", False, False)):

@@ -517,32 +517,6 @@ def test_outputs_get_the_umask_mode(tmp_path):
     assert (os.stat(tmp_path / "a.npz").st_mode & 0o777) == 0o644
 
 
-PIN = r"""
-import os, sys
-os.environ.pop("CONTACTJAX_NO_PIN", None)
-allowed = sorted(range(os.cpu_count()))
-os.sched_setaffinity(0, allowed)  # as a fresh shell would start it, not an xdist worker's one core
-allowed = sorted(os.sched_getaffinity(0))
-from contactjax.cli import _start
-_start(False, True, int(sys.argv[1]))
-print(allowed.index(min(os.sched_getaffinity(0))), len(os.sched_getaffinity(0)), len(allowed))
-"""
-
-
-@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or (os.cpu_count() or 1) < 2, reason="needs 2 cores")
-def test_each_process_of_a_study_pins_its_own_core():
-    """Process K of a multi-process study pins itself to core K (modulo the cores it may use), so
-    that N processes on one machine use N cores, each pinned (the XLA-CPU stall remedy)."""
-    import subprocess
-    import sys
-
-    for k in (0, 1, 3):
-        p = subprocess.run([sys.executable, "-c", PIN, str(k)], capture_output=True, text=True, timeout=120)
-        assert p.returncode == 0, p.stderr[-2000:]
-        index, pinned, allowed = map(int, p.stdout.split())
-        assert pinned == 1 and index == k % allowed
-
-
 def test_calibration_file_errors_are_one_line(good_log, tmp_path, capsys):
     """A calibration file for another hand (a tip it does not have, a tip missing, a joint it does
     not have), a NaN value, another schema or not JSON: one line naming the problem, exit 2,

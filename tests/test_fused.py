@@ -115,11 +115,11 @@ def test_kernel_continues_a_compacted_run(monkeypatch):
     gathered stragglers from their state; the state equals the XLA loop's, leaf by leaf."""
     seed = int(np.random.default_rng().integers(1 << 30))
     tips, g = _grasps(96, 10, seed, 0.05)
-    from contactjax import solve
+    from contactjax.residual import cost_floor, prepare
 
-    meas = jax.vmap(lambda p, v: solve._prepare(tips, p, v, None)[3])(g.poses, g.twists)
-    data, floor = batch.soa(meas), jax.vmap(solve._floor)(meas)
-    anc = tuple(solve._vmap_last_u(t)(g.true_u[:, i] + 0.15) for i, t in enumerate(tips))
+    meas = jax.vmap(prepare)(g.poses, g.twists)
+    data, floor = batch.soa(meas), jax.vmap(cost_floor)(meas)
+    anc = batch.anchors_from_u(tips, g.true_u + 0.15)
     cfg = lm.LMConfig(max_iter=15)
 
     def run():
@@ -183,9 +183,9 @@ def test_kernel_choice(monkeypatch):
     with pytest.raises(ValueError, match="tips"):
         fused.minimize(lm.LMConfig(), mixed, None, None, None, 1e-6)
     _, g = _grasps(4, 4, 0, 0.0)
-    from contactjax import solve
+    from contactjax.residual import prepare
 
-    meas = jax.vmap(lambda p, v: solve._prepare(spheres, p, v, None)[3])(g.poses, g.twists)
-    anc = tuple(solve._vmap_last_u(t)(g.true_u[:, i]) for i, t in enumerate(spheres))
+    meas = jax.vmap(prepare)(g.poses, g.twists)
+    anc = batch.anchors_from_u(spheres, g.true_u)
     with pytest.raises(ValueError, match="block"):
         fused.minimize(lm.LMConfig(), spheres, batch.soa(meas), jnp.zeros(4), anc, 1e-6, block=96, interpret=True)

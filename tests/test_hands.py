@@ -129,7 +129,7 @@ def test_tip_twists_through_slide_and_ball_joints_match_mujoco_c(joint2, axial):
     """Twists from the joints' own axes (hinges and slides: no Jacobians) and, where a ball joint
     moves a tip, from MJX's Jacobians: both against MuJoCo C."""
     hand = Hand.from_mjcf(mujoco.MjModel.from_xml_string(_chain_xml(joint2)), "t1,t2,t3")
-    assert (hand._twist_plan() is not None) == axial
+    assert hand.twists_from_axes == axial
     rng = np.random.default_rng()
     cfg = [random_config(hand.model, rng) for _ in range(8)]
     P, V = hand.log_kinematics(np.stack([c[0] for c in cfg]), np.stack([c[1] for c in cfg]))
@@ -202,7 +202,7 @@ def test_moving_base_gives_the_same_contacts_as_the_fixed_hand():
     assert all(len(d) == 10 for d in moving.tip_dofs)  # 6 base + 4 finger dofs
     qm = np.concatenate([[0.02, -0.01, 0.03, np.cos(0.2), 0.0, np.sin(0.2), 0.0], q])
     # seed 3 is a log on which the global search with whole-surface starts failed (14.7 mm off, status
-    # max_iterations); the facing starts of solve._start_anchors find it
+    # max_iterations); the global search's facing starts find it
     logs = [probing_log(fixed, q, pts, 10, seed=3), probing_log(moving, qm, pts, 10, seed=4, shared_scale=1.0)]
     assert logs[1]["max_constraint_error"] < 1e-12
     assert np.abs(logs[1]["qvel"][:, :6]).min() > 0  # the base really moves

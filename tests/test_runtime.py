@@ -1,5 +1,7 @@
 """contactjax.runtime: chunked evaluation and the CPU block widths (pure Python and small programs)."""
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -62,3 +64,55 @@ def test_chunked_vmap_equals_vmap(B, chunk, dtype):
         np.testing.assert_allclose(np.asarray(out[k]), np.asarray(ref[k]), rtol=1e-6)
     c = min(chunk, B)
     assert seen == [(min(s + c, B), B) for s in range(0, B, c)]
+
+
+PIN = r"""
+import os, sys
+os.environ.pop("CONTACTJAX_NO_PIN", None)
+allowed = sorted(range(os.cpu_count()))
+os.sched_setaffinity(0, allowed)  # as a fresh shell would start it, not an xdist worker's one core
+allowed = sorted(os.sched_getaffinity(0))
+from contactjax.runtime import pin_to_one_core
+pin_to_one_core(int(sys.argv[1]))
+print(allowed.index(min(os.sched_getaffinity(0))), len(os.sched_getaffinity(0)), len(allowed))
+"""
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or (os.cpu_count() or 1) < 2, reason="needs 2 cores")
+def test_each_process_pins_its_own_core():
+    """pin_to_one_core(K) in a fresh process pins it to core K (modulo the cores it may use): process
+    K of a multi-process study (``contactjax study --process-id K``) takes core K, so that N
+    processes on one machine use N cores, each pinned (the XLA-CPU stall remedy)."""
+    import subprocess
+    import sys
+
+    for k in (0, 1, 3):
+        p = subprocess.run([sys.executable, "-c", PIN, str(k)], capture_output=True, text=True, timeout=120)
+        assert p.returncode == 0, p.stderr[-2000:]
+        index, pinned, allowed = map(int, p.stdout.split())
+        assert pinned == 1 and index == k % allowed
+
+
+@pytest.mark.parametrize("B,chunk", [(12, 5), (7, 3), (600, 512), (1024, 512), (5, 8), (9, None)])
+def test_blocks_are_balanced_and_padded(B, chunk):
+    """runtime.blocked_map (identify's blocks): the fewest blocks of at most ``chunk`` grasps, all
+    of one size, the last padded with copies of the final grasp and trimmed; the result is the
+    block function's on the whole batch, in order; a None argument passes through."""
+    from contactjax.runtime import blocked_map
+
+    sizes = []
+
+    def block(p, v, i):
+        sizes.append(p.shape[0])
+        return {"a": p.sum((1, 2)) + v[:, 0], "b": p[:, :1] * 2.0 if i is None else p[:, :1] + i[:, None, None]}
+
+    rng = np.random.default_rng()
+    p, v, i = (jnp.asarray(rng.normal(size=s)) for s in ((B, 2, 3), (B, 4), (B,)))
+    for init in (None, i):
+        sizes.clear()
+        out = blocked_map(block, chunk, p, v, init)
+        ref = block(p, v, init)
+        for k in ref:
+            np.testing.assert_allclose(np.asarray(out[k]), np.asarray(ref[k]), rtol=1e-12, atol=1e-12)
+        nb = 1 if chunk is None or B <= chunk else -(-B // chunk)
+        assert sizes[0] == -(-B // nb) and (chunk is None or sizes[0] <= chunk), sizes

@@ -110,11 +110,11 @@ def test_synth_grasps_are_drawn_from_the_stream_the_cell_hash_names():
     cfg = study.parse_config({"study": {"grasps": 4, "seed": 3}, "base": {"m": 5, "twist_noise": 0.01}})
     cell = study.cells(cfg)[0]
     prog, prm, idx = Program(cfg, cell), traced(cell, jnp.float64), jnp.arange(4)
-    got = jax.jit(jax.vmap(prog._measure, in_axes=(None, 0)))(prm, idx)
+    got = jax.jit(jax.vmap(prog.measure, in_axes=(None, 0)))(prm, idx)
 
     with jax.threefry_partitionable(False):
         key = lambda i: jax.random.fold_in(jax.random.PRNGKey(3), i)  # noqa: E731
-        same = jax.jit(jax.vmap(lambda i: prog._synth(prm, key(i))))(idx)
+        same = jax.jit(jax.vmap(lambda i: prog.synth(prm, key(i))))(idx)
     for name in ("poses", "twists", "s_true", "init"):  # two programs: equal to rounding
         np.testing.assert_allclose(got[name], same[name], rtol=1e-12, atol=1e-14)
     # and the two forms are different streams (else the first check could not fail)
@@ -136,8 +136,8 @@ def test_a_float32_synth_chunk_is_float32_throughout():
     cfg = study.parse_config({"study": {"grasps": 2, "dtype": "float32"}, "base": {"m": 4}})
     cell = study.cells(cfg)[0]
     prog, prm = Program(cfg, cell), traced(cell, jnp.float32)
-    assert {x.dtype for x in jax.tree_util.tree_leaves(prog._tips(prm))} == {jnp.dtype("float32")}
-    meas = jax.eval_shape(lambda p: prog._measure(p, 0), prm)
+    assert {x.dtype for x in jax.tree_util.tree_leaves(prog.tips(prm))} == {jnp.dtype("float32")}
+    meas = jax.eval_shape(lambda p: prog.measure(p, 0), prm)
     assert {k: str(v.dtype) for k, v in meas.items() if k != "infeasible"} == dict.fromkeys(
         ("poses", "twists", "s_true", "init"), "float32"
     )

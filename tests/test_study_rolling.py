@@ -146,7 +146,7 @@ def test_rolling_study_estimators_against_the_bound(tmp_path):
 
 
 def test_rolling_model_error_gives_the_estimator_the_erroneous_hand():
-    """The rolling and physics sources' model error (:meth:`RollingProgram._model_view`), against
+    """The rolling and physics sources' model error (:meth:`RollingProgram.model_view`), against
     its definition on a short log of the keyframe with random joint velocities: at level 0 the
     estimator gets the log's own poses, twists and tips; a joint offset is the MJX kinematics of
     the logged angles off by level x the draw (true = logged + offset); a tip offset moves the
@@ -168,8 +168,8 @@ def test_rolling_model_error_gives_the_estimator_the_erroneous_hand():
     qvel = rng.normal(0, 0.3, (B, T, hand.model.nv))
     kin = jax.jit(jax.vmap(jax.vmap(hand.tip_kinematics)))
     P, V = kin(qpos, qvel)
-    draw = jax.jit(jax.vmap(prog._model_draw, in_axes=(None, 0)))
-    view = jax.jit(prog._model_view)  # one program (eager, every op compiles)
+    draw = jax.jit(jax.vmap(prog.model_draw, in_axes=(None, 0)))
+    view = jax.jit(prog.model_view)  # one program (eager, every op compiles)
     log = dict(poses=P, twists=V, qpos=jnp.asarray(qpos), qvel=jnp.asarray(qvel))
     cell0 = dict(study.cells(cfg)[0])
     log["model_dir"], log["model_z"] = draw(traced(cell0, jnp.float64), jnp.arange(B))
@@ -180,7 +180,7 @@ def test_rolling_model_error_gives_the_estimator_the_erroneous_hand():
     assert np.all(np.asarray(off0) == 0) and [float(t.radius) for t in tips0] == [
         float(t.radius) for t in hand.surfaces
     ]
-    assert plain._model_view(traced(cell0, jnp.float64), log)[3] is None
+    assert plain.model_view(traced(cell0, jnp.float64), log)[3] is None
 
     lv = dict(cell0, tip_radius_error_mm=0.3, tip_offset_mm=0.5, joint_offset_deg=0.4)
     tips1, P1, V1, off = view(traced(lv, jnp.float64), log)

@@ -160,7 +160,7 @@ class StudyConfig:
             hand=self.hand_model and [model_digest(self.hand_model), list(self.hand_tips), self.hand_keyframe],
             cell={k: cell[k] for k in sorted(cell) if not (k in MODEL_FACTORS and cell[k] == 0)},
         )
-        if self.source == "synth":  # its grasps are drawn with another threefry form (program.Program._measure)
+        if self.source == "synth":  # its grasps are drawn with another threefry form (program.Program.measure)
             key["draw"] = "threefry, not partitionable"
         if self.hand_model and self.hand_object != "object":  # the logs' object body (rolling, physics)
             key["object"] = self.hand_object

@@ -64,15 +64,16 @@ class Program:
     def __call__(self, prm, idx):
         import jax
 
-        meas = jax.vmap(self._measure, in_axes=(None, 0))(prm, idx)
-        tips = self._tips(prm)
+        meas = jax.vmap(self.measure, in_axes=(None, 0))(prm, idx)
+        tips = self.tips(prm)
         sol = self._identify(tips, meas["poses"], meas["twists"], meas.get("init"))
         pe, ne = jax.vmap(lambda sl, st: contact_errors(tips, sl, st))(sol, meas["s_true"])
         return dict(
             point_err=pe, normal_err=ne, status=sol.status, iterations=sol.iterations, infeasible=meas["infeasible"]
         )
 
-    def _tips(self, prm):
+    def tips(self, prm):
+        """The estimator's tips (the synth cell's set, or the hand's), in the study's dtype."""
         if self.cfg.source == "synth":
             # the study's dtype throughout (a default centre would be float64 under x64)
             tips = _tip_set(self.cell["tip_shape"], self.cell["fingers"], prm["tip_radius"])
@@ -105,7 +106,10 @@ class Program:
 
         return jax.random.fold_in(jax.random.PRNGKey(self.cfg.seed), idx)
 
-    def _measure(self, prm, idx):
+    def measure(self, prm, idx):
+        """Grasp ``idx``'s measurements (one grasp; vmap it): dict of poses (m, n, 4, 4), twists
+        (m, n, 6), s_true (n, 3), init ((n, 2) or absent) and infeasible (), from the key
+        fold_in(seed, idx) (for a synth cell under threefry's non-partitionable form)."""
         import jax
 
         key = self._key(idx)
@@ -118,7 +122,7 @@ class Program:
         # setting (JAX records it per equation), wherever the chunk program is compiled.  It is a
         # different stream from the default's, so the cell hash names it (StudyConfig.hash_of).
         with jax.threefry_partitionable(False):
-            return self._synth(prm, key)
+            return self.synth(prm, key)
 
     def _init(self, tips, s_true, prm, key):
         import jax
@@ -149,14 +153,16 @@ class Program:
         )
         return perturb_tips(tips, theta)
 
-    def _synth(self, prm, key):
+    def synth(self, prm, key):
+        """One synthetic grasp from ``key`` (:func:`contactjax.synth.random_grasp` on the cell's tips,
+        true tips moved by the cell's model error): :meth:`measure`'s dict."""
         import jax
 
         from ..synth import random_grasp
 
         c = self.cell
         dtype = prm["omega"].dtype
-        tips = self._tips(prm)
+        tips = self.tips(prm)
         k1, k2 = jax.random.split(key)
         g = random_grasp(
             k1,

@@ -91,10 +91,10 @@ class RollingProgram:
         log = jax.vmap(self._log, in_axes=(None, 0))(prm, idx)
         log["crb"] = jax.vmap(self._bound, in_axes=(None, 0))(prm, log).mean(1)
         if self.model_error:
-            log["model_dir"], log["model_z"] = jax.vmap(self._model_draw, in_axes=(None, 0))(prm, idx)
+            log["model_dir"], log["model_z"] = jax.vmap(self.model_draw, in_axes=(None, 0))(prm, idx)
         return log
 
-    def _model_draw(self, prm, idx):
+    def model_draw(self, prm, idx):
         """One grasp's model-error directions: (n, 3) unit vectors (each tip centre's offset) and
         (k,) standard normals (each joint's zero, :attr:`contactjax.hands.Hand.offset_joints`),
         the hand source's streams; the levels scale them in :meth:`estimate`."""
@@ -107,7 +107,7 @@ class RollingProgram:
         n, k = len(self.hand.surfaces), len(self.hand.offset_joints[1])
         return tip_directions(key, n, dtype), joint_draws(key, k, dtype)
 
-    def _model_view(self, prm, log):
+    def model_view(self, prm, log):
         """What the estimator is given where the hand model is wrong.  The truth (the logs) is made
         with the scene's hand.  The estimator's tips are that hand's shrunk by tip_radius_error_mm
         and moved by ``off`` = tip_offset_mm in a random direction per grasp and tip (so the true
@@ -123,7 +123,7 @@ class RollingProgram:
 
         from ..model_error import perturb_tips
 
-        tips = self._tips(prm)
+        tips = self.tips(prm)
         if not self.model_error:
             return tips, log["poses"], log["twists"], None
         n, dtype = len(tips), prm["qvel_noise"].dtype
@@ -145,9 +145,9 @@ class RollingProgram:
     def estimate(self, prm, log):
         import jax
 
-        est_tips, P, V, off = self._model_view(prm, log)
+        est_tips, P, V, off = self.model_view(prm, log)
         est = self._estimate(prm, log, est_tips, P, V)
-        tips = self._tips(prm)  # the true tips: the truth's normals
+        tips = self.tips(prm)  # the true tips: the truth's normals
         pl = est["point_local"] if off is None else est["point_local"] + off[:, None]
         pe, ne = jax.vmap(jax.vmap(lambda p, q, s: _errors(tips, p, q, s)))(pl, est["normal_local"], log["s"])
         return dict(
@@ -160,7 +160,8 @@ class RollingProgram:
             **{k: log[k] for k in self.EXTRA},
         )
 
-    def _tips(self, prm):
+    def tips(self, prm):
+        """The scene hand's tips (the truth's), in the study's dtype."""
         from ..geometry import cast_surfaces
 
         return cast_surfaces(self.hand.surfaces, prm["qvel_noise"].dtype)
@@ -227,7 +228,7 @@ class RollingProgram:
         from ..smoother import bound_traced
 
         B = bound_traced(
-            self._tips(prm),
+            self.tips(prm),
             log["poses0"],
             log["twists0"],
             log["u"],
@@ -239,7 +240,7 @@ class RollingProgram:
 
     def _estimate(self, prm, log, tips, P, V):
         """The cell's estimator on the batch, given the estimator's tips and tip poses and twists
-        (:meth:`_model_view`): point_local, normal_local (b, T, n, 3), status (b,), iterations (b,)."""
+        (:meth:`model_view`): point_local, normal_local (b, T, n, 3), status (b,), iterations (b,)."""
         import jax
         import jax.numpy as jnp
 
