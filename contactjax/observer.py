@@ -394,16 +394,26 @@ def observer_step(
     omega_rel = jnp.einsum("nji,nj->ni", R, omega_o[None, :] - twist_c[:, 3:])  # (n, 3) in tip coordinates
 
     def roll(t, a, om, k, inv_size):
-        return jax.jvp(lambda k: rolling_displacement(t, a, om, k, dt_c), (k,), (inv_size,))
+        f = lambda k, om: rolling_displacement(t, a, om, k, dt_c)  # noqa: E731
+        disp, g = jax.jvp(lambda k: f(k, om), (k,), (inv_size,))
+        return disp, g, jax.jacfwd(lambda om: f(k, om))(om)  # (2,), (2,), (2, 3)
 
-    disp, g = mt(roll, tips, new_anchors, omega_rel, kappa, 1.0 / tsize)  # (n, 2) each
+    disp, g, d_om = mt(roll, tips, new_anchors, omega_rel, kappa, 1.0 / tsize)  # (n, 2), (n, 2), (n, 2, 3)
     G = _block_diag(g[:, :, None])  # (2n, n): d disp / d (scaled curvature)
     pred_anchors = unstack_tips(mt(lambda t, a, dl: t.recenter(a, dl), tips, new_anchors, disp), n)
     T2 = _transport(tips, new_anchors, pred_anchors, disp, vectorize_tips)
     Fm = jnp.eye(N, dtype=dtype).at[: 2 * n, : 2 * n].set(T2).at[: 2 * n, 2 * n :].set(T2 @ G)
+    # the displacement is driven by the estimated w (omega_rel = R^T (omega_f1 + w - omega_f)), whose
+    # uncertainty (and its correlation with the contacts) is in H^-1: propagated, so that the
+    # predicted contact is as uncertain as the rolling it was moved by (on noisy logs a w held
+    # exact let the contacts drift several sigma along the rolling direction)
+    Fw = jnp.zeros((N, 3), dtype).at[: 2 * n].set(T2 @ jnp.einsum("nij,nkj->nik", d_om, R).reshape(2 * n, 3))
+    Pxw = T @ Hinv[:N, N:]
+    cross_w = Fm @ Pxw @ Fw.T
     q_d = wt.process_std**2 * dt_c + (wt.curvature_rel**2) * jnp.repeat(jnp.sum(disp * disp, -1), 2)
     q_k = (wt.curvature_walk * tsize) ** 2 * dt_c
-    P_pred = Fm @ P_post @ Fm.T + jnp.diag(jnp.concatenate([q_d, q_k]))
+    Q = jnp.diag(jnp.concatenate([q_d, q_k]))
+    P_pred = Fm @ P_post @ Fm.T + cross_w + cross_w.T + Fw @ Hinv[N:, N:] @ Fw.T + Q
     # running variance of the corrected residual per constrained component (3(n-1) - 3 of them)
     a = jnp.where(dt_c > 0, dt_c / (wt.noise_tau + dt_c), 0.0)
     s2 = (1.0 - a) * state.s2 + a * jnp.sum(e * e) / max(3 * (n - 1) - 3, 1)
