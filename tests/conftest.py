@@ -59,6 +59,21 @@ def full_tier(why: str):
     return pytest.mark.skipif(SCALE < 2, reason=f"full tier (CONTACTJAX_TEST_SCALE >= 2): {why}")
 
 
+def dense_block_tridiagonal(D, C):
+    """The dense (T N, T N) matrix of the block-tridiagonal H with diagonal blocks D (T, N, N) and
+    upper blocks C (T-1, N, N) (contactjax.block_tridiagonal's layout): the tests' oracle."""
+    import numpy as np
+
+    T, N = D.shape[:2]
+    H = np.zeros((T * N, T * N))
+    for k in range(T):
+        H[k * N : (k + 1) * N, k * N : (k + 1) * N] = D[k]
+        if k < T - 1:
+            H[k * N : (k + 1) * N, (k + 1) * N : (k + 2) * N] = C[k]
+            H[(k + 1) * N : (k + 2) * N, k * N : (k + 1) * N] = C[k].T
+    return H
+
+
 def compiled_programs(*stages):
     r"""{name: [compilations, XLA s]} of the programs the given :class:`contactjax.timings.Stage`\ s
     compiled, less the host's eager glue: the lumped "small" ones and those named after a single

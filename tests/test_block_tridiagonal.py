@@ -8,19 +8,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import dense_block_tridiagonal
 
 from contactjax import block_tridiagonal as BT
-
-
-def _dense(D, C):
-    T, N = D.shape[:2]
-    H = np.zeros((T * N, T * N))
-    for k in range(T):
-        H[k * N : (k + 1) * N, k * N : (k + 1) * N] = D[k]
-        if k < T - 1:
-            H[k * N : (k + 1) * N, (k + 1) * N : (k + 2) * N] = C[k]
-            H[(k + 1) * N : (k + 2) * N, k * N : (k + 1) * N] = C[k].T
-    return H
 
 
 def _random_system(rng, T, N):
@@ -40,7 +30,7 @@ def test_solve_and_marginals_match_dense_algebra(T, method):
     rng = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
     N = 3
     D, C = _random_system(rng, T, N)
-    H = _dense(D, C)
+    H = dense_block_tridiagonal(D, C)
     Hi = np.linalg.inv(H)
     solve = jax.jit(BT.solve, static_argnums=3)
     for b in (rng.normal(size=(T, N)), rng.normal(size=(T, N, 2))):
@@ -58,7 +48,7 @@ def test_one_elimination_serves_a_solve_and_the_marginals():
     D, C = _random_system(rng, T, N)
     b = rng.normal(size=(T, N))
     x, Si = BT.eliminate(jnp.asarray(D), jnp.asarray(C), jnp.asarray(b))
-    H = _dense(D, C)
+    H = dense_block_tridiagonal(D, C)
     np.testing.assert_allclose(np.asarray(x).reshape(-1), np.linalg.solve(H, b.reshape(-1)), rtol=1e-9, atol=1e-12)
     P = np.asarray(BT.marginals_from_elimination(Si, jnp.asarray(C)))
     Hi = np.linalg.inv(H)

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import compiled_programs, full_tier
+from conftest import compiled_programs, dense_block_tridiagonal, full_tier
 
 from contactjax import smoother as SM
 from contactjax.hands import Hand
@@ -17,17 +17,6 @@ pytestmark = pytest.mark.xdist_group("observer")  # the session's demo run (conf
 
 DLR = os.path.join(os.path.dirname(__file__), "..", "assets", "scenes", "dlr3_sphere.xml")
 TIPS = "f1_tip,f2_tip,f3_tip"
-
-
-def _dense(D, C):
-    T, N = D.shape[:2]
-    H = np.zeros((T * N, T * N))
-    for k in range(T):
-        H[k * N : (k + 1) * N, k * N : (k + 1) * N] = D[k]
-        if k < T - 1:
-            H[k * N : (k + 1) * N, (k + 1) * N : (k + 2) * N] = C[k]
-            H[(k + 1) * N : (k + 2) * N, k * N : (k + 1) * N] = C[k].T
-    return H
 
 
 def test_block_solve_choice(monkeypatch):
@@ -212,7 +201,7 @@ def test_linearization_equals_the_dense_jacobian_of_every_residual(rich_log):
         lin = blocks(st, data)
         D, C = (np.asarray(a) for a in lin.A)
         H = J.T @ J
-        np.testing.assert_allclose(_dense(D, C), H, rtol=1e-8, atol=1e-10 * np.abs(H).max())
+        np.testing.assert_allclose(dense_block_tridiagonal(D, C), H, rtol=1e-8, atol=1e-10 * np.abs(H).max())
         np.testing.assert_allclose(np.asarray(lin.g), J.T @ r, rtol=1e-8, atol=1e-10 * np.abs(J.T @ r).max())
         np.testing.assert_allclose(float(lin.cost), r @ r, rtol=1e-10)
         Dr = (3 * n - 3) + n * (n - 1)  # data, then convexity components per sample
