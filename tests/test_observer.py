@@ -1,7 +1,7 @@
 """The online observer (sec. 4) on exact rolling data from the kinematic simulator (the session's demo
-run, conftest): NaN samples, the rolling prediction against the simulator, collinear contacts,
-float32/float64 cycles at the truth.  The reproduction itself: test_reproduce.py; `contactjax
-track`: test_cli.py."""
+run, conftest): NaN samples, the rolling prediction against the simulator, the error bars on
+coarse noise, collinear contacts, float32/float64 cycles at the truth.  The reproduction itself:
+test_reproduce.py; `contactjax track`: test_cli.py."""
 
 import os
 
@@ -49,6 +49,30 @@ def test_rolling_prediction_matches_the_simulator(demo):
             assert moved > 1e-6
             worst = max(worst, np.linalg.norm(pred - true) / moved)
     assert worst < 0.05
+
+
+def test_error_bars_hold_on_coarse_noise(demo):
+    """The paper's 30 s motion with coarse joint noise (5e-4 rad, 1e-2 rad/s; fresh draws, four
+    logs: the demo's batch shape, so its compiled observer runs them), started as the demo starts:
+    after the first 5 s, >= 90 % of the true contacts lie in the 3-sigma region of the tangent-plane
+    covariance.  With the relative angular velocity held exact in the prediction (before it was
+    propagated) 63-76 % did (benchmarks/RESULTS.md, "track's error bars on noisy logs")."""
+    from contactjax.hands import Hand
+
+    hand = Hand.from_mjcf(DLR, TIPS)
+    sim = demo["paper"]["sim"]
+    rng = np.random.default_rng(int.from_bytes(os.urandom(4), "little"))
+    qs = sim["qpos"][None] + 5e-4 * rng.normal(size=(4,) + sim["qpos"].shape)
+    vs = sim["qvel"][None] + 1e-2 * rng.normal(size=(4,) + sim["qvel"].shape)
+    B, T = qs.shape[:2]
+    P, V = hand.log_kinematics(jnp.asarray(qs.reshape(B * T, -1)), jnp.asarray(vs.reshape(B * T, -1)))
+    P, V = P.reshape((B, T) + P.shape[1:]), V.reshape((B, T) + V.shape[1:])
+    u0 = jnp.broadcast_to(jnp.asarray(demo["paper"]["u0"]), (B,) + demo["paper"]["u0"].shape)
+    est = jax.tree_util.tree_map(np.asarray, reproduce.batched_observer(hand.surfaces)(P, V, u0))
+    err = (est.point - sim["true_point"][None])[:, 200:]
+    C = np.linalg.pinv(est.point_cov[:, 200:], rcond=1e-9, hermitian=True)  # rank 2: the tangent plane
+    d2 = np.einsum("btni,btnij,btnj->btn", err, C, err)
+    assert (d2 < 11.83).mean() >= 0.9, (d2 < 11.83).mean()  # chi^2_2's 99.73 % quantile
 
 
 def test_nan_samples_hold_the_estimate_and_recover(demo):
