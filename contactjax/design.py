@@ -32,7 +32,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from .contact import get_model
-from .geometry import cast_surfaces
+from .geometry import cast_surfaces, map_tips
+from .linalg import small_spd_inverse
 from .model_error import KINDS
 from .residual import prepare, residual
 from .sim.grasps import HandGrasp, contact_errors, hand_grasp, hand_measure, motion_twists, tilted_point
@@ -237,7 +238,8 @@ def calibration_information(hand, setup, cg: CalibrationGrasp, x, spec: DesignSp
     N = Jd.T @ Jd
     N = N + (jnp.finfo(x.dtype).eps * jnp.trace(N) + jnp.finfo(x.dtype).tiny) * jnp.eye(N.shape[0], dtype=x.dtype)
     B = Jd.T @ Jt
-    F = Jt.T @ Jt - B.T @ jnp.linalg.solve(N, B)
+    # the unrolled inverse under the criterion's vmap over grasps (no LAPACK under vmap: the CPU stall hazard)
+    F = Jt.T @ Jt - B.T @ (small_spd_inverse(N, jnp.finfo(x.dtype).eps)[0] @ B)
     return 0.5 * (F + F.T), qv * scale
 
 
@@ -659,9 +661,9 @@ def evaluate_calibration(
             xr = random_motions(ks[1], spec.m, dtype)
 
             def arm(g, xm):  # the true hand executes the motion; the encoders log it (same noise draws)
-                s_true = jnp.stack([t.project(g.s_true[i]) for i, t in enumerate(true_tips)])  # on the true tips
+                s_true = map_tips(lambda t, s: t.project(s), true_tips, g.s_true)  # on the true tips
                 gt = g._replace(s_true=s_true, tips=true_tips)
-                start = jnp.stack([t.to_u(t.project(s_true[i])) for i, t in enumerate(g.tips)])
+                start = map_tips(lambda t, s: t.to_u(t.project(s)), g.tips, s_true)
                 qvel, _ = _budget_qvel(hand, setup, gt, xm, spec.joint_speed)
                 kq, kv = jax.random.split(ks[2])
                 q = jnp.broadcast_to(g.q, (spec.m, hand.nq)).at[:, jnp.asarray(adr)].add(-theta[4 * n :])
