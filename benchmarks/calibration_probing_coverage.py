@@ -3,7 +3,7 @@
     python benchmarks/calibration_probing_coverage.py [--trials 40] [--qvel-noise 2e-3] [--logs 5] [--m 10]
 
 Per trial: a hand whose tip sizes are off by U(-0.5, 0.5) mm and whose tip centres are moved by
-0.5 mm in a random direction (the planted errors of tests/test_calibration.py), ``--logs`` probing
+0.5 mm in a random direction (``_common.planted_theta``, the joints' zeros left exact), ``--logs`` probing
 logs of ``--m`` motions at fresh random grasps (:func:`contactjax.sim.probing.planted_probing_logs`)
 with joint-velocity noise ``--qvel-noise`` and its model given, the tips' sizes and centres
 calibrated from the nominal tips (prior 10 mm: the data, not the prior, decide), started at the
@@ -14,7 +14,7 @@ nominal tips' points nearest the truth.  Over the converged trials' identified p
 
 from __future__ import annotations
 
-from _common import parser, start
+from _common import parser, planted_theta, start
 
 
 def main():
@@ -43,10 +43,8 @@ def main():
     z, unconverged = [], 0
     for trial in tqdm(range(a.trials), desc="trials"):
         rng = np.random.default_rng(1000 + trial)
-        theta = np.zeros(4 * n + k)  # the joints' zeros exact
-        theta[:n] = rng.uniform(-0.5e-3, 0.5e-3, n)
-        d = rng.normal(size=(n, 3))
-        theta[n : 4 * n] = (0.5e-3 * d / np.linalg.norm(d, axis=1, keepdims=True)).ravel()
+        theta = planted_theta(rng, n, k)
+        theta[4 * n :] = 0.0  # the joints' zeros exact
         logs = planted_probing_logs(hand, theta, a.logs, a.m, seed=1000 + trial, qvel_noise=a.qvel_noise)
         P, V = zip(*[hand.log_kinematics(jnp.asarray(g["qpos"]), jnp.asarray(g["qvel"])) for g in logs])
         near = lambda t, s: np.asarray(t.to_u(t.project(jnp.asarray(s))))  # noqa: E731

@@ -204,9 +204,9 @@ def _reduction_marginals(D, C):
         Q0 = -G @ P1
         return jnp.stack([D0i - Q0 @ _t(G), P1]), Q0[None]
     D, C, _ = _odd_length(D, C)
-    Doi, Cl, Cr, _, _, D2, C2 = _reduce(D, C)
+    Doi, _, _, Gl, Gr, D2, C2 = _reduce(D, C)
     Pe, Qe = _reduction_marginals(D2, C2)
-    Al, Ar = Doi @ _t(Cl), Doi @ Cr
+    Al, Ar = _t(Gl), _t(Gr)  # Do^-1 Cl^T and Do^-1 Cr (Do^-1 symmetric)
     Pl, Pr = Pe[:-1], Pe[1:]
     AlQ = Al @ Qe
     cross = AlQ @ _t(Ar)
