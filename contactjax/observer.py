@@ -59,7 +59,7 @@ from .geometry import cast_surfaces, map_tips, unstack_tips
 from .linalg import small_spd_inverse, small_spd_solve
 from .residual import closed_residual_given_w
 from .solution import Solution, Status, local_covariances
-from .spatial import cross, matvec, shift_twist
+from .spatial import cross, hat, matvec, shift_twist
 
 __all__ = [
     "ObserverWeights",
@@ -70,6 +70,7 @@ __all__ = [
     "observer_step",
     "track",
     "rolling_displacement",
+    "rolling_map",
 ]
 
 
@@ -208,7 +209,15 @@ def _solve2(A, B):
 def rolling_displacement(tip, anchor, omega_rel_local, kappa_o, dt):
     """Chart displacement (2,) of the contact on one tip over dt under relative angular velocity
     omega_rel_local (3,) (object w.r.t. fingertip, tip coordinates): Montana's rolling kinematics."""
-    dtype = omega_rel_local.dtype
+    return rolling_map(tip, anchor, kappa_o, dt, omega_rel_local.dtype) @ omega_rel_local
+
+
+def rolling_map(tip, anchor, kappa_o, dt, dtype):
+    """(2, 3) M (chart units per rad/s; m for the built-in shapes) with :func:`rolling_displacement`
+    = M omega_rel_local over dt (s) at object curvature kappa_o (1/m): the displacement is linear in
+    the relative angular velocity (s_dot = (K_f + kappa_o I)^-1 B^T (omega x n), module docstring),
+    so M is also its derivative in omega (the observer's prediction propagates w's uncertainty
+    through it).  dtype: the computation's (static)."""
     z = jnp.zeros((2,), dtype)
     S = jax.jacfwd(lambda x: tip.chart(anchor, x))(z)  # (3, 2) tangent vectors of the chart
     _, F = tip.chart_frame(anchor, z)
@@ -225,9 +234,8 @@ def rolling_displacement(tip, anchor, omega_rel_local, kappa_o, dt):
     sc = 0.02 / size
     k_eff = sc * jax.nn.softplus(kappa_o / sc)
     A = K + (k_eff + 1e-2 / size) * jnp.eye(2, dtype=dtype)
-    b = B.T @ cross(omega_rel_local, F[:, 2])
-    v = _solve2(A, b[:, None])[:, 0]
-    return dt * _solve2(BS, v[:, None])[:, 0]
+    b = -B.T @ hat(F[:, 2])  # (2, 3): B^T (omega x n) = -B^T hat(n) omega
+    return dt * _solve2(BS, _solve2(A, b))
 
 
 # the fields of contactjax.Solution (one sample per step), plus the estimated object curvature
@@ -394,9 +402,9 @@ def observer_step(
     omega_rel = jnp.einsum("nji,nj->ni", R, omega_o[None, :] - twist_c[:, 3:])  # (n, 3) in tip coordinates
 
     def roll(t, a, om, k, inv_size):
-        f = lambda k, om: rolling_displacement(t, a, om, k, dt_c)  # noqa: E731
-        disp, g = jax.jvp(lambda k: f(k, om), (k,), (inv_size,))
-        return disp, g, jax.jacfwd(lambda om: f(k, om))(om)  # (2,), (2,), (2, 3)
+        # the rolling map M (disp = M omega_rel, so d disp / d omega_rel = M) and its kappa tangent
+        M, dM = jax.jvp(lambda k: rolling_map(t, a, k, dt_c, dtype), (k,), (inv_size,))
+        return M @ om, dM @ om, M  # (2,), (2,), (2, 3)
 
     disp, g, d_om = mt(roll, tips, new_anchors, omega_rel, kappa, 1.0 / tsize)  # (n, 2), (n, 2), (n, 2, 3)
     G = _block_diag(g[:, :, None])  # (2n, n): d disp / d (scaled curvature)
