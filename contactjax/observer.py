@@ -32,9 +32,11 @@ moves on the fingertip with tangential velocity
 where K_f is the fingertip's curvature (shape operator, by autodiff of the surface normal),
 kappa_o an assumed object curvature (1/m; default 0 = locally flat, the fastest-rolling case)
 and omega_o - omega_f the estimated relative angular velocity.  For two spheres of radii a, b this
-is the exact s_dot = ab/(a+b) omega x n.  P is transported to the new chart and grows by process
-noise: a random walk ``process_std`` (m/sqrt(s)) plus ``curvature_rel`` times the predicted
-displacement (the uncertainty of the assumed curvature).
+is the exact s_dot = ab/(a+b) omega x n.  P is transported to the new chart, carries the
+uncertainty of the estimated w (and its correlation with the contacts) through the displacement's
+map (:func:`rolling_map`: the displacement is linear in omega), and grows by process noise: a
+random walk ``process_std`` (m/sqrt(s)) plus ``curvature_rel`` times the predicted displacement
+(the uncertainty of the assumed curvature).
 
 Everything is pure and jittable; :func:`track` runs a whole log under ``lax.scan`` and vmaps
 over grasps (use :func:`contactjax.runtime.chunked_vmap`).  Samples with NaN/inf poses, twists
